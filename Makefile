@@ -1,0 +1,46 @@
+# xsys_jax — everything runs inside the project's own virtual environment (.venv).
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+OUT ?= results
+
+.PHONY: demo test test-all sweep bench predictor install clean help
+
+help:
+	@echo "make demo      - set up, then run the main job at a CPU-sized scale (results/demo)"
+	@echo "make test      - set up, then run the default test suite"
+	@echo "make test-all  - the test suite including slow tests"
+	@echo "make bench     - kinematics throughput benchmark (results/bench)"
+	@echo "make sweep     - hyperparameter sweep (experiments/)"
+	@echo "make predictor - retrain the shipped predictor checkpoint"
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m xsys_jax demo --out $(OUT)/demo
+
+test: $(STAMP)
+	@$(PY) -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo 'no tests collected'; exit 0; fi; exit $$rc
+
+test-all: $(STAMP)
+	$(PY) -m pytest -q -m ''
+
+bench: $(STAMP)
+	$(PY) experiments/bench.py --out $(OUT)/bench
+
+sweep: $(STAMP)
+	@echo "make sweep: the hyperparameter grid runs once C-PPO training exists (issue 'Experiments');"
+	@echo "it will read experiments/sweep.toml and write one MCAP per grid point under results/sweep."
+
+predictor: $(STAMP)
+	@echo "make predictor: retrains the shipped predictor checkpoint once the predictor exists."
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,22 @@
+"""Strict JAX settings for every test, and the GPU skip."""
+
+import os
+
+os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update("jax_numpy_rank_promotion", "raise")
+jax.config.update("jax_numpy_dtype_promotion", "standard")
+jax.config.update("jax_debug_nans", False)
+
+
+def pytest_collection_modifyitems(config, items):
+    if jax.default_backend() in ("gpu", "cuda", "rocm"):
+        return
+    skip = pytest.mark.skip(reason="needs a GPU (JAX sees only the CPU)")
+    for item in items:
+        if "gpu" in item.keywords:
+            item.add_marker(skip)

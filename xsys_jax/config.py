@@ -1,0 +1,472 @@
+"""The one typed, frozen configuration of the whole system (DESIGN.md section 2).
+
+Every default of the paper's Table II lives here, in units named in each field. An experiment names only
+what it changes, either in Python::
+
+    cfg = Config().replace(system=dict(n_c_ms=4))
+
+or from a TOML file plus ``key=value`` overrides, as the CLI does::
+
+    cfg = load_config("experiments/my.toml", ["system.delay_std_ms=2", "learn.gamma=0.995"])
+
+Configs are frozen dataclasses, hashable, so they can be closed over by jitted code as static values.
+Every constructor validates, so an impossible config (``n_c_ms = 0``, ``h_ms > w_p_ms``, a negative delay
+standard deviation, ...) never exists: it raises :class:`ConfigError` naming the field and the reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+__all__ = [
+    "ConfigError",
+    "SystemConfig",
+    "LearnConfig",
+    "SyntheticConfig",
+    "TrajectoryConfig",
+    "Config",
+    "load_config",
+    "apply_overrides",
+    "to_dict",
+]
+
+
+class ConfigError(ValueError):
+    """An impossible or malformed configuration value. The message names the field."""
+
+
+def _is_int_multiple(value: float, step: float) -> bool:
+    ratio = value / step
+    return abs(ratio - round(ratio)) < 1e-9
+
+
+class _Validated:
+    """Mixin: run ``_validate`` after the dataclass ``__init__`` and offer ``replace``."""
+
+    _section: str = ""
+
+    def __post_init__(self) -> None:
+        _check_types(self)
+        self._validate()
+
+    def _validate(self) -> None:  # pragma: no cover - overridden
+        pass
+
+    def _fail(self, field: str, why: str) -> None:
+        name = f"{self._section}.{field}" if self._section else field
+        raise ConfigError(f"config {name} = {getattr(self, field)!r}: {why}")
+
+    def replace(self, **changes: Any):
+        return dataclasses.replace(self, **changes)
+
+
+def _check_types(obj: Any) -> None:
+    """Reject values of the wrong type (a string where a number is expected, a float for an int)."""
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        hint = hints[f.name]
+        name = f"{obj._section}.{f.name}" if obj._section else f.name
+        if hint is bool:
+            ok = isinstance(value, bool)
+        elif hint is int:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif hint is float:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            if ok and not math.isfinite(value):
+                raise ConfigError(f"config {name} = {value!r}: must be a finite number")
+            if ok and isinstance(value, int):
+                object.__setattr__(obj, f.name, float(value))
+        elif hint is str:
+            ok = isinstance(value, str)
+        else:
+            continue
+        if not ok:
+            raise ConfigError(f"config {name} = {value!r}: expected {hint.__name__}, got {type(value).__name__}")
+
+
+@dataclasses.dataclass(frozen=True)
+class SystemConfig(_Validated):
+    """The cross-system pipeline (DESIGN.md sections 2 and 3). Times in milliseconds.
+
+    Attributes:
+      slot_ms: t_s, the slot length (ms). Every other time must be a whole number of slots.
+      num_joints: I, the scheduled joints (Panda joints 1..I); 5 as in the paper, 7 = all.
+      episode_ms: episode length (ms); 50 s = 50,000 slots.
+      w_l_ms: W_l, the reconstruction window (ms).
+      w_p_ms: W_p, the predictor's input length (ms).
+      h_ms: H, the predictor's output length (ms); the horizon z_i is in 1..H slots.
+      decide_every: slots between policy decisions (1 = every slot, as in the paper).
+      predict_every: slots between predictor runs (1 = every slot, as in the paper).
+      n_c_ms: N_c, the control interval (ms).
+      render_hz: display refresh rate (Hz); refreshes at slots ceil(k * 1000 / render_hz).
+      render_latency_frames: extra display latency in frames (0 or more).
+      delay_mean_ms, delay_std_ms: Gaussian packet delay N(mean, std) (ms), rounded, at least 1 slot.
+      loss_prob: probability a packet is lost.
+      queue_capacity: in-flight packet slots per joint; 0 = derived from the delay law.
+      omega_pos, omega_rot: omega_1, omega_2, weights of position (m) and quaternion distance in e(t).
+      kp, kd: PD gains of the joint-space twin (1/s^2 and 1/s).
+    """
+
+    _section = "system"
+
+    slot_ms: float = 1.0
+    num_joints: int = 5
+    episode_ms: float = 50_000.0
+    w_l_ms: float = 2000.0
+    w_p_ms: float = 2000.0
+    h_ms: float = 500.0
+    decide_every: int = 1
+    predict_every: int = 1
+    n_c_ms: float = 2.0
+    render_hz: float = 60.0
+    render_latency_frames: int = 0
+    delay_mean_ms: float = 10.0
+    delay_std_ms: float = 1.0
+    loss_prob: float = 0.0
+    queue_capacity: int = 0
+    omega_pos: float = 0.5
+    omega_rot: float = 0.5
+    kp: float = 2500.0
+    kd: float = 100.0
+
+    def _validate(self) -> None:
+        if self.slot_ms <= 0:
+            self._fail("slot_ms", "the slot length must be positive")
+        if not 1 <= self.num_joints <= 7:
+            self._fail("num_joints", "the Panda has 7 joints: schedule 1..7 of them")
+        for name in ("episode_ms", "w_l_ms", "w_p_ms", "h_ms", "n_c_ms"):
+            value = getattr(self, name)
+            if value <= 0:
+                self._fail(name, "must be positive")
+            if not _is_int_multiple(value, self.slot_ms):
+                self._fail(name, f"must be a whole number of slots of {self.slot_ms} ms")
+        if self.h_ms > self.w_p_ms:
+            self._fail("h_ms", f"the prediction horizon H may not exceed the predictor input W_p = {self.w_p_ms} ms")
+        if self.w_p_ms > self.w_l_ms:
+            self._fail("w_p_ms", f"the predictor input W_p may not exceed the reconstruction window W_l = {self.w_l_ms} ms")
+        if self.w_l_ms >= self.episode_ms:
+            self._fail("w_l_ms", f"the reconstruction window must be shorter than the episode ({self.episode_ms} ms)")
+        if self.decide_every < 1:
+            self._fail("decide_every", "must be at least 1 slot")
+        if self.predict_every < 1:
+            self._fail("predict_every", "must be at least 1 slot")
+        if self.render_hz <= 0:
+            self._fail("render_hz", "must be positive")
+        if self.render_hz * self.slot_ms / 1000.0 > 1.0:
+            self._fail("render_hz", f"cannot refresh more often than once per slot ({1000.0 / self.slot_ms} Hz)")
+        if self.render_latency_frames < 0:
+            self._fail("render_latency_frames", "must be 0 or more")
+        if self.delay_mean_ms < 0:
+            self._fail("delay_mean_ms", "a delay cannot be negative")
+        if self.delay_std_ms < 0:
+            self._fail("delay_std_ms", "a standard deviation cannot be negative")
+        if not 0.0 <= self.loss_prob < 1.0:
+            self._fail("loss_prob", "must be in [0, 1)")
+        if self.queue_capacity < 0:
+            self._fail("queue_capacity", "must be 0 (derived) or positive")
+        if self.omega_pos < 0 or self.omega_rot < 0:
+            self._fail("omega_pos" if self.omega_pos < 0 else "omega_rot", "error weights cannot be negative")
+        if self.omega_pos + self.omega_rot <= 0:
+            self._fail("omega_pos", "at least one error weight must be positive")
+        if self.kp <= 0:
+            self._fail("kp", "the proportional gain must be positive")
+        if self.kd < 0:
+            self._fail("kd", "the derivative gain cannot be negative")
+
+    # Derived sizes, in slots. These fix array shapes, so they are static.
+    def slots(self, ms: float) -> int:
+        return int(round(ms / self.slot_ms))
+
+    @property
+    def episode_slots(self) -> int:
+        return self.slots(self.episode_ms)
+
+    @property
+    def w_l(self) -> int:
+        return self.slots(self.w_l_ms)
+
+    @property
+    def w_p(self) -> int:
+        return self.slots(self.w_p_ms)
+
+    @property
+    def h(self) -> int:
+        return self.slots(self.h_ms)
+
+    @property
+    def n_c(self) -> int:
+        return self.slots(self.n_c_ms)
+
+    @property
+    def packets_per_second_all(self) -> float:
+        """Packet rate of the baseline framework: every scheduled joint every slot."""
+        return self.num_joints * 1000.0 / self.slot_ms
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnConfig(_Validated):
+    """C-PPO (DESIGN.md section 4; paper Table II, learning setup).
+
+    Attributes:
+      gamma: discount factor.
+      lr_actor, lr_reward_critic, lr_cost_critic: Adam learning rates.
+      minibatch: PPO minibatch size (transitions).
+      clip_eps: PPO clip ratio epsilon.
+      cvar_steps: K, (sub)gradient steps on the CVaR threshold v per policy update.
+      cvar_step_size: beta, the step size of v.
+      cvar_level: confidence level 1 - alpha of the CVaR (0.95 = mean of the worst 5 %).
+      gamma_c: Gamma_c, the per-slot error budget; the constraint is CVaR <= Gamma_c / (1 - gamma).
+    """
+
+    _section = "learn"
+
+    gamma: float = 0.99
+    lr_actor: float = 3e-4
+    lr_reward_critic: float = 3e-4
+    lr_cost_critic: float = 3e-4
+    minibatch: int = 256
+    clip_eps: float = 0.2
+    cvar_steps: int = 500
+    cvar_step_size: float = 2e-3
+    cvar_level: float = 0.95
+    gamma_c: float = 0.02
+
+    def _validate(self) -> None:
+        if not 0.0 < self.gamma < 1.0:
+            self._fail("gamma", "the discount must be in (0, 1)")
+        for name in ("lr_actor", "lr_reward_critic", "lr_cost_critic", "cvar_step_size"):
+            if getattr(self, name) <= 0:
+                self._fail(name, "must be positive")
+        if self.minibatch < 1:
+            self._fail("minibatch", "must be at least 1")
+        if not 0.0 < self.clip_eps < 1.0:
+            self._fail("clip_eps", "must be in (0, 1)")
+        if self.cvar_steps < 0:
+            self._fail("cvar_steps", "must be 0 or more")
+        if not 0.0 < self.cvar_level < 1.0:
+            self._fail("cvar_level", "must be in (0, 1)")
+        if self.gamma_c <= 0:
+            self._fail("gamma_c", "the error budget must be positive")
+
+    @property
+    def cvar_tail(self) -> float:
+        """alpha, the tail fraction (0.05 for the 95 % CVaR)."""
+        return 1.0 - self.cvar_level
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticConfig(_Validated):
+    """The synthetic human-teleoperation generator (DESIGN.md section 6).
+
+    Attributes:
+      move_min_s, move_max_s: range of a point-to-point movement's duration (s), before the
+        velocity-limit stretch.
+      pause_prob: probability that a movement is followed by a pause.
+      pause_min_s, pause_max_s: range of a pause's duration (s).
+      range_fraction: targets are drawn within this fraction of each joint's range around the
+        nominal pose ("comfortable range").
+      move_prob: probability that a given joint takes part in a movement.
+      velocity_fraction: movements are stretched so that no joint exceeds this fraction of its
+        velocity limit (and the same fraction of its acceleration limit).
+      tremor_rad: amplitude of the physiological tremor (rad); 0 turns it off.
+      tremor_hz_min, tremor_hz_max: tremor frequency band (Hz).
+      noise_rad: encoder noise standard deviation (rad); 0 turns it off.
+      quantum_rad: encoder quantisation step (rad); 0 turns it off.
+      margin_rad: distance kept from every joint limit (rad).
+    """
+
+    _section = "trajectory.synthetic"
+
+    move_min_s: float = 0.5
+    move_max_s: float = 2.5
+    pause_prob: float = 0.5
+    pause_min_s: float = 0.1
+    pause_max_s: float = 1.5
+    range_fraction: float = 0.35
+    move_prob: float = 0.8
+    velocity_fraction: float = 0.5
+    tremor_rad: float = 5e-4
+    tremor_hz_min: float = 8.0
+    tremor_hz_max: float = 12.0
+    noise_rad: float = 2e-5
+    quantum_rad: float = 1.2e-5
+    margin_rad: float = 0.05
+
+    def _validate(self) -> None:
+        if self.move_min_s <= 0:
+            self._fail("move_min_s", "must be positive")
+        if self.move_max_s < self.move_min_s:
+            self._fail("move_max_s", f"must be at least move_min_s = {self.move_min_s}")
+        if not 0.0 <= self.pause_prob <= 1.0:
+            self._fail("pause_prob", "must be a probability in [0, 1]")
+        if self.pause_min_s < 0:
+            self._fail("pause_min_s", "must be 0 or more")
+        if self.pause_max_s < self.pause_min_s:
+            self._fail("pause_max_s", f"must be at least pause_min_s = {self.pause_min_s}")
+        if not 0.0 < self.range_fraction <= 1.0:
+            self._fail("range_fraction", "must be in (0, 1]")
+        if not 0.0 <= self.move_prob <= 1.0:
+            self._fail("move_prob", "must be a probability in [0, 1]")
+        if not 0.0 < self.velocity_fraction <= 1.0:
+            self._fail("velocity_fraction", "must be in (0, 1]")
+        for name in ("tremor_rad", "noise_rad", "quantum_rad", "margin_rad"):
+            if getattr(self, name) < 0:
+                self._fail(name, "must be 0 or more")
+        if self.tremor_hz_min <= 0 or self.tremor_hz_max < self.tremor_hz_min:
+            self._fail("tremor_hz_max", "need 0 < tremor_hz_min <= tremor_hz_max")
+        if self.margin_rad >= 0.5:
+            self._fail("margin_rad", "a margin this large leaves no range for joint 6")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrajectoryConfig(_Validated):
+    """Where the real arm's trajectory comes from (DESIGN.md section 6).
+
+    Attributes:
+      source: "synthetic" (the embedded default), "human" (the shipped ADL recordings) or "file".
+      path: a CSV, NPY or MCAP file when ``source = "file"``.
+      units: "rad" or "deg", the angle unit of a user file.
+      synthetic: the generator's parameters.
+    """
+
+    _section = "trajectory"
+
+    source: str = "synthetic"
+    path: str = ""
+    units: str = "rad"
+    synthetic: SyntheticConfig = dataclasses.field(default_factory=SyntheticConfig)
+
+    def _validate(self) -> None:
+        if self.source not in ("synthetic", "human", "file"):
+            self._fail("source", 'must be "synthetic", "human" or "file"')
+        if self.source == "file" and not self.path:
+            self._fail("path", 'source = "file" needs a path to a CSV, NPY or MCAP file')
+        if self.units not in ("rad", "deg"):
+            self._fail("units", 'must be "rad" or "deg"')
+
+
+@dataclasses.dataclass(frozen=True)
+class Config(_Validated):
+    """The whole configuration: the system, the learner and the trajectory source.
+
+    Attributes:
+      seed: the root PRNG seed of a run.
+      kinematics_backend: "auto" (MJX on GPU, brax on CPU), "mjx" or "brax".
+    """
+
+    system: SystemConfig = dataclasses.field(default_factory=SystemConfig)
+    learn: LearnConfig = dataclasses.field(default_factory=LearnConfig)
+    trajectory: TrajectoryConfig = dataclasses.field(default_factory=TrajectoryConfig)
+    seed: int = 0
+    kinematics_backend: str = "auto"
+
+    def _validate(self) -> None:
+        if self.kinematics_backend not in ("auto", "mjx", "brax"):
+            self._fail("kinematics_backend", 'must be "auto", "mjx" or "brax"')
+
+    def replace(self, **changes: Any) -> "Config":
+        """Replace fields; a section may be given as a dict of its own changes."""
+        resolved = {}
+        for name, value in changes.items():
+            current = getattr(self, name, None)
+            if dataclasses.is_dataclass(current) and isinstance(value, Mapping):
+                value = _replace_nested(current, value, name)
+            resolved[name] = value
+        return _replace_checked(self, resolved, "")
+
+
+def _replace_checked(obj: Any, changes: Mapping[str, Any], prefix: str) -> Any:
+    names = {f.name for f in dataclasses.fields(obj)}
+    for key in changes:
+        if key not in names:
+            where = f"{prefix}." if prefix else ""
+            raise ConfigError(f"config has no field {where}{key}; known: {', '.join(sorted(names))}")
+    return dataclasses.replace(obj, **changes)
+
+
+def _replace_nested(obj: Any, changes: Mapping[str, Any], prefix: str) -> Any:
+    resolved = {}
+    for key, value in changes.items():
+        current = getattr(obj, key, None)
+        if dataclasses.is_dataclass(current) and isinstance(value, Mapping):
+            value = _replace_nested(current, value, f"{prefix}.{key}")
+        resolved[key] = value
+    return _replace_checked(obj, resolved, prefix)
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """The resolved config as plain nested dicts (for logs and the /config topic)."""
+    return dataclasses.asdict(cfg)
+
+
+def _parse_value(text: str, current: Any, key: str) -> Any:
+    text = text.strip()
+    if isinstance(current, bool):
+        low = text.lower()
+        if low in ("true", "1", "yes", "on"):
+            return True
+        if low in ("false", "0", "no", "off"):
+            return False
+        raise ConfigError(f"override {key}={text}: expected true or false")
+    if isinstance(current, int):
+        try:
+            return int(text)
+        except ValueError:
+            raise ConfigError(f"override {key}={text}: expected an integer") from None
+    if isinstance(current, float):
+        try:
+            return float(text)
+        except ValueError:
+            raise ConfigError(f"override {key}={text}: expected a number") from None
+    if isinstance(current, str):
+        return text.strip('"').strip("'")
+    raise ConfigError(f"override {key}: {key} is a section, give one of its fields (e.g. {key}.<field>=...)")
+
+
+def apply_overrides(cfg: Config, overrides: Sequence[str]) -> Config:
+    """Apply ``section.field=value`` strings (as given on the command line) to a config."""
+    changes: dict[str, Any] = {}
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r}: expected key=value, e.g. system.n_c_ms=4")
+        key, text = item.split("=", 1)
+        key = key.strip()
+        node: Any = cfg
+        parts = key.split(".")
+        for part in parts:
+            if not dataclasses.is_dataclass(node) or part not in {f.name for f in dataclasses.fields(node)}:
+                raise ConfigError(f"override {key}: no such config field ({part!r})")
+            node = getattr(node, part)
+        value = _parse_value(text, node, key)
+        target = changes
+        for part in parts[:-1]:
+            target = target.setdefault(part, {})
+        target[parts[-1]] = value
+    return cfg.replace(**changes)
+
+
+def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> Config:
+    """A config from an optional TOML file (sections [system], [learn], [trajectory], ...) and overrides."""
+    cfg = Config()
+    if path is not None:
+        path = Path(path)
+        try:
+            with path.open("rb") as f:
+                data = tomllib.load(f)
+        except FileNotFoundError:
+            raise ConfigError(f"config file {path} does not exist") from None
+        except tomllib.TOMLDecodeError as err:
+            raise ConfigError(f"config file {path} is not valid TOML: {err}") from None
+        try:
+            cfg = cfg.replace(**data)
+        except ConfigError as err:
+            raise ConfigError(f"{path}: {err}") from None
+        except TypeError as err:
+            raise ConfigError(f"{path}: {err}") from None
+    return apply_overrides(cfg, overrides)

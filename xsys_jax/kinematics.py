@@ -36,6 +36,8 @@ __all__ = [
     "quat_mul",
     "quat_rotate",
     "canonical_quat",
+    "ArmKinematics",
+    "along_trajectory",
 ]
 
 BACKENDS = ("mjx", "brax")
@@ -127,14 +129,17 @@ def _mjx_backend() -> _Backend:
         quat = canonical_quat(quat_mul(d.xquat[body], site_quat.astype(d.xquat.dtype)))
         return Pose(d.site_xpos[site], quat)
 
+    # MJX's own code relies on implicit rank promotion; allow it inside, whatever the caller's setting.
     def pose(q):
-        return _pose(_forward(q))
+        with jax.numpy_rank_promotion("allow"):
+            return _pose(_forward(q))
 
     def pose_and_jac(q):
-        d = mjx.com_pos(mx, _forward(q))
-        p = _pose(d)
-        jacp, jacr = mjx.jac(mx, d, p.pos, body)
-        return p, jnp.concatenate([jacp.T, jacr.T], axis=0)
+        with jax.numpy_rank_promotion("allow"):
+            d = mjx.com_pos(mx, _forward(q))
+            p = _pose(d)
+            jacp, jacr = mjx.jac(mx, d, p.pos, body)
+            return p, jnp.concatenate([jacp.T, jacr.T], axis=0)
 
     return _Backend(pose, pose_and_jac)
 
@@ -193,7 +198,14 @@ def _backend(name: str) -> _Backend:
     return _mjx_backend() if name == "mjx" else _brax_backend()
 
 
-def _batched(fn, q: jax.Array):
+@functools.lru_cache(maxsize=None)
+def _vmapped(name: str, what: str):
+    # jit here only caches the compiled program for eager callers (op-by-op MJX is very slow);
+    # inside a caller's jit it is inlined like any other function.
+    return jax.jit(jax.vmap(getattr(_backend(name), what)))
+
+
+def _batched(name: str, what: str, q: jax.Array):
     q = jnp.asarray(q)
     if q.shape[-1:] != (panda.NUM_JOINTS,):
         raise ValueError(f"joint angles must have shape [..., 7], got {q.shape}")
@@ -201,13 +213,13 @@ def _batched(fn, q: jax.Array):
         q = q.astype(jnp.float32)
     batch = q.shape[:-1]
     flat = q.reshape((-1, panda.NUM_JOINTS))
-    out = jax.vmap(fn)(flat)
+    out = _vmapped(name, what)(flat)
     return jax.tree_util.tree_map(lambda a: a.reshape(batch + a.shape[1:]), out)
 
 
 def ee_pose(q: jax.Array, backend: str | None = None) -> Pose:
     """Flange pose for joint angles ``q [..., 7]`` (rad): ``Pose(pos [..., 3], quat [..., 4])``."""
-    return _batched(_backend(_resolve(backend)).pose, q)
+    return _batched(_resolve(backend), "pose", q)
 
 
 def jacobian(q: jax.Array, backend: str | None = None) -> jax.Array:
@@ -217,4 +229,39 @@ def jacobian(q: jax.Array, backend: str | None = None) -> jax.Array:
 
 def ee_pose_and_jacobian(q: jax.Array, backend: str | None = None) -> tuple[Pose, jax.Array]:
     """Pose and Jacobian in one pass (they share the forward kinematics)."""
-    return _batched(_backend(_resolve(backend)).pose_and_jac, q)
+    return _batched(_resolve(backend), "pose_and_jac", q)
+
+
+class ArmKinematics(NamedTuple):
+    """The real arm's end-effector pose and Jacobian along a trajectory (computed once, outside the slot loop).
+
+    Attributes:
+      pos: position ``[..., T, 3]`` (m).
+      quat: unit quaternion ``[..., T, 4]`` (w, x, y, z), w >= 0.
+      jac: geometric Jacobian ``[..., T, 6, 7]``.
+    """
+
+    pos: jax.Array
+    quat: jax.Array
+    jac: jax.Array
+
+
+def along_trajectory(q: jax.Array, backend: str | None = None, chunk: int = 8192) -> ArmKinematics:
+    """Pose and Jacobian at every sample of ``q [..., T, 7]``, in chunks of ``chunk`` configurations so
+    that memory stays bounded for long batches (``lax.map`` over chunks, ``vmap`` inside)."""
+    q = jnp.asarray(q)
+    if q.shape[-1:] != (panda.NUM_JOINTS,):
+        raise ValueError(f"joint angles must have shape [..., 7], got {q.shape}")
+    fn = _backend(_resolve(backend)).pose_and_jac
+    batch = q.shape[:-1]
+    flat = q.reshape((-1, panda.NUM_JOINTS)).astype(jnp.float32)
+    n = flat.shape[0]
+    if n <= chunk:
+        pose, jac = jax.vmap(fn)(flat)
+    else:
+        pad = (-n) % chunk
+        padded = jnp.concatenate([flat, jnp.broadcast_to(flat[-1:], (pad, panda.NUM_JOINTS))], axis=0)
+        pose, jac = jax.lax.map(jax.vmap(fn), padded.reshape((-1, chunk, panda.NUM_JOINTS)))
+        pose, jac = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:])[:n], (pose, jac))
+    out = ArmKinematics(pose.pos, pose.quat, jac)
+    return jax.tree_util.tree_map(lambda a: a.reshape(batch + a.shape[1:]), out)

@@ -1,0 +1,184 @@
+"""Kinematics: both JAX backends against MuJoCo's C functions, the paper's D-H chain and finite differences.
+
+Tolerances (float32 JAX against float64 references): position 1e-5 m, quaternion 1e-5, Jacobian 1e-5.
+Measured when written: at most 6e-7 for every backend and quantity.
+"""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from xsys_jax import kinematics as K
+from xsys_jax import model as M
+
+TOL = 1e-5
+N_CONFIGS = 200
+
+
+def random_configs(n, seed=0):
+    lim = M.limits()
+    return np.random.default_rng(seed).uniform(lim.q_min, lim.q_max, size=(n, 7))
+
+
+def mujoco_reference(q):
+    """Flange position, quaternion (w >= 0) and 6x7 Jacobian from MuJoCo's C library, float64."""
+    m = M.mj_model()
+    d = mujoco.MjData(m)
+    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "flange")
+    pos, quat, jac = [], [], []
+    for qi in q:
+        d.qpos[:] = qi
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        jacp, jacr = np.zeros((3, 7)), np.zeros((3, 7))
+        mujoco.mj_jacSite(m, d, jacp, jacr, site)
+        qt = np.zeros(4)
+        mujoco.mju_mat2Quat(qt, d.site_xmat[site])
+        qt *= 1.0 if qt[0] >= 0 else -1.0
+        pos.append(d.site_xpos[site].copy())
+        quat.append(qt)
+        jac.append(np.vstack([jacp, jacr]))
+    return np.array(pos), np.array(quat), np.array(jac)
+
+
+def rotmat_to_quat(r):
+    """Shepperd's method in NumPy, w >= 0 (an independent check of the quaternions)."""
+    out = []
+    for m in r.reshape(-1, 3, 3):
+        tr = np.trace(m)
+        if tr > 0:
+            s = 2.0 * np.sqrt(1.0 + tr)
+            q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+        else:
+            i = int(np.argmax(np.diag(m)))
+            j, k = (i + 1) % 3, (i + 2) % 3
+            s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
+            q = np.zeros(4)
+            q[0] = (m[k, j] - m[j, k]) / s
+            q[1 + i] = 0.25 * s
+            q[1 + j] = (m[j, i] + m[i, j]) / s
+            q[1 + k] = (m[k, i] + m[i, k]) / s
+        q = np.asarray(q)
+        out.append(q if q[0] >= 0 else -q)
+    return np.array(out).reshape(r.shape[:-2] + (4,))
+
+
+@pytest.fixture(scope="module")
+def configs():
+    return random_configs(N_CONFIGS)
+
+
+@pytest.fixture(scope="module")
+def reference(configs):
+    return mujoco_reference(configs)
+
+
+@pytest.fixture(scope="module", params=K.BACKENDS)
+def computed(request, configs):
+    fn = jax.jit(lambda q: K.ee_pose_and_jacobian(q, backend=request.param))
+    pose, jac = fn(jnp.asarray(configs, jnp.float32))
+    return request.param, np.asarray(pose.pos), np.asarray(pose.quat), np.asarray(jac)
+
+
+def test_dh_chain_matches_mujoco(configs, reference):
+    """The MJCF encodes the paper's Table III: its C kinematics equal the plain D-H product (float64)."""
+    pos, quat, jac = reference
+    dh_pos, dh_rot = M.dh_forward(configs)
+    np.testing.assert_allclose(dh_pos, pos, atol=1e-12)
+    np.testing.assert_allclose(rotmat_to_quat(dh_rot), quat, atol=1e-12)
+    np.testing.assert_allclose(M.dh_jacobian(configs), jac, atol=1e-12)
+
+
+def test_zero_pose_by_hand():
+    """At q = 0 the D-H chain gives x = a4 + a5... worked out: x = 0.0825 - 0.0825 + 0.088 = 0.088,
+    z = 0.333 + 0.316 + 0.384 - 0.107 = 0.926 (the flange points down), orientation RotX(pi)."""
+    pos, rot = M.dh_forward(np.zeros(7))
+    np.testing.assert_allclose(pos, [0.088, 0.0, 0.926], atol=1e-12)
+    np.testing.assert_allclose(rot, np.diag([1.0, -1.0, -1.0]), atol=1e-12)
+    for backend in K.BACKENDS:
+        p = K.ee_pose(jnp.zeros(7), backend=backend)
+        np.testing.assert_allclose(p.pos, [0.088, 0.0, 0.926], atol=TOL)
+        np.testing.assert_allclose(p.quat, [0.0, 1.0, 0.0, 0.0], atol=TOL)
+
+
+def test_pose_matches_mujoco(computed, reference):
+    backend, pos, quat, _ = computed
+    ref_pos, ref_quat, _ = reference
+    assert np.abs(pos - ref_pos).max() < TOL, backend
+    # q and -q are the same rotation; both sides are canonicalised to w >= 0, but guard w ~ 0.
+    dist = np.minimum(np.abs(quat - ref_quat).max(-1), np.abs(quat + ref_quat).max(-1))
+    assert dist.max() < TOL, backend
+    np.testing.assert_allclose(np.linalg.norm(quat, axis=-1), 1.0, atol=1e-6)
+    assert np.all(quat[:, 0] >= 0)
+
+
+def test_jacobian_matches_mujoco_and_dh(computed, reference, configs):
+    backend, _, _, jac = computed
+    assert jac.shape == (N_CONFIGS, 6, 7)
+    assert np.abs(jac - reference[2]).max() < TOL, backend
+    assert np.abs(jac - M.dh_jacobian(configs)).max() < TOL, backend
+
+
+def test_jacobian_matches_finite_differences(computed, configs):
+    """Linear rows = d pos / d q; angular rows = the angular velocity implied by d R / d q,
+    skew(omega) = dR/dq R^T. Central differences (step 1e-5, error O(h^2) ~ 1e-9) of the float64 D-H
+    chain check the float32 backends."""
+    backend, _, _, jac = computed
+    h = 1e-5
+    for n in range(20):
+        q = configs[n]
+        _, r0 = M.dh_forward(q)
+        fd = np.zeros((6, 7))
+        for i in range(7):
+            dq = np.zeros(7)
+            dq[i] = h
+            p_plus, r_plus = M.dh_forward(q + dq)
+            p_minus, r_minus = M.dh_forward(q - dq)
+            fd[:3, i] = (p_plus - p_minus) / (2 * h)
+            w = (r_plus - r_minus) / (2 * h) @ r0.T
+            fd[3:, i] = [w[2, 1], w[0, 2], w[1, 0]]
+        np.testing.assert_allclose(jac[n], fd, atol=TOL, err_msg=backend)
+
+
+def test_any_batch_shape(configs):
+    """Batch handling is shared by the backends: check it on brax (cheap to compile on the CPU)."""
+    q = jnp.asarray(configs[:24].reshape(2, 3, 4, 7), jnp.float32)
+    pose = K.ee_pose(q, backend="brax")
+    jac = K.jacobian(q, backend="brax")
+    assert pose.pos.shape == (2, 3, 4, 3) and pose.quat.shape == (2, 3, 4, 4) and jac.shape == (2, 3, 4, 6, 7)
+    flat = K.ee_pose(q.reshape(-1, 7), backend="brax")
+    np.testing.assert_allclose(pose.pos.reshape(-1, 3), flat.pos, atol=1e-6)
+    single = K.ee_pose(q[1, 2, 3], backend="brax")
+    assert single.pos.shape == (3,)
+    np.testing.assert_allclose(single.pos, pose.pos[1, 2, 3], atol=1e-6)
+
+
+def test_default_backend_is_by_platform():
+    expected = "mjx" if jax.default_backend() == "gpu" else "brax"
+    assert K.default_backend() == expected
+    with pytest.raises(ValueError, match="backend"):
+        K.ee_pose(jnp.zeros(7), backend="pinocchio")
+    with pytest.raises(ValueError, match=r"\[\.\.\., 7\]"):
+        K.ee_pose(jnp.zeros((3, 6)))
+
+
+def test_along_trajectory_chunks_match_direct(configs):
+    """The chunked precompute equals one vmap, including the padded last chunk."""
+    q = jnp.asarray(configs[:150].reshape(3, 50, 7), jnp.float32)
+    chunked = K.along_trajectory(q, backend="brax", chunk=64)  # 150 = 2 full chunks + a padded one
+    pose, jac = K.ee_pose_and_jacobian(q, backend="brax")
+    assert chunked.pos.shape == (3, 50, 3) and chunked.jac.shape == (3, 50, 6, 7)
+    np.testing.assert_allclose(chunked.pos, pose.pos, atol=1e-6)
+    np.testing.assert_allclose(chunked.quat, pose.quat, atol=1e-6)
+    np.testing.assert_allclose(chunked.jac, jac, atol=1e-6)
+
+
+def test_quaternion_helpers_by_hand():
+    # 90 degrees about z, then rotate x -> y.
+    qz = jnp.array([np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)])
+    np.testing.assert_allclose(K.quat_rotate(qz, jnp.array([1.0, 0.0, 0.0])), [0.0, 1.0, 0.0], atol=1e-7)
+    # two 90-degree turns about z make 180 degrees about z: (0, 0, 0, 1).
+    np.testing.assert_allclose(K.quat_mul(qz, qz), [0.0, 0.0, 0.0, 1.0], atol=1e-7)
+    np.testing.assert_allclose(K.canonical_quat(jnp.array([-2.0, 0.0, 0.0, 0.0])), [1.0, 0.0, 0.0, 0.0])

@@ -195,7 +195,10 @@ def _brax_backend() -> _Backend:
 
 
 def _backend(name: str) -> _Backend:
-    return _mjx_backend() if name == "mjx" else _brax_backend()
+    # The first call may happen while a caller's jit is tracing: build the (cached) model constants
+    # eagerly, so no tracer is stored in the cache.
+    with jax.ensure_compile_time_eval():
+        return _mjx_backend() if name == "mjx" else _brax_backend()
 
 
 @functools.lru_cache(maxsize=None)

@@ -62,13 +62,13 @@ def test_npz_matches_source_csv():
 
 
 def test_retarget_hand_worked():
-    # Reference posture (refs; straight elbow): q4 = -135 deg + 0.45 * 275 deg = -11.25 deg.
+    # Reference posture except a straight elbow: q4 = -135 deg - 0.45 * (0 - 80) deg = -99 deg.
     a = np.array([-14.0, -15.0, -4.0, 0.0, -10.0])
-    want = np.deg2rad([0.0, -45.0, 0.0, -11.25, 0.0, 90.0, 45.0])
+    want = np.deg2rad([0.0, -45.0, 0.0, -99.0, 0.0, 90.0, 45.0])
     np.testing.assert_allclose(human.retarget(a), want, atol=1e-12)
-    # 0.75*(6+14) = 15; -45 + 0.55*(25+15) = -23; 0.8*(36+4) = 32; -135 - 0.45*(95-275) = -54; 0.5*(30+10) = 20.
+    # 0.75*(6+14) = 15; -45 + 0.55*(25+15) = -23; 0.8*(36+4) = 32; -135 - 0.45*(95-80) = -141.75; 0.5*(30+10) = 20.
     b = np.array([6.0, 25.0, 36.0, 95.0, 30.0])
-    want_b = np.deg2rad([15.0, -23.0, 32.0, -54.0, 20.0, 90.0, 45.0])
+    want_b = np.deg2rad([15.0, -23.0, 32.0, -141.75, 20.0, 90.0, 45.0])
     np.testing.assert_allclose(human.retarget(b), want_b, atol=1e-12)
     np.testing.assert_allclose(human.retarget(np.stack([a, b])), np.stack([want, want_b]), atol=1e-12)
     assert human.retarget(np.zeros((3, 4, 5))).shape == (3, 4, 7)
@@ -79,7 +79,8 @@ def test_retarget_hand_worked():
 def test_more_elbow_flexion_lowers_joint4():
     q = human.retarget(np.array([[0, 0, 0, e, 0] for e in (-7.0, 0.0, 90.0, 154.0)]))
     assert np.all(np.diff(q[:, 3]) < 0)
-    assert -0.25 < q[1, 3] < panda.limits().q_max[3] - 0.05
+    # the median flexion (80 deg) is the ready pose's elbow, -3pi/4
+    np.testing.assert_allclose(human.retarget(np.array([0, 0, 0, 80.0, 0]))[3], -0.75 * np.pi, atol=1e-12)
 
 
 # --- recordings ---------------------------------------------------------------------------------
@@ -118,7 +119,8 @@ def test_junctions_continuous(recordings):
         for (_, _, b), (_, a, _) in zip(spans, spans[1:]):
             assert a - b + 1 >= 300  # transition of at least 0.3 s
             bridge = step[b - 1 : a]
-            assert np.all(bridge.max(axis=0) * 1000.0 <= 0.5 * lim.qd_max + 1e-4), p
+            # 50 % of the limit while bridging; the first and last steps touch the trials (1 % slack)
+            assert np.all(bridge.max(axis=0) * 1000.0 <= 0.505 * lim.qd_max), p
 
 
 def test_upsampling_keeps_100hz_samples():

@@ -255,16 +255,24 @@ def along_trajectory(q: jax.Array, backend: str | None = None, chunk: int = 8192
     q = jnp.asarray(q)
     if q.shape[-1:] != (panda.NUM_JOINTS,):
         raise ValueError(f"joint angles must have shape [..., 7], got {q.shape}")
-    fn = _backend(_resolve(backend)).pose_and_jac
     batch = q.shape[:-1]
-    flat = q.reshape((-1, panda.NUM_JOINTS)).astype(jnp.float32)
-    n = flat.shape[0]
-    if n <= chunk:
-        pose, jac = jax.vmap(fn)(flat)
-    else:
-        pad = (-n) % chunk
-        padded = jnp.concatenate([flat, jnp.broadcast_to(flat[-1:], (pad, panda.NUM_JOINTS))], axis=0)
-        pose, jac = jax.lax.map(jax.vmap(fn), padded.reshape((-1, chunk, panda.NUM_JOINTS)))
-        pose, jac = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:])[:n], (pose, jac))
-    out = ArmKinematics(pose.pos, pose.quat, jac)
+    out = _along(_resolve(backend), int(chunk))(q.reshape((-1, panda.NUM_JOINTS)).astype(jnp.float32))
     return jax.tree_util.tree_map(lambda a: a.reshape(batch + a.shape[1:]), out)
+
+
+@functools.lru_cache(maxsize=None)
+def _along(name: str, chunk: int):
+    fn = jax.vmap(_backend(name).pose_and_jac)
+
+    def run(flat: jax.Array) -> ArmKinematics:
+        n = flat.shape[0]
+        if n <= chunk:
+            pose, jac = fn(flat)
+        else:
+            pad = (-n) % chunk
+            padded = jnp.concatenate([flat, jnp.broadcast_to(flat[-1:], (pad, panda.NUM_JOINTS))], axis=0)
+            pose, jac = jax.lax.map(fn, padded.reshape((-1, chunk, panda.NUM_JOINTS)))
+            pose, jac = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:])[:n], (pose, jac))
+        return ArmKinematics(pose.pos, pose.quat, jac)
+
+    return jax.jit(run)

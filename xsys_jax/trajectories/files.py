@@ -35,6 +35,7 @@ __all__ = [
     "load_mcap",
     "load_trajectory",
     "write_joint_state_mcap",
+    "write_joint_states_mcap",
 ]
 
 MAX_GAP_S = 1.0  # s; a longer hole between samples would be bridged by interpolation
@@ -669,38 +670,59 @@ def write_joint_state_mcap(
     """Write ``sensor_msgs/msg/JointState`` messages to a new MCAP file (ROS 2 profile, CDR).
 
     Args:
-      path: the file to create (overwritten).
+      path: the file to create (replaced atomically: a failed write leaves no partial file).
       t: message times ``[N]`` (s, >= 0); written as ``header.stamp`` and as the log time (ns).
       q: joint positions ``[N, J]`` (rad), column j under ``names[j]``.
       names: J joint names; default ``panda_joint1..panda_jointJ``.
       topic: the topic.
       header_stamps: if False, every ``header.stamp`` is zero (only the log time carries the time).
     """
+    write_joint_states_mcap(path, {topic: (t, q)}, names=names, header_stamps=header_stamps)
+
+
+def write_joint_states_mcap(
+    path,
+    streams: dict[str, tuple[np.ndarray, np.ndarray]],
+    names: Sequence[str] | None = None,
+    header_stamps: bool = True,
+) -> None:
+    """Several JointState streams in one MCAP file: ``streams = {topic: (t [N], q [N, J])}``."""
     from mcap_ros2.writer import Writer
 
-    t = np.asarray(t, dtype=np.float64)
-    q = np.asarray(q, dtype=np.float64)
-    if q.ndim != 2 or t.shape != (q.shape[0],):
-        raise ValueError(f"expected t [N] and q [N, J], got {t.shape} and {q.shape}")
-    names = [f"panda_joint{j}" for j in range(1, q.shape[1] + 1)] if names is None else list(names)
-    if len(names) != q.shape[1]:
-        raise ValueError(f"{len(names)} names for {q.shape[1]} joint columns")
-    stamps_ns = np.round(t * 1e9).astype(np.int64)
-    with open(path, "wb") as f:
-        writer = Writer(f)
-        schema = writer.register_msgdef(JOINT_STATE_SCHEMA, JOINT_STATE_MSGDEF)
-        for k in range(len(t)):
-            sec, nsec = divmod(int(stamps_ns[k]), 1_000_000_000) if header_stamps else (0, 0)
-            msg = {
-                "header": {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": ""},
-                "name": names,
-                "position": [float(v) for v in q[k]],
-                "velocity": [],
-                "effort": [],
-            }
-            ns = int(stamps_ns[k])
-            writer.write_message(topic, schema, msg, log_time=ns, publish_time=ns, sequence=k)
-        writer.finish()
+    checked = {}
+    for topic, (t, q) in streams.items():
+        t = np.asarray(t, dtype=np.float64)
+        q = np.asarray(q, dtype=np.float64)
+        if q.ndim != 2 or t.shape != (q.shape[0],):
+            raise ValueError(f"topic {topic}: expected t [N] and q [N, J], got {t.shape} and {q.shape}")
+        joint_names = [f"panda_joint{j}" for j in range(1, q.shape[1] + 1)] if names is None else list(names)
+        if len(joint_names) != q.shape[1]:
+            raise ValueError(f"topic {topic}: {len(joint_names)} names for {q.shape[1]} joint columns")
+        checked[topic] = (np.round(t * 1e9).astype(np.int64), q, joint_names)
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".partial")
+    try:
+        with open(tmp, "wb") as f:
+            writer = Writer(f)
+            schema = writer.register_msgdef(JOINT_STATE_SCHEMA, JOINT_STATE_MSGDEF)
+            for topic, (stamps_ns, q, joint_names) in checked.items():
+                for k in range(len(stamps_ns)):
+                    ns = int(stamps_ns[k])
+                    sec, nsec = divmod(ns, 1_000_000_000) if header_stamps else (0, 0)
+                    msg = {
+                        "header": {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": ""},
+                        "name": joint_names,
+                        "position": q[k].tolist(),
+                        "velocity": [],
+                        "effort": [],
+                    }
+                    writer.write_message(topic, schema, msg, log_time=ns, publish_time=ns, sequence=k)
+            writer.finish()
+        tmp.replace(path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
 
 
 # --------------------------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ Retargeting (:func:`retarget`), one fixed affine map per joint::
     shoulder horizontal abd-adduction        -> 1      +1    0.75   -14         [-0.546, +0.521]
     shoulder flexion-extension               -> 2      +1    0.55   -15         [-1.296, -0.120]
     shoulder internal-external rotation      -> 3      +1    0.80    -4         [-0.684, +0.562]
-    elbow flexion-extension                  -> 4      -1    0.45   275         [-1.405, -0.141]
+    elbow flexion-extension                  -> 4      -1    0.45    80         [-2.936, -1.673]
     forearm pronation-supination             -> 5      +1    0.50   -10         [-0.486, +0.465]
     (joints 6 and 7 stay at NOMINAL_POSE: pi/2 and pi/4)
 
@@ -37,13 +37,14 @@ of the 1 kHz cubic upsampling):
   human posture maps onto the Panda's ready pose. With the scales above the whole range then lies far
   inside the limits (the tightest is joint 2, 0.47 rad from its lower limit; joints 1, 3, 5 keep more
   than 2.2 rad).
-* Elbow. The sign is -1: a straight elbow (0 deg) maps to q4 = -0.196 rad, near the upper limit -0.0698,
-  and flexion makes q4 more negative (154 deg, the largest flexion, gives -1.405). ref = 275 deg is just
-  the angle that would map onto the nominal -3pi/4; equivalently q4 = -0.196 - 0.45 * elbow (rad). The
-  largest hyperextension (-7 deg) gives -0.141, 0.071 rad from the upper limit.
+* Elbow. The sign is -1: flexion makes q4 more negative, as on the Panda, whose elbow is straight at its
+  upper limit -0.0698. ref = 80 deg (the pooled median flexion, rounded) maps onto the nominal -3pi/4, so
+  the retargeted arm works in front of the robot like the ready pose rather than with a nearly straight
+  elbow behind the base: q4 = -3pi/4 - 0.45 * (elbow - 80 deg). The largest flexion (154 deg) gives
+  -2.936 rad, 0.136 rad from the lower limit; the largest hyperextension (-7 deg) gives -1.673.
 
 No sample of any trial needs clipping: every trial of every participant, after the 1 kHz upsampling,
-stays at least 0.05 rad inside the position limits (the smallest margin is 0.071 rad, joint 4) and below
+stays at least 0.05 rad inside the position limits (the smallest margin is 0.136 rad, joint 4) and below
 the velocity limits (tests/test_human.py checks all shipped data).
 
 Recordings (:func:`participant_trajectory`). A participant's trials (in file-name order: task A/C/D/F,
@@ -112,7 +113,7 @@ ADL_COLUMNS = (
 RETARGET_JOINTS = (0, 1, 2, 3, 4)  # Panda joints 1..5 (0-based)
 RETARGET_SIGN = np.array([1.0, 1.0, 1.0, -1.0, 1.0])
 RETARGET_SCALE = np.array([0.75, 0.55, 0.80, 0.45, 0.50])
-RETARGET_REF_DEG = np.array([-14.0, -15.0, -4.0, 275.0, -10.0])
+RETARGET_REF_DEG = np.array([-14.0, -15.0, -4.0, 80.0, -10.0])
 
 MIN_TRANSITION_S = 0.3  # shortest transition between trials (s)
 TRANSITION_VEL_FRACTION = 0.5  # a transition's peak speed, as a fraction of each joint's limit

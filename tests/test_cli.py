@@ -1,0 +1,47 @@
+"""The command line: generate round trips through the loaders; user mistakes give one clear line, no traceback."""
+
+import subprocess
+import sys
+
+import numpy as np
+
+from xsys_jax.__main__ import main
+from xsys_jax.trajectories import files, synthetic
+from xsys_jax.config import SyntheticConfig
+
+import jax
+
+
+def test_generate_writes_what_the_generator_makes(tmp_path, capsys):
+    out = tmp_path / "traj.csv"
+    assert main(["generate", "--out", str(out), "system.episode_ms=3000", "system.w_l_ms=1000",
+                 "system.w_p_ms=1000", "seed=4"]) == 0
+    loaded = files.load_csv(out)
+    direct = synthetic.generate_batch(jax.random.key(4), 1, 3000, SyntheticConfig(), 5).q[0]
+    assert loaded.q.shape == (3000, 7)
+    np.testing.assert_allclose(loaded.q, direct, atol=1e-6)  # %.9g text keeps float32 exactly enough
+    mcap = tmp_path / "traj.mcap"
+    assert main(["generate", "--out", str(mcap), "--episodes", "2", "system.episode_ms=3000",
+                 "system.w_l_ms=1000", "system.w_p_ms=1000", "seed=4"]) == 0
+    second = files.load_mcap(mcap, topic="/episode_1/joint_states")
+    batch = synthetic.generate_batch(jax.random.key(4), 2, 3000, SyntheticConfig(), 5).q
+    np.testing.assert_allclose(second.q, batch[1], atol=1e-6)
+
+
+def test_bad_config_is_one_line_without_traceback(tmp_path):
+    for args in (["system.n_c_ms=0"], ["system.h_ms=3000"], ["system.nope=1"]):
+        proc = subprocess.run([sys.executable, "-m", "xsys_jax", "generate", "--out", str(tmp_path / "x.csv"), *args],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2
+        assert "Traceback" not in proc.stderr
+        assert proc.stderr.startswith("error: ") and args[0].split("=")[0] in proc.stderr
+    assert not (tmp_path / "x.csv").exists()
+
+
+def test_bad_trajectory_file_is_reported_by_name(tmp_path, capsys):
+    bad = tmp_path / "rec.csv"
+    bad.write_text("time,joint1\n0.0,0.1\n0.001,nan\n")
+    rc = main(["generate", "--out", str(tmp_path / "y.mcap"), "trajectory.source=file", f"trajectory.path={bad}"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "rec.csv" in err and "line 3" in err and "joint1" in err
+    assert not (tmp_path / "y.mcap").exists()

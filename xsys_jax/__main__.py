@@ -1,0 +1,172 @@
+"""Command line: ``python -m xsys_jax <command> [--config FILE] [key=value ...] [--out DIR]``.
+
+Commands:
+  demo      the main job at a CPU-sized scale: trajectories of the real arm (synthetic and human),
+            their kinematics, an MCAP log and a figure under --out.
+  generate  write trajectories of the configured source to an MCAP (ROS 2 JointState), CSV or NPY file.
+
+Every command takes a TOML config file (``--config``) and ``section.field=value`` overrides, e.g.
+``python -m xsys_jax demo system.num_joints=7 trajectory.synthetic.tremor_rad=0``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m xsys_jax", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def common(p: argparse.ArgumentParser, out_default: str) -> None:
+        p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. system.n_c_ms=4")
+        p.add_argument("--config", default=None, help="a TOML config file")
+        p.add_argument("--out", default=out_default, help=f"output (default {out_default})")
+
+    demo = sub.add_parser("demo", help="the main job at a CPU-sized scale")
+    common(demo, "results/demo")
+    demo.add_argument("--episodes", type=int, default=4, help="synthetic episodes to generate (default 4)")
+
+    gen = sub.add_parser("generate", help="write trajectories to a file (.mcap, .csv or .npy)")
+    common(gen, "trajectory.mcap")
+    gen.add_argument("--episodes", type=int, default=1, help="episodes (one topic / file each)")
+    return parser
+
+
+def _kinematics_summary(name, q, kin) -> dict:
+    import numpy as np
+
+    pos = np.asarray(kin.pos)
+    speed = np.linalg.norm(np.diff(pos, axis=0), axis=1) * 1000.0
+    qd = np.abs(np.diff(np.asarray(q), axis=0)) * 1000.0
+    jac = np.asarray(kin.jac)
+    return dict(
+        name=name,
+        seconds=len(q) / 1000.0,
+        ee_speed_mean_m_s=float(speed.mean()),
+        ee_speed_p99_m_s=float(np.percentile(speed, 99)),
+        ee_workspace_extent_m=[round(float(v), 4) for v in pos.max(0) - pos.min(0)],
+        joint_speed_max_rad_s=[round(float(v), 4) for v in qd.max(0)],
+        jacobian_linear_norm_mean=float(np.linalg.norm(jac[:, :3, :5], axis=(1, 2)).mean()),
+    )
+
+
+def cmd_demo(args, cfg) -> int:
+    import jax
+    import numpy as np
+
+    from xsys_jax import kinematics, plotting
+    from xsys_jax.progress import Progress
+    from xsys_jax.trajectories import files, human, sources
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    n = cfg.system.episode_slots
+    backend = None if cfg.kinematics_backend == "auto" else cfg.kinematics_backend
+    print(f"xsys_jax demo: {args.episodes} synthetic episodes + 1 human episode of {n / 1000:g} s, "
+          f"JAX on {jax.default_backend()}, kinematics backend {backend or kinematics.default_backend()}")
+
+    t0 = time.perf_counter()
+    synth = sources.episodes(cfg.replace(trajectory=dict(source="synthetic")), jax.random.key(cfg.seed), args.episodes)
+    jax.block_until_ready(synth.q)
+    gen_s = time.perf_counter() - t0
+    pid = human.participants()[0]
+    person = human.human_episodes(n, participants=[pid])
+    streams = {f"synthetic_{k}": np.asarray(synth.q[k]) for k in range(args.episodes)}
+    streams[f"human_{pid}"] = np.asarray(person.q[0])
+
+    log = out / "trajectories.mcap"
+    t = np.arange(n) / 1000.0
+    files.write_joint_states_mcap(log, {f"/{name}/joint_states": (t, q) for name, q in streams.items()})
+
+    # Everything below is computed from the log, read back.
+    joints, ee, summaries = {}, {}, []
+    kin_s = 0.0
+    with Progress(len(streams), "kinematics", unit="traj") as bar:
+        for name in streams:
+            traj = files.load_mcap(log, topic=f"/{name}/joint_states")
+            t1 = time.perf_counter()
+            kin = jax.block_until_ready(kinematics.along_trajectory(traj.q, backend=backend))
+            kin_s += time.perf_counter() - t1
+            joints[name] = np.asarray(traj.q)
+            ee[name] = np.asarray(kin.pos)
+            summaries.append(_kinematics_summary(name, traj.q, kin))
+            bar.update(1)
+    fig = plotting.trajectory_figure(joints, ee, out / "trajectories.png", num_joints=cfg.system.num_joints)
+    summary = dict(
+        generated_slots=int(args.episodes * n),
+        generation_s=round(gen_s, 3),
+        kinematics_configs_per_s=round(len(streams) * n / kin_s, 1),
+        trajectories=summaries,
+    )
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    for s in summaries:
+        print(f"  {s['name']:>16s}: mean EE speed {s['ee_speed_mean_m_s']:.3f} m/s, "
+              f"p99 {s['ee_speed_p99_m_s']:.3f} m/s, workspace {s['ee_workspace_extent_m']} m")
+    print(f"  generation {gen_s:.2f} s (incl. compile); kinematics {summary['kinematics_configs_per_s']:.3g} configs/s")
+    print(f"wrote {log}\nwrote {fig}\nwrote {out / 'summary.json'}")
+    return 0
+
+
+def cmd_generate(args, cfg) -> int:
+    import jax
+    import numpy as np
+
+    from xsys_jax.trajectories import files, sources
+
+    out = Path(args.out)
+    traj = sources.episodes(cfg, jax.random.key(cfg.seed), args.episodes)
+    q = np.asarray(traj.q)
+    t = np.arange(q.shape[1]) / 1000.0
+    suffix = out.suffix.lower()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if suffix == ".mcap":
+        topics = ["/joint_states"] if len(q) == 1 else [f"/episode_{k}/joint_states" for k in range(len(q))]
+        files.write_joint_states_mcap(out, {tp: (t, qk) for tp, qk in zip(topics, q)})
+    elif suffix in (".csv", ".npy"):
+        if len(q) != 1:
+            raise SystemExit("error: CSV and NPY hold one trajectory; use --episodes 1 or an .mcap file")
+        table = np.column_stack([t, q[0]])
+        tmp = out.with_name(out.name + ".partial")
+        if suffix == ".csv":
+            header = "time," + ",".join(f"panda_joint{j}" for j in range(1, 8))
+            np.savetxt(tmp, table, delimiter=",", header=header, comments="", fmt="%.9g")
+        else:
+            with open(tmp, "wb") as f:
+                np.save(f, table)
+        tmp.replace(out)
+    else:
+        raise SystemExit(f"error: {out}: unknown file type {suffix!r}; use .mcap, .csv or .npy")
+    print(f"wrote {out} ({len(q)} x {q.shape[1] / 1000:g} s from {traj.source})")
+    return 0
+
+
+def main(argv=None) -> int:
+    from xsys_jax.config import ConfigError, load_config
+    from xsys_jax.trajectories.files import TrajectoryFileError
+
+    args = _parser().parse_args(argv)
+    try:
+        cfg = load_config(args.config, args.overrides)
+        if args.command == "demo":
+            return cmd_demo(args, cfg)
+        if args.command == "generate":
+            return cmd_generate(args, cfg)
+    except (ConfigError, TrajectoryFileError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -40,6 +40,14 @@ class ConfigError(ValueError):
     """An impossible or malformed configuration value. The message names the field."""
 
 
+def _pd_spectral_radius(kp: float, kd: float, period_s: float) -> float:
+    """Spectral radius of the twin's closed loop over one control period (docs/pipeline.md)."""
+    import numpy as np
+
+    a = np.array([[1 - kp * period_s**2 / 2, period_s - kd * period_s**2 / 2], [-kp * period_s, 1 - kd * period_s]])
+    return float(np.max(np.abs(np.linalg.eigvals(a))))
+
+
 def _is_int_multiple(value: float, step: float) -> bool:
     ratio = value / step
     return abs(ratio - round(ratio)) < 1e-9
@@ -110,7 +118,7 @@ class SystemConfig(_Validated):
       loss_prob: probability a packet is lost.
       queue_capacity: in-flight packet slots per joint; 0 = derived from the delay law.
       omega_pos, omega_rot: omega_1, omega_2, weights of position (m) and quaternion distance in e(t).
-      kp, kd: PD gains of the joint-space twin (1/s^2 and 1/s).
+      kp, kd: PD gains of the joint-space twin (1/s^2 and 1/s); the discrete closed loop must be stable.
     """
 
     _section = "system"
@@ -132,8 +140,8 @@ class SystemConfig(_Validated):
     queue_capacity: int = 0
     omega_pos: float = 0.5
     omega_rot: float = 0.5
-    kp: float = 2500.0
-    kd: float = 100.0
+    kp: float = 1.0e4
+    kd: float = 200.0
 
     def _validate(self) -> None:
         if self.slot_ms <= 0:
@@ -178,6 +186,10 @@ class SystemConfig(_Validated):
             self._fail("kp", "the proportional gain must be positive")
         if self.kd < 0:
             self._fail("kd", "the derivative gain cannot be negative")
+        radius = _pd_spectral_radius(self.kp, self.kd, self.n_c_ms / 1000.0)
+        if radius >= 1.0:
+            self._fail("kp", f"with kd = {self.kd} and N_c = {self.n_c_ms} ms the discrete PD twin is unstable "
+                             f"(spectral radius {radius:.3f} >= 1); lower kp or kd, or shorten N_c")
 
     # Derived sizes, in slots. These fix array shapes, so they are static.
     def slots(self, ms: float) -> int:

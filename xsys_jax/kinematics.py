@@ -38,6 +38,7 @@ __all__ = [
     "canonical_quat",
     "ArmKinematics",
     "along_trajectory",
+    "single_pose_fn",
 ]
 
 BACKENDS = ("mjx", "brax")
@@ -276,3 +277,9 @@ def _along(name: str, chunk: int):
         return ArmKinematics(pose.pos, pose.quat, jac)
 
     return jax.jit(run)
+
+
+def single_pose_fn(backend: str | None = None) -> Callable[[jax.Array], Pose]:
+    """The un-batched pose function ``q [7] -> Pose(pos [3], quat [4])`` of a backend, for use inside
+    scanned code (no reshapes, no vmap)."""
+    return _backend(_resolve(backend)).pose

@@ -1,0 +1,235 @@
+"""The pipeline's subsystems against hand-worked values, and the baseline framework's invariants.
+
+The slot-by-slot comparison with the NumPy reference is in tests/test_pipeline_reference.py.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from xsys_jax import kinematics as K
+from xsys_jax import kpi, network, pipeline as P, reconstruction as R, scheduling as S, twin
+from xsys_jax.config import SystemConfig
+from xsys_jax.trajectories import synthetic
+
+SHORT = dict(episode_ms=1500.0, w_l_ms=200.0, w_p_ms=200.0, h_ms=100.0)
+
+
+def run(cfg, predictor, scheduler, sp, q, key=0, trace=True):
+    pipe = P.Pipeline.build(cfg, predictor, scheduler, num_slots=q.shape[0])
+    ep = P.EpisodeParams(P.system_params(cfg), sp)
+    kin = K.along_trajectory(q)
+    fn = jax.jit(lambda k: P.episode(pipe, ep, k, q, kin, trace=trace))
+    return fn(jax.random.key(key))
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return synthetic.generate(jax.random.key(11), 1500).q
+
+
+# --- network ---------------------------------------------------------------------------------------
+
+
+def test_capacity_and_delay_rounding():
+    assert network.capacity(SystemConfig()) == 17  # ceil(10 + 6 * 1) + 1
+    assert network.capacity(SystemConfig(delay_std_ms=0.0)) == 11
+    assert network.capacity(SystemConfig(queue_capacity=5)) == 5
+    zeta = jnp.array([0.0, 0.49, 0.5, -20.0, 20.0])
+    d, clipped = network.delays(jnp.float32(10.0), jnp.float32(1.0), zeta, 16)
+    # floor(10 + z + 0.5): 10, 10, 11; clip to [1, 16]: 1, 16
+    np.testing.assert_array_equal(d, [10, 10, 11, 1, 16])
+    np.testing.assert_array_equal(clipped, [False, False, False, False, True])
+
+
+def test_queue_delivers_out_of_order_and_never_overwrites():
+    """Joint 0 sends at slots 0 and 1 with delays 5 and 2: the later packet arrives first."""
+    q = network.init(1, 6)
+    q, over0 = network.enqueue(q, jnp.int32(0), jnp.array([True]), jnp.array([0.1]), jnp.array([5]), jnp.array([False]))
+    q, over1 = network.enqueue(q, jnp.int32(1), jnp.array([True]), jnp.array([0.2]), jnp.array([2]), jnp.array([False]))
+    arrivals = {}
+    for t in range(2, 8):
+        q, got = network.deliver(q, jnp.int32(t))
+        arrivals[t] = np.asarray(q.stamp[got]).tolist()
+    assert arrivals == {2: [], 3: [1], 4: [], 5: [0], 6: [], 7: []}
+    assert int(over0) == 0 and int(over1) == 0 and not bool(q.valid.any())
+
+
+def test_no_overflow_at_every_slot_with_worst_case_delays(arm):
+    """Every joint every slot, delays up to d_max: nothing is overwritten, nothing clipped silently."""
+    cfg = SystemConfig(**SHORT, delay_std_ms=3.0)  # capacity ceil(10 + 18) + 1 = 29
+    s, _ = run(cfg, "hold", "every_slot", S.fixed_params(1), arm, trace=False)
+    assert int(s.overwrites) == 0
+    assert int(s.packets) == 1500 * 5
+    tight = SystemConfig(**SHORT, delay_std_ms=3.0, queue_capacity=12)  # d_max = 11 < many delays
+    s2, _ = run(tight, "hold", "every_slot", S.fixed_params(1), arm, trace=False)
+    assert int(s2.overwrites) == 0 and int(s2.clipped_delays) > 0  # clipped, counted, never overwritten
+
+
+# --- reconstruction ------------------------------------------------------------------------------
+
+
+def test_received_keeps_the_two_newest_by_stamp():
+    rec = R.init_received(1)
+    rec = R.receive(rec, jnp.array([[7, 3]]), jnp.array([[0.7, 0.3]]), jnp.array([[True, True]]))
+    assert (int(rec.s1[0]), int(rec.s2[0])) == (7, 3)
+    rec = R.receive(rec, jnp.array([[5, 9]]), jnp.array([[0.5, 0.9]]), jnp.array([[True, False]]))  # 9 masked
+    assert (int(rec.s1[0]), int(rec.s2[0]), float(rec.v2[0])) == (7, 5, pytest.approx(0.5))
+    assert int(rec.count[0]) == 3
+    # extrapolation: slope (0.7 - 0.5) / 2 = 0.1 per slot; at 10: 0.7 + 0.3
+    v, g = R.extrapolate(rec, jnp.array([10]), jnp.array([0.0]))
+    np.testing.assert_allclose([v[0], g[0]], [1.0, 0.1], atol=1e-6)
+
+
+def test_window_by_hand():
+    """W_l = 10 at t0 = 20 (grid 10..19): anchor at stamp 8 (value 0.8), samples at 12 (1.2), 15 (1.5).
+    Grid 10, 11 interpolate 8 -> 12; 12..15 interpolate; 16..19 extrapolate with slope 0.1."""
+    hist = R.init_history(1, 10)
+    rec = R.init_received(1)
+    for t0, stamp, value in [(9, 8, 0.8), (14, 12, 1.2), (17, 15, 1.5)]:
+        st, va, m = jnp.array([[stamp]]), jnp.array([[value]]), jnp.array([[True]])
+        rec = R.receive(rec, st, va, m)
+        hist = R.record(hist, st, va, m, jnp.int32(t0))
+    for t0 in range(18, 21):  # the anchor moves as slots pass (record is called every slot)
+        hist = R.record(hist, jnp.zeros((1, 1), jnp.int32), jnp.zeros((1, 1)), jnp.zeros((1, 1), bool), jnp.int32(t0))
+    assert int(hist.anchor_stamp[0]) == 8
+    win = R.window(hist, rec, jnp.int32(20), 10, jnp.array([0.0]))
+    want = 0.1 * np.arange(10, 20)  # every sample lies on the line 0.1 * stamp
+    np.testing.assert_allclose(np.asarray(win[:, 0]), want, atol=1e-6)
+    none = R.window(R.init_history(1, 10), R.init_received(1), jnp.int32(20), 4, jnp.array([0.42]))
+    np.testing.assert_allclose(np.asarray(none), 0.42)
+
+
+# --- twin ------------------------------------------------------------------------------------------
+
+
+def test_refresh_schedule_is_exact():
+    mask = twin.refresh_mask(SystemConfig(), 1000)
+    assert np.nonzero(mask)[0][:7].tolist() == [0, 17, 34, 50, 67, 84, 100]
+    assert mask.sum() == 60  # k = 0..59 give ceil(50 k / 3) <= 984 < 1000, k = 60 gives 1000
+    gaps = np.diff(np.nonzero(twin.refresh_mask(SystemConfig(), 50_000))[0])
+    assert set(gaps.tolist()) == {16, 17}
+
+
+def test_twin_step_response_matches_the_closed_loop_matrix():
+    """A step of 0.1 rad held as the target: at control slots the twin follows x_{k+1} = A x_k."""
+    kp, kd, n_c, dt = 1e4, 200.0, 2, 1e-3
+    tw = twin.init(jnp.zeros((1,)))
+    target = jnp.array([0.1])
+    states = []
+    for t in range(200):
+        if t % n_c == 0:
+            states.append((float(tw.theta[0]), float(tw.omega[0])))
+            tw = twin.control(tw, target, jnp.zeros((1,)), kp, kd)
+        tw = twin.advance(tw, dt)
+    a = twin.closed_loop(kp, kd, n_c * dt)
+    x = np.array([-0.1, 0.0])
+    for k, (theta, omega) in enumerate(states):
+        np.testing.assert_allclose([theta - 0.1, omega], x, atol=1e-5)  # float32 twin, float64 A
+        x = a @ x
+    assert np.max(np.abs(np.linalg.eigvals(a))) == pytest.approx(0.8540, abs=1e-4)
+    settled = np.nonzero(np.abs(np.array(states)[:, 0] - 0.1) > 0.002)[0].max() * n_c
+    assert 30 <= settled <= 60  # within 2 % after about 50 ms, as docs/pipeline.md says
+
+
+def test_unstable_gains_are_rejected():
+    from xsys_jax.config import ConfigError
+
+    with pytest.raises(ConfigError, match="unstable"):
+        SystemConfig(kp=1e6)
+
+
+# --- KPI ---------------------------------------------------------------------------------------------
+
+
+def test_pose_error_by_hand_and_quaternion_sign():
+    p = jnp.array([0.0, 0.0, 0.0])
+    q = jnp.array([1.0, 0.0, 0.0, 0.0])
+    # 3-4-5 triangle: position error 0.05 m; quaternion distance to -q is 0
+    e = kpi.pose_error(p, q, jnp.array([0.03, 0.04, 0.0]), -q, 0.5, 0.5)
+    assert float(e) == pytest.approx(0.025)
+    half = jnp.array([np.cos(0.05), np.sin(0.05), 0.0, 0.0])  # 0.1 rad about x
+    e2 = kpi.pose_error(p, q, p, half, 0.5, 0.5)
+    assert float(e2) == pytest.approx(0.5 * np.sqrt((1 - np.cos(0.05)) ** 2 + np.sin(0.05) ** 2), rel=1e-5)
+    assert float(kpi.cvar(jnp.arange(100.0), 0.95)) == pytest.approx(97.0)  # mean of 95..99
+    np.testing.assert_allclose(kpi.reward(jnp.array([True, False, False, False, True])), 0.6)
+
+
+# --- the baseline framework --------------------------------------------------------------------------
+
+
+def test_baseline_framework_sends_5000_per_second_and_lags_by_the_delay(arm):
+    """Every joint every slot, no prediction: exactly I * 1000 packets/s; with a constant 10-slot delay
+    the twin's target at t is exactly the real angle at t - 10, and the error grows with the delay."""
+    cfg = SystemConfig(**SHORT, delay_std_ms=0.0, n_c_ms=1.0, render_hz=1000.0)
+    s, tr = run(cfg, "hold", "every_slot", S.fixed_params(1), arm)
+    assert int(s.packets) == 5 * 1500 and float(s.packet_rate_hz) == 5000.0
+    assert float(s.mean_reward) == 0.0
+    np.testing.assert_array_equal(np.asarray(tr.target[10:]), np.asarray(arm[:-10, :5]))
+    np.testing.assert_array_equal(np.asarray(tr.received[:, 0]), np.clip(np.arange(1500) - 9, 0, None))
+    s1, _ = run(cfg.replace(delay_mean_ms=1.0), "hold", "every_slot", S.fixed_params(1), arm)
+    s30, _ = run(cfg.replace(delay_mean_ms=30.0), "hold", "every_slot", S.fixed_params(1), arm)
+    assert float(s1.mean_error) < float(s.mean_error) < float(s30.mean_error)
+    # the default system (Gaussian delay, 60 Hz): the same 5000/s
+    d, _ = run(SystemConfig(**SHORT), "hold", "every_slot", S.fixed_params(1), arm, trace=False)
+    assert float(d.packet_rate_hz) == 5000.0
+
+
+def test_a_still_arm_has_zero_error():
+    q = jnp.broadcast_to(jnp.asarray(synthetic.panda.NOMINAL_POSE, jnp.float32), (1500, 7))
+    s, tr = run(SystemConfig(**SHORT), "linear", "every_slot", S.fixed_params(5), q)
+    assert float(jnp.max(tr.e)) < 1e-6
+
+
+def test_schedulers_send_what_they_promise(arm):
+    cfg = SystemConfig(**SHORT)
+    _, tr = run(cfg, "hold", "periodic", S.fixed_params(1, 20), arm)
+    sends = np.asarray(tr.send)
+    assert np.array_equal(np.nonzero(sends[:, 0])[0], np.arange(0, 1500, 20)) and np.all(sends.all(1) == sends.any(1))
+    _, tr = run(cfg, "linear", "deadband", S.deadband_params(0.02, 10), arm)
+    sends = np.asarray(tr.send)
+    q = np.asarray(arm[:, :5], np.float64)
+    last = q[0].copy()
+    for t in range(1500):  # the deadband rule, replayed in NumPy
+        want = np.abs(q[t] - last) >= np.float32(0.02)
+        assert np.array_equal(sends[t], want), t
+        last = np.where(want, q[t], last)
+    assert np.all(np.asarray(tr.horizon) == 10)
+
+
+def test_decide_every_sends_only_at_decision_slots(arm):
+    cfg = SystemConfig(**SHORT, decide_every=4)
+    s, tr = run(cfg, "hold", "every_slot", S.fixed_params(1), arm)
+    assert np.array_equal(np.nonzero(np.asarray(tr.send)[:, 0])[0], np.arange(0, 1500, 4))
+    assert float(s.packet_rate_hz) == 1250.0
+
+
+def test_loss_drops_the_drawn_packets(arm):
+    cfg = SystemConfig(**SHORT, loss_prob=0.3)
+    s, tr = run(cfg, "hold", "every_slot", S.fixed_params(1), arm, key=3)
+    draws = jax.vmap(lambda t: network.noise(jax.random.key(3), t, 5).u)(jnp.arange(1500))
+    expected_received = int(np.sum(np.asarray(draws) >= 0.3))
+    # packets still in flight at the end are not received yet: at most d_max per joint
+    got = int(np.asarray(tr.received)[-1].sum())
+    assert expected_received - 5 * 16 <= got <= expected_received
+    assert int(s.packets) == 7500  # sent, lost or not
+
+
+def test_vmap_over_episodes_and_parameters(arm):
+    """A batch of episodes and a sweep of the deadband threshold in one program equal the single runs."""
+    cfg = SystemConfig(**SHORT)
+    pipe = P.Pipeline.build(cfg, "linear", "deadband", num_slots=1500)
+    kin = K.along_trajectory(arm)
+    thresholds = jnp.array([0.005, 0.01, 0.05])
+
+    def one(th, key):
+        ep = P.EpisodeParams(P.system_params(cfg), S.DeadbandParams(jnp.int32(10), th))
+        return P.episode(pipe, ep, key, arm, kin)[0]
+
+    batched = jax.jit(jax.vmap(one))(thresholds, jax.random.split(jax.random.key(0), 3))
+    for i, th in enumerate([0.005, 0.01, 0.05]):
+        single = jax.jit(one)(thresholds[i], jax.random.split(jax.random.key(0), 3)[i])
+        assert int(batched.packets[i]) == int(single.packets)
+        np.testing.assert_allclose(batched.mean_error[i], single.mean_error, rtol=1e-5)
+    assert int(batched.packets[0]) > int(batched.packets[1]) > int(batched.packets[2])

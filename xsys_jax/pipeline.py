@@ -1,0 +1,360 @@
+"""The cross-system pipeline (DESIGN.md section 3), one episode as one ``lax.scan`` over slots.
+
+The exact slot-by-slot definition is ``docs/pipeline.md``; each step is a call into the module named after
+its subsystem: :mod:`network` (delay queue), :mod:`reconstruction` (eq. 1), :mod:`prediction` (eq. 2),
+:mod:`scheduling`, :mod:`twin` (eq. 4 control, eq. 5 rendering) and :mod:`kpi` (eq. 6).
+
+Static vs dynamic: :class:`Pipeline` (frozen, hashable) fixes everything that shapes arrays (the system
+config, the predictor and scheduler, the kinematics backend, the queue capacity, the episode length);
+:class:`EpisodeParams` holds the array leaves that may be swept with ``vmap`` without recompiling
+(delay law, loss, PD gains, error weights, the scheduler's and predictor's parameters).
+
+Entry points, all pure and un-jitted (jit and vmap them at the top)::
+
+    pipe = Pipeline.build(cfg.system, predictor="linear", scheduler="deadband", num_slots=T)
+    summary, trace = episode(pipe, eparams, key, q, kin)               # one episode
+    jax.jit(jax.vmap(lambda k, q, kin: episode(pipe, eparams, k, q, kin)))(keys, qs, kins)
+    carry, out = rollout(pipe, eparams, key, q0, carry, segment)       # RL: a segment of slots
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from xsys_jax import kinematics, kpi, network, prediction, reconstruction, scheduling, twin
+from xsys_jax.config import SystemConfig
+
+__all__ = [
+    "Pipeline",
+    "SystemParams",
+    "EpisodeParams",
+    "Carry",
+    "SlotInput",
+    "SlotOutput",
+    "Summary",
+    "system_params",
+    "init_carry",
+    "slot_inputs",
+    "step",
+    "rollout",
+    "episode",
+    "summarise",
+]
+
+
+class SystemParams(NamedTuple):
+    """The sweepable physical parameters (float32 scalars).
+
+    Attributes:
+      delay_mean, delay_std: packet delay law N(mean, std), in slots.
+      loss_prob: packet loss probability.
+      kp, kd: PD gains of the twin (1/s^2, 1/s).
+      omega_pos, omega_rot: error weights.
+    """
+
+    delay_mean: jax.Array
+    delay_std: jax.Array
+    loss_prob: jax.Array
+    kp: jax.Array
+    kd: jax.Array
+    omega_pos: jax.Array
+    omega_rot: jax.Array
+
+
+class EpisodeParams(NamedTuple):
+    """Everything dynamic an episode needs: ``system`` (:class:`SystemParams`), ``scheduler`` and
+    ``predictor`` (their own parameter pytrees; ``()`` when they have none)."""
+
+    system: SystemParams
+    scheduler: Any = ()
+    predictor: Any = ()
+
+
+def system_params(cfg: SystemConfig) -> SystemParams:
+    f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    return SystemParams(
+        f(cfg.delay_mean_ms / cfg.slot_ms), f(cfg.delay_std_ms / cfg.slot_ms), f(cfg.loss_prob),
+        f(cfg.kp), f(cfg.kd), f(cfg.omega_pos), f(cfg.omega_rot),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Pipeline:
+    """The static part of the system: hashable, closed over by the compiled program.
+
+    Attributes:
+      cfg: the system config.
+      predictor: a :class:`prediction.Predictor`.
+      scheduler: a :class:`scheduling.Scheduler`.
+      backend: kinematics backend of the twin's rendering ("mjx" or "brax").
+      capacity: in-flight ring entries per joint (slots).
+      num_slots: the episode length T (slots).
+      unroll: ``lax.scan`` unroll factor.
+    """
+
+    cfg: SystemConfig
+    predictor: prediction.Predictor
+    scheduler: scheduling.Scheduler
+    backend: str
+    capacity: int
+    num_slots: int
+    unroll: int = 1
+
+    @staticmethod
+    def build(cfg: SystemConfig, predictor: str | prediction.Predictor = "hold",
+              scheduler: str | scheduling.Scheduler = "every_slot", num_slots: int | None = None,
+              backend: str | None = None, unroll: int = 1) -> "Pipeline":
+        pred = prediction.get(predictor) if isinstance(predictor, str) else predictor
+        sched = scheduling.get(scheduler, cfg.num_joints) if isinstance(scheduler, str) else scheduler
+        be = kinematics.default_backend() if backend in (None, "auto") else backend
+        n = cfg.episode_slots if num_slots is None else int(num_slots)
+        if n <= cfg.w_l:
+            raise ValueError(f"an episode of {n} slots must be longer than the reconstruction window W_l = {cfg.w_l}")
+        return Pipeline(cfg, pred, sched, be, network.capacity(cfg), n, unroll)
+
+    @property
+    def num_joints(self) -> int:
+        return self.cfg.num_joints
+
+    @property
+    def slot_s(self) -> float:
+        return self.cfg.slot_ms / 1000.0
+
+
+class Carry(NamedTuple):
+    """The state of one episode between slots (docs/pipeline.md "State").
+
+    Attributes:
+      queue: :class:`network.Queue`, packets in flight.
+      received: :class:`reconstruction.Received`, the two newest samples per joint.
+      history: :class:`reconstruction.History` for window predictors, else ``()``.
+      forecast: the predictor's newest forecast; t1 its slot (int32).
+      twin: :class:`twin.Twin`; target ``[I]`` the control's held target theta*.
+      display: :class:`twin.Display`.
+      horizon: ``[I]`` int32, z in force.
+      sched: the scheduler's state.
+      packets: ``[I]`` int32, packets sent so far per joint; clipped, overwrites: int32 counters.
+    """
+
+    queue: network.Queue
+    received: reconstruction.Received
+    history: Any
+    forecast: Any
+    t1: jax.Array
+    twin: twin.Twin
+    target: jax.Array
+    display: twin.Display
+    horizon: jax.Array
+    sched: Any
+    packets: jax.Array
+    clipped: jax.Array
+    overwrites: jax.Array
+
+
+class SlotInput(NamedTuple):
+    """The per-slot inputs, scanned over. Attributes: t (slot); refresh (bool, a display refresh);
+    q ``[7]`` (rad); pos ``[3]`` (m), quat ``[4]``: the real flange pose; jac ``[6, 7]`` or ``()``."""
+
+    t: jax.Array
+    refresh: jax.Array
+    q: jax.Array
+    pos: jax.Array
+    quat: jax.Array
+    jac: Any
+
+
+class SlotOutput(NamedTuple):
+    """Per-slot trace (on request). Attributes: e (pose error), r (reward), send ``[I]``, horizon
+    ``[I]``, theta ``[I]`` (twin at the start of the slot), target ``[I]`` (held theta*), forecast
+    ``[I]`` (tau_hat(t1 + z)), disp_pos ``[3]``, disp_quat ``[4]``, received ``[I]`` (count so far)."""
+
+    e: jax.Array
+    r: jax.Array
+    send: jax.Array
+    horizon: jax.Array
+    theta: jax.Array
+    target: jax.Array
+    forecast: jax.Array
+    disp_pos: jax.Array
+    disp_quat: jax.Array
+    received: jax.Array
+
+
+class Summary(NamedTuple):
+    """One episode's results. Attributes: packets (total), packets_per_joint ``[I]``, packet_rate_hz,
+    mean_error, cvar (CVaR_0.95 of e(t) over slots), mean_reward, clipped_delays, overwrites (0)."""
+
+    packets: jax.Array
+    packets_per_joint: jax.Array
+    packet_rate_hz: jax.Array
+    mean_error: jax.Array
+    cvar: jax.Array
+    mean_reward: jax.Array
+    clipped_delays: jax.Array
+    overwrites: jax.Array
+
+
+def _pose_fn(backend: str):
+    return kinematics.single_pose_fn(backend)
+
+
+def init_carry(pipe: Pipeline, eparams: EpisodeParams, q0: jax.Array) -> Carry:
+    """The state before slot 0: twin at ``q0``, nothing received, the initial pose on screen."""
+    n_j = pipe.num_joints
+    q0 = q0.astype(jnp.float32)
+    pose0 = _pose_fn(pipe.backend)(q0)
+    hist = reconstruction.init_history(n_j, pipe.cfg.w_l) if pipe.predictor.needs_window else ()
+    return Carry(
+        queue=network.init(n_j, pipe.capacity),
+        received=reconstruction.init_received(n_j),
+        history=hist,
+        forecast=pipe.predictor.init_forecast(q0[:n_j]),
+        t1=jnp.zeros((), jnp.int32),
+        twin=twin.init(q0[:n_j]),
+        target=q0[:n_j],
+        display=twin.init_display(pose0.pos, pose0.quat, pipe.cfg.render_latency_frames),
+        horizon=jnp.ones((n_j,), jnp.int32),
+        sched=pipe.scheduler.init(eparams.scheduler, q0),
+        packets=jnp.zeros((n_j,), jnp.int32),
+        clipped=jnp.zeros((), jnp.int32),
+        overwrites=jnp.zeros((), jnp.int32),
+    )
+
+
+def _every(t, n: int):
+    return (t % n) == 0
+
+
+def _maybe(pred_is_static_true: bool, pred, true_fn, false_fn):
+    return true_fn() if pred_is_static_true else jax.lax.cond(pred, true_fn, false_fn)
+
+
+def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, carry: Carry,
+         inp: SlotInput) -> tuple[Carry, SlotOutput]:
+    """One slot of docs/pipeline.md, steps 1-8."""
+    cfg, sp = pipe.cfg, eparams.system
+    n_j = pipe.num_joints
+    t = inp.t
+    init_q = q0[:n_j].astype(jnp.float32)
+    noise = network.noise(key, t, n_j)
+
+    # 1. Delivery.
+    queue, arrived = network.deliver(carry.queue, t)
+    received = reconstruction.receive(carry.received, queue.stamp, queue.value, arrived)
+    history = carry.history
+    if pipe.predictor.needs_window:
+        history = reconstruction.record(history, queue.stamp, queue.value, arrived, t)
+
+    # 2. Prediction.
+    def predict():
+        win = reconstruction.window(history, received, t, cfg.w_p, init_q) if pipe.predictor.needs_window else None
+        return pipe.predictor.predict(eparams.predictor, received, win, t, init_q), t.astype(jnp.int32)
+
+    forecast, t1 = _maybe(cfg.predict_every == 1, _every(t, cfg.predict_every), predict,
+                          lambda: (carry.forecast, carry.t1))
+
+    # 3. Decision.
+    obs = scheduling.Observation(t, inp.q, inp.jac)
+
+    def decide():
+        return pipe.scheduler.act(eparams.scheduler, carry.sched, obs, noise.key)
+
+    def wait():
+        return scheduling.Action(jnp.zeros((n_j,), bool), carry.horizon), carry.sched
+
+    action, sched = _maybe(cfg.decide_every == 1, _every(t, cfg.decide_every), decide, wait)
+    send = action.send.astype(bool)
+    horizon = jnp.clip(action.horizon.astype(jnp.int32), 1, cfg.h)
+
+    # 4. Network.
+    delay, clipped = network.delays(sp.delay_mean, sp.delay_std, noise.zeta, pipe.capacity - 1)
+    lost = noise.u < sp.loss_prob
+    queue, overwrites = network.enqueue(queue, t, send, inp.q[:n_j].astype(jnp.float32), delay, lost)
+
+    # 5. Control.
+    t_target = t1 + horizon
+    value = pipe.predictor.value_at(forecast, t_target)
+
+    def control():
+        vel = pipe.predictor.velocity_at(forecast, t_target, pipe.slot_s)
+        return twin.control(carry.twin, value, vel, sp.kp, sp.kd), value
+
+    tw, target = _maybe(cfg.n_c == 1, _every(t, cfg.n_c), control, lambda: (carry.twin, carry.target))
+
+    # 6. Rendering.
+    def render():
+        shown = jnp.concatenate([tw.theta, inp.q[n_j:].astype(jnp.float32)])
+        pose = _pose_fn(pipe.backend)(shown)
+        return twin.capture(carry.display, pose.pos, pose.quat)
+
+    display = jax.lax.cond(inp.refresh, render, lambda: carry.display)
+
+    # 7. KPI.
+    e = kpi.pose_error(inp.pos, inp.quat, display.pos, display.quat, sp.omega_pos, sp.omega_rot)
+    r = kpi.reward(send)
+
+    # 8. Twin.
+    out = SlotOutput(e, r, send, horizon, tw.theta, target, value, display.pos, display.quat, received.count)
+    new = Carry(
+        queue=queue, received=received, history=history, forecast=forecast, t1=t1,
+        twin=twin.advance(tw, pipe.slot_s), target=target, display=display, horizon=horizon, sched=sched,
+        packets=carry.packets + send.astype(jnp.int32),
+        clipped=carry.clipped + jnp.sum(clipped & send & ~lost).astype(jnp.int32),
+        overwrites=carry.overwrites + overwrites.astype(jnp.int32),
+    )
+    return new, out
+
+
+def slot_inputs(pipe: Pipeline, q: jax.Array, kin: kinematics.ArmKinematics, start: int = 0,
+                length: int | None = None) -> SlotInput:
+    """The scanned inputs of slots ``start .. start + length - 1`` (the refresh schedule is a constant)."""
+    length = pipe.num_slots - start if length is None else length
+    mask = twin.refresh_mask(pipe.cfg, pipe.num_slots)[start : start + length]
+    sl = slice(start, start + length)
+    jac = kin.jac[sl] if kin.jac is not None else ()
+    return SlotInput(jnp.arange(start, start + length, dtype=jnp.int32), jnp.asarray(mask), q[sl], kin.pos[sl],
+                     kin.quat[sl], jac)
+
+
+def rollout(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, carry: Carry,
+            inputs: SlotInput) -> tuple[Carry, SlotOutput]:
+    """Run the slots of ``inputs`` from ``carry`` (a segment, for RL)."""
+    return jax.lax.scan(lambda c, x: step(pipe, eparams, key, q0, c, x), carry, inputs, unroll=pipe.unroll)
+
+
+def summarise(pipe: Pipeline, carry: Carry, errors: jax.Array, rewards: jax.Array) -> Summary:
+    seconds = pipe.num_slots * pipe.slot_s
+    packets = jnp.sum(carry.packets)
+    return Summary(
+        packets=packets,
+        packets_per_joint=carry.packets,
+        packet_rate_hz=packets.astype(jnp.float32) / seconds,
+        mean_error=jnp.mean(errors),
+        cvar=kpi.cvar(errors, 0.95),
+        mean_reward=jnp.mean(rewards),
+        clipped_delays=carry.clipped,
+        overwrites=carry.overwrites,
+    )
+
+
+def episode(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q: jax.Array,
+            kin: kinematics.ArmKinematics, trace: bool = False) -> tuple[Summary, SlotOutput | None]:
+    """One whole episode: ``q [T, 7]`` and the real arm's kinematics along it -> (Summary, trace).
+
+    With ``trace=False`` only e(t) and r(t) are kept between slots (for the CVaR), not the full trace."""
+    q = q.astype(jnp.float32)
+    carry = init_carry(pipe, eparams, q[0])
+    inputs = slot_inputs(pipe, q, kin)
+
+    def body(c, x):
+        c, out = step(pipe, eparams, key, q[0], c, x)
+        return c, (out if trace else (out.e, out.r))
+
+    carry, ys = jax.lax.scan(body, carry, inputs, unroll=pipe.unroll)
+    errors, rewards = (ys.e, ys.r) if trace else ys
+    return summarise(pipe, carry, errors, rewards), (ys if trace else None)

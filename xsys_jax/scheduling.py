@@ -1,0 +1,105 @@
+"""Scheduling at the arm (paper section II-A.1; docs/pipeline.md step 3): per joint and decision slot,
+send the newest sample or not (``x_i``), and choose the prediction horizon ``z_i`` in 1..H.
+
+A :class:`Scheduler` is ``init(params, q0) -> state`` and ``act(params, state, obs, key) -> (Action,
+state)``, pure functions over one episode. The non-learning baselines live here; the C-PPO policy is one
+more scheduler with the same interface.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["Action", "Observation", "Scheduler", "FixedParams", "DeadbandParams", "every_slot", "periodic",
+           "deadband", "get"]
+
+
+class Action(NamedTuple):
+    """Attributes: send ``[I]`` bool (x_i); horizon ``[I]`` int32 in 1..H (z_i, slots)."""
+
+    send: jax.Array
+    horizon: jax.Array
+
+
+class Observation(NamedTuple):
+    """What the scheduler sees at slot t. Attributes: t (slot, int32 scalar); q ``[7]`` real joint
+    angles (rad); jac ``[6, 7]`` the real arm's Jacobian."""
+
+    t: jax.Array
+    q: jax.Array
+    jac: jax.Array
+
+
+class Scheduler(NamedTuple):
+    name: str
+    init: Callable[[Any, jax.Array], Any]
+    act: Callable[..., tuple[Action, Any]]
+
+
+class FixedParams(NamedTuple):
+    """Attributes: horizon, the fixed z (slots, int32 scalar); period, k of periodic sampling (slots)."""
+
+    horizon: jax.Array
+    period: jax.Array
+
+
+class DeadbandParams(NamedTuple):
+    """Attributes: horizon (slots); threshold, the send-on-delta deadband delta (rad)."""
+
+    horizon: jax.Array
+    threshold: jax.Array
+
+
+def fixed_params(horizon: int = 1, period: int = 1) -> FixedParams:
+    return FixedParams(jnp.asarray(horizon, jnp.int32), jnp.asarray(period, jnp.int32))
+
+
+def deadband_params(threshold: float, horizon: int = 1) -> DeadbandParams:
+    return DeadbandParams(jnp.asarray(horizon, jnp.int32), jnp.asarray(threshold, jnp.float32))
+
+
+def _horizon(params, num_joints: int) -> jax.Array:
+    return jnp.full((num_joints,), params.horizon, jnp.int32)
+
+
+def every_slot(num_joints: int) -> Scheduler:
+    """The baseline framework: every joint, every decision slot."""
+
+    def act(params, state, obs: Observation, key):
+        return Action(jnp.ones((num_joints,), bool), _horizon(params, num_joints)), state
+
+    return Scheduler("every_slot", lambda params, q0: (), act)
+
+
+def periodic(num_joints: int) -> Scheduler:
+    """Every joint at slots ``t % period == 0``."""
+
+    def act(params, state, obs: Observation, key):
+        send = jnp.broadcast_to(obs.t % params.period == 0, (num_joints,))
+        return Action(send, _horizon(params, num_joints)), state
+
+    return Scheduler("periodic", lambda params, q0: (), act)
+
+
+def deadband(num_joints: int) -> Scheduler:
+    """Per-joint send-on-delta: send joint i when ``|q_i(t) - last sent_i| >= threshold``."""
+
+    def init(params, q0):
+        return q0[:num_joints]
+
+    def act(params, last, obs: Observation, key):
+        q = obs.q[:num_joints]
+        send = jnp.abs(q - last) >= params.threshold
+        return Action(send, _horizon(params, num_joints)), jnp.where(send, q, last)
+
+    return Scheduler("deadband", init, act)
+
+
+def get(name: str, num_joints: int) -> Scheduler:
+    table = {"every_slot": every_slot, "periodic": periodic, "deadband": deadband}
+    if name not in table:
+        raise ValueError(f"unknown scheduler {name!r}; known: {', '.join(table)}")
+    return table[name](num_joints)

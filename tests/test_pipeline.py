@@ -233,3 +233,20 @@ def test_vmap_over_episodes_and_parameters(arm):
         assert int(batched.packets[i]) == int(single.packets)
         np.testing.assert_allclose(batched.mean_error[i], single.mean_error, rtol=1e-5)
     assert int(batched.packets[0]) > int(batched.packets[1]) > int(batched.packets[2])
+
+
+def test_predictive_deadband_by_hand():
+    """A ramp of 0.001 rad/slot on joint 1, delta 0.0045. Nothing sent yet: the guess is q0 = 0, first
+    exceeded at t = 5 (0.005). Then the guess holds 0.005 until t = 10 (0.010 - 0.005 >= 0.0045).
+    From then on the line through (5, 0.005) and (10, 0.010) is the ramp itself: no more sends."""
+    sched = S.deadband_linear(1)
+    params = S.deadband_params(0.0045)
+    q0 = jnp.zeros(7)
+    state = sched.init(params, q0)
+    sent = []
+    for t in range(40):
+        obs = S.Observation(jnp.int32(t), q0.at[0].set(0.001 * t), jnp.zeros((6, 7)))
+        action, state = sched.act(params, state, obs, None)
+        if bool(action.send[0]):
+            sent.append(t)
+    assert sent == [5, 10]

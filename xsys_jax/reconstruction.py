@@ -100,7 +100,7 @@ def record(hist: History, stamps: jax.Array, values: jax.Array, mask: jax.Array,
     value = hist.value.at[rows, cols].set(values, mode="drop")
     leaving = t0 - w_l - 1
     entry = leaving % size
-    present = stamp[:, entry] == leaving
+    present = (stamp[:, entry] == leaving) & (leaving >= 0)
     return History(
         stamp,
         value,
@@ -117,7 +117,7 @@ def window(hist: History, rec: Received, t0: jax.Array, length: int, init: jax.A
     entries = grid % size
     st = hist.stamp[:, entries]  # [I, W_l]
     val = hist.value[:, entries]
-    has = st == grid[None, :]
+    has = (st == grid[None, :]) & (grid[None, :] >= 0)  # -1 marks an empty entry
     pos = jnp.arange(w_l)
     # a: the newest sample at or before each grid slot (forward fill), the anchor before the first.
     last_idx = jax.lax.cummax(jnp.where(has, pos[None, :], -1), axis=1)

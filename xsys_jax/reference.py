@@ -30,6 +30,8 @@ Choices made where ``docs/pipeline.md`` leaves room (each also noted where it is
 * CVaR uses ``ceil(T / 20)`` computed on integers (``ceil(0.05 T)`` exactly).
 * The control target is ``tau_hat(t1 + z)`` literally, with ``t1`` the slot of the newest
   prediction (not ``t + z``); the two differ only when ``predict_every > 1``.
+* ``deadband_linear`` extrapolates through the two newest samples *sent* (lost ones included) and
+  compares at the current slot ``t``, before this slot's send.
 * A capacity ``C < 2`` (possible through ``queue_capacity = 1``) leaves no legal delay
   (``d_max = 0``, but a packet never arrives in its own slot) and is rejected.
 """
@@ -58,7 +60,7 @@ __all__ = [
 ]
 
 PREDICTORS = ("hold", "linear")
-SCHEDULERS = ("every_slot", "periodic", "deadband")
+SCHEDULERS = ("every_slot", "periodic", "deadband", "deadband_linear")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -300,6 +302,11 @@ def _simulate(cfg, q, zeta, u, predictor, scheduler, horizon, period, threshold,
     # ---- initial state ------------------------------------------------------------------------
     # Sender
     last_sent = q0[:I].copy()  # deadband memory
+    # deadband_linear memory: the two newest samples *sent* (lost ones included: the arm cannot know)
+    sent_s1 = np.full(I, -1, dtype=np.int64)
+    sent_v1 = np.zeros(I)
+    sent_s2 = np.full(I, -1, dtype=np.int64)
+    sent_v2 = np.zeros(I)
     z = np.ones(I, dtype=np.int64)  # 1 before the first decision
     # Network: the packets in flight (stamp, value, arrival) per joint, and the ring it models.
     in_flight: list[list[tuple[int, float, int]]] = [[] for _ in range(I)]
@@ -393,11 +400,24 @@ def _simulate(cfg, q, zeta, u, predictor, scheduler, horizon, period, threshold,
             elif scheduler == "periodic":
                 if t % period == 0:
                     send[:] = 1
-            else:  # deadband
+            elif scheduler == "deadband":
                 for i in range(I):
                     if abs(q[t, i] - last_sent[i]) >= threshold:
                         send[i] = 1
                         last_sent[i] = q[t, i]
+            else:  # deadband_linear: send when q leaves the line through the two newest sent samples
+                for i in range(I):
+                    if sent_s1[i] < 0:
+                        guess = q0[i]
+                    elif sent_s2[i] < 0:
+                        guess = sent_v1[i]
+                    else:
+                        slope = (sent_v1[i] - sent_v2[i]) / (sent_s1[i] - sent_s2[i])
+                        guess = sent_v1[i] + slope * (t - sent_s1[i])
+                    if abs(q[t, i] - guess) >= threshold:
+                        send[i] = 1
+                        sent_s2[i], sent_v2[i] = sent_s1[i], sent_v1[i]
+                        sent_s1[i], sent_v1[i] = t, q[t, i]
             z[:] = horizon
         assert np.all((1 <= z) & (z <= H))
         out_send[t] = send
@@ -503,7 +523,8 @@ def reference_episode(
       q: ``[T, 7]`` the real arm's joint angles (rad).
       zeta: ``[T, I]`` standard normal draws (delay); u: ``[T, I]`` uniform draws in [0, 1) (loss).
       predictor: "hold" or "linear".
-      scheduler: "every_slot", "periodic" (every ``period`` slots) or "deadband" (``threshold`` rad).
+      scheduler: "every_slot", "periodic" (every ``period`` slots), "deadband" or "deadband_linear"
+        (both with ``threshold`` rad).
       horizon: the fixed horizon z (1..H) every decision returns for every joint.
       capacity: ``C`` instead of :func:`queue_capacity`.
 

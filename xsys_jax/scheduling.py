@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 __all__ = ["Action", "Observation", "Scheduler", "FixedParams", "DeadbandParams", "every_slot", "periodic",
-           "deadband", "get"]
+           "deadband", "deadband_linear", "get"]
 
 
 class Action(NamedTuple):
@@ -98,8 +98,38 @@ def deadband(num_joints: int) -> Scheduler:
     return Scheduler("deadband", init, act)
 
 
+class _Sent(NamedTuple):
+    s1: jax.Array
+    v1: jax.Array
+    s2: jax.Array
+    v2: jax.Array
+
+
+def deadband_linear(num_joints: int) -> Scheduler:
+    """Predictive send-on-delta: the arm runs the server's linear extrapolation through the two newest
+    samples it has sent, and sends joint i when ``|q_i(t) - extrapolation_i(t)| >= threshold``. Unlike
+    the plain deadband it also sends when a joint stops, which the server's extrapolation would overshoot."""
+
+    def init(params, q0):
+        minus = jnp.full((num_joints,), -1, jnp.int32)
+        return _Sent(minus, q0[:num_joints], minus, q0[:num_joints])
+
+    def act(params, st: _Sent, obs: Observation, key):
+        q = obs.q[:num_joints]
+        has2 = st.s2 >= 0
+        slope = jnp.where(has2, (st.v1 - st.v2) / jnp.maximum(st.s1 - st.s2, 1).astype(q.dtype), 0.0)
+        guess = st.v1 + slope * (obs.t - jnp.maximum(st.s1, 0)).astype(q.dtype)
+        send = jnp.abs(q - guess) >= params.threshold
+        t = jnp.broadcast_to(obs.t.astype(jnp.int32), (num_joints,))
+        new = _Sent(jnp.where(send, t, st.s1), jnp.where(send, q, st.v1),
+                    jnp.where(send, st.s1, st.s2), jnp.where(send, st.v1, st.v2))
+        return Action(send, _horizon(params, num_joints)), new
+
+    return Scheduler("deadband_linear", init, act)
+
+
 def get(name: str, num_joints: int) -> Scheduler:
-    table = {"every_slot": every_slot, "periodic": periodic, "deadband": deadband}
+    table = {"every_slot": every_slot, "periodic": periodic, "deadband": deadband, "deadband_linear": deadband_linear}
     if name not in table:
         raise ValueError(f"unknown scheduler {name!r}; known: {', '.join(table)}")
     return table[name](num_joints)

@@ -2,6 +2,11 @@
 
     python experiments/bench.py                 # all benchmarks on the default JAX device
     python experiments/bench.py --only kinematics --batches 1 1024 65536
+    python experiments/bench.py --only pipeline --slots 50000 --batches 1 64 4096 --unrolls 1 8
+
+Pipeline: simulated slots per second (batch x episode slots / median seconds) of whole jitted, vmapped
+episodes, for the baseline framework and for linear prediction with predictive deadband, against the
+plain NumPy reference loop (xsys_jax.reference) run in the same process.
 
 Kinematics: configurations per second of FK (pose) and FK + Jacobian for the MJX and brax backends at
 several batch sizes, each the median of ``--repeats`` timed calls after a compiling warm-up, with
@@ -100,10 +105,65 @@ def bench_kinematics(batches, repeats: int, backends) -> list[dict]:
     return rows
 
 
+def bench_pipeline(batches, repeats: int, num_slots: int, unrolls, ref_slots: int, branchless=None) -> list[dict]:
+    """Slots per second of whole episodes (vmapped over the batch) for two configurations, beside the
+    NumPy reference loop on the same system."""
+    from xsys_jax import pipeline as P, reference, scheduling as S
+    from xsys_jax.config import SystemConfig
+    from xsys_jax.trajectories import synthetic
+
+    cfg = SystemConfig(episode_ms=float(num_slots))
+    setups = [
+        ("baseline framework (hold, every slot)", "hold", "every_slot", S.fixed_params(1), dict(horizon=1)),
+        ("linear + predictive deadband", "linear", "deadband_linear", S.deadband_params(0.002, 10),
+         dict(horizon=10, threshold=0.002)),
+    ]
+    rows = []
+    q_ref = np.asarray(synthetic.generate(jax.random.key(0), max(ref_slots, cfg.w_l + 1)).q, np.float64)
+    ref_cfg = SystemConfig(episode_ms=float(len(q_ref)), w_l_ms=min(cfg.w_l_ms, len(q_ref) - 1.0))
+    for label, pred, sched, sp, kw in setups:
+        rng = np.random.default_rng(0)
+        zeta, u = rng.normal(size=(len(q_ref), 5)), rng.uniform(size=(len(q_ref), 5))
+        t0 = time.perf_counter()
+        reference.reference_episode(ref_cfg, q_ref, zeta, u, pred, sched, **kw)
+        ref_rate = len(q_ref) / (time.perf_counter() - t0)
+        rows.append(dict(op="pipeline", setup=label, backend="numpy reference (python loop)", batch=1,
+                         slots_per_s=ref_rate, ratio_vs_reference=1.0))
+        print(f"pipeline {label:40s} numpy reference        : {ref_rate:12.4g} slots/s", flush=True)
+        for unroll in unrolls:
+            pipe = P.Pipeline.build(cfg, pred, sched, num_slots=num_slots, unroll=unroll, branchless=branchless)
+            ep = P.EpisodeParams(P.system_params(cfg), sp)
+            run = jax.jit(jax.vmap(lambda k, q, pos, quat: P.episode(
+                pipe, ep, k, q, K.ArmKinematics(pos, quat, None))[0].mean_error))
+            for batch in batches:
+                traj = synthetic.generate_batch(jax.random.key(batch), batch, num_slots)
+                kin = K.along_trajectory(traj.q, with_jacobian=False)
+                keys = jax.random.split(jax.random.key(1), batch)
+                args = (keys, traj.q, kin.pos, kin.quat)
+                t1 = time.perf_counter()
+                jax.block_until_ready(run(*args))
+                compile_s = time.perf_counter() - t1
+                sec = timed(run, *args, repeats=repeats)
+                rate = batch * num_slots / sec
+                rows.append(dict(op="pipeline", setup=label, backend=f"jax ({K.default_backend()} FK)", unroll=unroll,
+                                 branchless=pipe.branchless,
+                                 batch=batch, num_slots=num_slots, seconds_median=sec, slots_per_s=rate,
+                                 ratio_vs_reference=rate / ref_rate, first_call_s=compile_s))
+                print(f"pipeline {label:40s} unroll {unroll} {'select' if pipe.branchless else 'cond  '} "
+                      f"batch {batch:>5d}: {rate:12.4g} slots/s "
+                      f"({rate / ref_rate:8.3g}x reference), median {sec:.3f} s", flush=True)
+                del traj, kin, args
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="results/bench", help="output folder (default results/bench)")
-    parser.add_argument("--only", choices=["kinematics"], default="kinematics")
+    parser.add_argument("--only", choices=["kinematics", "pipeline", "all"], default="all")
+    parser.add_argument("--slots", type=int, default=50_000, help="episode length of the pipeline benchmark")
+    parser.add_argument("--unrolls", type=int, nargs="+", default=None)
+    parser.add_argument("--branchless", choices=["auto", "on", "off"], default="auto",
+                        help="periodic steps by select (on) or lax.cond (off); auto: select on GPU")
     parser.add_argument("--batches", type=int, nargs="+", default=None)
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--backends", nargs="+", default=list(K.BACKENDS), choices=list(K.BACKENDS))
@@ -111,26 +171,32 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     on_gpu = jax.default_backend() == "gpu"
-    batches = args.batches or ([1, 64, 1024, 16384, 262144, 1048576] if on_gpu else [1, 64, 1024, 16384])
-    repeats = args.repeats or (20 if on_gpu else 5)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    result = dict(
-        benchmark="kinematics",
-        command=" ".join(["python", "experiments/bench.py"] + (argv if argv is not None else sys.argv[1:])),
-        device=device_name(),
-        jax_version=jax.__version__,
-        date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        precision="float32",
-        repeats=repeats,
-        rows=bench_kinematics(batches, repeats, args.backends),
-    )
     platform_tag = "gpu" if on_gpu else "cpu"
-    path = out_dir / f"kinematics-{platform_tag}{('-' + args.tag) if args.tag else ''}.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2) + "\n")
-    tmp.replace(path)
-    print(f"wrote {path}")
+    command = " ".join(["python", "experiments/bench.py"] + (argv if argv is not None else sys.argv[1:]))
+
+    def save(name: str, rows: list[dict], repeats: int) -> None:
+        result = dict(benchmark=name, command=command, device=device_name(), jax_version=jax.__version__,
+                      date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                      precision="float32", repeats=repeats, rows=rows)
+        path = out_dir / f"{name}-{platform_tag}{('-' + args.tag) if args.tag else ''}.json"
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(result, indent=2) + "\n")
+        tmp.replace(path)
+        print(f"wrote {path}", flush=True)
+
+    if args.only in ("kinematics", "all"):
+        batches = args.batches or ([1, 64, 1024, 16384, 262144, 1048576] if on_gpu else [1, 64, 1024, 16384])
+        repeats = args.repeats or (20 if on_gpu else 5)
+        save("kinematics", bench_kinematics(batches, repeats, args.backends), repeats)
+    if args.only in ("pipeline", "all"):
+        batches = args.batches or ([1, 16, 256, 1024, 4096] if on_gpu else [1, 4, 16, 64])
+        repeats = args.repeats or 3
+        unrolls = args.unrolls or ([1, 8] if on_gpu else [1])
+        branchless = {"auto": None, "on": True, "off": False}[args.branchless]
+        save("pipeline", bench_pipeline(batches, repeats, args.slots, unrolls, ref_slots=3000,
+                                        branchless=branchless), repeats)
     return 0
 
 

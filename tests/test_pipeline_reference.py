@@ -116,3 +116,16 @@ def test_window_reconstruction_matches_reference():
             if rng.random() < rate[j]:
                 value = np.sin(0.05 * t + j) + 0.01 * rng.normal()
                 in_flight.append((t + int(rng.integers(1, 4)), j, t, value))
+
+
+def test_branchless_equals_conditional(arm):
+    """Selecting instead of branching (the GPU default) changes nothing, to the bit."""
+    cfg = SystemConfig(**BASE, n_c_ms=4.0, decide_every=3, predict_every=2, render_latency_frames=1)
+    ep = P.EpisodeParams(P.system_params(cfg), S.deadband_params(0.003, 7))
+    kin = K.along_trajectory(arm)
+    out = []
+    for branchless in (False, True):
+        pipe = P.Pipeline.build(cfg, "linear", "deadband_linear", num_slots=T, branchless=branchless)
+        out.append(jax.jit(lambda k: P.episode(pipe, ep, k, arm, kin, trace=True))(jax.random.key(2)))
+    for a, b in zip(jax.tree_util.tree_leaves(out[0]), jax.tree_util.tree_leaves(out[1])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

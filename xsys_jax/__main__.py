@@ -100,19 +100,55 @@ def cmd_demo(args, cfg) -> int:
             summaries.append(_kinematics_summary(name, traj.q, kin))
             bar.update(1)
     fig = plotting.trajectory_figure(joints, ee, out / "trajectories.png", num_joints=cfg.system.num_joints)
+    episodes_fig, episodes_log, eval_rows = _demo_episodes(cfg, joints["synthetic_0"], backend, out)
     summary = dict(
         generated_slots=int(args.episodes * n),
         generation_s=round(gen_s, 3),
         kinematics_configs_per_s=round(len(streams) * n / kin_s, 1),
         trajectories=summaries,
     )
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     for s in summaries:
         print(f"  {s['name']:>16s}: mean EE speed {s['ee_speed_mean_m_s']:.3f} m/s, "
               f"p99 {s['ee_speed_p99_m_s']:.3f} m/s, workspace {s['ee_workspace_extent_m']} m")
     print(f"  generation {gen_s:.2f} s (incl. compile); kinematics {summary['kinematics_configs_per_s']:.3g} configs/s")
-    print(f"wrote {log}\nwrote {fig}\nwrote {out / 'summary.json'}")
+    summary["episodes"] = eval_rows
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    for r in eval_rows:
+        print(f"  {r['name']:>28s}: {r['packet_rate_hz']:8.1f} packets/s, mean error {r['mean_error']:.5f}, "
+              f"CVaR {r['cvar']:.5f}")
+    print(f"wrote {log}\nwrote {fig}\nwrote {episodes_log}\nwrote {episodes_fig}\nwrote {out / 'summary.json'}")
     return 0
+
+
+def _demo_episodes(cfg, q, backend, out: Path):
+    """The baseline framework and a predictive-deadband episode on the same trajectory, logged with
+    their per-slot traces; the figure is drawn from the log read back."""
+    import jax
+    import jax.numpy as jnp
+
+    from xsys_jax import evaluation, kinematics, logs, pipeline as P, plotting, scheduling as S
+    from xsys_jax.config import to_dict
+    from xsys_jax.progress import Progress
+
+    q = jnp.asarray(q)
+    kin = kinematics.along_trajectory(q, backend=backend, with_jacobian=False)
+    runs = [
+        ("baseline_framework", "hold", "every_slot", S.fixed_params(1)),
+        ("predictive_deadband", "linear", "deadband_linear", S.deadband_params(0.005, 10)),
+    ]
+    path = out / "episodes.mcap"
+    with logs.RunWriter(path, config=to_dict(cfg)) as log, Progress(len(runs), "episodes", unit="ep") as bar:
+        for name, pred, sched, sp in runs:
+            pipe = P.Pipeline.build(cfg.system, pred, sched, backend=backend)
+            ep = P.EpisodeParams(P.system_params(cfg.system), sp)
+            summary, trace = evaluation.run_traced(pipe, ep, jax.random.key(cfg.seed + 7), q, kin)
+            evaluation.log_episode(log, name, pipe, summary, trace, q, kin)
+            bar.update(1, run=name)
+    run = logs.read_run(path)
+    evals = {m["name"]: m for m in run.messages["/eval"]}
+    traces = {name: evaluation.trace_table(run, name) for name, *_ in runs}
+    fig = plotting.episodes_figure(traces, evals, out / "episodes.png")
+    return fig, path, list(evals.values())
 
 
 def cmd_generate(args, cfg) -> int:

@@ -250,20 +250,27 @@ class ArmKinematics(NamedTuple):
     jac: jax.Array
 
 
-def along_trajectory(q: jax.Array, backend: str | None = None, chunk: int = 8192) -> ArmKinematics:
+def along_trajectory(q: jax.Array, backend: str | None = None, chunk: int = 8192,
+                     with_jacobian: bool = True) -> ArmKinematics:
     """Pose and Jacobian at every sample of ``q [..., T, 7]``, in chunks of ``chunk`` configurations so
-    that memory stays bounded for long batches (``lax.map`` over chunks, ``vmap`` inside)."""
+    that memory stays bounded for long batches (``lax.map`` over chunks, ``vmap`` inside). With
+    ``with_jacobian=False`` the Jacobian is not computed (``jac`` is None): a batch of 4096 episodes of
+    50 s would need 34 GB for it."""
     q = jnp.asarray(q)
     if q.shape[-1:] != (panda.NUM_JOINTS,):
         raise ValueError(f"joint angles must have shape [..., 7], got {q.shape}")
     batch = q.shape[:-1]
-    out = _along(_resolve(backend), int(chunk))(q.reshape((-1, panda.NUM_JOINTS)).astype(jnp.float32))
+    out = _along(_resolve(backend), int(chunk), bool(with_jacobian))(q.reshape((-1, panda.NUM_JOINTS)).astype(jnp.float32))
     return jax.tree_util.tree_map(lambda a: a.reshape(batch + a.shape[1:]), out)
 
 
 @functools.lru_cache(maxsize=None)
-def _along(name: str, chunk: int):
-    fn = jax.vmap(_backend(name).pose_and_jac)
+def _along(name: str, chunk: int, with_jacobian: bool):
+    be = _backend(name)
+    if with_jacobian:
+        fn = jax.vmap(be.pose_and_jac)
+    else:
+        fn = jax.vmap(lambda q: (be.pose(q), None))
 
     def run(flat: jax.Array) -> ArmKinematics:
         n = flat.shape[0]

@@ -95,6 +95,9 @@ class Pipeline:
       capacity: in-flight ring entries per joint (slots).
       num_slots: the episode length T (slots).
       unroll: ``lax.scan`` unroll factor.
+      branchless: compute the periodic steps (prediction, decision, control, rendering) every slot and
+        select, instead of ``lax.cond``. Faster on a GPU, where a conditional costs a host round trip;
+        on the CPU a skipped branch saves its work. Default: by platform. Results are identical.
     """
 
     cfg: SystemConfig
@@ -104,18 +107,21 @@ class Pipeline:
     capacity: int
     num_slots: int
     unroll: int = 1
+    branchless: bool = False
 
     @staticmethod
     def build(cfg: SystemConfig, predictor: str | prediction.Predictor = "hold",
               scheduler: str | scheduling.Scheduler = "every_slot", num_slots: int | None = None,
-              backend: str | None = None, unroll: int = 1) -> "Pipeline":
+              backend: str | None = None, unroll: int = 1, branchless: bool | None = None) -> "Pipeline":
         pred = prediction.get(predictor) if isinstance(predictor, str) else predictor
         sched = scheduling.get(scheduler, cfg.num_joints) if isinstance(scheduler, str) else scheduler
         be = kinematics.default_backend() if backend in (None, "auto") else backend
         n = cfg.episode_slots if num_slots is None else int(num_slots)
         if n <= cfg.w_l:
             raise ValueError(f"an episode of {n} slots must be longer than the reconstruction window W_l = {cfg.w_l}")
-        return Pipeline(cfg, pred, sched, be, network.capacity(cfg), n, unroll)
+        if branchless is None:
+            branchless = jax.default_backend() in ("gpu", "cuda", "rocm")
+        return Pipeline(cfg, pred, sched, be, network.capacity(cfg), n, unroll, bool(branchless))
 
     @property
     def num_joints(self) -> int:
@@ -230,8 +236,13 @@ def _every(t, n: int):
     return (t % n) == 0
 
 
-def _maybe(pred_is_static_true: bool, pred, true_fn, false_fn):
-    return true_fn() if pred_is_static_true else jax.lax.cond(pred, true_fn, false_fn)
+def _maybe(pipe: "Pipeline", always: bool, pred, true_fn, false_fn):
+    """``true_fn()`` if ``pred`` else ``false_fn()``; ``always``: statically true."""
+    if always:
+        return true_fn()
+    if pipe.branchless:
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(pred, a, b), true_fn(), false_fn())
+    return jax.lax.cond(pred, true_fn, false_fn)
 
 
 def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, carry: Carry,
@@ -255,7 +266,7 @@ def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, 
         win = reconstruction.window(history, received, t, cfg.w_p, init_q) if pipe.predictor.needs_window else None
         return pipe.predictor.predict(eparams.predictor, received, win, t, init_q), t.astype(jnp.int32)
 
-    forecast, t1 = _maybe(cfg.predict_every == 1, _every(t, cfg.predict_every), predict,
+    forecast, t1 = _maybe(pipe, cfg.predict_every == 1, _every(t, cfg.predict_every), predict,
                           lambda: (carry.forecast, carry.t1))
 
     # 3. Decision.
@@ -267,7 +278,7 @@ def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, 
     def wait():
         return scheduling.Action(jnp.zeros((n_j,), bool), carry.horizon), carry.sched
 
-    action, sched = _maybe(cfg.decide_every == 1, _every(t, cfg.decide_every), decide, wait)
+    action, sched = _maybe(pipe, cfg.decide_every == 1, _every(t, cfg.decide_every), decide, wait)
     send = action.send.astype(bool)
     horizon = jnp.clip(action.horizon.astype(jnp.int32), 1, cfg.h)
 
@@ -284,7 +295,7 @@ def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, 
         vel = pipe.predictor.velocity_at(forecast, t_target, pipe.slot_s)
         return twin.control(carry.twin, value, vel, sp.kp, sp.kd), value
 
-    tw, target = _maybe(cfg.n_c == 1, _every(t, cfg.n_c), control, lambda: (carry.twin, carry.target))
+    tw, target = _maybe(pipe, cfg.n_c == 1, _every(t, cfg.n_c), control, lambda: (carry.twin, carry.target))
 
     # 6. Rendering.
     def render():
@@ -292,7 +303,7 @@ def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, 
         pose = _pose_fn(pipe.backend)(shown)
         return twin.capture(carry.display, pose.pos, pose.quat)
 
-    display = jax.lax.cond(inp.refresh, render, lambda: carry.display)
+    display = _maybe(pipe, False, inp.refresh, render, lambda: carry.display)
 
     # 7. KPI.
     e = kpi.pose_error(inp.pos, inp.quat, display.pos, display.quat, sp.omega_pos, sp.omega_rot)

@@ -7,7 +7,7 @@ from typing import Mapping
 
 import numpy as np
 
-__all__ = ["trajectory_figure"]
+__all__ = ["trajectory_figure", "episodes_figure"]
 
 
 def _pyplot():
@@ -68,6 +68,57 @@ def trajectory_figure(
     axes[1, 1].set_aspect("equal", adjustable="datalim")
     axes[1, 1].grid(alpha=0.3)
     axes[1, 1].legend(fontsize=8)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def episodes_figure(traces: Mapping[str, Mapping[str, np.ndarray]], summaries: Mapping[str, Mapping], path,
+                    window_s: tuple[float, float] = (10.0, 16.0), slot_s: float = 1e-3) -> Path:
+    """Real against displayed end-effector trajectory and e(t), for several episodes side by side.
+
+    Args:
+      traces: name -> arrays read back from the log (slot, e, real_pos, disp_pos, send).
+      summaries: name -> the /eval message (packet_rate_hz, mean_error, cvar).
+      window_s: the time window of the trajectory panels (s).
+    """
+    plt = _pyplot()
+    names = list(traces)
+    fig, axes = plt.subplots(3, len(names), figsize=(6.5 * len(names), 10), constrained_layout=True, squeeze=False)
+    for col, name in enumerate(names):
+        tr, sm = traces[name], summaries[name]
+        t = tr["slot"] * slot_s
+        sel = (t >= window_s[0]) & (t < window_s[1])
+        ax = axes[0, col]
+        for k, axis in enumerate("xyz"):
+            ax.plot(t[sel], tr["real_pos"][sel, k], color=f"C{k}", lw=1.6, label=f"real {axis}")
+            ax.plot(t[sel], tr["disp_pos"][sel, k], color=f"C{k}", lw=1.0, ls="--", label=f"displayed {axis}")
+        ax.set(title=f"{name}\n{sm['packet_rate_hz']:.1f} packets/s, mean e {sm['mean_error']:.4f}, "
+                     f"CVaR {sm['cvar']:.4f}", xlabel="time (s)", ylabel="end-effector position (m)")
+        ax.legend(fontsize=7, ncol=3)
+        ax.grid(alpha=0.3)
+        ax = axes[1, col]
+        gap = np.linalg.norm(tr["real_pos"] - tr["disp_pos"], axis=1) * 1000.0
+        ax.plot(t[sel], gap[sel], color="C3", lw=1.0)
+        sends = tr["send"][sel].sum(axis=1)
+        ax2 = ax.twinx()
+        ax2.vlines(t[sel][sends > 0], 0, sends[sends > 0], color="0.5", lw=0.5, alpha=0.6)
+        ax2.set_ylabel("packets in the slot", color="0.4")
+        ax.set(xlabel="time (s)", ylabel="position gap real - displayed (mm)", title="position gap and packets sent")
+        ax.grid(alpha=0.3)
+        ax = axes[2, col]
+        ax.plot(t, tr["e"], lw=0.5, color="C0")
+        ax.axhline(sm["cvar"], color="C3", ls="--", lw=1, label="CVaR$_{0.95}$")
+        ax.axhline(sm["mean_error"], color="k", ls=":", lw=1, label="mean")
+        ax.set(xlabel="time (s)", ylabel="e(t)", title="modelling error over the episode", yscale="log")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    ymax = max(ax.get_ylim()[1] for ax in axes[2])
+    ymin = min(ax.get_ylim()[0] for ax in axes[2])
+    for ax in axes[2]:
+        ax.set_ylim(max(ymin, 1e-5), ymax)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -250,3 +250,31 @@ def test_predictive_deadband_by_hand():
         if bool(action.send[0]):
             sent.append(t)
     assert sent == [5, 10]
+
+
+def test_rigid_body_twin_tracks_like_the_double_integrator():
+    """The MJX twin under computed-torque PD: a 0.1 rad step on joint 1 follows the double integrator
+    within 2 % of the step, converges to it, and gravity is compensated (the wrist does not sag)."""
+    q0 = jnp.asarray(synthetic.panda.NOMINAL_POSE, jnp.float32)
+    rigid, di = twin.rigid_init(q0, 5), twin.init(q0[:5])
+    target = q0[:5].at[0].add(0.1)
+    ctrl = jax.jit(lambda tw: twin.rigid_control(tw, target, jnp.zeros(5), q0, 1e4, 200.0, 1e-3))
+    adv = jax.jit(lambda tw: twin.rigid_advance(tw, 1e-3))
+    worst = 0.0
+    for k in range(120):
+        if k % 2 == 0:
+            rigid, di = ctrl(rigid), twin.control(di, target, jnp.zeros(5), 1e4, 200.0)
+        rigid, di = adv(rigid), twin.advance(di, 1e-3)
+        worst = max(worst, float(jnp.max(jnp.abs(rigid.qpos[:5] - di.theta))))
+    assert worst < 0.002
+    np.testing.assert_allclose(rigid.qpos[:5], target, atol=2e-3)
+    np.testing.assert_allclose(rigid.qpos[5:], q0[5:], atol=1e-5)
+
+
+@pytest.mark.slow
+def test_pipeline_with_rigid_body_twin(arm):
+    cfg = SystemConfig(**SHORT)
+    s_di, _ = run(cfg, "linear", "every_slot", S.fixed_params(10), arm, trace=False)
+    s_mjx, _ = run(cfg.replace(twin_model="mjx"), "linear", "every_slot", S.fixed_params(10), arm, trace=False)
+    assert float(s_mjx.packet_rate_hz) == 5000.0
+    assert abs(float(s_mjx.mean_error) - float(s_di.mean_error)) < 0.2 * float(s_di.mean_error)

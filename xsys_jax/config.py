@@ -119,6 +119,9 @@ class SystemConfig(_Validated):
       queue_capacity: in-flight packet slots per joint; 0 = derived from the delay law.
       omega_pos, omega_rot: omega_1, omega_2, weights of position (m) and quaternion distance in e(t).
       kp, kd: PD gains of the joint-space twin (1/s^2 and 1/s); the discrete closed loop must be stable.
+      twin_model: "double_integrator" (the default: per-joint PD on a joint-space double integrator, pure
+        JAX) or "mjx" (the Panda's rigid-body dynamics stepped with MJX under computed-torque PD; slow on
+        a CPU).
     """
 
     _section = "system"
@@ -142,6 +145,7 @@ class SystemConfig(_Validated):
     omega_rot: float = 0.5
     kp: float = 1.0e4
     kd: float = 200.0
+    twin_model: str = "double_integrator"
 
     def _validate(self) -> None:
         if self.slot_ms <= 0:
@@ -186,6 +190,8 @@ class SystemConfig(_Validated):
             self._fail("kp", "the proportional gain must be positive")
         if self.kd < 0:
             self._fail("kd", "the derivative gain cannot be negative")
+        if self.twin_model not in ("double_integrator", "mjx"):
+            self._fail("twin_model", 'must be "double_integrator" or "mjx"')
         radius = _pd_spectral_radius(self.kp, self.kd, self.n_c_ms / 1000.0)
         if radius >= 1.0:
             self._fail("kp", f"with kd = {self.kd} and N_c = {self.n_c_ms} ms the discrete PD twin is unstable "

@@ -221,7 +221,7 @@ def init_carry(pipe: Pipeline, eparams: EpisodeParams, q0: jax.Array) -> Carry:
         history=hist,
         forecast=pipe.predictor.init_forecast(q0[:n_j]),
         t1=jnp.zeros((), jnp.int32),
-        twin=twin.init(q0[:n_j]),
+        twin=twin.rigid_init(q0, n_j) if pipe.cfg.twin_model == "mjx" else twin.init(q0[:n_j]),
         target=q0[:n_j],
         display=twin.init_display(pose0.pos, pose0.quat, pipe.cfg.render_latency_frames),
         horizon=jnp.ones((n_j,), jnp.int32),
@@ -293,6 +293,8 @@ def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, 
 
     def control():
         vel = pipe.predictor.velocity_at(forecast, t_target, pipe.slot_s)
+        if cfg.twin_model == "mjx":
+            return twin.rigid_control(carry.twin, value, vel, inp.q, sp.kp, sp.kd, pipe.slot_s), value
         return twin.control(carry.twin, value, vel, sp.kp, sp.kd), value
 
     tw, target = _maybe(pipe, cfg.n_c == 1, _every(t, cfg.n_c), control, lambda: (carry.twin, carry.target))
@@ -313,7 +315,8 @@ def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, 
     out = SlotOutput(e, r, send, horizon, tw.theta, target, value, display.pos, display.quat, received.count)
     new = Carry(
         queue=queue, received=received, history=history, forecast=forecast, t1=t1,
-        twin=twin.advance(tw, pipe.slot_s), target=target, display=display, horizon=horizon, sched=sched,
+        twin=(twin.rigid_advance(tw, pipe.slot_s) if cfg.twin_model == "mjx" else twin.advance(tw, pipe.slot_s)),
+        target=target, display=display, horizon=horizon, sched=sched,
         packets=carry.packets + send.astype(jnp.int32),
         clipped=carry.clipped + jnp.sum(clipped & send & ~lost).astype(jnp.int32),
         overwrites=carry.overwrites + overwrites.astype(jnp.int32),

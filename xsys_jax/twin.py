@@ -85,3 +85,79 @@ def capture(disp: Display, pos: jax.Array, quat: jax.Array) -> Display:
     fp = jnp.concatenate([disp.frames_pos[1:], pos[None, :]], axis=0)
     fq = jnp.concatenate([disp.frames_quat[1:], quat[None, :]], axis=0)
     return Display(fp, fq, fp[0], fq[0])
+
+
+# --- the optional rigid-body twin (config system.twin_model = "mjx") ---------------------------------
+
+
+class RigidTwin(NamedTuple):
+    """The Panda's full rigid-body dynamics stepped with MJX, driven by computed-torque PD.
+
+    Attributes:
+      qpos, qvel: ``[7]`` joint angles (rad) and velocities (rad/s) of all seven joints.
+      torque: ``[7]`` held joint torques (N m), set at control slots.
+      theta: ``[I]`` the scheduled joints' angles (a view of qpos, for the pipeline).
+    """
+
+    qpos: jax.Array
+    qvel: jax.Array
+    torque: jax.Array
+    theta: jax.Array
+
+
+def _rigid_model(slot_s: float):
+    return _rigid_model_cached(round(float(slot_s), 9))
+
+
+import functools as _functools  # noqa: E402
+
+
+@_functools.lru_cache(maxsize=None)
+def _rigid_model_cached(slot_s: float):
+    from mujoco import mjx
+
+    from xsys_jax import model as panda
+
+    mj = panda.mj_model().__copy__()
+    mj.actuator_gainprm[:] = 0.0  # the twin is driven by joint torques only
+    mj.actuator_biasprm[:] = 0.0
+    mj.opt.timestep = slot_s
+    with jax.ensure_compile_time_eval():
+        mx = mjx.put_model(mj)
+        d0 = mjx.make_data(mx)
+    return mx, d0
+
+
+def rigid_init(q0: jax.Array, num_joints: int) -> RigidTwin:
+    z = jnp.zeros((7,), jnp.float32)
+    q0 = q0.astype(jnp.float32)
+    return RigidTwin(q0, z, z, q0[:num_joints])
+
+
+def rigid_control(tw: RigidTwin, target: jax.Array, target_velocity: jax.Array, q_real: jax.Array, kp, kd,
+                  slot_s: float) -> RigidTwin:
+    """Computed torque: ``tau = M(q) a + c(q, qd) - passive(qd)`` with the PD acceleration
+    ``a = kp (q* - q) + kd (qd* - qd)``; the scheduled joints track the forecast, the others the real arm
+    (copied without delay). With an exact model this makes each joint the double integrator of
+    :func:`control`, up to MuJoCo's integrator and the torque (not acceleration) being held."""
+    from mujoco import mjx
+
+    n_j = target.shape[0]
+    mx, d0 = _rigid_model(slot_s)
+    goal = jnp.concatenate([target, q_real[n_j:].astype(target.dtype)])
+    goal_vel = jnp.concatenate([target_velocity, jnp.zeros((7 - n_j,), target.dtype)])
+    with jax.numpy_rank_promotion("allow"):
+        d = mjx.forward(mx, d0.replace(qpos=tw.qpos, qvel=tw.qvel))
+        m_full = mjx.full_m(mx, d)
+    acc = kp * (goal - tw.qpos) + kd * (goal_vel - tw.qvel)
+    torque = m_full @ acc + d.qfrc_bias - d.qfrc_passive
+    return tw._replace(torque=torque)
+
+
+def rigid_advance(tw: RigidTwin, slot_s: float) -> RigidTwin:
+    from mujoco import mjx
+
+    mx, d0 = _rigid_model(slot_s)
+    with jax.numpy_rank_promotion("allow"):
+        d = mjx.step(mx, d0.replace(qpos=tw.qpos, qvel=tw.qvel, qfrc_applied=tw.torque))
+    return RigidTwin(d.qpos, d.qvel, tw.torque, d.qpos[: tw.theta.shape[0]])

@@ -102,11 +102,14 @@ def episodes_figure(traces: Mapping[str, Mapping[str, np.ndarray]], summaries: M
         ax = axes[1, col]
         gap = np.linalg.norm(tr["real_pos"] - tr["disp_pos"], axis=1) * 1000.0
         ax.plot(t[sel], gap[sel], color="C3", lw=1.0)
-        sends = tr["send"][sel].sum(axis=1)
+        win = max(1, int(round(0.1 / slot_s)))  # packets per second over a sliding 100 ms
+        rate = np.convolve(tr["send"].sum(axis=1).astype(float), np.ones(win) / (win * slot_s), mode="same")
         ax2 = ax.twinx()
-        ax2.vlines(t[sel][sends > 0], 0, sends[sends > 0], color="0.5", lw=0.5, alpha=0.6)
-        ax2.set_ylabel("packets in the slot", color="0.4")
-        ax.set(xlabel="time (s)", ylabel="position gap real - displayed (mm)", title="position gap and packets sent")
+        ax2.plot(t[sel], rate[sel], color="0.45", lw=1.0)
+        ax2.set_ylabel("packet rate, 100 ms window (1/s)", color="0.4")
+        ax2.set_ylim(bottom=0)
+        ax.set(xlabel="time (s)", ylabel="position gap real - displayed (mm)",
+               title="position gap (red) and packet rate (grey)")
         ax.grid(alpha=0.3)
         ax = axes[2, col]
         ax.plot(t, tr["e"], lw=0.5, color="C0")

@@ -186,8 +186,9 @@ def test_vmap_over_learning_rates_equals_separate_runs():
     lrs = jnp.array([1e-3, 1e-2, 1e-1])
     batched, batched_state = jax.jit(jax.vmap(run))(lrs)
     assert batched["w"].shape == (3, 3, 4) and batched_state[1].count.shape == (3,)
+    run_one = jax.jit(run)
     for i, lr in enumerate([1e-3, 1e-2, 1e-1]):
-        single, _ = run(lr)  # an un-jitted, un-vmapped run with a Python float
+        single, _ = run_one(jnp.float32(lr))  # three separate, un-vmapped runs
         for k in params:
             np.testing.assert_allclose(np.asarray(batched[k][i]), np.asarray(single[k]), rtol=1e-6, atol=1e-7)
     # The learning rate really differs between the rows.
@@ -200,12 +201,12 @@ def test_vmap_of_one_update_over_a_batch_of_states():
     lrs = jnp.array([1e-3, 1e-2, 1e-1])
     p_b = jax.tree_util.tree_map(lambda x: jnp.stack([x] * n), params)
     g_b = jax.tree_util.tree_map(lambda x: jnp.stack([x] * n), grads[0])
-    state_b = jax.vmap(optim.adam(0.0).init)(p_b)
+    state_b = jax.jit(jax.vmap(optim.adam(0.0).init))(p_b)
 
     def update(lr, g, state, p):
         return optim.adam(lr).update(g, state, p)
 
-    updates, new_state = jax.vmap(update)(lrs, g_b, state_b, p_b)
+    updates, new_state = jax.jit(jax.vmap(update))(lrs, g_b, state_b, p_b)
     assert new_state.count.tolist() == [1, 1, 1]
     for i in range(n):
         expected, _ = optim.adam(float(lrs[i])).update(grads[0], optim.adam(0.0).init(params))

@@ -119,7 +119,8 @@ def test_window_reconstruction_matches_reference():
 
 
 def test_branchless_equals_conditional(arm):
-    """Selecting instead of branching (the GPU default) changes nothing, to the bit."""
+    """Selecting instead of branching (the GPU default) changes no decision, and floats only by rounding
+    (XLA fuses the two programs differently)."""
     cfg = SystemConfig(**BASE, n_c_ms=4.0, decide_every=3, predict_every=2, render_latency_frames=1)
     ep = P.EpisodeParams(P.system_params(cfg), S.deadband_params(0.003, 7))
     kin = K.along_trajectory(arm)
@@ -128,4 +129,8 @@ def test_branchless_equals_conditional(arm):
         pipe = P.Pipeline.build(cfg, "linear", "deadband_linear", num_slots=T, branchless=branchless)
         out.append(jax.jit(lambda k: P.episode(pipe, ep, k, arm, kin, trace=True))(jax.random.key(2)))
     for a, b in zip(jax.tree_util.tree_leaves(out[0]), jax.tree_util.tree_leaves(out[1])):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        a, b = np.asarray(a), np.asarray(b)
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, atol=1e-6)
+        else:
+            np.testing.assert_array_equal(a, b)

@@ -97,7 +97,8 @@ class Pipeline:
       unroll: ``lax.scan`` unroll factor.
       branchless: compute the periodic steps (prediction, decision, control, rendering) every slot and
         select, instead of ``lax.cond``. Faster on a GPU, where a conditional costs a host round trip;
-        on the CPU a skipped branch saves its work. Default: by platform. Results are identical.
+        on the CPU a skipped branch saves its work. Default: by platform. Decisions are identical;
+        floats differ only by rounding.
     """
 
     cfg: SystemConfig

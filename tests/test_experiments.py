@@ -1,0 +1,51 @@
+"""The baseline sweep: its MCAP logs, the best-horizon aggregation, the table and the figure."""
+
+import importlib.util
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from xsys_jax import kinematics as K, logs
+from xsys_jax.config import Config
+from xsys_jax.trajectories import sources
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_baseline_family_logs_and_aggregates(tmp_path):
+    bl = load("baselines")
+    cfg = Config().replace(system=dict(episode_ms=800.0, w_l_ms=200.0, w_p_ms=200.0, h_ms=100.0))
+    traj = sources.episodes(cfg, jax.random.key(0), 2)
+    kin = K.along_trajectory(traj.q, with_jacobian=False)
+    path = bl.run_family("periodic_linear", cfg, traj.q, kin, tmp_path)
+    run = logs.read_run(path)
+    assert run.complete and run.config["system"]["episode_ms"] == 800.0
+    ev = run.table("/eval")
+    n_values = len(bl.FAMILIES["periodic_linear"][3])
+    assert len(ev["episode"]) == n_values * len(bl.HORIZONS) * 2
+    # periodic k: exactly 5 joints * 1000 / k packets per second (800 slots, k | 800 for most k)
+    for k in (2, 5, 10, 20, 50, 100, 200):
+        m = ev["value"] == k
+        sent = np.ceil(800 / k) * 5
+        np.testing.assert_allclose(ev["packet_rate_hz"][m], sent / 0.8)
+    rows = bl.aggregate(tmp_path)
+    assert len(rows) == n_values
+    for r in rows:  # the reported horizon is the one with the lowest mean error for that k
+        m = ev["value"] == r["value"]
+        per_z = {z: ev["mean_error"][m & (ev["horizon"] == z)].mean() for z in bl.HORIZONS}
+        assert r["horizon"] == min(per_z, key=per_z.get)
+        assert r["mean_error"] == pytest.approx(per_z[r["horizon"]])
+    bl.table(rows, tmp_path / "t.md", "note")
+    text = (tmp_path / "t.md").read_text()
+    assert text.count("| periodic_linear |") == n_values
+    bl.figure(rows, tmp_path / "f.png")
+    assert (tmp_path / "f.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -394,7 +394,8 @@ def encoder_layer_apply(
     """A **post-norm** encoder layer (Vaswani et al. 2017, and Informer's ``EncoderLayer``), without
     dropout: ``y = LN1(x + SelfAttn(x))``, ``out = LN2(y + FF(y))``. ``x [..., L, d_model] ->
     [..., L, d_model]``; ``mask [..., L, L]`` / ``causal`` as in :func:`attention_weights`."""
-    y = layer_norm_apply(params["norm1"], x + multi_head_attention_apply(params["attention"], x, x, mask, causal), eps)
+    attended = multi_head_attention_apply(params["attention"], x, x, mask=mask, causal=causal)
+    y = layer_norm_apply(params["norm1"], x + attended, eps)
     return layer_norm_apply(params["norm2"], y + feed_forward_apply(params["feed_forward"], y), eps)
 
 

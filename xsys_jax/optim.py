@@ -185,7 +185,9 @@ def _adam_init(params) -> ScaleByAdamState:
     )
 
 
-def scale_by_adam(b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8, eps_root: float = 0.0) -> GradientTransformation:
+def scale_by_adam(
+    b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8, eps_root: float = 0.0
+) -> GradientTransformation:
     """Adam's preconditioning without the learning rate, as optax's ``scale_by_adam``:
     ``mu <- b1 mu + (1 - b1) g``, ``nu <- b2 nu + (1 - b2) g^2``, ``t <- t + 1``,
     ``updates = mhat / (sqrt(nhat + eps_root) + eps)`` with ``mhat = mu / (1 - b1^t)``,

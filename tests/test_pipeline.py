@@ -278,3 +278,21 @@ def test_pipeline_with_rigid_body_twin(arm):
     s_mjx, _ = run(cfg.replace(twin_model="mjx"), "linear", "every_slot", S.fixed_params(10), arm, trace=False)
     assert float(s_mjx.packet_rate_hz) == 5000.0
     assert abs(float(s_mjx.mean_error) - float(s_di.mean_error)) < 0.2 * float(s_di.mean_error)
+
+
+def test_rollout_in_segments_equals_the_whole_episode(arm):
+    """RL rolls the pipeline out in segments; three segments carried over give the whole episode."""
+    cfg = SystemConfig(**SHORT)
+    pipe = P.Pipeline.build(cfg, "linear", "deadband_linear", num_slots=1500)
+    ep = P.EpisodeParams(P.system_params(cfg), S.deadband_params(0.003, 10))
+    kin = K.along_trajectory(arm, with_jacobian=False)
+    key = jax.random.key(4)
+    whole, tr = jax.jit(lambda: P.episode(pipe, ep, key, arm, kin, trace=True))()
+    seg = jax.jit(lambda c, x: P.rollout(pipe, ep, key, arm[0], c, x))
+    carry = P.init_carry(pipe, ep, arm[0])
+    errors = []
+    for start, length in ((0, 400), (400, 700), (1100, 400)):
+        carry, out = seg(carry, P.slot_inputs(pipe, arm, kin, start, length))
+        errors.append(np.asarray(out.e))
+    np.testing.assert_allclose(np.concatenate(errors), np.asarray(tr.e), atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(carry.packets), np.asarray(whole.packets_per_joint))

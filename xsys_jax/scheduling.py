@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 __all__ = ["Action", "Observation", "Scheduler", "FixedParams", "DeadbandParams", "every_slot", "periodic",
-           "deadband", "deadband_linear", "get"]
+           "deadband", "deadband_linear", "random_sampling", "get"]
 
 
 class Action(NamedTuple):
@@ -128,8 +128,30 @@ def deadband_linear(num_joints: int) -> Scheduler:
     return Scheduler("deadband_linear", init, act)
 
 
+class RandomParams(NamedTuple):
+    """Attributes: horizon (slots); prob, the per-joint, per-slot probability of sending."""
+
+    horizon: jax.Array
+    prob: jax.Array
+
+
+def random_params(prob: float, horizon: int = 1) -> RandomParams:
+    return RandomParams(jnp.asarray(horizon, jnp.int32), jnp.asarray(prob, jnp.float32))
+
+
+def random_sampling(num_joints: int) -> Scheduler:
+    """Each joint independently with probability ``prob`` per decision slot (uses the slot's policy key)."""
+
+    def act(params, state, obs: Observation, key):
+        send = jax.random.bernoulli(key, params.prob, (num_joints,))
+        return Action(send, _horizon(params, num_joints)), state
+
+    return Scheduler("random", lambda params, q0: (), act)
+
+
 def get(name: str, num_joints: int) -> Scheduler:
-    table = {"every_slot": every_slot, "periodic": periodic, "deadband": deadband, "deadband_linear": deadband_linear}
+    table = {"every_slot": every_slot, "periodic": periodic, "deadband": deadband, "deadband_linear": deadband_linear,
+             "random": random_sampling}
     if name not in table:
         raise ValueError(f"unknown scheduler {name!r}; known: {', '.join(table)}")
     return table[name](num_joints)

@@ -296,3 +296,18 @@ def test_rollout_in_segments_equals_the_whole_episode(arm):
         errors.append(np.asarray(out.e))
     np.testing.assert_allclose(np.concatenate(errors), np.asarray(tr.e), atol=1e-7)
     np.testing.assert_array_equal(np.asarray(carry.packets), np.asarray(whole.packets_per_joint))
+
+
+def test_window_forecasts_by_hand():
+    """Window [t1 - W, t1 - 1]; tau_hat(t1 + n) lies n + 1 slots past its end. A quadratic
+    x(s) = 0.5 + 0.01 s + 0.001 s^2 is continued exactly by constant acceleration, a line by linear."""
+    from xsys_jax import prediction
+
+    s = jnp.arange(-50, 0, dtype=jnp.float32)  # window slots relative to t1: -50 .. -1
+    quad = (0.5 + 0.01 * s + 0.001 * s * s)[:, None]
+    n = jnp.arange(1, 21, dtype=jnp.float32)
+    want = (0.5 + 0.01 * n + 0.001 * n * n)[:, None]
+    np.testing.assert_allclose(prediction.window_const_accel(quad, 20), want, atol=1e-5)
+    line = (0.2 - 0.003 * s)[:, None]
+    np.testing.assert_allclose(prediction.window_linear(line, 20), (0.2 - 0.003 * n)[:, None], atol=1e-6)
+    np.testing.assert_allclose(prediction.window_hold(line, 20), np.full((20, 1), 0.2 + 0.003), atol=1e-6)

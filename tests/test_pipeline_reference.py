@@ -134,3 +134,21 @@ def test_branchless_equals_conditional(arm):
             np.testing.assert_allclose(a, b, atol=1e-6)
         else:
             np.testing.assert_array_equal(a, b)
+
+
+def test_window_predictor_in_the_pipeline_equals_the_linear_predictor(arm):
+    """A window-reading predictor that continues the window's last slope must reproduce the pipeline's
+    linear predictor (the reconstruction past the newest sample is that very line): the whole window
+    path (History ring, anchor, reconstruction, ArrayForecast) against the two-sample path."""
+    from xsys_jax import prediction
+
+    cfg = SystemConfig(**BASE, loss_prob=0.1)
+    ep = P.EpisodeParams(P.system_params(cfg), S.deadband_params(0.003, 12))
+    kin = K.along_trajectory(arm, with_jacobian=False)
+    win = prediction.from_window("window_linear", lambda p, w: prediction.window_linear(w, cfg.h), cfg.h)
+    outs = []
+    for pred in (prediction.linear(), win):
+        pipe = P.Pipeline.build(cfg, pred, "deadband_linear", num_slots=T)
+        outs.append(jax.jit(lambda k: P.episode(pipe, ep, k, arm, kin, trace=True))(jax.random.key(9))[1])
+    np.testing.assert_allclose(np.asarray(outs[1].forecast), np.asarray(outs[0].forecast), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(outs[1].e), np.asarray(outs[0].e), atol=1e-4)

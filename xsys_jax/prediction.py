@@ -19,7 +19,8 @@ import jax.numpy as jnp
 
 from xsys_jax.reconstruction import Received, extrapolate
 
-__all__ = ["Predictor", "LineForecast", "hold", "linear", "get"]
+__all__ = ["Predictor", "LineForecast", "ArrayForecast", "hold", "linear", "from_window", "window_hold",
+           "window_linear", "window_const_accel", "get"]
 
 
 class Predictor(NamedTuple):
@@ -71,6 +72,68 @@ def hold() -> Predictor:
 def linear() -> Predictor:
     """Linear extrapolation through the two newest received samples."""
     return Predictor("linear", False, _linear_predict, _line_value, _line_velocity, _line_init)
+
+
+class ArrayForecast(NamedTuple):
+    """A forecast as values on the slot grid. Attributes: t1 (the prediction slot, int32); values
+    ``[H, I]``: ``tau_hat(t1 + 1 .. t1 + H)`` (rad)."""
+
+    t1: jax.Array
+    values: jax.Array
+
+
+def _array_value(f: ArrayForecast, t_abs: jax.Array) -> jax.Array:
+    h = f.values.shape[0]
+    idx = jnp.clip(t_abs - f.t1 - 1, 0, h - 1)
+    return jnp.take_along_axis(f.values, idx[None, :], axis=0)[0]
+
+
+def _array_velocity(f: ArrayForecast, t_abs: jax.Array, slot_s: float) -> jax.Array:
+    h = f.values.shape[0]
+    idx = jnp.clip(t_abs - f.t1 - 1, 1, h - 2)
+    lo = jnp.take_along_axis(f.values, (idx - 1)[None, :], axis=0)[0]
+    hi = jnp.take_along_axis(f.values, (idx + 1)[None, :], axis=0)[0]
+    return (hi - lo) / (2.0 * slot_s)
+
+
+def from_window(name: str, fn, horizon: int) -> Predictor:
+    """A predictor that reads the reconstructed window: ``fn(params, window [W_p, I]) -> [H, I]``."""
+
+    def predict(params, rec, window, t1, init):
+        return ArrayForecast(jnp.asarray(t1, jnp.int32), fn(params, window).astype(jnp.float32))
+
+    def init_forecast(init):
+        return ArrayForecast(jnp.zeros((), jnp.int32), jnp.broadcast_to(init[None, :], (horizon, init.shape[0])))
+
+    return Predictor(name, True, predict, _array_value, _array_velocity, init_forecast)
+
+
+# --- classical forecasts of a window (offline evaluation and window predictors) -----------------------
+
+
+def window_hold(window: jax.Array, horizon: int) -> jax.Array:
+    """``[W, I] -> [H, I]``: the last reconstructed value, held."""
+    return jnp.broadcast_to(window[-1:, :], (horizon, window.shape[1]))
+
+
+def window_linear(window: jax.Array, horizon: int) -> jax.Array:
+    """Continue the slope of the last two grid slots (past the newest sample the reconstruction is
+    already the line through the two newest samples, so this is the pipeline's ``linear``). The window
+    ends at ``t1 - 1``, so ``tau_hat(t1 + n)`` lies ``n + 1`` slots past its end."""
+    slope = window[-1] - window[-2]
+    n = jnp.arange(2, horizon + 2, dtype=window.dtype)[:, None]
+    return window[-1][None, :] + slope[None, :] * n
+
+
+def window_const_accel(window: jax.Array, horizon: int, span: int = 10) -> jax.Array:
+    """Constant-acceleration extrapolation from three points ``span`` slots apart at the window's end:
+    ``x + v n + a n^2 / 2`` with backward differences ``v``, ``a`` (per slot), ``n`` slots past the
+    window's end (``n = 2 .. H + 1`` for ``t1 + 1 .. t1 + H``)."""
+    x0, x1, x2 = window[-1], window[-1 - span], window[-1 - 2 * span]
+    v = (x0 - x1) / span
+    a = (x0 - 2 * x1 + x2) / (span * span)
+    n = jnp.arange(2, horizon + 2, dtype=window.dtype)[:, None]
+    return x0[None, :] + v[None, :] * n + 0.5 * a[None, :] * n * n
 
 
 def get(name: str) -> Predictor:

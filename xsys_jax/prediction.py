@@ -126,14 +126,15 @@ def window_linear(window: jax.Array, horizon: int) -> jax.Array:
 
 
 def window_const_accel(window: jax.Array, horizon: int, span: int = 10) -> jax.Array:
-    """Constant-acceleration extrapolation from three points ``span`` slots apart at the window's end:
-    ``x + v n + a n^2 / 2`` with backward differences ``v``, ``a`` (per slot), ``n`` slots past the
-    window's end (``n = 2 .. H + 1`` for ``t1 + 1 .. t1 + H``)."""
+    """Constant-acceleration extrapolation: the parabola through three points ``span`` slots apart at the
+    window's end (Newton's backward form ``x0 + n d1 / L + n (n + L) d2 / (2 L^2)`` with backward
+    differences ``d1 = x0 - x1``, ``d2 = x0 - 2 x1 + x2``), ``n`` slots past the window's end
+    (``n = 2 .. H + 1`` for ``t1 + 1 .. t1 + H``)."""
     x0, x1, x2 = window[-1], window[-1 - span], window[-1 - 2 * span]
     v = (x0 - x1) / span
     a = (x0 - 2 * x1 + x2) / (span * span)
     n = jnp.arange(2, horizon + 2, dtype=window.dtype)[:, None]
-    return x0[None, :] + v[None, :] * n + 0.5 * a[None, :] * n * n
+    return x0[None, :] + v[None, :] * n + 0.5 * a[None, :] * n * (n + span)
 
 
 def get(name: str) -> Predictor:

@@ -307,7 +307,7 @@ def test_window_forecasts_by_hand():
     quad = (0.5 + 0.01 * s + 0.001 * s * s)[:, None]
     n = jnp.arange(1, 21, dtype=jnp.float32)
     want = (0.5 + 0.01 * n + 0.001 * n * n)[:, None]
-    np.testing.assert_allclose(prediction.window_const_accel(quad, 20), want, atol=1e-5)
+    np.testing.assert_allclose(prediction.window_const_accel(quad, 20, span=10), want, atol=1e-5)
     line = (0.2 - 0.003 * s)[:, None]
     np.testing.assert_allclose(prediction.window_linear(line, 20), (0.2 - 0.003 * n)[:, None], atol=1e-6)
     np.testing.assert_allclose(prediction.window_hold(line, 20), np.full((20, 1), 0.2 + 0.003), atol=1e-6)

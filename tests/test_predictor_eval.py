@@ -23,8 +23,8 @@ def test_errors_by_horizon_by_hand():
 
 def test_classical_forecasters_on_a_ramp():
     """On a ramp, linear and constant acceleration are exact and hold lags by the slope times n + 1."""
-    s = jnp.arange(-100, 0, dtype=jnp.float32)
-    x = jnp.stack([0.002 * s, -0.001 * s], axis=1)[None]  # [1, 100, 2]
+    s = jnp.arange(-200, 0, dtype=jnp.float32)
+    x = jnp.stack([0.002 * s, -0.001 * s], axis=1)[None]  # [1, 200, 2]
     n = jnp.arange(1, 31, dtype=jnp.float32)
     y = jnp.stack([0.002 * n, -0.001 * n], axis=1)[None]
     for name, fn in E.CLASSICAL(30).items():

@@ -1,9 +1,11 @@
 """Command line: ``python -m xsys_jax <command> [--config FILE] [key=value ...] [--out DIR]``.
 
 Commands:
-  demo      the main job at a CPU-sized scale: trajectories of the real arm (synthetic and human),
-            their kinematics, an MCAP log and a figure under --out.
-  generate  write trajectories of the configured source to an MCAP (ROS 2 JointState), CSV or NPY file.
+  demo             the main job at a CPU-sized scale: trajectories of the real arm (synthetic and human),
+                   their kinematics, baseline episodes; MCAP logs and figures under --out.
+  train-predictor  train the attention predictor on windows made by the project's own channel and
+                   reconstruction; checkpoint, MCAP log, evaluation table and figure under --out.
+  generate         write trajectories of the configured source to an MCAP (ROS 2 JointState), CSV or NPY.
 
 Every command takes a TOML config file (``--config``) and ``section.field=value`` overrides, e.g.
 ``python -m xsys_jax demo system.num_joints=7 trajectory.synthetic.tremor_rad=0``.
@@ -33,6 +35,13 @@ def _parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="the main job at a CPU-sized scale")
     common(demo, "results/demo")
     demo.add_argument("--episodes", type=int, default=4, help="synthetic episodes to generate (default 4)")
+
+    tp = sub.add_parser("train-predictor", help="train and evaluate the attention predictor")
+    common(tp, "results/predictor")
+    tp.add_argument("--scale", choices=["tiny", "cpu", "paper"], default="cpu",
+                    help="data and training size (default cpu; paper: for the GPU machine)")
+    tp.add_argument("--epochs", type=int, default=None, help="override the scale's epochs")
+    tp.add_argument("--checkpoint", default=None, help="where to write the checkpoint (default OUT/predictor.npz)")
 
     gen = sub.add_parser("generate", help="write trajectories to a file (.mcap, .csv or .npy)")
     common(gen, "trajectory.mcap")
@@ -195,6 +204,10 @@ def main(argv=None) -> int:
             return cmd_demo(args, cfg)
         if args.command == "generate":
             return cmd_generate(args, cfg)
+        if args.command == "train-predictor":
+            from xsys_jax import train_predictor
+
+            return train_predictor.main(args, cfg)
     except (ConfigError, TrajectoryFileError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

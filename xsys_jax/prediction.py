@@ -125,11 +125,14 @@ def window_linear(window: jax.Array, horizon: int) -> jax.Array:
     return window[-1][None, :] + slope[None, :] * n
 
 
-def window_const_accel(window: jax.Array, horizon: int, span: int = 10) -> jax.Array:
+def window_const_accel(window: jax.Array, horizon: int, span: int = 50) -> jax.Array:
     """Constant-acceleration extrapolation: the parabola through three points ``span`` slots apart at the
     window's end (Newton's backward form ``x0 + n d1 / L + n (n + L) d2 / (2 L^2)`` with backward
     differences ``d1 = x0 - x1``, ``d2 = x0 - 2 x1 + x2``), ``n`` slots past the window's end
-    (``n = 2 .. H + 1`` for ``t1 + 1 .. t1 + H``)."""
+    (``n = 2 .. H + 1`` for ``t1 + 1 .. t1 + H``). The default span of 50 slots keeps tremor and
+    encoder noise from dominating the second difference; the window needs ``2 span + 1`` slots."""
+    if window.shape[0] < 2 * span + 1:
+        raise ValueError(f"constant acceleration with span {span} needs {2 * span + 1} slots, got {window.shape[0]}")
     x0, x1, x2 = window[-1], window[-1 - span], window[-1 - 2 * span]
     v = (x0 - x1) / span
     a = (x0 - 2 * x1 + x2) / (span * span)

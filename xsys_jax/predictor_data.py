@@ -13,6 +13,7 @@ random sampling) and trajectory sources.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -111,6 +112,15 @@ SCHEDULES = (
 )
 
 
+@functools.lru_cache(maxsize=64)
+def _collector(cfg: SystemConfig, name: str, slots: tuple[int, ...]):
+    """One compiled program per (system, scheduler kind, sample slots): the scheduler's parameters are
+    arguments, so periodic 5 / 20 / 100 share it."""
+    sched = S.get(name, cfg.num_joints)
+    slots_np = np.asarray(slots, np.int32)
+    return jax.jit(jax.vmap(lambda params, k, q: collect(cfg, sched, params, k, q, slots_np), in_axes=(None, 0, 0)))
+
+
 def build_dataset(cfg: SystemConfig, key: jax.Array, q: jax.Array, stride: int = 250,
                   schedules=SCHEDULES) -> Windows:
     """Windows of every episode in ``q [B, T, 7]`` under every schedule: ``x [B * S * K, W_p, I]``."""
@@ -119,10 +129,8 @@ def build_dataset(cfg: SystemConfig, key: jax.Array, q: jax.Array, stride: int =
     y = jax.vmap(lambda qq: futures(cfg, qq, slots))(q)  # [B, K, H, I]
     xs, ys, rates = [], [], []
     for k, (name, params) in enumerate(schedules):
-        sched = S.get(name, cfg.num_joints)
         keys = jax.random.split(jax.random.fold_in(key, k), q.shape[0])
-        fn = jax.jit(jax.vmap(lambda kk, qq: collect(cfg, sched, params, kk, qq, slots)))
-        win, packets = fn(keys, q)
+        win, packets = _collector(cfg, name, tuple(int(v) for v in slots))(params, keys, q)
         xs.append(win.reshape((-1,) + win.shape[2:]))
         ys.append(y.reshape((-1,) + y.shape[2:]))
         seconds = (int(slots.max()) + 1) * cfg.slot_ms / 1000.0

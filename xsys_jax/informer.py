@@ -43,8 +43,11 @@ cross-attention stay full in both modes: Informer's *masked* ProbSparse is not c
 selected depends on all of them, so a later token can change an earlier output), and the decoder
 sequence is short (``label_tokens + H / s``). The params are the same in both modes, so a model trained
 with one can be run with the other. ``experiments/attention_speed.py`` measures which is faster
-(``results/bench/attention-cpu.json``): on this project's lengths (200 input tokens) full attention is
-faster on the CPU, hence the default.
+(``results/bench/attention-cpu.json``: 2-core CPU, batch 64, the whole jitted forward pass, median of
+20): at the default 200 input tokens ProbSparse with sampled M takes 71 ms against 164 ms for full
+attention (2.3x faster; exact M: 131 ms), at 1000 tokens (2 slots per token) 0.81 s against 2.85 s
+(3.5x), hence the default ``attention="probsparse"``. Not measured on a GPU, where the full ``L x L``
+matmul may well win at 200 tokens: measure before changing the default there.
 
 Departures from the reference Informer, on purpose: no BatchNorm in the distilling layer (it would make
 the forward pass depend on the batch) and zero rather than circular padding in its convolution (circular
@@ -97,6 +100,8 @@ __all__ = [
     "decoder_layer_init",
     "decoder_layer_apply",
     "init",
+    "encode",
+    "decoder_input",
     "forward_tokens",
     "apply",
     "loss",
@@ -149,7 +154,7 @@ class InformerConfig:
     encoder_layers: int = 2
     decoder_layers: int = 1
     distil: bool = True
-    attention: str = "full"
+    attention: str = "probsparse"
     label_tokens: int = 20
     residual_to_last: bool = True
     probsparse_factor: int = 5
@@ -614,7 +619,8 @@ def save(path: str | os.PathLike, params: Params, cfg: InformerConfig, norm: Nor
     arrays = {f"param_{i:04d}": np.asarray(leaf) for i, (_, leaf) in enumerate(flat)}
     arrays.update(
         format=np.array(_FORMAT),
-        config=np.array(json.dumps(dataclasses.asdict(cfg), sort_keys=True)),
+        config=np.array(json.dumps({k: v.item() if isinstance(v, np.generic) else v
+                                    for k, v in dataclasses.asdict(cfg).items()}, sort_keys=True)),
         param_paths=np.array(json.dumps([jax.tree_util.keystr(kp) for kp, _ in flat])),
         norm_mean=np.asarray(norm.mean, np.float32),
         norm_std=np.asarray(norm.std, np.float32),

@@ -1,0 +1,380 @@
+"""The Informer-style predictor (xsys_jax.informer): shapes, causality, the hold baseline at zero init,
+decimation / upsampling worked out by hand, ProbSparse against full attention, learning on a tiny
+sinusoid problem, checkpoints and determinism. Tiny configs only (w_p=40, h=20, 5 slots per token)."""
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from xsys_jax import informer as inf
+from xsys_jax import nn
+from xsys_jax import optim
+
+TINY = inf.InformerConfig(w_p=40, h=20, num_joints=2, token_slots=5, d_model=16, num_heads=2, d_ff=32,
+                          encoder_layers=2, decoder_layers=1, label_tokens=4, attention="full")
+TINY_PS = dataclasses.replace(TINY, attention="probsparse", probsparse_factor=1)
+
+# The library is un-jitted; the tests jit once per (config, shape): eager ops each compile on the CPU.
+# Compilation, not computing, is what these tests spend their time on, so shapes are reused on purpose:
+# single windows [40, 2] for apply, batches of 64 for the forecast-and-loss pair.
+_apply = jax.jit(inf.apply, static_argnums=(1,))
+
+
+@functools.partial(jax.jit, static_argnums=(1,))
+def _forecast_and_loss(params, cfg, norm, x, y):
+    """(forecast [B, h, I], loss [], metrics) in one compilation."""
+    value, metrics = inf.loss(params, cfg, norm, x, y)
+    return inf.apply(params, cfg, norm, x), value, metrics
+
+
+# Test inputs come from NumPy generators: every eager jax.random call of a new shape costs a compilation.
+
+
+def _normal(seed, shape, scale=1.0):
+    return jnp.asarray(scale * np.random.default_rng(seed).standard_normal(shape), jnp.float32)
+
+
+def _random_output(params, seed):
+    """``params`` with a random (nonzero) final dense, so the forecast depends on the whole network."""
+    out = dict(params)
+    d, i = params["output"]["w"].shape
+    out["output"] = {"w": _normal(seed, (d, i), 1.0 / math.sqrt(d)), "b": _normal(seed + 1, (i,), 0.1)}
+    return out
+
+
+def _norm(cfg):
+    return inf.Normaliser(mean=jnp.asarray(np.linspace(-0.5, 0.5, cfg.num_joints), jnp.float32),
+                          std=jnp.asarray(np.linspace(0.5, 2.0, cfg.num_joints), jnp.float32))
+
+
+def _windows(seed, shape, cfg):
+    """Random walks ``shape + [w_p, I]`` (rad)."""
+    steps = 0.1 * np.random.default_rng(seed).standard_normal(shape + (cfg.w_p, cfg.num_joints))
+    return jnp.asarray(np.cumsum(steps, axis=-2), jnp.float32)
+
+
+# ---------------------------------------------------------------------------------------------- config
+
+
+def test_config_is_static_and_validated():
+    assert hash(TINY) == hash(dataclasses.replace(TINY)) and TINY == dataclasses.replace(TINY)
+    assert (TINY.input_tokens, TINY.output_tokens, TINY.decoder_tokens) == (8, 4, 8)
+    assert TINY.encoder_lengths == (8, 4)
+    assert inf.InformerConfig().encoder_lengths == (200, 100)
+    assert dataclasses.replace(TINY, encoder_layers=3, w_p=35, h=10).encoder_lengths == (7, 4, 2)
+    bad = [
+        (dict(h=22), "h=22: must be a multiple of token_slots=5"),
+        (dict(w_p=42), "w_p=42: must be a multiple of token_slots=5"),
+        (dict(d_model=15), "d_model=15: must be a multiple of num_heads=2"),
+        (dict(attention="sparse"), "attention='sparse'"),
+        (dict(label_tokens=9), "label_tokens=9: must lie in 0..8"),
+        (dict(encoder_layers=0), "encoder_layers=0: must be >= 1"),
+        (dict(d_model=16.0), "d_model=16.0: must be an int"),
+        (dict(distil=1), "distil=1: must be a bool"),
+    ]
+    for change, message in bad:
+        with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+            dataclasses.replace(TINY, **change)
+
+
+def test_fit_normaliser():
+    w = np.zeros((3, 40, 2), np.float32)
+    w[..., 0] = np.arange(40.0)[None, :] + np.arange(3.0)[:, None]  # joint 0 moves, joint 1 is still
+    norm = inf.fit_normaliser(w)
+    flat = w.reshape(-1, 2)
+    np.testing.assert_allclose(norm.mean, flat.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(norm.std[0], flat[:, 0].std(), rtol=1e-6)
+    assert float(norm.std[1]) == pytest.approx(1e-3)  # floored
+
+
+# ---------------------------------------------------------------------------------------------- shapes
+
+
+@pytest.mark.parametrize("cfg, batch", [(TINY_PS, ()), (TINY_PS, (3,)), (TINY_PS, (2, 3)), (TINY, (2, 3))],
+                         ids=["probsparse-()", "probsparse-(3,)", "probsparse-(2,3)", "full-(2,3)"])
+def test_output_shapes(cfg, batch):
+    params = _random_output(inf.init(jax.random.PRNGKey(0), cfg), 1)
+    x = _windows(2, batch, cfg)
+    y = _apply(params, cfg, _norm(cfg), x)
+    assert y.shape == batch + (cfg.h, cfg.num_joints)
+    assert bool(jnp.all(jnp.isfinite(y)))
+    if batch and cfg == TINY_PS:  # a batched call is the per-window call, window by window
+        first = _apply(params, cfg, _norm(cfg), x.reshape((-1,) + x.shape[-2:])[0])
+        np.testing.assert_allclose(y.reshape((-1,) + y.shape[-2:])[0], first, atol=1e-5)
+    with pytest.raises(ValueError, match="must have shape"):
+        inf.apply(params, cfg, _norm(cfg), x[..., 1:, :])
+
+
+# ---------------------------------------------------------------------------------- causality, reach
+
+
+def test_decoder_self_attention_is_causal():
+    d = TINY.d_model
+    layer = inf.decoder_layer_init(jax.random.PRNGKey(3), d, TINY.num_heads, TINY.d_ff)
+    x = _normal(4, (TINY.decoder_tokens, d))
+    memory = _normal(5, (TINY.encoder_lengths[-1], d))
+    run = jax.jit(inf.decoder_layer_apply)
+    base = run(layer, x, memory)
+    for j in (TINY.label_tokens, TINY.decoder_tokens - 1):  # the first and the last placeholder token
+        changed = run(layer, x + jnp.zeros_like(x).at[j].set(_normal(6, (d,))), memory)
+        np.testing.assert_array_equal(changed[:j], base[:j])  # earlier outputs: bit-identical
+        assert float(jnp.max(jnp.abs(changed[j] - base[j]))) > 1e-3  # the changed position moves
+    # ...while the cross-attention reaches every encoder token.
+    changed = run(layer, x, memory + jnp.zeros_like(memory).at[0].set(1.0))
+    assert float(jnp.min(jnp.max(jnp.abs(changed - base), axis=-1))) > 1e-5
+
+
+@pytest.mark.parametrize("cfg", [TINY, TINY_PS], ids=["full", "probsparse"])
+def test_encoder_sees_the_whole_window(cfg):
+    params = _random_output(inf.init(jax.random.PRNGKey(4), cfg), 5)
+    x = _windows(6, (), cfg)
+    norm = _norm(cfg)
+    base = _apply(params, cfg, norm, x)
+    oldest = np.zeros(x.shape, np.float32)
+    oldest[0, :] = 0.5
+    changed = _apply(params, cfg, norm, x + oldest)  # only the oldest slot changes
+    assert float(jnp.max(jnp.abs(changed - base))) > 1e-4
+
+
+# -------------------------------------------------------------------------------------- hold baseline
+
+
+@pytest.mark.parametrize("cfg", [TINY, TINY_PS], ids=["full", "probsparse"])
+def test_zero_initialised_residual_model_is_hold(cfg):
+    params = inf.init(jax.random.PRNGKey(7), cfg)
+    assert not bool(jnp.any(params["output"]["w"])) and not bool(jnp.any(params["output"]["b"]))
+    x = _windows(8, (64,), cfg) + 0.3
+    future = _windows(9, (64,), cfg)[:, : cfg.h]
+    y, _, m = _forecast_and_loss(params, cfg, _norm(cfg), x, future)
+    np.testing.assert_array_equal(y, jnp.broadcast_to(x[:, -1:, :], y.shape))  # exactly hold
+    # ...and the loss is then the hold predictor's mse.
+    assert float(m["mse_rad2"]) == pytest.approx(float(m["hold_mse_rad2"]), rel=1e-6)
+    want = np.mean(np.square((np.asarray(x[:, -1:, :]) - np.asarray(future)) / np.asarray(_norm(cfg).std)))
+    assert float(m["loss"]) == pytest.approx(want, rel=1e-5)  # the loss is in normalised units
+
+
+# --------------------------------------------------------------------------- decimation and upsampling
+
+
+def test_decimation_by_hand():
+    x = jnp.stack([jnp.arange(10.0), jnp.full((10,), 3.0)], axis=-1)  # [10, 2]
+    tokens = jax.jit(inf.decimate, static_argnums=(1,))(x, 5)
+    # block means: (0+1+2+3+4)/5 = 2 and (5+..+9)/5 = 7; a constant joint gives constant tokens.
+    np.testing.assert_allclose(tokens, [[2.0, 3.0], [7.0, 3.0]], rtol=1e-6)
+    const = jnp.full((2, 40, 2), -1.25)
+    np.testing.assert_array_equal(inf.decimate(const, 5), jnp.full((2, 8, 2), -1.25))
+
+
+def test_upsampling_by_hand():
+    # h = 10, s = 5: token centres at slots 2 and 7; the anchor (window's last slot) at slot -1.
+    tokens = jnp.array([[1.0], [3.0]])
+    with_anchor = inf.upsample(tokens, 5, anchor=jnp.array([0.0]))[:, 0]
+    # slots 0, 1: 1/3, 2/3 of the way from 0 (slot -1) to 1 (slot 2); slots 3..6: +2/5 per slot; then hold.
+    np.testing.assert_allclose(with_anchor, [1 / 3, 2 / 3, 1.0, 1.4, 1.8, 2.2, 2.6, 3.0, 3.0, 3.0], rtol=1e-6)
+    without = inf.upsample(tokens, 5)[:, 0]
+    np.testing.assert_allclose(without, [1.0, 1.0, 1.0, 1.4, 1.8, 2.2, 2.6, 3.0, 3.0, 3.0], rtol=1e-6)
+    # Rows are convex combinations; batched tokens with a per-joint anchor.
+    for anchor in (False, True):
+        np.testing.assert_allclose(inf.interpolation_matrix(20, 5, anchor).sum(axis=1), 1.0, rtol=1e-6)
+    batch = jnp.full((3, 4, 2), 0.7)
+    np.testing.assert_allclose(inf.upsample(batch, 5, anchor=jnp.full((3, 2), 0.7)), 0.7, rtol=1e-6)
+
+
+def test_distilling_halves_and_matches_numpy():
+    x = _normal(10, (2, 7, 4))
+    params = inf.distil_init(jax.random.PRNGKey(10), 4)
+    y = jax.jit(inf.distil_apply)(params, x)
+    assert y.shape == (2, 4, 4)  # ceil(7 / 2)
+    xn, w, b = np.asarray(x, np.float64), np.asarray(params["conv"]["w"], np.float64), np.asarray(params["conv"]["b"])
+    padded = np.pad(xn, ((0, 0), (1, 1), (0, 0)))
+    conv = sum(padded[:, j:j + 7, :] @ w[j] for j in range(3)) + b
+    elu = np.where(conv > 0, conv, np.expm1(conv))
+    pooled = np.pad(elu, ((0, 0), (1, 1), (0, 0)), constant_values=-np.inf)
+    want = np.stack([pooled[:, 2 * t:2 * t + 3].max(axis=1) for t in range(4)], axis=1)
+    np.testing.assert_allclose(y, want, atol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------ ProbSparse
+
+
+def test_probsparse_sizes():
+    assert inf.probsparse_sizes(200, 5, True) == (30, 30)  # 5 * ceil(ln 200) = 5 * 6
+    assert inf.probsparse_sizes(200, 5, False) == (30, None)
+    assert inf.probsparse_sizes(8, 5, True) == (8, None)  # capped at L: exact
+    assert inf.probsparse_sizes(1, 5, True) == (1, None)
+
+
+@pytest.mark.parametrize("n_sample", [None, 4], ids=["exact", "sampled"])
+def test_probsparse_with_all_queries_is_full_attention(n_sample):
+    params = nn.multi_head_attention_init(jax.random.PRNGKey(11), 16, 2)
+    x = _normal(11, (3, 10, 16))
+    sparse = jax.jit(inf.probsparse_self_attention_apply, static_argnums=(2, 3))(params, x, 10, n_sample)
+    full = jax.jit(nn.multi_head_attention_apply)(params, x, x)
+    np.testing.assert_allclose(sparse, full, atol=1e-5)
+
+
+def test_probsparse_lazy_queries_output_mean_v():
+    params = nn.multi_head_attention_init(jax.random.PRNGKey(12), 16, 2)
+    x = _normal(12, (12, 16))
+    n_top = 3
+    context, top = jax.jit(inf.probsparse_heads, static_argnums=(2, 3))(params, x, n_top, None)
+    assert context.shape == (2, 12, 8) and top.shape == (2, n_top)
+    # Reference in NumPy: per head the scores, M = max - mean, full-attention rows, mean(V).
+    xn = np.asarray(x, np.float64)
+    proj = {n: np.einsum("ld,dhk->hlk", xn, np.asarray(params[n]["w"])) + np.asarray(params[n]["b"])[:, None, :]
+            for n in ("query", "key", "value")}
+    s = np.einsum("hqd,hkd->hqk", proj["query"], proj["key"]) / math.sqrt(8)
+    measure = s.max(-1) - s.mean(-1)
+    p = np.exp(s - s.max(-1, keepdims=True))
+    p /= p.sum(-1, keepdims=True)
+    full_rows = p @ proj["value"]  # [H, L, dh]
+    mean_v = proj["value"].mean(axis=1)  # [H, dh]
+    for head in range(2):
+        chosen = set(np.argsort(-measure[head])[:n_top].tolist())
+        assert set(np.asarray(top[head]).tolist()) == chosen
+        for i in range(12):
+            want = full_rows[head, i] if i in chosen else mean_v[head]
+            np.testing.assert_allclose(context[head, i], want, atol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------- learning
+
+
+def _sinusoids(seed, n, cfg):
+    """Windows and futures of ``a sin(w t + phi)`` per sample and joint: ``w`` 1/80..1/25 cycles per
+    slot, ``phi`` uniform, ``a`` 0.5..1.5 rad."""
+    rng = np.random.default_rng(seed)
+    shape = (n, 1, cfg.num_joints)
+    w = rng.uniform(2 * np.pi / 80, 2 * np.pi / 25, shape)
+    phi = rng.uniform(0.0, 2 * np.pi, shape)
+    a = rng.uniform(0.5, 1.5, shape)
+    t = np.arange(cfg.w_p + cfg.h)[None, :, None]
+    s = jnp.asarray(a * np.sin(w * t + phi), jnp.float32)
+    return inf.Batch(x=s[:, : cfg.w_p], y=s[:, cfg.w_p:])
+
+
+@functools.lru_cache(maxsize=None)
+def _epoch_fn(cfg):
+    data = _sinusoids(20, 256, cfg)
+    norm = inf.fit_normaliser(data.x)
+    optimiser = optim.adam(3e-3)
+    return jax.jit(inf.make_epoch(cfg, norm, optimiser, batch_size=64)), data, norm, optimiser
+
+
+def _train(cfg, epochs):
+    """``epochs`` x 4 minibatches of Adam from a fixed seed: (params, per-step loss [4 * epochs])."""
+    epoch, data, norm, optimiser = _epoch_fn(cfg)
+    params = inf.init(jax.random.PRNGKey(21), cfg)
+    opt_state = optimiser.init(params)
+    losses = []
+    for key in (jax.random.PRNGKey(1000 + e) for e in range(epochs)):
+        params, opt_state, metrics = epoch(params, opt_state, data, key)
+        losses.append(np.asarray(metrics["loss"]))
+    return params, np.concatenate(losses), norm
+
+
+@pytest.fixture(scope="module")
+def trained():
+    return _train(TINY, 50)  # 200 steps
+
+
+def test_training_reduces_loss_and_beats_hold(trained):
+    params, losses, norm = trained
+    assert losses.shape == (200,)
+    assert losses[-1] < 0.3 * losses[0], (losses[0], losses[-1])
+    test = _sinusoids(23, 64, TINY)  # held out: other phases and frequencies
+    _, _, metrics = _forecast_and_loss(params, TINY, norm, test.x, test.y)
+    assert float(metrics["mse_rad2"]) < 0.5 * float(metrics["hold_mse_rad2"]), metrics
+
+
+def test_epoch_minibatches_and_metrics():
+    # make_epoch scans train_step over minibatches of a permutation drawn from the key: its first step's
+    # metrics (taken before the update) are the loss of the initial params on the first minibatch.
+    # (train_step is exercised jitted inside the scan; a separate jit would cost one more compilation.)
+    epoch, data, norm, optimiser = _epoch_fn(TINY)
+    params = inf.init(jax.random.PRNGKey(21), TINY)
+    opt_state = optimiser.init(params)
+    key = jax.random.PRNGKey(24)
+    new_params, new_state, metrics = epoch(params, opt_state, data, key)
+    assert {k: v.shape for k, v in metrics.items()} == {"loss": (4,), "mse_rad2": (4,), "hold_mse_rad2": (4,)}
+    assert int(new_state.count) == 4  # 256 // 64 Adam steps
+    first = np.asarray(jax.random.permutation(key, 256))[:64]
+    _, value, m0 = _forecast_and_loss(params, TINY, norm, data.x[first], data.y[first])
+    assert float(metrics["loss"][0]) == pytest.approx(float(value), rel=1e-5)
+    assert float(metrics["mse_rad2"][0]) == pytest.approx(float(m0["hold_mse_rad2"]), rel=1e-5)  # zero init = hold
+    assert not np.array_equal(new_params["output"]["w"], params["output"]["w"])
+    with pytest.raises(ValueError, match="fewer than batch_size"):
+        epoch(params, opt_state, inf.Batch(data.x[:10], data.y[:10]), key)
+
+
+def test_determinism():
+    a, b = inf.init(jax.random.PRNGKey(30), TINY), inf.init(jax.random.PRNGKey(30), TINY)
+    assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+    for la, lb in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(la, lb)
+    c = inf.init(jax.random.PRNGKey(31), TINY)
+    assert not np.array_equal(a["encoder_embedding"]["w"], c["encoder_embedding"]["w"])
+    p1, l1, _ = _train(TINY, 3)
+    p2, l2, _ = _train(TINY, 3)
+    np.testing.assert_array_equal(l1, l2)
+    for la, lb in zip(jax.tree_util.tree_leaves(p1), jax.tree_util.tree_leaves(p2)):
+        np.testing.assert_array_equal(la, lb)
+
+
+# ---------------------------------------------------------------------------------------- checkpoints
+
+
+def test_save_load_round_trip(tmp_path, trained):
+    params, _, norm = trained
+    meta = {"command": "pytest tests/test_informer.py", "data": "sinusoids, 256 windows"}
+    path = inf.save(tmp_path / "model.npz", params, TINY, norm, meta)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.npz"]  # no temporary left behind
+    params2, cfg2, norm2, meta2 = inf.load(path)
+    assert cfg2 == TINY and meta2 == meta
+    assert jax.tree_util.tree_structure(params2) == jax.tree_util.tree_structure(params)
+    for la, lb in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(params2)):
+        assert la.dtype == lb.dtype
+        np.testing.assert_array_equal(la, lb)
+    np.testing.assert_array_equal(norm2.mean, norm.mean)
+    np.testing.assert_array_equal(norm2.std, norm.std)
+    x = _sinusoids(40, 1, TINY).x[0]
+    np.testing.assert_array_equal(_apply(params, TINY, norm, x), _apply(params2, cfg2, norm2, x))
+    # A probsparse config without distilling (no distil params) round-trips too.
+    cfg = dataclasses.replace(TINY_PS, distil=False, decoder_layers=2)
+    p = inf.init(jax.random.PRNGKey(41), cfg)
+    p_back, cfg_back, _, _ = inf.load(inf.save(tmp_path / "ps.npz", p, cfg, _norm(cfg), {}))
+    assert cfg_back == cfg and jax.tree_util.tree_structure(p_back) == jax.tree_util.tree_structure(p)
+
+
+def test_load_errors_name_the_file(tmp_path):
+    missing = tmp_path / "absent.npz"
+    with pytest.raises(FileNotFoundError, match="absent.npz"):
+        inf.load(missing)
+    text = tmp_path / "text.npz"
+    text.write_text("not a zip file\n")
+    with pytest.raises(inf.CheckpointError, match="text.npz is not an .npz"):
+        inf.load(text)
+    single = tmp_path / "single.npz"
+    with open(single, "wb") as f:
+        np.save(f, np.zeros(3))
+    with pytest.raises(inf.CheckpointError, match="single.npz is not an .npz"):
+        inf.load(single)
+    other = tmp_path / "other.npz"
+    np.savez(other, foo=np.zeros(3))
+    with pytest.raises(inf.CheckpointError, match=r"other.npz is not an informer checkpoint: it lacks keys"):
+        inf.load(other)
+    # A checkpoint whose leaves do not match its config.
+    good = inf.save(tmp_path / "good.npz", inf.init(jax.random.PRNGKey(0), TINY), TINY, _norm(TINY), {})
+    with np.load(good) as data:
+        arrays = dict(data)
+    arrays["param_0000"] = arrays["param_0000"][..., :1]
+    np.savez(tmp_path / "bent.npz", **arrays)
+    with pytest.raises(inf.CheckpointError, match="bent.npz: leaf"):
+        inf.load(tmp_path / "bent.npz")
+    with pytest.raises(TypeError, match="JSON"):
+        inf.save(tmp_path / "m.npz", inf.init(jax.random.PRNGKey(0), TINY), TINY, _norm(TINY), {"x": object()})

@@ -40,7 +40,7 @@ sweep: $(STAMP)
 	@echo "it will read experiments/sweep.toml and write one MCAP per grid point under results/sweep."
 
 predictor: $(STAMP)
-	@echo "make predictor: retrains the shipped predictor checkpoint once the predictor exists."
+	$(PY) -m xsys_jax train-predictor --scale cpu --out $(OUT)/predictor --checkpoint xsys_jax/data/predictor.npz
 
 clean:
 	rm -rf $(VENV) build *.egg-info

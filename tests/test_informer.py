@@ -378,3 +378,17 @@ def test_load_errors_name_the_file(tmp_path):
         inf.load(tmp_path / "bent.npz")
     with pytest.raises(TypeError, match="JSON"):
         inf.save(tmp_path / "m.npz", inf.init(jax.random.PRNGKey(0), TINY), TINY, _norm(TINY), {"x": object()})
+
+
+def test_linear_baseline_at_init_is_linear_extrapolation():
+    """With baseline="linear" the zero-initialised model is exactly the pipeline's linear extrapolation."""
+    from xsys_jax import prediction
+
+    cfg = inf.InformerConfig(w_p=40, h=20, num_joints=3, token_slots=5, d_model=16, num_heads=2, d_ff=32,
+                                  encoder_layers=1, label_tokens=2, baseline="linear")
+    params = inf.init(jax.random.key(0), cfg)
+    x = jax.random.normal(jax.random.key(1), (4, 40, 3))
+    norm = inf.fit_normaliser(x)
+    out = inf.apply(params, cfg, norm, x)
+    want = jax.vmap(lambda w: prediction.window_linear(w, 20))(x)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(want), atol=1e-5)

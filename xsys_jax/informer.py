@@ -137,6 +137,10 @@ class InformerConfig:
       distil: a distilling layer (conv1d + ELU + max-pool, halving the length) between encoder layers.
       attention: ``"full"`` or ``"probsparse"`` (encoder self-attention; see the module doc).
       label_tokens: decoder start tokens taken from the end of the input tokens (0..input tokens).
+      baseline: with ``residual_to_last``, what the offsets are added to: ``"hold"`` (the last input
+        value) or ``"linear"`` (the line through the last two input slots, continued: the pipeline's
+        linear extrapolation). With ``"linear"`` the untrained model *is* linear extrapolation and
+        training learns its corrections (deceleration, reversals), which is what beats it at long horizons.
       residual_to_last: the network predicts the offset from the last input value of each joint (and its
         final layer is zero-initialised, so the untrained model is hold).
       probsparse_factor: ``c`` in ``u = c * ceil(ln L)``, the selected queries (and sampled keys).
@@ -157,6 +161,7 @@ class InformerConfig:
     attention: str = "probsparse"
     label_tokens: int = 20
     residual_to_last: bool = True
+    baseline: str = "hold"
     probsparse_factor: int = 5
     probsparse_sampled: bool = True
 
@@ -182,6 +187,8 @@ class InformerConfig:
             self._fail("h", f"must be a multiple of token_slots={self.token_slots}")
         if self.d_model % self.num_heads:
             self._fail("d_model", f"must be a multiple of num_heads={self.num_heads}")
+        if self.baseline not in ("hold", "linear"):
+            self._fail("baseline", 'must be "hold" or "linear"')
         if self.attention not in ATTENTIONS:
             self._fail("attention", f"must be one of {ATTENTIONS}")
         if not 0 <= self.label_tokens <= self.input_tokens:
@@ -530,7 +537,11 @@ def apply(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array) -
     out = forward_tokens(params, cfg, decimate(xn, cfg.token_slots))  # [..., H / s, I]
     if cfg.residual_to_last:
         offsets = upsample(out, cfg.token_slots, anchor=jnp.zeros_like(out[..., 0, :]))
-        return x[..., -1:, :] + offsets * std  # exactly x[-1] when the offsets are 0
+        base = x[..., -1:, :]  # exactly x[-1] when the offsets are 0
+        if cfg.baseline == "linear":  # slot k is k + 2 slots past the window's last
+            n = _lead(jnp.arange(2, cfg.h + 2, dtype=x.dtype)[:, None], x.ndim)
+            base = base + (x[..., -1:, :] - x[..., -2:-1, :]) * n
+        return base + offsets * std
     return upsample(out, cfg.token_slots) * std + mean
 
 

@@ -50,7 +50,7 @@ class TrainSettings:
     batch: int = 64
     lr: float = 1e-3
     max_grad_norm: float = 1.0
-    model: tuple = ()
+    model: tuple = (("baseline", "linear"),)
 
 
 SCALES = {
@@ -123,6 +123,7 @@ def train(cfg: Config, s: TrainSettings, out: Path, command: str, checkpoint: Pa
           f"({time.perf_counter() - t0:.1f} s to make), {nn.count_params(params)} parameters, "
           f"{s.epochs} epochs of batch {s.batch}, JAX on {jax.default_backend()}")
     log_path = out / "train_predictor.mcap"
+    best = None
     with logs.RunWriter(log_path, config=dict(system=to_dict(cfg), settings=dataclasses.asdict(s),
                                               model=dataclasses.asdict(mcfg), data=data_info)) as log, \
             Progress(s.epochs, "training", unit="epoch") as bar:
@@ -136,12 +137,17 @@ def train(cfg: Config, s: TrainSettings, out: Path, command: str, checkpoint: Pa
                        val_hold_mse_rad2=float(v["hold_mse_rad2"]), seconds=time.perf_counter() - t1)
             log.write("/train", msg)
             log.flush()
+            if best is None or msg["val_mse_rad2"] < best[0]["val_mse_rad2"]:
+                best = (msg, params)  # early stopping: keep the epoch with the lowest held-out mse
             bar.update(1, loss=msg["loss"], val_mse=msg["val_mse_rad2"], hold=msg["val_hold_mse_rad2"])
+        best_msg, params = best
         ckpt = checkpoint or (out / "predictor.npz")
         meta = dict(command=command, trained=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
                     device=str(jax.devices()[0]), data=data_info, settings=dataclasses.asdict(s),
-                    final=msg)
+                    kept_epoch=best_msg, last_epoch=msg)
         informer.save(ckpt, params, mcfg, norm, meta)
+        log.write("/checkpoint", dict(path=str(ckpt), kept_epoch=best_msg["epoch"],
+                                      val_mse_rad2=best_msg["val_mse_rad2"], parameters=nn.count_params(params)))
         evaluate(params, mcfg, norm, held_out, log, cfg.system.slot_ms)
     report(log_path, out)
     return ckpt
@@ -168,12 +174,14 @@ def report(log_path: Path, out: Path) -> None:
     """Table and figure of a train-predictor run, from its MCAP."""
     run = logs.read_run(log_path)
     evals = run.messages.get("/eval", [])
+    kept = run.messages.get("/checkpoint", [{}])[0]
     lines = [f"Predictor evaluation from `{log_path.name}` ({run.config.get('data', {}).get('train_windows')} "
-             f"training windows). MSE in rad^2 (mean over joints) and mean flange position error in mm, by "
-             f"horizon; lower is better; bold: the best forecaster at that horizon.", ""]
+             f"training windows; checkpoint from epoch {kept.get('epoch', kept.get('kept_epoch'))}, "
+             f"{kept.get('parameters')} parameters). MSE in rad^2 (mean over joints) / mean flange position "
+             f"error in mm, by horizon; lower is better; bold: the best forecaster at that horizon.", ""]
     for set_name in dict.fromkeys(m["set"] for m in evals):
-        for sched in dict.fromkeys(m["schedule"] + str(m["schedule_params"]) for m in evals if m["set"] == set_name):
-            rows = [m for m in evals if m["set"] == set_name and m["schedule"] + str(m["schedule_params"]) == sched]
+        for sched in dict.fromkeys(_label(m) for m in evals if m["set"] == set_name):
+            rows = [m for m in evals if m["set"] == set_name and _label(m) == sched]
             hs = rows[0]["horizon_ms"]
             lines.append(f"**{set_name}**, schedule {sched} ({rows[0]['packet_rate_hz']:.0f} packets/s, "
                          f"{rows[0]['windows']} windows)")
@@ -192,24 +200,29 @@ def report(log_path: Path, out: Path) -> None:
     _figure(run, out / "predictor_eval.png")
 
 
+def _label(m: dict) -> str:
+    """A schedule's name with its parameters (horizon dropped), e.g. ``periodic(20)``."""
+    return f"{m['schedule']}({', '.join(f'{float(v):.3g}' for v in m['schedule_params'][1:])})"
+
+
 def _figure(run: logs.Run, path: Path) -> None:
     from xsys_jax.plotting import _pyplot
 
     plt = _pyplot()
     evals = run.messages.get("/eval", [])
     sets = list(dict.fromkeys(m["set"] for m in evals))
-    scheds = list(dict.fromkeys(m["schedule"] + str(m["schedule_params"]) for m in evals))
+    scheds = list(dict.fromkeys(_label(m) for m in evals))
     train = run.table("/train")
     fig, axes = plt.subplots(len(sets) + 1, len(scheds), figsize=(4.2 * len(scheds), 3.4 * (len(sets) + 1)),
                              constrained_layout=True, squeeze=False)
     for i, set_name in enumerate(sets):
         for j, sched in enumerate(scheds):
             ax = axes[i, j]
-            for m in (m for m in evals if m["set"] == set_name and m["schedule"] + str(m["schedule_params"]) == sched):
+            for m in (m for m in evals if m["set"] == set_name and _label(m) == sched):
                 ax.plot(m["horizon_ms"], np.asarray(m["ee_error_m"]) * 1000, marker="o", ms=3,
                         lw=2.2 if m["forecaster"] == "attention" else 1.2, label=m["forecaster"])
                 rate = m["packet_rate_hz"]
-            ax.set(title=f"{set_name[:28]}\n{sched} ({rate:.0f}/s)", xlabel="horizon (ms)",
+            ax.set(title=f"{set_name.split(' (')[0]}, {sched}\n{rate:.0f} packets/s", xlabel="horizon (ms)",
                    ylabel="mean EE error (mm)", yscale="log")
             ax.grid(alpha=0.3, which="both")
             if i == 0 and j == 0:

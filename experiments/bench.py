@@ -3,6 +3,7 @@
     python experiments/bench.py                 # all benchmarks on the default JAX device
     python experiments/bench.py --only kinematics --batches 1 1024 65536
     python experiments/bench.py --only pipeline --slots 50000 --batches 1 64 4096 --unrolls 1 8
+    python experiments/bench.py --only predictor --slots 2500 --predict-every 1 10 50
 
 Pipeline: simulated slots per second (batch x episode slots / median seconds) of whole jitted, vmapped
 episodes, for the baseline framework and for linear prediction with predictive deadband, against the
@@ -156,11 +157,47 @@ def bench_pipeline(batches, repeats: int, num_slots: int, unrolls, ref_slots: in
     return rows
 
 
+def bench_predictor_pipeline(batches, repeats: int, num_slots: int, every_list, checkpoint=None) -> list[dict]:
+    """Slots per second of the pipeline with the attention predictor (the shipped checkpoint) run every
+    ``predict_every`` slots, beside the linear predictor on the same system and schedule."""
+    from xsys_jax import pipeline as P, scheduling as S
+    from xsys_jax.config import SystemConfig
+    from xsys_jax.train_predictor import load_predictor
+    from xsys_jax.trajectories import synthetic
+
+    predictor, pparams = load_predictor(checkpoint)
+    rows = []
+    for every in every_list:
+        cfg = SystemConfig(episode_ms=float(num_slots), predict_every=every)
+        for label, pred, pp in (("linear", "linear", ()), ("attention", predictor, pparams)):
+            pipe = P.Pipeline.build(cfg, pred, "deadband_linear", num_slots=num_slots)
+            ep = P.EpisodeParams(P.system_params(cfg), S.deadband_params(0.005, 20), pp)
+            run = jax.jit(jax.vmap(lambda k, q, pos, quat: P.episode(
+                pipe, ep, k, q, K.ArmKinematics(pos, quat, None))[0].mean_error))
+            for batch in batches:
+                traj = synthetic.generate_batch(jax.random.key(batch), batch, num_slots)
+                kin = K.along_trajectory(traj.q, with_jacobian=False)
+                args = (jax.random.split(jax.random.key(1), batch), traj.q, kin.pos, kin.quat)
+                t1 = time.perf_counter()
+                err = jax.block_until_ready(run(*args))
+                compile_s = time.perf_counter() - t1
+                sec = timed(run, *args, repeats=repeats)
+                rate = batch * num_slots / sec
+                rows.append(dict(op="pipeline+predictor", predictor=label, predict_every=every, batch=batch,
+                                 num_slots=num_slots, seconds_median=sec, slots_per_s=rate,
+                                 mean_error=float(np.mean(err)), first_call_s=compile_s))
+                print(f"pipeline {label:9s} predict_every {every:3d} batch {batch:>5d}: {rate:12.4g} slots/s, "
+                      f"mean error {float(np.mean(err)):.5f}, median {sec:.3f} s", flush=True)
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="results/bench", help="output folder (default results/bench)")
-    parser.add_argument("--only", choices=["kinematics", "pipeline", "all"], default="all")
-    parser.add_argument("--slots", type=int, default=50_000, help="episode length of the pipeline benchmark")
+    parser.add_argument("--only", choices=["kinematics", "pipeline", "predictor", "all"], default="all")
+    parser.add_argument("--predict-every", type=int, nargs="+", default=[1, 10, 50])
+    parser.add_argument("--slots", type=int, default=None,
+                        help="episode length (default: 50000 for pipeline; 5000 GPU / 2500 CPU for predictor)")
     parser.add_argument("--unrolls", type=int, nargs="+", default=None)
     parser.add_argument("--branchless", choices=["auto", "on", "off"], default="auto",
                         help="periodic steps by select (on) or lax.cond (off); auto: select on GPU")
@@ -195,8 +232,13 @@ def main(argv=None) -> int:
         repeats = args.repeats or 3
         unrolls = args.unrolls or ([1, 8] if on_gpu else [1])
         branchless = {"auto": None, "on": True, "off": False}[args.branchless]
-        save("pipeline", bench_pipeline(batches, repeats, args.slots, unrolls, ref_slots=3000,
+        save("pipeline", bench_pipeline(batches, repeats, args.slots or 50_000, unrolls, ref_slots=3000,
                                         branchless=branchless), repeats)
+    if args.only in ("predictor", "all"):
+        batches = args.batches or ([1, 64, 256] if on_gpu else [1, 4])
+        slots = args.slots or (5000 if on_gpu else 2500)
+        repeats = args.repeats or 2
+        save("pipeline-predictor", bench_predictor_pipeline(batches, repeats, slots, args.predict_every), repeats)
     return 0
 
 

@@ -392,3 +392,20 @@ def test_linear_baseline_at_init_is_linear_extrapolation():
     out = inf.apply(params, cfg, norm, x)
     want = jax.vmap(lambda w: prediction.window_linear(w, 20))(x)
     np.testing.assert_allclose(np.asarray(out), np.asarray(want), atol=1e-5)
+
+
+def test_offset_ramp_scales_the_learned_offsets():
+    """offset_ramp_slots = 10: at output slot k the offset is scaled by min(1, (k + 1) / 10)."""
+    base = dict(w_p=40, h=20, num_joints=2, token_slots=5, d_model=16, num_heads=2, d_ff=32, encoder_layers=1,
+                label_tokens=2, baseline="linear")
+    plain, ramped = inf.InformerConfig(**base), inf.InformerConfig(**base, offset_ramp_slots=10)
+    params = inf.init(jax.random.key(0), plain)
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    params = jax.tree_util.tree_unflatten(tree, [l + 0.1 for l in leaves])  # non-zero offsets
+    x = jax.random.normal(jax.random.key(1), (3, 40, 2))
+    norm = inf.fit_normaliser(x)
+    lin = inf.apply(inf.init(jax.random.key(0), plain), plain, norm, x)  # zero head: the baseline itself
+    off_plain = inf.apply(params, plain, norm, x) - lin
+    off_ramped = inf.apply(params, ramped, norm, x) - lin
+    ramp = np.minimum(1.0, np.arange(1, 21) / 10.0)[None, :, None]
+    np.testing.assert_allclose(np.asarray(off_ramped), np.asarray(off_plain) * ramp, atol=1e-5)

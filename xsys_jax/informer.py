@@ -141,6 +141,9 @@ class InformerConfig:
         value) or ``"linear"`` (the line through the last two input slots, continued: the pipeline's
         linear extrapolation). With ``"linear"`` the untrained model *is* linear extrapolation and
         training learns its corrections (deceleration, reversals), which is what beats it at long horizons.
+      offset_ramp_slots: with ``residual_to_last``, the learned offsets are scaled by
+        ``min(1, (k + 1) / offset_ramp_slots)`` at output slot k, so short horizons stay at the baseline
+        (which is hard to beat there) and the network spends itself on the long ones; 0 = no ramp.
       residual_to_last: the network predicts the offset from the last input value of each joint (and its
         final layer is zero-initialised, so the untrained model is hold).
       probsparse_factor: ``c`` in ``u = c * ceil(ln L)``, the selected queries (and sampled keys).
@@ -162,6 +165,7 @@ class InformerConfig:
     label_tokens: int = 20
     residual_to_last: bool = True
     baseline: str = "hold"
+    offset_ramp_slots: int = 0
     probsparse_factor: int = 5
     probsparse_sampled: bool = True
 
@@ -171,6 +175,9 @@ class InformerConfig:
     def __post_init__(self):
         positive = ("w_p", "h", "num_joints", "token_slots", "d_model", "num_heads", "d_ff",
                     "encoder_layers", "decoder_layers", "probsparse_factor")
+        if isinstance(self.offset_ramp_slots, bool) or not isinstance(self.offset_ramp_slots, (int, np.integer)) \
+                or self.offset_ramp_slots < 0:
+            self._fail("offset_ramp_slots", "must be an int >= 0")
         for name in positive + ("label_tokens",):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
@@ -541,6 +548,9 @@ def apply(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array) -
         if cfg.baseline == "linear":  # slot k is k + 2 slots past the window's last
             n = _lead(jnp.arange(2, cfg.h + 2, dtype=x.dtype)[:, None], x.ndim)
             base = base + (x[..., -1:, :] - x[..., -2:-1, :]) * n
+        if cfg.offset_ramp_slots > 0:
+            ramp = jnp.minimum(1.0, jnp.arange(1, cfg.h + 1, dtype=x.dtype) / cfg.offset_ramp_slots)
+            offsets = offsets * _lead(ramp[:, None], offsets.ndim)
         return base + offsets * std
     return upsample(out, cfg.token_slots) * std + mean
 

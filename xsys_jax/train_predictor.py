@@ -48,9 +48,9 @@ class TrainSettings:
     stride: int = 500
     epochs: int = 12
     batch: int = 64
-    lr: float = 1e-3
+    lr: float = 3e-4
     max_grad_norm: float = 1.0
-    model: tuple = (("baseline", "linear"),)
+    model: tuple = (("baseline", "linear"), ("offset_ramp_slots", 100))
 
 
 SCALES = {

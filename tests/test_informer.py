@@ -409,3 +409,22 @@ def test_offset_ramp_scales_the_learned_offsets():
     off_ramped = inf.apply(params, ramped, norm, x) - lin
     ramp = np.minimum(1.0, np.arange(1, 21) / 10.0)[None, :, None]
     np.testing.assert_allclose(np.asarray(off_ramped), np.asarray(off_plain) * ramp, atol=1e-5)
+
+
+def test_horizon_weights_weight_each_output_slot():
+    """Weights [H] multiply each output slot's squared error: with weight 2 on slot 0 and 0 elsewhere the
+    loss is 2 * mean over (batch, joints) of slot 0's normalised squared error / H."""
+    cfg = inf.InformerConfig(w_p=40, h=20, num_joints=2, token_slots=5, d_model=16, num_heads=2, d_ff=32,
+                             encoder_layers=1, label_tokens=2)
+    params = inf.init(jax.random.key(0), cfg)
+    x = jax.random.normal(jax.random.key(1), (3, 40, 2))
+    y = jax.random.normal(jax.random.key(2), (3, 20, 2))
+    norm = inf.fit_normaliser(x)
+    w = jnp.zeros(20).at[0].set(2.0)
+    weighted, _ = inf.loss(params, cfg, norm, x, y, w)
+    pred = inf.apply(params, cfg, norm, x)
+    slot0 = jnp.square((pred[:, 0] - y[:, 0]) / norm.std[None, :])
+    np.testing.assert_allclose(float(weighted), float(2.0 * jnp.mean(slot0) / 20), rtol=1e-5)
+    plain, _ = inf.loss(params, cfg, norm, x, y)
+    ones, _ = inf.loss(params, cfg, norm, x, y, jnp.ones(20))
+    np.testing.assert_allclose(float(plain), float(ones), rtol=1e-6)

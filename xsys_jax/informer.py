@@ -555,10 +555,11 @@ def apply(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array) -
     return upsample(out, cfg.token_slots) * std + mean
 
 
-def loss(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array, y: jax.Array
-         ) -> tuple[jax.Array, dict[str, jax.Array]]:
+def loss(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array, y: jax.Array,
+         horizon_weights: jax.Array | None = None) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The paper's eq. 3 for ``x [B, W_p, I]``, ``y [B, H, I]`` (rad): the mean over batch, horizon and
-    joints of the squared error in *normalised* units, ``((y_hat - y) / std)^2``.
+    joints of the squared error in *normalised* units, ``((y_hat - y) / std)^2``; with
+    ``horizon_weights [H]`` each output slot's term is weighted (mean 1 keeps the scale).
 
     Returns ``(loss [], metrics)``; metrics (all scalars): ``loss`` (normalised), ``mse_rad2`` (the same
     mean in rad^2), ``hold_mse_rad2`` (the hold predictor's mse on this batch, rad^2, for comparison).
@@ -569,7 +570,10 @@ def loss(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array, y:
         raise ValueError(f"y must have shape {tuple(want)} for x of shape {tuple(x.shape)}, got {tuple(y.shape)}")
     pred = apply(params, cfg, norm, x)
     err = pred - y
-    value = jnp.mean(jnp.square(err / _lead(norm.std, err.ndim)))
+    sq = jnp.square(err / _lead(norm.std, err.ndim))
+    if horizon_weights is not None:
+        sq = sq * _lead(horizon_weights.astype(sq.dtype)[:, None], sq.ndim)
+    value = jnp.mean(sq)
     metrics = {
         "loss": value,
         "mse_rad2": jnp.mean(jnp.square(err)),
@@ -582,18 +586,20 @@ def loss(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array, y:
 
 
 def train_step(params: Params, opt_state: Any, batch: Batch, cfg: InformerConfig, norm: Normaliser,
-               optimiser: optim.GradientTransformation) -> tuple[Params, Any, dict[str, jax.Array]]:
+               optimiser: optim.GradientTransformation, horizon_weights: jax.Array | None = None
+               ) -> tuple[Params, Any, dict[str, jax.Array]]:
     """One gradient step on ``batch`` (:class:`Batch`, ``[B, ...]``): returns ``(params, opt_state,
     metrics)`` (the metrics of :func:`loss` *before* the step). Pure; jit it with ``cfg`` and
     ``optimiser`` closed over (or static)."""
     grad_fn = jax.value_and_grad(loss, has_aux=True)
-    (_, metrics), grads = grad_fn(params, cfg, norm, batch.x, batch.y)
+    (_, metrics), grads = grad_fn(params, cfg, norm, batch.x, batch.y, horizon_weights)
     updates, opt_state = optimiser.update(grads, opt_state, params)
     return optim.apply_updates(params, updates), opt_state, metrics
 
 
 def make_epoch(cfg: InformerConfig, norm: Normaliser, optimiser: optim.GradientTransformation,
-               batch_size: int) -> Callable[..., tuple[Params, Any, dict[str, jax.Array]]]:
+               batch_size: int, horizon_weights: jax.Array | None = None
+               ) -> Callable[..., tuple[Params, Any, dict[str, jax.Array]]]:
     """``epoch(params, opt_state, data: Batch [N, ...], key) -> (params, opt_state, metrics)``: one pass
     over ``N // batch_size`` minibatches of a permutation of ``data`` drawn from ``key`` (the remainder
     is dropped), by ``lax.scan``; ``metrics`` are :func:`loss`'s, stacked ``[N // batch_size]``.
@@ -610,7 +616,8 @@ def make_epoch(cfg: InformerConfig, norm: Normaliser, optimiser: optim.GradientT
 
         def body(carry: EpochCarry, idx):
             batch = Batch(x=data.x[idx], y=data.y[idx])
-            params, opt_state, metrics = train_step(carry.params, carry.opt_state, batch, cfg, norm, optimiser)
+            params, opt_state, metrics = train_step(carry.params, carry.opt_state, batch, cfg, norm, optimiser,
+                                                    horizon_weights)
             return EpochCarry(params, opt_state), metrics
 
         carry, metrics = jax.lax.scan(body, EpochCarry(params, opt_state), order)

@@ -38,7 +38,9 @@ DEFAULT_CHECKPOINT = "data/predictor.npz"  # inside the package
 class TrainSettings:
     """How much data and training. Attributes: data_seconds (episode length of the data, s); synthetic
     and human train / test episodes; stride (slots between windows); epochs; batch; lr; max_grad_norm;
-    model (InformerConfig field overrides)."""
+    weight_by_linear (weight each horizon's loss term by 1 / linear extrapolation's RMS error there on
+    the training windows, mean 1: the loss then asks to beat linear by the same factor at every
+    horizon instead of being dominated by the longest); model (InformerConfig field overrides)."""
 
     data_seconds: float = 20.0
     synthetic_train: int = 8
@@ -50,6 +52,7 @@ class TrainSettings:
     batch: int = 64
     lr: float = 3e-4
     max_grad_norm: float = 1.0
+    weight_by_linear: bool = True
     model: tuple = (("baseline", "linear"), ("offset_ramp_slots", 100))
 
 
@@ -114,7 +117,8 @@ def train(cfg: Config, s: TrainSettings, out: Path, command: str, checkpoint: Pa
     params = informer.init(key_init, mcfg)
     opt = optim.adam_with_clipping(s.lr, s.max_grad_norm)
     opt_state = opt.init(params)
-    epoch = jax.jit(informer.make_epoch(mcfg, norm, opt, s.batch))
+    weights = horizon_weights(train_set, norm, mcfg) if s.weight_by_linear else None
+    epoch = jax.jit(informer.make_epoch(mcfg, norm, opt, s.batch, weights))
     val = next(iter(held_out.values()))[0][2]  # every-slot windows of the first held-out set
     val_n = min(512, val.x.shape[0])
     val_loss = jax.jit(lambda p: informer.loss(p, mcfg, norm, val.x[:val_n], val.y[:val_n])[1])
@@ -151,6 +155,15 @@ def train(cfg: Config, s: TrainSettings, out: Path, command: str, checkpoint: Pa
         evaluate(params, mcfg, norm, held_out, log, cfg.system.slot_ms)
     report(log_path, out)
     return ckpt
+
+
+def horizon_weights(data: D.Windows, norm: informer.Normaliser, mcfg: informer.InformerConfig) -> jax.Array:
+    """``[H]``: 1 / RMS error (normalised units) of linear extrapolation at each horizon on ``data``,
+    scaled to mean 1."""
+    lin = E.forecast_all(lambda w: prediction.window_linear(w, mcfg.h), data.x)
+    rms = jnp.sqrt(jnp.mean(jnp.square((lin - data.y) / norm.std[None, None, :]), axis=(0, 2)))
+    w = 1.0 / jnp.maximum(rms, 1e-6)
+    return w / jnp.mean(w)
 
 
 def evaluate(params, mcfg, norm, held_out, log: logs.RunWriter, slot_ms: float) -> None:

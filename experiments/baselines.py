@@ -196,7 +196,8 @@ def main(argv=None) -> int:
     note = (f"Baselines on the default system ({cfg.trajectory.source} trajectories), {args.episodes} episodes of "
             f"{args.seconds:g} s per point; mean +- sd over episodes; for the linear predictor the horizon z "
             f"with the lowest mean error among {HORIZONS} is shown. Made by `python experiments/baselines.py "
-            f"{' '.join(argv if argv is not None else sys.argv[1:])}` from the MCAP files in runs/.")
+            f"{' '.join(argv if argv is not None else sys.argv[1:])}` from the MCAP files in runs/, JAX on "
+            f"{jax.default_backend()} ({jax.devices()[0].device_kind}), {time.strftime('%Y-%m-%d')}.")
     table(rows, out / "baselines.md", note)
     figure(rows, out / "baselines.png")
     print(f"wrote {out / 'baselines.md'}\nwrote {out / 'baselines.png'}")

@@ -131,6 +131,9 @@ def train(cfg: Config, s: TrainSettings, out: Path, command: str, checkpoint: Pa
     with logs.RunWriter(log_path, config=dict(system=to_dict(cfg), settings=dataclasses.asdict(s),
                                               model=dataclasses.asdict(mcfg), data=data_info)) as log, \
             Progress(s.epochs, "training", unit="epoch") as bar:
+        log.write("/run", dict(command=command, device=str(jax.devices()[0].device_kind),
+                               platform=jax.default_backend(),
+                               date=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())))
         for e in range(s.epochs):
             t1 = time.perf_counter()
             params, opt_state, metrics = epoch(params, opt_state, data, jax.random.fold_in(key_epochs, e))
@@ -188,7 +191,9 @@ def report(log_path: Path, out: Path) -> None:
     run = logs.read_run(log_path)
     evals = run.messages.get("/eval", [])
     kept = run.messages.get("/checkpoint", [{}])[0]
-    lines = [f"Predictor evaluation from `{log_path.name}` ({run.config.get('data', {}).get('train_windows')} "
+    made = run.messages.get("/run", [{}])[0]
+    lines = [f"Made by `{made.get('command', '?')}` on {made.get('platform', '?')} ({made.get('device', '?')}), "
+             f"{made.get('date', '?')}.", "",f"Predictor evaluation from `{log_path.name}` ({run.config.get('data', {}).get('train_windows')} "
              f"training windows; checkpoint from epoch {kept.get('epoch', kept.get('kept_epoch'))}, "
              f"{kept.get('parameters')} parameters). MSE in rad^2 (mean over joints) / mean flange position "
              f"error in mm, by horizon; lower is better; bold: the best forecaster at that horizon.", ""]

@@ -34,7 +34,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from xsys_jax import kinematics as K  # noqa: E402
-from xsys_jax import logs, pipeline as P, scheduling as S  # noqa: E402
+from xsys_jax import logs, pipeline as P, rl, scheduling as S  # noqa: E402
+from xsys_jax.cppo import cost_returns  # noqa: E402
 from xsys_jax.config import ConfigError, apply_overrides, Config, to_dict  # noqa: E402
 from xsys_jax.progress import Progress  # noqa: E402
 from xsys_jax.trajectories import sources  # noqa: E402
@@ -58,13 +59,17 @@ def run_family(name: str, cfg: Config, traj_q, kin, out: Path) -> Path:
     pipe = P.Pipeline.build(cfg.system, predictor, scheduler)
     sysp = P.system_params(cfg.system)
     num_ep = traj_q.shape[0]
+    tail = int(5.0 / (1.0 - cfg.learn.gamma))
+    drop = tail if pipe.num_slots // cfg.system.decide_every > 4 * tail else 0
 
     def one(value, z, key, q, pos, quat):
         if pname == "delta":
             sp = S.DeadbandParams(z, value.astype(jnp.float32))
         else:
             sp = S.FixedParams(z, value.astype(jnp.int32))
-        return P.episode(pipe, P.EpisodeParams(sysp, sp), key, q, K.ArmKinematics(pos, quat, None))[0]
+        summary, trace = P.episode(pipe, P.EpisodeParams(sysp, sp), key, q, K.ArmKinematics(pos, quat, None), trace=True)
+        q_c = cost_returns(trace.e[None], cfg.learn.gamma, cfg.system.decide_every, drop)  # only e is kept
+        return summary, rl.cvar_sorted(q_c, cfg.learn.cvar_tail), jnp.mean(q_c)
 
     over_eps = jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0))
     over_z = jax.vmap(over_eps, in_axes=(None, 0, None, None, None, None))
@@ -73,7 +78,7 @@ def run_family(name: str, cfg: Config, traj_q, kin, out: Path) -> Path:
     vals = jnp.asarray(values, jnp.float32)
     zs = jnp.asarray(horizons, jnp.int32)
     t0 = time.perf_counter()
-    summary = jax.device_get(program(vals, zs, keys, traj_q, kin.pos, kin.quat))
+    summary, qc_cvar, qc_mean = jax.device_get(program(vals, zs, keys, traj_q, kin.pos, kin.quat))
     seconds = time.perf_counter() - t0
     path = out / "runs" / f"{name}.mcap"
     tmp = path.with_name(path.name + ".partial")
@@ -88,6 +93,7 @@ def run_family(name: str, cfg: Config, traj_q, kin, out: Path) -> Path:
                         packet_rate_hz=float(summary.packet_rate_hz[i, j, e]),
                         mean_error=float(summary.mean_error[i, j, e]),
                         cvar=float(summary.cvar[i, j, e]),
+                        cost_return_cvar=float(qc_cvar[i, j, e]), cost_return_mean=float(qc_mean[i, j, e]),
                         per_joint_rate_hz=(summary.packets_per_joint[i, j, e] / (pipe.num_slots * pipe.slot_s)).tolist(),
                         clipped_delays=int(summary.clipped_delays[i, j, e]),
                         overwrites=int(summary.overwrites[i, j, e]),
@@ -115,6 +121,7 @@ def aggregate(out: Path) -> list[dict]:
                             mean_error=float(t["mean_error"][m].mean()),
                             mean_error_sd=float(t["mean_error"][m].std()),
                             cvar=float(t["cvar"][m].mean()), cvar_sd=float(t["cvar"][m].std()),
+                            cost_return_cvar=float(t["cost_return_cvar"][m].mean()) if "cost_return_cvar" in t else float("nan"),
                             per_joint_rate_hz=np.mean(np.stack(t["per_joint_rate_hz"][m].tolist()), axis=0).round(1).tolist(),
                             param=str(t["param"][m][0]))
                 if best is None or cand["mean_error"] < best["mean_error"]:
@@ -152,14 +159,14 @@ def figure(rows: list[dict], path: Path) -> None:
 
 def table(rows: list[dict], path: Path, header_note: str) -> None:
     lines = [header_note, "",
-             "| family | parameter | best z (slots) | packet rate (1/s) | mean error | CVaR 0.95 | per-joint rate (1/s) |",
-             "|---|---|---|---|---|---|---|"]
+             "| family | parameter | best z (slots) | packet rate (1/s) | mean error | CVaR 0.95 | CVaR 0.95 of Q_c | per-joint rate (1/s) |",
+             "|---|---|---|---|---|---|---|---|"]
     for fam in FAMILIES:
         for r in sorted((r for r in rows if r["family"] == fam), key=lambda r: -r["packet_rate_hz"]):
             val = f"{r['param']} = {r['value']:g}"
             lines.append(f"| {fam} | {val} | {r['horizon']} | {r['packet_rate_hz']:.1f} | "
                          f"{r['mean_error']:.5f} +- {r['mean_error_sd']:.5f} | {r['cvar']:.5f} +- {r['cvar_sd']:.5f} | "
-                         f"{r['per_joint_rate_hz']} |")
+                         f"{r.get('cost_return_cvar', float('nan')):.3f} | {r['per_joint_rate_hz']} |")
     tmp = path.with_name(path.name + ".partial")
     tmp.write_text("\n".join(lines) + "\n")
     tmp.replace(path)
@@ -195,7 +202,9 @@ def main(argv=None) -> int:
     rows = aggregate(out)
     note = (f"Baselines on the default system ({cfg.trajectory.source} trajectories), {args.episodes} episodes of "
             f"{args.seconds:g} s per point; mean +- sd over episodes; for the linear predictor the horizon z "
-            f"with the lowest mean error among {HORIZONS} is shown. Made by `python experiments/baselines.py "
+            f"with the lowest mean error among {HORIZONS} is shown. CVaR of Q_c: the mean of the worst 5 % of the "
+            f"long-term cost Q_c(t) = sum_k gamma^k e(t + k) (gamma = {cfg.learn.gamma}) over an episode's slots, the "
+            f"statistic C-PPO holds under Gamma_c / (1 - gamma). Made by `python experiments/baselines.py "
             f"{' '.join(argv if argv is not None else sys.argv[1:])}` from the MCAP files in runs/, JAX on "
             f"{jax.default_backend()} ({jax.devices()[0].device_kind}), {time.strftime('%Y-%m-%d')}.")
     table(rows, out / "baselines.md", note)

@@ -428,3 +428,50 @@ def test_horizon_weights_weight_each_output_slot():
     plain, _ = inf.loss(params, cfg, norm, x, y)
     ones, _ = inf.loss(params, cfg, norm, x, y, jnp.ones(20))
     np.testing.assert_allclose(float(plain), float(ones), rtol=1e-6)
+
+
+def test_mixture_experts_are_the_classical_forecasts_and_the_untrained_blend_is_mostly_linear():
+    """baseline="mixture": experts() equals prediction.window_hold / window_linear / window_const_accel;
+    the untrained head's weights are softmax([0, 2, 0]) = (0.107, 0.787, 0.107) at every slot."""
+    from xsys_jax import prediction
+
+    cfg = inf.InformerConfig(w_p=60, h=20, num_joints=2, token_slots=5, d_model=16, num_heads=2, d_ff=32,
+                             encoder_layers=1, label_tokens=2, baseline="mixture", mixture_span=10,
+                             mixture_offsets=False)
+    x = jnp.cumsum(jax.random.normal(jax.random.key(1), (3, 60, 2)) * 0.05, axis=1)
+    ex = inf.experts(cfg, x)
+    for b in range(3):
+        want = np.stack([prediction.window_hold(x[b], 20), prediction.window_linear(x[b], 20),
+                         prediction.window_const_accel(x[b], 20, span=10)], axis=-1)
+        np.testing.assert_allclose(np.asarray(ex[b]), want, atol=1e-5)
+    w = np.exp([0.0, 2.0, 0.0]) / np.exp([0.0, 2.0, 0.0]).sum()
+    out = inf.apply(inf.init(jax.random.key(0), cfg), cfg, inf.fit_normaliser(x), x)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ex) @ w, atol=1e-5)
+    # offsets on: zero-initialised, so the same forecast
+    cfg_off = dataclasses.replace(cfg, mixture_offsets=True)
+    out_off = inf.apply(inf.init(jax.random.key(0), cfg_off), cfg_off, inf.fit_normaliser(x), x)
+    np.testing.assert_allclose(np.asarray(out_off), np.asarray(out), atol=1e-6)
+
+
+def test_mixture_forecast_is_a_convex_blend_of_the_experts_whatever_the_weights():
+    """Without offsets a trained (here: random) mixture stays within the experts' range per slot and joint."""
+    cfg = inf.InformerConfig(w_p=60, h=20, num_joints=2, token_slots=5, d_model=16, num_heads=2, d_ff=32,
+                             encoder_layers=1, label_tokens=2, baseline="mixture", mixture_span=10,
+                             mixture_offsets=False)
+    params = inf.init(jax.random.key(0), cfg)
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(jax.random.key(3), len(leaves))
+    params = jax.tree_util.tree_unflatten(tree, [l + jax.random.normal(k, l.shape) for l, k in zip(leaves, keys)])
+    x = jnp.cumsum(jax.random.normal(jax.random.key(1), (3, 60, 2)) * 0.05, axis=1)
+    out = np.asarray(inf.apply(params, cfg, inf.fit_normaliser(x), x))
+    ex = np.asarray(inf.experts(cfg, x))
+    assert np.all(out >= ex.min(-1) - 1e-5) and np.all(out <= ex.max(-1) + 1e-5)
+    assert not np.allclose(out, ex[..., 1], atol=1e-3)  # the weights did move away from the prior
+
+
+def test_mixture_config_is_checked():
+    with pytest.raises(ValueError, match="mixture_span"):
+        inf.InformerConfig(w_p=40, h=20, token_slots=5, label_tokens=2, baseline="mixture", mixture_span=25)
+    with pytest.raises(ValueError, match="residual_to_last"):
+        inf.InformerConfig(w_p=40, h=20, token_slots=5, label_tokens=2, baseline="mixture", mixture_span=5,
+                           residual_to_last=False)

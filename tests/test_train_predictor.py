@@ -20,7 +20,7 @@ def test_train_predictor_tiny(tmp_path):
     kept = run.messages["/checkpoint"][0]
     assert kept["val_mse_rad2"] == pytest.approx(min(tr["val_mse_rad2"]))
     params, mcfg, norm, meta = informer.load(ckpt)
-    assert meta["command"] == "test" and mcfg.baseline == "linear"
+    assert meta["command"] == "test" and mcfg.baseline == "mixture" and not mcfg.mixture_offsets
     predictor, _ = load_predictor(ckpt)
     assert predictor.name == "attention"
     assert (tmp_path / "predictor_eval.md").read_text().count("| attention |") == len(run.messages["/eval"]) // 4

@@ -5,6 +5,9 @@ Commands:
                    their kinematics, baseline episodes; MCAP logs and figures under --out.
   train-predictor  train the attention predictor on windows made by the project's own channel and
                    reconstruction; checkpoint, MCAP log, evaluation table and figure under --out.
+  train            train the C-PPO scheduler (or an ablation / peer: --variant) over seeds vmapped in one
+                   program; one MCAP per seed, the final policies, a summary and the training-curve figure.
+  evaluate         run a trained policy (a --policy checkpoint) on fresh episodes; MCAP with traces.
   generate         write trajectories of the configured source to an MCAP (ROS 2 JointState), CSV or NPY.
 
 Every command takes a TOML config file (``--config``) and ``section.field=value`` overrides, e.g.
@@ -42,6 +45,16 @@ def _parser() -> argparse.ArgumentParser:
                     help="data and training size (default cpu; paper: for the GPU machine)")
     tp.add_argument("--epochs", type=int, default=None, help="override the scale's epochs")
     tp.add_argument("--checkpoint", default=None, help="where to write the checkpoint (default OUT/predictor.npz)")
+
+    tr = sub.add_parser("train", help="train the C-PPO scheduler")
+    common(tr, "results/train")
+    tr.add_argument("--variant", default="cppo", help="cppo (default), w2b, wjm, wcvar, wdk, ppo_lagrangian or ppo")
+    tr.add_argument("--seeds", type=int, default=None, help="override learn.seeds")
+
+    ev = sub.add_parser("evaluate", help="evaluate a trained policy on fresh episodes")
+    common(ev, "results/evaluate")
+    ev.add_argument("--policy", required=True, help="a policy checkpoint written by train (seed<k>_policy.npz)")
+    ev.add_argument("--episodes", type=int, default=4, help="evaluation episodes (default 4)")
 
     gen = sub.add_parser("generate", help="write trajectories to a file (.mcap, .csv or .npy)")
     common(gen, "trajectory.mcap")
@@ -204,6 +217,14 @@ def main(argv=None) -> int:
             return cmd_demo(args, cfg)
         if args.command == "generate":
             return cmd_generate(args, cfg)
+        if args.command == "train":
+            from xsys_jax import cppo
+
+            return cppo.main_train(args, cfg)
+        if args.command == "evaluate":
+            from xsys_jax import cppo
+
+            return cppo.main_evaluate(args, cfg)
         if args.command == "train-predictor":
             from xsys_jax import train_predictor
 

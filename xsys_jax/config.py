@@ -240,6 +240,34 @@ class LearnConfig(_Validated):
       cvar_step_size: beta, the step size of v.
       cvar_level: confidence level 1 - alpha of the CVaR (0.95 = mean of the worst 5 %).
       gamma_c: Gamma_c, the per-slot error budget; the constraint is CVaR <= Gamma_c / (1 - gamma).
+      constraint_margin: the learner steers the statistic under ``(1 - margin) Gamma_c / (1 - gamma)``, a
+        little inside the budget, because its per-update estimate is noisy and CRPO oscillates about the
+        line it is given; the budget itself (reported, and checked at evaluation) is unchanged.
+      algorithm: "cppo" (the CRPO switch of Algorithm 1), "lagrangian" (PPO-Lagrangian, a multiplier on
+        the constrained statistic) or "ppo" (unconstrained: reward only).
+      constraint: the statistic of the cost returns held under the budget: "cvar" (the paper) or "mean"
+        (the WCVaR ablation).
+      two_branch: the paper's two-branch policy (False: one fully connected network, the W2B ablation).
+      use_jacobian: the Jacobian in the state (False: joint angles only, the WJM ablation).
+      feature_since_last, feature_deviation: extra state features (not in the paper): slots since each
+        joint's last packet (over H) and each joint's deviation from its last sent value.
+      deviation_scale_rad: the deviation feature's scale (rad): it maps [-scale, scale] onto [0, 1].
+      horizon_bins: the horizon branch's categories, evenly spaced horizons round((b + 1) H / bins) slots.
+      hidden: width of the policy's and critics' hidden layers.
+      gae_lambda: GAE's lambda, for reward and cost alike.
+      update_epochs: passes over each update's batch.
+      entropy_coef: weight of the policy's entropy bonus.
+      max_grad_norm: gradient clipping (global norm) of every network.
+      init_send_prob: the untrained policy's send probability per joint and slot.
+      lagrange_lr: step size of the Lagrange multiplier (algorithm="lagrangian").
+      predictor: the server's predictor during training and evaluation: "linear", "hold" or
+        "attention" (the shipped checkpoint).
+      parallel_episodes: episodes rolled out side by side per seed (the batch of one update is
+        parallel_episodes x segment_ms / slot_ms transitions).
+      segment_ms: slots (ms) rolled out between two updates.
+      episodes: episodes of experience per seed (the training length); a multiple of parallel_episodes.
+      seeds: independent training runs, vmapped in one program.
+      eval_episodes: evaluation episodes of the final policy per seed.
     """
 
     _section = "learn"
@@ -254,8 +282,57 @@ class LearnConfig(_Validated):
     cvar_step_size: float = 2e-3
     cvar_level: float = 0.95
     gamma_c: float = 0.02
+    constraint_margin: float = 0.05
+    algorithm: str = "cppo"
+    constraint: str = "cvar"
+    two_branch: bool = True
+    use_jacobian: bool = True
+    feature_since_last: bool = False
+    feature_deviation: bool = False
+    deviation_scale_rad: float = 0.05
+    horizon_bins: int = 50
+    hidden: int = 64
+    gae_lambda: float = 0.95
+    update_epochs: int = 4
+    entropy_coef: float = 1e-3
+    max_grad_norm: float = 0.5
+    init_send_prob: float = 0.5
+    lagrange_lr: float = 0.05
+    predictor: str = "attention"
+    parallel_episodes: int = 16
+    segment_ms: float = 1000.0
+    episodes: int = 800
+    seeds: int = 10
+    eval_episodes: int = 2
 
     def _validate(self) -> None:
+        if not 0.0 <= self.constraint_margin < 1.0:
+            self._fail("constraint_margin", "must be in [0, 1)")
+        if self.algorithm not in ("cppo", "lagrangian", "ppo"):
+            self._fail("algorithm", 'must be "cppo", "lagrangian" or "ppo"')
+        if self.constraint not in ("cvar", "mean"):
+            self._fail("constraint", 'must be "cvar" or "mean"')
+        if self.predictor not in ("linear", "hold", "attention"):
+            self._fail("predictor", 'must be "linear", "hold" or "attention"')
+        for name in ("horizon_bins", "hidden", "update_epochs", "parallel_episodes", "episodes", "seeds"):
+            if getattr(self, name) < 1:
+                self._fail(name, "must be at least 1")
+        if self.eval_episodes < 0:
+            self._fail("eval_episodes", "must be 0 or more")
+        if self.episodes % self.parallel_episodes:
+            self._fail("episodes", f"must be a multiple of parallel_episodes = {self.parallel_episodes}")
+        if self.segment_ms <= 0:
+            self._fail("segment_ms", "must be positive")
+        if not 0.0 <= self.gae_lambda <= 1.0:
+            self._fail("gae_lambda", "must be in [0, 1]")
+        if not 0.0 < self.init_send_prob < 1.0:
+            self._fail("init_send_prob", "must be in (0, 1)")
+        for name in ("entropy_coef", "lagrange_lr"):
+            if getattr(self, name) < 0:
+                self._fail(name, "must be 0 or more")
+        for name in ("max_grad_norm", "deviation_scale_rad"):
+            if getattr(self, name) <= 0:
+                self._fail(name, "must be positive")
         if not 0.0 < self.gamma < 1.0:
             self._fail("gamma", "the discount must be in (0, 1)")
         for name in ("lr_actor", "lr_reward_critic", "lr_cost_critic", "cvar_step_size"):
@@ -387,6 +464,15 @@ class Config(_Validated):
     def _validate(self) -> None:
         if self.kinematics_backend not in ("auto", "mjx", "brax"):
             self._fail("kinematics_backend", 'must be "auto", "mjx" or "brax"')
+        sysc, lrn = self.system, self.learn
+        if not _is_int_multiple(lrn.segment_ms, sysc.slot_ms):
+            raise ConfigError(f"learn.segment_ms={lrn.segment_ms}: must be a whole number of slots of {sysc.slot_ms} ms")
+        if not _is_int_multiple(sysc.episode_ms, lrn.segment_ms) or lrn.segment_ms > sysc.episode_ms:
+            raise ConfigError(f"learn.segment_ms={lrn.segment_ms}: an episode of system.episode_ms={sysc.episode_ms} "
+                              "must be a whole number of segments")
+        if lrn.horizon_bins > sysc.h:
+            raise ConfigError(f"learn.horizon_bins={lrn.horizon_bins}: more bins than horizons "
+                              f"(H = {sysc.h} slots)")
 
     def replace(self, **changes: Any) -> "Config":
         """Replace fields; a section may be given as a dict of its own changes."""

@@ -114,6 +114,9 @@ __all__ = [
 Params = Any
 
 ATTENTIONS = ("full", "probsparse")
+BASELINES = ("hold", "linear", "mixture")
+EXPERTS = ("hold", "linear", "const_accel")  # the "mixture" head's classical forecasts, in this order
+_MIX_PRIOR = 2.0  # the untrained mixture's logit for linear (softmax 0.79), 0 for the others
 STD_FLOOR = 1e-3  # rad: the smallest per-joint std of the normaliser
 
 
@@ -141,6 +144,13 @@ class InformerConfig:
         value) or ``"linear"`` (the line through the last two input slots, continued: the pipeline's
         linear extrapolation). With ``"linear"`` the untrained model *is* linear extrapolation and
         training learns its corrections (deceleration, reversals), which is what beats it at long horizons.
+        ``"mixture"``: a per-joint, per-token softmax blend of the three classical forecasts (hold, linear,
+        constant acceleration over ``mixture_span``), chosen by the network, plus the learned offsets; the
+        decoder's placeholder tokens carry the three forecasts, so the network sees what each would do.
+        The untrained model is mostly linear (weights 0.79 / 0.11 / 0.11 for linear / hold / const accel).
+      mixture_span: slots between the three points of the "mixture" head's constant-acceleration forecast.
+      mixture_offsets: the "mixture" head adds learned offsets to the blend (False: the forecast is the
+        blend alone, a convex combination of the three classical forecasts per joint and slot).
       offset_ramp_slots: with ``residual_to_last``, the learned offsets are scaled by
         ``min(1, (k + 1) / offset_ramp_slots)`` at output slot k, so short horizons stay at the baseline
         (which is hard to beat there) and the network spends itself on the long ones; 0 = no ramp.
@@ -166,6 +176,8 @@ class InformerConfig:
     residual_to_last: bool = True
     baseline: str = "hold"
     offset_ramp_slots: int = 0
+    mixture_span: int = 50
+    mixture_offsets: bool = True
     probsparse_factor: int = 5
     probsparse_sampled: bool = True
 
@@ -185,7 +197,7 @@ class InformerConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 self._fail(name, "must be >= 1")
-        for name in ("distil", "residual_to_last", "probsparse_sampled"):
+        for name in ("distil", "residual_to_last", "probsparse_sampled", "mixture_offsets"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 self._fail(name, "must be a bool")
         if self.w_p % self.token_slots:
@@ -194,8 +206,14 @@ class InformerConfig:
             self._fail("h", f"must be a multiple of token_slots={self.token_slots}")
         if self.d_model % self.num_heads:
             self._fail("d_model", f"must be a multiple of num_heads={self.num_heads}")
-        if self.baseline not in ("hold", "linear"):
-            self._fail("baseline", 'must be "hold" or "linear"')
+        if self.baseline not in BASELINES:
+            self._fail("baseline", f"must be one of {BASELINES}")
+        if self.baseline == "mixture":
+            if not self.residual_to_last:
+                self._fail("baseline", 'the "mixture" head needs residual_to_last=True')
+            if isinstance(self.mixture_span, bool) or not isinstance(self.mixture_span, (int, np.integer)) \
+                    or self.mixture_span < 1 or 2 * self.mixture_span + 1 > self.w_p:
+                self._fail("mixture_span", f"must be an int in 1..(w_p - 1) / 2 = {(self.w_p - 1) // 2}")
         if self.attention not in ATTENTIONS:
             self._fail("attention", f"must be one of {ATTENTIONS}")
         if not 0 <= self.label_tokens <= self.input_tokens:
@@ -483,15 +501,21 @@ def init(key: jax.Array, cfg: InformerConfig) -> Params:
     d, i_n = cfg.d_model, cfg.num_joints
     n_distil = cfg.encoder_layers - 1 if cfg.distil else 0
     w_out = nn.zeros if cfg.residual_to_last else nn.lecun_normal
+    mix = cfg.baseline == "mixture"
+    k_e = len(EXPERTS)
+    output = nn.dense_init(key_out, d, i_n * (1 + k_e) if mix else i_n, w_init=w_out)
+    if mix:  # channels: I offsets, then I x K expert logits (joint-major)
+        prior = jnp.zeros((i_n, k_e), jnp.float32).at[:, EXPERTS.index("linear")].set(_MIX_PRIOR)
+        output["b"] = jnp.concatenate([jnp.zeros((i_n,), jnp.float32), prior.reshape(-1)])
     return {
         "encoder_embedding": nn.dense_init(key_enc_emb, i_n, d),
-        "decoder_embedding": nn.dense_init(key_dec_emb, i_n, d),
+        "decoder_embedding": nn.dense_init(key_dec_emb, i_n * (1 + k_e) if mix else i_n, d),
         "encoder": [nn.encoder_layer_init(k, d, cfg.num_heads, cfg.d_ff)
                     for k in jax.random.split(key_enc, cfg.encoder_layers)],
         "distil": [distil_init(k, d) for k in jax.random.split(key_distil, max(n_distil, 1))[:n_distil]],
         "decoder": [decoder_layer_init(k, d, cfg.num_heads, cfg.d_ff)
                     for k in jax.random.split(key_dec, cfg.decoder_layers)],
-        "output": nn.dense_init(key_out, d, i_n, w_init=w_out),
+        "output": output,
     }
 
 
@@ -507,21 +531,44 @@ def encode(params: Params, cfg: InformerConfig, tokens: jax.Array) -> jax.Array:
     return x
 
 
-def decoder_input(cfg: InformerConfig, tokens: jax.Array) -> jax.Array:
+def decoder_input(cfg: InformerConfig, tokens: jax.Array, expert_tokens: jax.Array | None = None) -> jax.Array:
     """The decoder's value tokens ``[..., label_tokens + H / s, I]``: the last ``label_tokens`` input
-    tokens, then ``H / s`` zeros (the placeholders the forecast is read from)."""
+    tokens, then ``H / s`` zeros (the placeholders the forecast is read from). With ``expert_tokens
+    [..., H / s, I * K]`` (the "mixture" head) ``I * K`` channels follow: zeros on the label tokens, the
+    classical forecasts on the placeholders."""
     label = tokens[..., cfg.input_tokens - cfg.label_tokens:, :]
     placeholders = jnp.zeros(tokens.shape[:-2] + (cfg.output_tokens, tokens.shape[-1]), tokens.dtype)
-    return jnp.concatenate([label, placeholders], axis=-2)
+    values = jnp.concatenate([label, placeholders], axis=-2)
+    if expert_tokens is None:
+        return values
+    label_experts = jnp.zeros(label.shape[:-1] + (expert_tokens.shape[-1],), tokens.dtype)
+    return jnp.concatenate([values, jnp.concatenate([label_experts, expert_tokens], axis=-2)], axis=-1)
 
 
-def forward_tokens(params: Params, cfg: InformerConfig, tokens: jax.Array) -> jax.Array:
+def experts(cfg: InformerConfig, x: jax.Array) -> jax.Array:
+    """The classical forecasts of :data:`EXPERTS` for windows ``x [..., W_p, I]`` (rad) -> ``[..., H, I, K]``
+    (rad); the same formulas as :func:`xsys_jax.prediction.window_hold`, ``window_linear`` and
+    ``window_const_accel`` (output slot ``k`` lies ``n = k + 2`` slots past the window's last slot)."""
+    span = cfg.mixture_span
+    n = _lead(jnp.arange(2, cfg.h + 2, dtype=x.dtype)[:, None], x.ndim)  # [..., H, 1]
+    x0, x1 = x[..., -1:, :], x[..., -2:-1, :]
+    xs1, xs2 = x[..., -1 - span:-span, :], x[..., -1 - 2 * span:-2 * span, :]
+    hold = jnp.broadcast_to(x0, x.shape[:-2] + (cfg.h, x.shape[-1]))
+    linear = x0 + (x0 - x1) * n
+    v, a = (x0 - xs1) / span, (x0 - 2 * xs1 + xs2) / (span * span)
+    accel = x0 + v * n + 0.5 * a * n * (n + span)
+    return jnp.stack([hold, linear, accel], axis=-1)
+
+
+def forward_tokens(params: Params, cfg: InformerConfig, tokens: jax.Array,
+                   expert_tokens: jax.Array | None = None) -> jax.Array:
     """The network on tokens: ``tokens [..., W_p / s, I]`` (normalised) -> ``[..., H / s, I]`` (normalised;
-    offsets from the last input value with ``residual_to_last``)."""
+    offsets from the last input value with ``residual_to_last``); for the "mixture" head ``[..., H / s,
+    I * (1 + K)]``: the offsets, then each joint's K expert logits."""
     memory = encode(params, cfg, tokens)
     positions = nn.sinusoidal_positions(cfg.input_tokens + cfg.output_tokens, cfg.d_model)
     positions = positions[cfg.input_tokens - cfg.label_tokens:]  # continue the encoder's positions
-    y = nn.dense_apply(params["decoder_embedding"], decoder_input(cfg, tokens))
+    y = nn.dense_apply(params["decoder_embedding"], decoder_input(cfg, tokens, expert_tokens))
     y = y + _lead(positions, y.ndim)
     for layer in params["decoder"]:
         y = decoder_layer_apply(layer, y, memory)
@@ -541,6 +588,8 @@ def apply(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array) -
     _check_window(cfg, x)
     mean, std = _lead(norm.mean, x.ndim), _lead(norm.std, x.ndim)
     xn = (x - mean) / std
+    if cfg.baseline == "mixture":
+        return _apply_mixture(params, cfg, xn, x, std)
     out = forward_tokens(params, cfg, decimate(xn, cfg.token_slots))  # [..., H / s, I]
     if cfg.residual_to_last:
         offsets = upsample(out, cfg.token_slots, anchor=jnp.zeros_like(out[..., 0, :]))
@@ -553,6 +602,29 @@ def apply(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array) -
             offsets = offsets * _lead(ramp[:, None], offsets.ndim)
         return base + offsets * std
     return upsample(out, cfg.token_slots) * std + mean
+
+
+def _ramp(cfg: InformerConfig, ndim: int, dtype) -> jax.Array:
+    if cfg.offset_ramp_slots <= 0:
+        return jnp.ones((1,) * ndim, dtype)
+    ramp = jnp.minimum(1.0, jnp.arange(1, cfg.h + 1, dtype=dtype) / cfg.offset_ramp_slots)
+    return _lead(ramp[:, None], ndim)
+
+
+def _apply_mixture(params: Params, cfg: InformerConfig, xn: jax.Array, x: jax.Array, std: jax.Array) -> jax.Array:
+    """The "mixture" head: ``sum_k w_k expert_k + ramp * offset * std`` (see :class:`InformerConfig`)."""
+    i_n, k_e = cfg.num_joints, len(EXPERTS)
+    ex = experts(cfg, x)  # [..., H, I, K] rad
+    rel = (ex - x[..., -1:, :, None]) / std[..., None]  # normalised, relative to the last value
+    ex_tokens = decimate(rel.reshape(rel.shape[:-2] + (i_n * k_e,)), cfg.token_slots)
+    out = forward_tokens(params, cfg, decimate(xn, cfg.token_slots), ex_tokens)  # [..., H / s, I (1 + K)]
+    offsets = upsample(out[..., :i_n], cfg.token_slots, anchor=jnp.zeros_like(out[..., 0, :i_n]))
+    logits = upsample(out[..., i_n:], cfg.token_slots)  # [..., H, I K]
+    weights = jax.nn.softmax(logits.reshape(logits.shape[:-1] + (i_n, k_e)), axis=-1)
+    base = jnp.sum(weights * ex, axis=-1)
+    if not cfg.mixture_offsets:
+        return base
+    return base + offsets * _ramp(cfg, offsets.ndim, x.dtype) * std
 
 
 def loss(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array, y: jax.Array,

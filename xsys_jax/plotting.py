@@ -7,7 +7,7 @@ from typing import Mapping
 
 import numpy as np
 
-__all__ = ["trajectory_figure", "episodes_figure"]
+__all__ = ["trajectory_figure", "episodes_figure", "seed_curves", "training_curves"]
 
 
 def _pyplot():
@@ -122,6 +122,54 @@ def episodes_figure(traces: Mapping[str, Mapping[str, np.ndarray]], summaries: M
     ymin = min(ax.get_ylim()[0] for ax in axes[2])
     for ax in axes[2]:
         ax.set_ylim(max(ymin, 1e-5), ymax)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def seed_curves(runs: Mapping[str, "object"], field: str, topic: str = "/train/episodes"):
+    """``(episodes [N], values [S, N])`` of one field over the seeds' runs (truncated to the shortest)."""
+    tables = [r.table(topic) for r in runs.values() if topic in r.messages]
+    if not tables:
+        raise ValueError(f"no run has messages on {topic}")
+    n = min(len(t["episode"]) for t in tables)
+    return np.asarray(tables[0]["episode"][:n], float), np.stack([np.asarray(t[field][:n], float) for t in tables])
+
+
+def training_curves(groups: Mapping[str, Mapping[str, "object"]], path: str | Path, title: str = "") -> Path:
+    """Packet rate, mean error and CVaR of the cost returns against episodes of experience, the mean over
+    seeds with the min-max spread shaded, one line per group (e.g. per variant), the constraint dashed.
+
+    Args:
+      groups: name -> {run name -> :class:`xsys_jax.logs.Run`} (one run per seed), each with
+        ``/train/episodes`` messages (``episode``, ``packet_rate_hz``, ``mean_error``, ``cvar``,
+        ``cvar_threshold``).
+    """
+    plt = _pyplot()
+    fields = [("packet_rate_hz", "packet rate (packets/s)"), ("mean_error", "mean modelling error"),
+              ("cvar", "CVaR$_{0.95}$ of the cost returns")]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), constrained_layout=True)
+    threshold = None
+    for name, runs in groups.items():
+        for ax, (field, label) in zip(axes, fields):
+            x, y = seed_curves(runs, field)
+            mean = y.mean(axis=0)
+            line, = ax.plot(x, mean, label=f"{name} ({y.shape[0]} seeds)")
+            if y.shape[0] > 1:
+                ax.fill_between(x, y.min(axis=0), y.max(axis=0), color=line.get_color(), alpha=0.2)
+            ax.set_xlabel("episodes of experience")
+            ax.set_ylabel(label)
+        _, thr = seed_curves(runs, "cvar_threshold")
+        threshold = float(thr[0, -1])
+    if threshold is not None:
+        axes[2].axhline(threshold, color="k", ls="--", lw=1, label="constraint $\\Gamma_c/(1-\\gamma)$")
+    axes[0].set_yscale("log")
+    axes[2].legend(fontsize=8)
+    axes[0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

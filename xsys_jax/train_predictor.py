@@ -53,7 +53,7 @@ class TrainSettings:
     lr: float = 3e-4
     max_grad_norm: float = 1.0
     weight_by_linear: bool = True
-    model: tuple = (("baseline", "linear"), ("offset_ramp_slots", 100))
+    model: tuple = (("baseline", "mixture"), ("offset_ramp_slots", 100), ("mixture_offsets", False))
 
 
 SCALES = {

@@ -1,0 +1,206 @@
+"""The C-PPO learner (xsys_jax.cppo): the state the policy sees, the recomputed transitions against the
+rollout, the long-term cost against a Python loop, the constrained learner on a probe problem, the
+variants as configs, determinism and the checkpoint round trip."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from xsys_jax import cppo, kinematics, logs, network, rl
+from xsys_jax.config import Config, ConfigError, LearnConfig, load_config
+
+TINY = ["system.episode_ms=2500", "learn.segment_ms=500", "learn.parallel_episodes=2", "learn.episodes=4",
+        "learn.seeds=2", "learn.predictor=linear", "learn.cvar_steps=20", "learn.eval_episodes=1",
+        "learn.horizon_bins=10", "learn.hidden=16", "learn.update_epochs=1"]
+
+
+def test_state_features_against_numpy():
+    lcfg = LearnConfig(feature_since_last=True, feature_deviation=True, deviation_scale_rad=0.1)
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-1, 1, 7).astype(np.float32)
+    jac = rng.normal(size=(6, 7)).astype(np.float32)
+    lo = rng.uniform(-2, -1, 35).astype(np.float32)
+    hi = lo + rng.uniform(1, 3, 35).astype(np.float32)
+    st = cppo.SchedState(jnp.array([-1, 3, 90, 100, 0], jnp.int32), jnp.array([0.0, 0.5, -0.5, 0.2, 0.9], jnp.float32))
+    t = jnp.asarray(100, jnp.int32)
+    got = np.asarray(cppo.state_features(lcfg, 50, rl.MinMax(jnp.asarray(lo), jnp.asarray(hi)), jnp.asarray(q),
+                                         jnp.asarray(jac), t, st))
+    raw = np.concatenate([q[:5], jac[:, :5].reshape(-1)])
+    base = np.clip((raw - lo) / (hi - lo), 0, 1)
+    age = np.array([1.0, 1.0, 10 / 50, 0.0, 1.0])  # never sent -> 1; 97 slots -> clipped at 1
+    dev = 0.5 + 0.5 * np.clip((q[:5] - np.asarray(st.last_value)) / 0.1, -1, 1)
+    np.testing.assert_allclose(got, np.concatenate([base, age, dev]), atol=1e-6)
+    assert cppo.state_dim(lcfg, 5) == got.shape[0] == 45
+    assert cppo.state_dim(LearnConfig(use_jacobian=False), 5) == 5
+
+
+def test_cost_returns_against_a_python_loop():
+    rng = np.random.default_rng(1)
+    e = rng.uniform(0, 0.1, (3, 40)).astype(np.float32)
+    gamma, d = 0.9, 2
+    got = np.asarray(cppo.cost_returns(jnp.asarray(e), gamma, d, drop_tail=5)).reshape(3, -1)
+    c = e.reshape(3, 20, 2).mean(-1)
+    want = np.zeros_like(c)
+    for b in range(3):
+        acc = 0.0
+        for t in reversed(range(20)):
+            acc = c[b, t] + gamma * acc
+            want[b, t] = acc
+    np.testing.assert_allclose(got, want[:, :15], rtol=1e-5)
+
+
+def test_variants_are_configs_of_one_learner():
+    cfg = Config()
+    assert cppo.variant_config(cfg, "cppo").learn == cfg.learn
+    wdk = cppo.variant_config(cfg, "wdk").learn
+    assert (wdk.two_branch, wdk.use_jacobian, wdk.constraint) == (False, False, "mean")
+    assert cppo.variant_config(cfg, "ppo_lagrangian").learn.algorithm == "lagrangian"
+    with pytest.raises(ConfigError, match="unknown variant"):
+        cppo.variant_config(cfg, "nope")
+
+
+def test_impossible_learner_configs_are_refused():
+    with pytest.raises(ConfigError, match="segment_ms"):
+        load_config(None, ["system.episode_ms=3000", "learn.segment_ms=700"])
+    with pytest.raises(ConfigError, match="horizon_bins"):
+        load_config(None, ["learn.horizon_bins=600"])
+    with pytest.raises(ConfigError, match="multiple of parallel_episodes"):
+        load_config(None, ["learn.episodes=10", "learn.parallel_episodes=4"])
+    with pytest.raises(ConfigError, match="algorithm"):
+        load_config(None, ["learn.algorithm=sac"])
+
+
+# --- the probe problem ---------------------------------------------------------------------------------
+# One joint; each step a state s in {0, 1} ("important") is drawn at random. Not sending costs s; sending
+# costs nothing and loses the step's reward r = 1 - x. Unconstrained, the best policy never sends (reward
+# 1, cost 0.5 per step); the budget (gamma = 0.9, CVaR of Q_c <= 1) needs p(send | s = 1) >= 0.97 or so, so the
+# best feasible policy sends when s = 1 only (reward near 0.5). It starts feasible but wasteful (p = 0.99).
+
+
+def _probe_segment(pcfg, policy, key, e=32, l=64):
+    key_s, key_a = jax.random.split(key)
+    s = jax.random.bernoulli(key_s, 0.5, (e, l + 1, 1)).astype(jnp.float32)
+    send_l, hor_l = rl.policy_apply(policy.net, pcfg, s[:, :l])
+    send, bins = rl.sample_action(key_a, send_l, hor_l)
+    reward = 1.0 - send[..., 0].astype(jnp.float32)
+    cost = (1.0 - send[..., 0].astype(jnp.float32)) * s[:, :l, 0]
+    return cppo.Segment(s[:, :l], send, bins, reward, cost, s[:, l])
+
+
+def test_constrained_learner_on_a_probe_problem(constraint="cvar"):
+    lcfg = LearnConfig(gamma=0.9, gamma_c=0.1, cvar_steps=100, cvar_step_size=0.01, init_send_prob=0.99, constraint_margin=0.1,
+                       constraint=constraint, lr_actor=3e-3, lr_reward_critic=3e-3, lr_cost_critic=3e-3,
+                       update_epochs=2, entropy_coef=0.0, lagrange_lr=0.05, horizon_bins=2, hidden=16,
+                       max_grad_norm=1.0)
+    pcfg = rl.PolicyConfig(state_dim=1, num_joints=1, num_bins=2, hidden=(16, 16), branch_hidden=16)
+    bounds = rl.MinMax(jnp.zeros(1), jnp.ones(1))
+    hyper = cppo.Hyper.of(lcfg)
+    key = jax.random.key(0)
+    st = cppo.TrainState(cppo.init_policy(key, pcfg, bounds, lcfg.init_send_prob),
+                         *[cppo._small_head(rl.value_init(k, 1, (16, 16))) for k in jax.random.split(key, 2)],
+                         None, None, None, jnp.zeros(()), jnp.zeros(()), key, jnp.zeros((), jnp.int32))
+    opt = cppo._adam(1.0, 1.0)
+    st = st._replace(opt_policy=opt.init(st.policy.net), opt_r=opt.init(st.critic_r), opt_c=opt.init(st.critic_c))
+
+    @jax.jit
+    def step(st, k):
+        seg = _probe_segment(pcfg, st.policy, k)
+        st, m = cppo.update_step(lcfg, pcfg, hyper, st, seg)
+        return st, (m, jnp.mean(seg.reward))
+
+    def measure(policy, k):
+        seg = _probe_segment(pcfg, policy, k, e=256, l=200)
+        q_c = cppo.cost_returns(seg.cost, lcfg.gamma, 1, drop_tail=50)
+        stat = rl.cvar_sorted(q_c, lcfg.cvar_tail) if constraint == "cvar" else jnp.mean(q_c)
+        return float(jnp.mean(seg.reward)), float(stat)
+
+    budget = lcfg.gamma_c / (1 - lcfg.gamma)
+    r0, cvar0 = measure(st.policy, jax.random.key(99))
+    assert cvar0 <= budget and r0 < 0.05  # feasible, wasteful start
+    for k in jax.random.split(jax.random.key(1), 300):
+        st, _ = step(st, k)
+    r1, cvar1 = measure(st.policy, jax.random.key(100))
+    assert cvar1 <= budget, (r1, cvar1, budget)
+    assert r1 > r0 + 0.3, (r0, r1)  # the optimum is 0.5
+    # the policy learned *where* to send: almost always at s = 1, rarely at s = 0
+    p = jax.nn.sigmoid(rl.policy_apply(st.policy.net, pcfg, jnp.array([[0.0], [1.0]]))[0][:, 0])
+    assert p[1] > 0.95 and p[0] < 0.5, p
+
+
+# --- the learner on the pipeline ---------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = load_config(None, TINY)
+    learner, pred = cppo.make_learner(cfg)
+    return cfg, learner, pred
+
+
+def test_recomputed_states_are_those_the_policy_acted_on(tiny):
+    """collect() recomputes each decision's state after the rollout; the actions the scheduler sampled
+    inside the rollout must be exactly what the policy gives on those states with the slot's key."""
+    cfg, _, pred = tiny
+    cfg = cfg.replace(learn=dataclasses.replace(cfg.learn, feature_since_last=True, feature_deviation=True,
+                                                init_send_prob=0.05))
+    learner, pred = cppo.make_learner(cfg)
+    q = cppo._trajectories(cfg, jax.random.key(3), 2)
+    bounds = cppo.fit_bounds(learner, q)
+    st = cppo.init_state(learner, jax.random.key(4), bounds)
+    from xsys_jax import pipeline as P
+
+    ep = P.EpisodeParams(P.system_params(cfg.system), st.policy, pred)
+    keys = jax.random.split(jax.random.key(5), 2)
+    carry = jax.vmap(lambda qe: P.init_carry(learner.pipe, ep, qe[0]))(q)
+    start = jnp.asarray(learner.segment, jnp.int32)
+    for j in range(2):  # two segments, so the scheduler state carries across a segment boundary
+        carry, seg, out = jax.jit(lambda c, s: cppo.collect(learner, st.policy, ep, keys, q, c, s))(carry, start * j)
+    t = j * learner.segment + np.arange(learner.segment)
+    pol_keys = jax.vmap(lambda k: jax.vmap(lambda tt: network.noise(k, tt, 5).key)(jnp.asarray(t)))(keys)
+    send_l, hor_l = rl.policy_apply(st.policy.net, learner.pcfg, seg.states)
+    resend, rebins = jax.vmap(jax.vmap(rl.sample_action))(pol_keys, send_l, hor_l)
+    assert np.asarray(seg.send).any() and not np.asarray(seg.send).all()
+    np.testing.assert_array_equal(np.asarray(resend), np.asarray(seg.send))
+    np.testing.assert_array_equal(np.asarray(rebins), np.asarray(seg.bins))
+    np.testing.assert_allclose(np.asarray(seg.cost), np.asarray(out.e), rtol=1e-6)
+
+
+def test_training_is_deterministic_and_logged(tiny, tmp_path):
+    cfg, *_ = tiny
+    a = cppo.train(cfg, tmp_path / "a", "cppo", progress=False)
+    b = cppo.train(cfg, tmp_path / "b", "cppo", progress=False)
+    ra, rb = logs.read_run(tmp_path / "a/cppo/seed1.mcap"), logs.read_run(tmp_path / "b/cppo/seed1.mcap")
+    ta, tb = ra.table("/train"), rb.table("/train")
+    assert len(ta["episode"]) == cfg.learn.episodes // cfg.learn.parallel_episodes * 5  # updates
+    for k in ("packet_rate_hz", "mean_error", "cvar", "v", "loss_policy"):
+        np.testing.assert_array_equal(ta[k], tb[k])
+    assert a["eval"] == b["eval"]
+    # the two seeds differ
+    r0 = logs.read_run(tmp_path / "a/cppo/seed0.mcap").table("/train")
+    assert not np.array_equal(r0["packet_rate_hz"], ta["packet_rate_hz"])
+    # episodes of experience advance to the configured total; the budget is Gamma_c / (1 - gamma)
+    assert ta["episode"][-1] == pytest.approx(cfg.learn.episodes)
+    assert ta["cvar_threshold"][0] == pytest.approx(cfg.learn.gamma_c / (1 - cfg.learn.gamma))
+    pol, cfg2 = cppo.load_policy(tmp_path / "a/cppo/seed1_policy.npz")
+    assert cfg2 == cfg and pol.bounds.lo.shape == (35,)
+
+
+def test_policy_checkpoint_round_trip(tiny, tmp_path):
+    cfg, learner, _ = tiny
+    bounds = rl.MinMax(jnp.arange(35.0), jnp.arange(35.0) + 2.0)
+    pol = cppo.init_policy(jax.random.key(7), learner.pcfg, bounds, 0.3)
+    path = cppo.save_policy(tmp_path / "p.npz", pol, cfg, {"note": "x"})
+    back, cfg2 = cppo.load_policy(path)
+    assert cfg2 == cfg
+    for x, y in zip(jax.tree_util.tree_leaves(pol), jax.tree_util.tree_leaves(back)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    p_send = jax.nn.sigmoid(rl.policy_apply(back.net, learner.pcfg, jnp.full((35,), 0.5))[0])
+    np.testing.assert_allclose(np.asarray(p_send), 0.3, atol=0.02)  # the initial send probability
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(Exception, match="bad.npz"):
+        cppo.load_policy(tmp_path / "bad.npz")

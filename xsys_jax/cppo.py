@@ -1,0 +1,811 @@
+"""C-PPO (paper section III, Algorithm 1; DESIGN.md section 4): the learned scheduler and its training.
+
+The policy is one more :class:`xsys_jax.scheduling.Scheduler`: at every decision slot it reads the state
+``s_t = {tau(t), J(tau(t))}`` of the scheduled joints (min-max normalised to (0, 1) with bounds fitted on
+training trajectories and stored with the policy; optional extra features behind flags), samples each
+joint's send bit and horizon bin from :func:`xsys_jax.rl.policy_apply` and hands the pipeline an
+:class:`~xsys_jax.scheduling.Action`.
+
+Training, per seed (everything below is one pure function, jitted once and ``vmap``ped over seeds):
+
+* a **round** draws ``parallel_episodes`` fresh trajectories of the real arm and rolls them out through
+  the pipeline in ``episode_ms / segment_ms`` segments; after each segment comes one **update**;
+* an update recomputes the states the policy saw, the critics' values and the behaviour policy's
+  log-probabilities, GAE of reward and cost (one :func:`xsys_jax.rl.gae` for both), the cost returns
+  ``Q_c`` and their CVaR by Rockafellar-Uryasev (``K`` subgradient steps on ``v`` from its previous
+  value, :func:`xsys_jax.rl.cvar_update`), then ``update_epochs`` passes of minibatches of PPO: the CRPO
+  switch (reward objective while the constrained statistic is within ``Gamma_c / (1 - gamma)``, else
+  the cost objective), or PPO-Lagrangian, or unconstrained PPO;
+* the Python loop around the jitted round logs one ``/train`` message per update to each seed's MCAP and
+  draws the progress bar.
+
+The critics predict in per-slot units: ``V = (1 / (1 - gamma)) net(s)``, so their targets are O(1)
+for both reward (in [0, 1] per slot) and cost.
+
+Transitions are the decision slots (``system.decide_every``); with ``decide_every > 1`` the reward and
+the cost of a transition are the means over its slots. The states of a segment depend only on the real
+arm (and, for the extra features, on the sends), so they are recomputed after the rollout rather than
+carried through it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import sys
+import time
+import zipfile
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from xsys_jax import kinematics, kpi, logs, optim, pipeline as P, rl, scheduling, twin
+from xsys_jax.config import Config, ConfigError, LearnConfig, SystemConfig, to_dict
+from xsys_jax.trajectories import sources
+
+__all__ = [
+    "VARIANTS",
+    "variant_config",
+    "Hyper",
+    "PolicyParams",
+    "SchedState",
+    "TrainState",
+    "Learner",
+    "policy_config",
+    "state_features",
+    "policy_scheduler",
+    "make_learner",
+    "train",
+    "save_policy",
+    "load_policy",
+]
+
+VARIANTS: dict[str, dict[str, Any]] = {
+    "cppo": {},
+    "w2b": {"two_branch": False},
+    "wjm": {"use_jacobian": False},
+    "wcvar": {"constraint": "mean"},
+    "wdk": {"two_branch": False, "use_jacobian": False, "constraint": "mean"},
+    "ppo_lagrangian": {"algorithm": "lagrangian"},
+    "ppo": {"algorithm": "ppo"},
+}
+"""The paper's ablations (section IV-B) and the peers, as changes to :class:`LearnConfig`."""
+
+
+def variant_config(cfg: Config, name: str) -> Config:
+    """``cfg`` with the learner changes of variant ``name`` (one of :data:`VARIANTS`)."""
+    if name not in VARIANTS:
+        raise ConfigError(f"unknown variant {name!r}; known: {', '.join(VARIANTS)}")
+    return cfg.replace(learn=dataclasses.replace(cfg.learn, **VARIANTS[name]))
+
+
+# ----------------------------------------------------------------------------------------- the policy
+
+
+class Hyper(NamedTuple):
+    """The continuous hyperparameters, array leaves that may be ``vmap``ped (float32 scalars).
+
+    Attributes: gamma_c (per-slot error budget); beta (step of v); lr_actor, lr_reward_critic,
+    lr_cost_critic; entropy_coef; lagrange_lr."""
+
+    gamma_c: jax.Array
+    beta: jax.Array
+    lr_actor: jax.Array
+    lr_reward_critic: jax.Array
+    lr_cost_critic: jax.Array
+    entropy_coef: jax.Array
+    lagrange_lr: jax.Array
+
+    @staticmethod
+    def of(lcfg: LearnConfig) -> "Hyper":
+        f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+        return Hyper(f(lcfg.gamma_c), f(lcfg.cvar_step_size), f(lcfg.lr_actor), f(lcfg.lr_reward_critic),
+                     f(lcfg.lr_cost_critic), f(lcfg.entropy_coef), f(lcfg.lagrange_lr))
+
+
+class PolicyParams(NamedTuple):
+    """The scheduler's parameters. Attributes: net (:func:`rl.policy_init` pytree); bounds
+    (:class:`rl.MinMax` of the base state, ``[I]`` angles then ``[6 I]`` Jacobian entries if used)."""
+
+    net: Any
+    bounds: rl.MinMax
+
+
+class SchedState(NamedTuple):
+    """The policy scheduler's state per episode. Attributes: last_slot ``[I]`` int32, the slot of each
+    joint's last packet (-1: none yet); last_value ``[I]`` (rad), its value (the initial pose if none)."""
+
+    last_slot: jax.Array
+    last_value: jax.Array
+
+
+def base_dim(num_joints: int, use_jacobian: bool) -> int:
+    return num_joints * (7 if use_jacobian else 1)
+
+
+def state_dim(lcfg: LearnConfig, num_joints: int) -> int:
+    extra = num_joints * (int(lcfg.feature_since_last) + int(lcfg.feature_deviation))
+    return base_dim(num_joints, lcfg.use_jacobian) + extra
+
+
+def policy_config(lcfg: LearnConfig, scfg: SystemConfig) -> rl.PolicyConfig:
+    h = lcfg.hidden
+    return rl.PolicyConfig(state_dim=state_dim(lcfg, scfg.num_joints), num_joints=scfg.num_joints,
+                           num_bins=lcfg.horizon_bins, hidden=(h, h), branch_hidden=h, two_branch=lcfg.two_branch)
+
+
+def raw_state(q: jax.Array, jac: Any, num_joints: int, use_jacobian: bool) -> jax.Array:
+    """The un-normalised base state ``[..., D_base]``: ``q [..., 7]`` -> joints 1..I, then the Jacobian's
+    columns of those joints ``jac [..., 6, 7]`` (row-major ``6 x I``)."""
+    parts = [q[..., :num_joints]]
+    if use_jacobian:
+        parts.append(jac[..., :, :num_joints].reshape(jac.shape[:-2] + (6 * num_joints,)))
+    return jnp.concatenate(parts, axis=-1).astype(jnp.float32)
+
+
+def state_features(lcfg: LearnConfig, h: int, bounds: rl.MinMax, q: jax.Array, jac: Any, t: jax.Array,
+                   st: SchedState) -> jax.Array:
+    """The policy's input ``[..., D]`` in (0, 1): the min-max normalised base state, then (flags) the
+    slots since each joint's last packet over ``H`` (1 when none, clipped) and each joint's deviation
+    from its last sent value, ``0.5 + 0.5 clip(dev / scale, -1, 1)``."""
+    n_j = st.last_slot.shape[-1]
+    parts = [rl.minmax_apply(bounds, raw_state(q, jac, n_j, lcfg.use_jacobian))]
+    if lcfg.feature_since_last:
+        age = (t[..., None] - st.last_slot).astype(jnp.float32) / float(h)
+        parts.append(jnp.where(st.last_slot < 0, 1.0, jnp.clip(age, 0.0, 1.0)))
+    if lcfg.feature_deviation:
+        dev = (q[..., :n_j] - st.last_value) / lcfg.deviation_scale_rad
+        parts.append(0.5 + 0.5 * jnp.clip(dev, -1.0, 1.0))
+    return jnp.concatenate(parts, axis=-1)
+
+
+def _advance(st: SchedState, send: jax.Array, t: jax.Array, q: jax.Array) -> SchedState:
+    n_j = st.last_slot.shape[-1]
+    tt = jnp.broadcast_to(t.astype(jnp.int32)[..., None], send.shape)
+    return SchedState(jnp.where(send, tt, st.last_slot), jnp.where(send, q[..., :n_j].astype(jnp.float32), st.last_value))
+
+
+@functools.lru_cache(maxsize=None)
+def policy_scheduler(lcfg: LearnConfig, scfg: SystemConfig, greedy: bool = False) -> scheduling.Scheduler:
+    """The policy as a :class:`~xsys_jax.scheduling.Scheduler` (params: :class:`PolicyParams`). With
+    ``greedy`` it sends where ``p > 0.5`` and takes the most likely horizon bin instead of sampling.
+    Cached, so that equal configs give the same (hashable) pipeline and the compiled program is reused."""
+    pcfg = policy_config(lcfg, scfg)
+    n_j, h = scfg.num_joints, scfg.h
+
+    def init(params: PolicyParams, q0):
+        return SchedState(jnp.full((n_j,), -1, jnp.int32), q0[:n_j].astype(jnp.float32))
+
+    def act(params: PolicyParams, st: SchedState, obs: scheduling.Observation, key):
+        s = state_features(lcfg, h, params.bounds, obs.q, obs.jac, obs.t, st)
+        send_logits, horizon_logits = rl.policy_apply(params.net, pcfg, s)
+        if greedy:
+            send, b = send_logits > 0, jnp.argmax(horizon_logits, axis=-1).astype(jnp.int32)
+        else:
+            send, b = rl.sample_action(key, send_logits, horizon_logits)
+        action = scheduling.Action(send, rl.bin_to_horizon(b, pcfg.num_bins, h))
+        return action, _advance(st, send, obs.t, obs.q)
+
+    return scheduling.Scheduler("cppo_greedy" if greedy else "cppo", init, act)
+
+
+def init_policy(key: jax.Array, pcfg: rl.PolicyConfig, bounds: rl.MinMax, send_prob: float) -> PolicyParams:
+    """Fresh policy params; the send logits' bias is set so that the untrained policy sends with
+    probability ``send_prob`` (the output kernel is near zero)."""
+    net = rl.policy_init(key, pcfg)
+    logit = math.log(send_prob / (1.0 - send_prob))
+    if pcfg.two_branch:
+        net["send"][-1]["b"] = jnp.full_like(net["send"][-1]["b"], logit)
+    else:
+        b = net["mlp"][-1]["b"]
+        net["mlp"][-1]["b"] = b.at[: pcfg.num_joints].set(logit)
+    return PolicyParams(net, bounds)
+
+
+# ------------------------------------------------------------------------------------------- learning
+
+
+class TrainState(NamedTuple):
+    """One seed's learner. Attributes: policy (:class:`PolicyParams`); critic_r, critic_c (value nets);
+    opt_policy, opt_r, opt_c (Adam states); v (the CVaR threshold, []); lam (the Lagrange multiplier,
+    []); key; updates (int32 [], updates done)."""
+
+    policy: PolicyParams
+    critic_r: Any
+    critic_c: Any
+    opt_policy: Any
+    opt_r: Any
+    opt_c: Any
+    v: jax.Array
+    lam: jax.Array
+    key: jax.Array
+    updates: jax.Array
+
+
+class Segment(NamedTuple):
+    """One segment's transitions of ``E`` episodes and ``L`` decisions. Attributes: states ``[E, L, D]``;
+    send ``[E, L, I]`` bool; bins ``[E, L, I]`` int32; reward, cost ``[E, L]``; boot ``[E, D]`` (the
+    state after the segment)."""
+
+    states: jax.Array
+    send: jax.Array
+    bins: jax.Array
+    reward: jax.Array
+    cost: jax.Array
+    boot: jax.Array
+
+
+class RoundCarry(NamedTuple):
+    """The carry of a round's scan over segments. Attributes: state (:class:`TrainState`); episodes
+    (:class:`pipeline.Carry`, batched ``[E]``)."""
+
+    state: TrainState
+    episodes: P.Carry
+
+
+@dataclasses.dataclass(frozen=True)
+class Learner:
+    """Everything static of a training run (hashable): the config, the pipeline, the policy's shape.
+
+    Attributes: cfg; pipe (:class:`pipeline.Pipeline`, the policy as its scheduler); pcfg
+    (:class:`rl.PolicyConfig`); segment (slots per segment); backend (kinematics)."""
+
+    cfg: Config
+    pipe: P.Pipeline
+    pcfg: rl.PolicyConfig
+    segment: int
+    backend: str
+
+    @property
+    def lcfg(self) -> LearnConfig:
+        return self.cfg.learn
+
+    @property
+    def num_segments(self) -> int:
+        return self.pipe.num_slots // self.segment
+
+    @property
+    def decisions(self) -> int:
+        return self.segment // self.cfg.system.decide_every
+
+
+def _predictor(lcfg: LearnConfig):
+    if lcfg.predictor == "attention":
+        from xsys_jax.train_predictor import load_predictor
+
+        return load_predictor()
+    return lcfg.predictor, ()
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_predictor(lcfg_predictor: str):
+    return _predictor(dataclasses.replace(LearnConfig(), predictor=lcfg_predictor))
+
+
+def make_learner(cfg: Config) -> tuple[Learner, Any]:
+    """``(Learner, predictor params)`` for a config."""
+    scfg, lcfg = cfg.system, cfg.learn
+    seg = scfg.slots(lcfg.segment_ms)
+    if seg % scfg.decide_every:
+        raise ConfigError(f"learn.segment_ms={lcfg.segment_ms}: a segment must hold a whole number of decisions "
+                          f"(system.decide_every={scfg.decide_every})")
+    predictor, pred_params = _cached_predictor(lcfg.predictor)
+    backend = kinematics.default_backend() if cfg.kinematics_backend == "auto" else cfg.kinematics_backend
+    pipe = P.Pipeline.build(scfg, predictor=predictor, scheduler=policy_scheduler(lcfg, scfg), backend=backend)
+    return Learner(cfg, pipe, policy_config(lcfg, scfg), seg, backend), pred_params
+
+
+def _adam(lr, max_norm: float):
+    return optim.adam_with_clipping(lr, max_norm)
+
+
+def fit_bounds(learner: Learner, q: jax.Array) -> rl.MinMax:
+    """Min-max bounds of the base state over trajectories ``q [..., T, 7]`` (every 10th slot)."""
+    lcfg, n_j = learner.lcfg, learner.cfg.system.num_joints
+    sub = q[..., ::10, :]
+    kin = kinematics.along_trajectory(sub, backend=learner.backend, with_jacobian=lcfg.use_jacobian)
+    return rl.minmax_fit(raw_state(sub, kin.jac, n_j, lcfg.use_jacobian))
+
+
+def _small_head(critic, scale: float = 0.01):
+    last = dict(critic["mlp"][-1])
+    last["w"] = last["w"] * scale
+    return {"mlp": critic["mlp"][:-1] + [last]}
+
+
+def init_state(learner: Learner, key: jax.Array, bounds: rl.MinMax) -> TrainState:
+    """A fresh learner for one seed (``key``)."""
+    lcfg = learner.lcfg
+    key_pi, key_r, key_c, key_run = jax.random.split(key, 4)
+    policy = init_policy(key_pi, learner.pcfg, bounds, lcfg.init_send_prob)
+    hidden = (lcfg.hidden, lcfg.hidden)
+    # The critics' outputs are scaled by 1 / (1 - gamma): start them near zero, or an untrained critic's
+    # O(1) outputs would become O(100) values and swamp the GAE returns (and the CVaR of Q_c) at first.
+    critic_r, critic_c = (_small_head(rl.value_init(k, learner.pcfg.state_dim, hidden)) for k in (key_r, key_c))
+    opt = _adam(1.0, lcfg.max_grad_norm)  # the state does not depend on the learning rate
+    return TrainState(policy, critic_r, critic_c, opt.init(policy.net), opt.init(critic_r), opt.init(critic_c),
+                      jnp.zeros((), jnp.float32), jnp.zeros((), jnp.float32), key_run, jnp.zeros((), jnp.int32))
+
+
+def _segment_inputs(learner: Learner, q: jax.Array, start: jax.Array) -> tuple[P.SlotInput, jax.Array, Any]:
+    """Slot inputs of one segment of one episode ``q [T, 7]`` from slot ``start`` (traced), and the state
+    inputs of the slot after it (``q [7]``, ``jac [6, 7]`` or ``()``; the last slot for the last segment)."""
+    pipe, n = learner.pipe, learner.segment
+    idx = jnp.minimum(start + jnp.arange(n + 1), pipe.num_slots - 1)
+    qs = q[idx]
+    kin = kinematics.along_trajectory(qs, backend=learner.backend, with_jacobian=learner.lcfg.use_jacobian)
+    mask = jnp.asarray(twin.refresh_mask(pipe.cfg, pipe.num_slots))
+    jac = kin.jac[:n] if kin.jac is not None else ()
+    inputs = P.SlotInput(start + jnp.arange(n, dtype=jnp.int32), mask[idx[:n]], qs[:n], kin.pos[:n], kin.quat[:n], jac)
+    return inputs, qs[n], (kin.jac[n] if kin.jac is not None else ())
+
+
+def _decision_view(learner: Learner, x: jax.Array) -> jax.Array:
+    """``[E, L_slots, ...]`` -> the decision slots ``[E, L, ...]``."""
+    return x[:, :: learner.cfg.system.decide_every]
+
+
+def _block_mean(learner: Learner, x: jax.Array) -> jax.Array:
+    """``[E, L_slots]`` -> per-decision means ``[E, L]``."""
+    d = learner.cfg.system.decide_every
+    return x.reshape(x.shape[0], -1, d).mean(axis=-1)
+
+
+def collect(learner: Learner, policy: PolicyParams, eparams: P.EpisodeParams, keys: jax.Array, q: jax.Array,
+            carry: P.Carry, start: jax.Array) -> tuple[P.Carry, Segment, P.SlotOutput]:
+    """Roll ``E`` episodes through one segment: ``keys [E]``, ``q [E, T, 7]``, ``carry`` batched ``[E]``.
+    Returns the new carry, the :class:`Segment` of transitions and the raw per-slot outputs ``[E, L]``."""
+    lcfg, scfg = learner.lcfg, learner.cfg.system
+    h = scfg.h
+    eparams = eparams._replace(scheduler=policy)
+
+    def one(key, qe, c):
+        inputs, q_next, jac_next = _segment_inputs(learner, qe, start)
+        sched0 = c.sched
+        c, out = P.rollout(learner.pipe, eparams, key, qe[0], c, inputs)
+        # The scheduler states before each decision, recomputed from the sends.
+        dec_t = inputs.t[:: scfg.decide_every]
+        dec_q = inputs.q[:: scfg.decide_every]
+        dec_send = out.send[:: scfg.decide_every]
+
+        def before(st, xs):
+            t, qq, send = xs
+            return _advance(st, send, t, qq), st
+
+        st_end, sts = jax.lax.scan(before, sched0, (dec_t, dec_q, dec_send))
+        dec_jac = inputs.jac[:: scfg.decide_every] if lcfg.use_jacobian else None
+        states = state_features(lcfg, h, policy.bounds, dec_q, dec_jac, dec_t, sts)
+        t_next = start + learner.segment
+        boot = state_features(lcfg, h, policy.bounds, q_next, jac_next if lcfg.use_jacobian else None, t_next, st_end)
+        bins = rl.horizon_to_bin(out.horizon[:: scfg.decide_every], learner.pcfg.num_bins, h)
+        return c, (states, dec_send, bins, boot), out
+
+    carry, (states, send, bins, boot), out = jax.vmap(one)(keys, q, carry)
+    seg = Segment(states, send, bins, _block_mean(learner, out.r), _block_mean(learner, out.e), boot)
+    return carry, seg, out
+
+
+class UpdateMetrics(NamedTuple):
+    """Per update (scalars): cvar (of the cost returns, at the new v); mean_cost_return; v; lam;
+    constraint_ok (1: the statistic within the budget); loss_policy, loss_reward_critic,
+    loss_cost_critic, entropy, approx_kl, clip_frac (means over minibatches)."""
+
+    cvar: jax.Array
+    mean_cost_return: jax.Array
+    v: jax.Array
+    lam: jax.Array
+    constraint_ok: jax.Array
+    loss_policy: jax.Array
+    loss_reward_critic: jax.Array
+    loss_cost_critic: jax.Array
+    entropy: jax.Array
+    approx_kl: jax.Array
+    clip_frac: jax.Array
+
+
+def update(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment) -> tuple[TrainState, UpdateMetrics]:
+    """One update of Algorithm 1 on a segment's transitions (``E x L`` of them)."""
+    return update_step(learner.lcfg, learner.pcfg, hyper, state, seg)
+
+
+def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: TrainState,
+                seg: Segment) -> tuple[TrainState, UpdateMetrics]:
+    """:func:`update` on any batch of transitions (the learner needs no pipeline: the probe tests use it)."""
+    gamma = lcfg.gamma
+    scale = 1.0 / (1.0 - gamma)
+    e, l = seg.reward.shape
+
+    values_r = rl.value_apply(state.critic_r, seg.states) * scale  # [E, L]
+    values_c = rl.value_apply(state.critic_c, seg.states) * scale
+    boot_r = rl.value_apply(state.critic_r, seg.boot) * scale
+    boot_c = rl.value_apply(state.critic_c, seg.boot) * scale
+    adv_r, ret_r = rl.gae(seg.reward.T, values_r.T, boot_r, gamma, lcfg.gae_lambda)  # [L, E]
+    adv_c, ret_c = rl.gae(seg.cost.T, values_c.T, boot_c, gamma, lcfg.gae_lambda)
+    q_c = ret_c.reshape(-1)
+    alpha = lcfg.cvar_tail
+    v, cvar = rl.cvar_update(state.v, q_c, alpha, hyper.beta, lcfg.cvar_steps)
+    budget = hyper.gamma_c / (1.0 - gamma)
+    target = budget * (1.0 - lcfg.constraint_margin)
+    statistic = cvar if lcfg.constraint == "cvar" else jnp.mean(q_c)
+
+    flat = lambda x: x.reshape((e * l,) + x.shape[2:])  # noqa: E731  [E, L, ...] -> [N, ...]
+    states, send, bins = flat(seg.states), flat(seg.send), flat(seg.bins)
+    adv_r, adv_c = adv_r.T.reshape(-1), adv_c.T.reshape(-1)
+    tgt_r, tgt_c = ret_r.T.reshape(-1) / scale, ret_c.T.reshape(-1) / scale
+    send_l, hor_l = rl.policy_apply(state.policy.net, pcfg, states)
+    logp_old = rl.action_log_prob(send_l, hor_l, send, bins)
+
+    n = e * l
+    mb = min(lcfg.minibatch, n)
+    n_mb = n // mb
+    opt_pi = _adam(hyper.lr_actor, lcfg.max_grad_norm)
+    opt_r = _adam(hyper.lr_reward_critic, lcfg.max_grad_norm)
+    opt_c = _adam(hyper.lr_cost_critic, lcfg.max_grad_norm)
+    lam = state.lam
+
+    def policy_loss(net, idx):
+        s_l, h_l = rl.policy_apply(net, pcfg, states[idx])
+        logp = rl.action_log_prob(s_l, h_l, send[idx], bins[idx])
+        a_r, a_c = rl.normalise(adv_r[idx]), rl.normalise(adv_c[idx])
+        if lcfg.algorithm == "cppo":
+            loss, m = rl.crpo_policy_loss(logp, logp_old[idx], a_r, a_c, statistic, target, lcfg.clip_eps)
+        elif lcfg.algorithm == "lagrangian":
+            loss, m = rl.lagrangian_policy_loss(logp, logp_old[idx], a_r, a_c, lam, lcfg.clip_eps)
+        else:
+            loss = -rl.ppo_surrogate(logp, logp_old[idx], a_r, lcfg.clip_eps)
+            m = rl._ratio_metrics(logp, logp_old[idx], lcfg.clip_eps)
+        ent = jnp.mean(rl.action_entropy(s_l, h_l))
+        return loss - hyper.entropy_coef * ent, (ent, m["approx_kl"], m["clip_frac"])
+
+    def critic_loss(net, idx, target):
+        return rl.value_loss(rl.value_apply(net, states[idx]), target[idx])
+
+    def minibatch(st: TrainState, idx):
+        (lp, (ent, kl, cf)), g_pi = jax.value_and_grad(policy_loss, has_aux=True)(st.policy.net, idx)
+        lr_, g_r = jax.value_and_grad(critic_loss)(st.critic_r, idx, tgt_r)
+        lc_, g_c = jax.value_and_grad(critic_loss)(st.critic_c, idx, tgt_c)
+        u_pi, o_pi = opt_pi.update(g_pi, st.opt_policy, st.policy.net)
+        u_r, o_r = opt_r.update(g_r, st.opt_r, st.critic_r)
+        u_c, o_c = opt_c.update(g_c, st.opt_c, st.critic_c)
+        st = st._replace(policy=st.policy._replace(net=optim.apply_updates(st.policy.net, u_pi)),
+                         critic_r=optim.apply_updates(st.critic_r, u_r), critic_c=optim.apply_updates(st.critic_c, u_c),
+                         opt_policy=o_pi, opt_r=o_r, opt_c=o_c)
+        return st, jnp.stack([lp, lr_, lc_, ent, kl, cf])
+
+    def epoch(st: TrainState, key):
+        order = jax.random.permutation(key, n)[: n_mb * mb].reshape(n_mb, mb)
+        return jax.lax.scan(minibatch, st, order)
+
+    key, key_epochs = jax.random.split(state.key)
+    state, ms = jax.lax.scan(epoch, state._replace(key=key), jax.random.split(key_epochs, lcfg.update_epochs))
+    ms = jnp.mean(ms.reshape(-1, 6), axis=0)
+    if lcfg.algorithm == "lagrangian":
+        lam = rl.lagrange_update(state.lam, statistic, target, hyper.lagrange_lr)
+    ok = statistic <= budget
+    state = state._replace(v=v, lam=lam, updates=state.updates + 1)
+    return state, UpdateMetrics(cvar, jnp.mean(q_c), v, lam, ok.astype(jnp.float32), ms[0], ms[1], ms[2], ms[3],
+                                ms[4], ms[5])
+
+
+class RoundMetrics(NamedTuple):
+    """A round's metrics. Attributes: update (:class:`UpdateMetrics`, ``[S]`` per segment); packet_rate_hz,
+    mean_error, error_cvar ``[E]`` per episode (error_cvar: CVaR_0.95 of e(t) over the episode's slots);
+    segment_packet_rate_hz, segment_mean_error ``[S]`` (means over episodes); mean_horizon ``[I]``."""
+
+    update: UpdateMetrics
+    packet_rate_hz: jax.Array
+    mean_error: jax.Array
+    error_cvar: jax.Array
+    segment_packet_rate_hz: jax.Array
+    segment_mean_error: jax.Array
+    mean_horizon: jax.Array
+
+
+def run_round(learner: Learner, hyper: Hyper, eparams: P.EpisodeParams, state: TrainState, q: jax.Array,
+              learn: bool = True) -> tuple[TrainState, RoundMetrics]:
+    """One round for one seed: ``q [E, T, 7]`` episodes, rolled out segment by segment, with an update
+    after each segment when ``learn`` (else the policy is only evaluated)."""
+    state, metrics, _ = _round(learner, hyper, eparams, state, q, learn)
+    return state, metrics
+
+
+def _round(learner: Learner, hyper: Hyper, eparams: P.EpisodeParams, state: TrainState, q: jax.Array,
+           learn: bool) -> tuple[TrainState, RoundMetrics, jax.Array]:
+    e_n = q.shape[0]
+    key, key_ep = jax.random.split(state.key)
+    state = state._replace(key=key)
+    keys = jax.random.split(key_ep, e_n)
+    eparams_pi = eparams._replace(scheduler=state.policy)
+    carry = jax.vmap(lambda qe: P.init_carry(learner.pipe, eparams_pi, qe[0]))(q)
+    seg_s = learner.segment * learner.pipe.slot_s
+
+    def body(rc: RoundCarry, j):
+        start = (j * learner.segment).astype(jnp.int32)
+        ep_carry, seg, out = collect(learner, rc.state.policy, eparams, keys, q, rc.episodes, start)
+        if learn:
+            st, um = update(learner, hyper, rc.state, seg)
+        else:
+            st, um = rc.state, jax.tree_util.tree_map(lambda _: jnp.zeros((), jnp.float32),
+                                                      UpdateMetrics(*([0.0] * len(UpdateMetrics._fields))))
+        rate = jnp.mean(jnp.sum(out.send, axis=(1, 2)).astype(jnp.float32)) / seg_s
+        ys = (um, rate, jnp.mean(out.e), out.e, jnp.mean(out.horizon.astype(jnp.float32), axis=(0, 1)))
+        return RoundCarry(st, ep_carry), ys
+
+    rc, (um, rates, errs, e_all, hor) = jax.lax.scan(body, RoundCarry(state, carry), jnp.arange(learner.num_segments))
+    errors = jnp.moveaxis(e_all, 0, 1).reshape(e_n, -1)  # [E, T]
+    packets = jnp.sum(rc.episodes.packets, axis=-1).astype(jnp.float32)
+    seconds = learner.pipe.num_slots * learner.pipe.slot_s
+    level = learner.lcfg.cvar_level
+    metrics = RoundMetrics(um, packets / seconds, jnp.mean(errors, axis=-1), kpi.cvar(errors, level), rates, errs,
+                           jnp.mean(hor, axis=0))
+    return rc.state, metrics, errors
+
+
+# ------------------------------------------------------------------------------------------ the driver
+
+
+@functools.lru_cache(maxsize=16)
+def _round_program(learner: Learner):
+    """The compiled round, vmapped over seeds (``hyper``, ``state``, ``q`` batched; cached per learner)."""
+    return jax.jit(jax.vmap(functools.partial(run_round, learner), in_axes=(0, None, 0, 0)))
+
+
+@functools.lru_cache(maxsize=16)
+def _eval_program(learner: Learner):
+    return jax.jit(jax.vmap(functools.partial(_eval_round, learner), in_axes=(0, None, 0, 0)))
+
+
+def _trajectories(cfg: Config, key: jax.Array, batch: int) -> jax.Array:
+    return sources.episodes(cfg, key, batch).q.astype(jnp.float32)
+
+
+def save_policy(path: str | Path, policy: PolicyParams, cfg: Config, meta: dict | None = None) -> Path:
+    """One ``.npz``: the policy's leaves with their key paths, the bounds and the full config as JSON;
+    written to a temporary file and renamed."""
+    path = Path(path)
+    flat, _ = jax.tree_util.tree_flatten_with_path(policy)
+    arrays = {f"leaf_{i:04d}": np.asarray(v) for i, (_, v) in enumerate(flat)}
+    arrays["paths"] = np.array(json.dumps([jax.tree_util.keystr(k) for k, _ in flat]))
+    arrays["config"] = np.array(json.dumps(to_dict(cfg), sort_keys=True))
+    arrays["meta"] = np.array(json.dumps(meta or {}, sort_keys=True))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
+    return path
+
+
+def load_policy(path: str | Path) -> tuple[PolicyParams, Config]:
+    """Read a :func:`save_policy` file back: ``(PolicyParams, Config)``."""
+    from xsys_jax.config import Config as C
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"policy checkpoint {path} does not exist")
+    try:
+        data = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path} is not a policy checkpoint ({e})") from None
+    with data:
+        if "paths" not in data.files or "config" not in data.files:
+            raise ValueError(f"{path} is not a policy checkpoint (keys {data.files})")
+        cfg = _config_from_dict(json.loads(str(data["config"])))
+        paths = json.loads(str(data["paths"]))
+        leaves = [jnp.asarray(data[f"leaf_{i:04d}"]) for i in range(len(paths))]
+    learner_pcfg = policy_config(cfg.learn, cfg.system)
+    template = PolicyParams(rl.policy_init(jax.random.key(0), learner_pcfg),
+                            rl.MinMax(jnp.zeros(base_dim(cfg.system.num_joints, cfg.learn.use_jacobian)),
+                                      jnp.ones(base_dim(cfg.system.num_joints, cfg.learn.use_jacobian))))
+    treedef = jax.tree_util.tree_structure(template)
+    want = [jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_flatten_with_path(template)[0]]
+    if want != paths:
+        raise ValueError(f"{path}: the stored policy does not match its config")
+    return jax.tree_util.tree_unflatten(treedef, leaves), cfg
+
+
+def _config_from_dict(d: dict) -> Config:
+    from xsys_jax.config import Config as C
+
+    return C().replace(**d)
+
+
+def _host(tree):
+    return jax.tree_util.tree_map(np.asarray, jax.device_get(tree))
+
+
+def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None = None, progress: bool = True,
+          command: str = "", hyper: Hyper | None = None, resume: bool = True) -> dict:
+    """Train ``seeds`` runs of ``variant`` (one program, vmapped over seeds) and evaluate each; one MCAP
+    per seed, ``OUT/<variant>/seed<k>.mcap``, and the final policies beside them. Returns a summary."""
+    from xsys_jax.progress import Progress
+
+    cfg = variant_config(cfg, variant)
+    lcfg = cfg.learn
+    n_seeds = lcfg.seeds if seeds is None else int(seeds)
+    out = Path(out) / variant
+    learner, pred_params = make_learner(cfg)
+    e_n = lcfg.parallel_episodes
+    rounds = lcfg.episodes // e_n
+    hyper = Hyper.of(lcfg) if hyper is None else hyper
+    hyper_s = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n_seeds,) + jnp.shape(a)), hyper)
+    eparams = P.EpisodeParams(P.system_params(cfg.system), (), pred_params)
+
+    root = jax.random.key(cfg.seed)
+    key_bounds, key_seeds = jax.random.split(root)
+    bounds = fit_bounds(learner, _trajectories(cfg, key_bounds, min(8, e_n)))
+    seed_keys = jax.random.split(key_seeds, n_seeds)
+    states = jax.vmap(lambda k: init_state(learner, k, bounds))(seed_keys)
+
+    round_fn = _round_program(learner)
+    traj_fn = jax.jit(jax.vmap(lambda k: _trajectories(cfg, k, e_n)))
+
+    writers = [logs.RunWriter(out / f"seed{s}.mcap", config=to_dict(cfg),
+                              metadata={"command": command, "variant": variant, "seed": str(s),
+                                        "device": jax.devices()[0].device_kind, "platform": jax.default_backend()})
+               for s in range(n_seeds)]
+    budget = float(lcfg.gamma_c / (1.0 - lcfg.gamma))
+    seg_eps = 1.0 / learner.num_segments
+    t0 = time.perf_counter()
+    history = []
+    bar = Progress(lcfg.episodes, f"train {variant}", unit="ep") if progress else None
+    try:
+        for r in range(rounds):
+            keys = jax.vmap(lambda k: jax.random.fold_in(k, r))(seed_keys)
+            q = traj_fn(keys)
+            states, m = round_fn(hyper_s, eparams, states, q)
+            m = _host(m)
+            for s in range(n_seeds):
+                u = jax.tree_util.tree_map(lambda a: a[s], m.update)
+                for j in range(learner.num_segments):
+                    writers[s].write("/train", dict(
+                        episode=(r + (j + 1) * seg_eps) * e_n, update=r * learner.num_segments + j + 1,
+                        packet_rate_hz=float(m.segment_packet_rate_hz[s, j]), mean_error=float(m.segment_mean_error[s, j]),
+                        cvar=float(u.cvar[j]), cvar_threshold=budget, v=float(u.v[j]), lam=float(u.lam[j]),
+                        mean_cost_return=float(u.mean_cost_return[j]), constraint_ok=bool(u.constraint_ok[j] > 0.5),
+                        loss_policy=float(u.loss_policy[j]), loss_reward_critic=float(u.loss_reward_critic[j]),
+                        loss_cost_critic=float(u.loss_cost_critic[j]), entropy=float(u.entropy[j]),
+                        approx_kl=float(u.approx_kl[j]), clip_frac=float(u.clip_frac[j]),
+                    ))
+                writers[s].write("/train/episodes", dict(
+                    episode=(r + 1) * e_n, packet_rate_hz=float(np.mean(m.packet_rate_hz[s])),
+                    mean_error=float(np.mean(m.mean_error[s])), error_cvar=float(np.mean(m.error_cvar[s])),
+                    cvar=float(np.mean(m.update.cvar[s])), cvar_threshold=budget,
+                    constraint_ok=bool(np.mean(m.update.cvar[s] if lcfg.constraint == "cvar"
+                                               else m.update.mean_cost_return[s]) <= budget),
+                    mean_horizon=m.mean_horizon[s].tolist(), wall_s=time.perf_counter() - t0,
+                ))
+                writers[s].flush()
+            row = dict(packet_rate_hz=float(np.mean(m.packet_rate_hz)), mean_error=float(np.mean(m.mean_error)),
+                       cvar=float(np.mean(m.update.cvar)))
+            history.append(row)
+            if bar is not None:
+                bar.update(e_n, pkt_s=row["packet_rate_hz"], err=row["mean_error"], cvar=row["cvar"],
+                           limit=budget)
+        if bar is not None:
+            bar.close()
+        train_s = time.perf_counter() - t0
+        results = evaluate(learner, cfg, states, eparams, hyper_s, seed_keys, writers)
+        for s in range(n_seeds):
+            pol = jax.tree_util.tree_map(lambda a: a[s], states.policy)
+            save_policy(out / f"seed{s}_policy.npz", pol, cfg, {"command": command, "variant": variant, "seed": s})
+            writers[s].write("/summary", dict(train_wall_s=train_s, **results[s]))
+    finally:
+        for w in writers:
+            w.close()
+    return dict(variant=variant, seeds=n_seeds, train_wall_s=train_s, eval=results, out=str(out),
+                device=jax.devices()[0].device_kind)
+
+
+def evaluate(learner: Learner, cfg: Config, states: TrainState, eparams, hyper_s, seed_keys, writers) -> list[dict]:
+    """``eval_episodes`` fresh episodes per seed with the final (sampled) policy: ``/eval`` messages and
+    a per-seed result (packet rate, mean error, slot CVaR, the constraint statistic against its budget)."""
+    lcfg = cfg.learn
+    n_ev = lcfg.eval_episodes
+    results = [dict() for _ in writers]
+    if n_ev == 0:
+        return results
+    eval_fn = _eval_program(learner)
+    keys = jax.vmap(lambda k: jax.random.fold_in(k, 10**6))(seed_keys)
+    q = jax.jit(jax.vmap(lambda k: _trajectories(cfg, k, n_ev)))(keys)
+    m, q_c = _host(eval_fn(hyper_s, eparams, states, q))
+    budget = lcfg.gamma_c / (1.0 - lcfg.gamma)
+    for s, w in enumerate(writers):
+        for k in range(n_ev):
+            w.write("/eval", dict(episode=k, packet_rate_hz=float(m.packet_rate_hz[s, k]),
+                                  mean_error=float(m.mean_error[s, k]), cvar=float(m.error_cvar[s, k]),
+                                  mean_horizon=m.mean_horizon[s].tolist()))
+        qc = q_c[s]
+        stat = float(rl.cvar_sorted(jnp.asarray(qc), lcfg.cvar_tail)) if lcfg.constraint == "cvar" else float(np.mean(qc))
+        results[s] = dict(packet_rate_hz=float(np.mean(m.packet_rate_hz[s])), mean_error=float(np.mean(m.mean_error[s])),
+                          error_cvar=float(np.mean(m.error_cvar[s])), constraint_statistic=stat,
+                          constraint_budget=float(budget), constraint_ok=bool(stat <= budget),
+                          p_cost_return_within_budget=float(np.mean(qc <= budget)))
+        w.write("/eval/cost_returns", dict(q_c=np.quantile(qc, np.linspace(0, 1, 201)).tolist(), budget=float(budget)))
+    return results
+
+
+def cost_returns(errors: jax.Array, gamma: float, decide_every: int = 1, drop_tail: int = 0) -> jax.Array:
+    """The long-term cost ``Q_c(t) = sum_k gamma^k c(t + k)`` at every decision of episodes ``errors [E, T]``
+    (``c`` the per-decision mean error), by a reverse scan truncated at the episode's end; the last
+    ``drop_tail`` decisions, whose sums the end cuts short, are left out. Returns ``[E * (T / d - drop_tail)]``."""
+    e_n = errors.shape[0]
+    c = errors.reshape(e_n, -1, decide_every).mean(axis=-1).T  # [T/d, E]
+    zeros = jnp.zeros_like(c)
+    _, ret = rl.gae(c, zeros, jnp.zeros((e_n,), c.dtype), gamma, 1.0)
+    keep = ret.shape[0] - drop_tail
+    return ret[:keep].T.reshape(-1)
+
+
+def _eval_round(learner: Learner, hyper: Hyper, eparams, state: TrainState, q: jax.Array):
+    """Evaluation episodes without learning: the round's metrics and every decision's discounted cost
+    return (the long-term cost of Fig. 9; the last ``5 / (1 - gamma)`` decisions left out when the
+    episode is long enough, their sums being cut short by its end)."""
+    _, m, errors = _round(learner, hyper, eparams, state, q, False)
+    d = learner.cfg.system.decide_every
+    n_dec = errors.shape[1] // d
+    tail = int(5.0 / (1.0 - learner.lcfg.gamma))
+    drop = tail if n_dec > 4 * tail else 0
+    return m, cost_returns(errors, learner.lcfg.gamma, d, drop)
+
+
+# ----------------------------------------------------------------------------------------------- CLI
+
+
+def report(out: Path, variant: str) -> Path:
+    """The training-curve figure of a variant's runs, read back from their MCAP files."""
+    from xsys_jax import plotting
+
+    runs = logs.read_runs(out / variant, "seed*.mcap")
+    return plotting.training_curves({variant: runs}, out / f"{variant}_training.png",
+                                    title=f"{variant}: mean and min-max over {len(runs)} seeds")
+
+
+def main_train(args, cfg: Config) -> int:
+    out = Path(args.out)
+    command = "python -m xsys_jax " + " ".join(sys.argv[1:])
+    print(f"xsys_jax train: variant {args.variant}, {args.seeds or cfg.learn.seeds} seeds x {cfg.learn.episodes} episodes "
+          f"of {cfg.system.episode_ms / 1000:g} s, predictor {cfg.learn.predictor}, JAX on {jax.default_backend()}")
+    res = train(cfg, out, args.variant, seeds=args.seeds, command=command)
+    try:
+        fig = report(out, args.variant)
+    except ImportError as e:  # a machine without matplotlib: the MCAP logs are there to plot later
+        fig = f"(no figure: {e})"
+    (out / f"{args.variant}_summary.json").write_text(json.dumps(res, indent=2) + "\n")
+    ok = sum(r.get("constraint_ok", False) for r in res["eval"])
+    rates = [r["packet_rate_hz"] for r in res["eval"] if r]
+    errs = [r["mean_error"] for r in res["eval"] if r]
+    if rates:
+        print(f"  evaluation: {np.mean(rates):.1f} packets/s (seeds {min(rates):.1f}..{max(rates):.1f}), mean error "
+              f"{np.mean(errs):.4f}, constraint held in {ok}/{len(rates)} seeds; training {res['train_wall_s']:.0f} s")
+    print(f"wrote {out / args.variant}/seed*.mcap\nwrote {fig}\nwrote {out / (args.variant + '_summary.json')}")
+    return 0
+
+
+def main_evaluate(args, cfg_cli: Config) -> int:
+    from xsys_jax import evaluation
+    from xsys_jax.config import apply_overrides
+
+    policy, cfg = load_policy(args.policy)
+    cfg = apply_overrides(cfg, args.overrides)
+    learner, pred_params = make_learner(cfg)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    eparams = P.EpisodeParams(P.system_params(cfg.system), policy, pred_params)
+    q = _trajectories(cfg, jax.random.key(cfg.seed + 12345), args.episodes)
+    rows = []
+    with logs.RunWriter(out / "evaluate.mcap", config=to_dict(cfg), metadata={"policy": str(args.policy)}) as log:
+        for k in range(args.episodes):
+            kin = kinematics.along_trajectory(q[k], backend=learner.backend, with_jacobian=cfg.learn.use_jacobian)
+            summary, trace = evaluation.run_traced(learner.pipe, eparams, jax.random.key(k), q[k], kin)
+            evaluation.log_episode(log, f"episode{k}", learner.pipe, summary, trace, np.asarray(q[k]), kin)
+            rows.append((float(summary.packet_rate_hz), float(summary.mean_error), float(summary.cvar)))
+            print(f"  episode {k}: {rows[-1][0]:.1f} packets/s, mean error {rows[-1][1]:.4f}, CVaR {rows[-1][2]:.4f}")
+    print(f"wrote {out / 'evaluate.mcap'}")
+    return 0

@@ -5,6 +5,7 @@ variants as configs, determinism and the checkpoint round trip."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -26,7 +27,8 @@ def test_state_features_against_numpy():
     jac = rng.normal(size=(6, 7)).astype(np.float32)
     lo = rng.uniform(-2, -1, 35).astype(np.float32)
     hi = lo + rng.uniform(1, 3, 35).astype(np.float32)
-    st = cppo.SchedState(jnp.array([-1, 3, 90, 100, 0], jnp.int32), jnp.array([0.0, 0.5, -0.5, 0.2, 0.9], jnp.float32))
+    st = cppo.SchedState(jnp.array([-1, 3, 90, 100, 0], jnp.int32), jnp.array([0.0, 0.5, -0.5, 0.2, 0.9], jnp.float32),
+                         jnp.ones(5, jnp.int32))
     t = jnp.asarray(100, jnp.int32)
     got = np.asarray(cppo.state_features(lcfg, 50, rl.MinMax(jnp.asarray(lo), jnp.asarray(hi)), jnp.asarray(q),
                                          jnp.asarray(jac), t, st))
@@ -166,7 +168,12 @@ def test_recomputed_states_are_those_the_policy_acted_on(tiny):
     resend, rebins = jax.vmap(jax.vmap(rl.sample_action))(pol_keys, send_l, hor_l)
     assert np.asarray(seg.send).any() and not np.asarray(seg.send).all()
     np.testing.assert_array_equal(np.asarray(resend), np.asarray(seg.send))
-    np.testing.assert_array_equal(np.asarray(rebins), np.asarray(seg.bins))
+    sent = np.asarray(seg.send)
+    np.testing.assert_array_equal(np.asarray(rebins)[sent], np.asarray(seg.bins)[sent])
+    # a joint's horizon changes only when it sends (z travels with the packet)
+    z = np.asarray(out.horizon)
+    changed = np.concatenate([np.zeros_like(z[:, :1]), z[:, 1:] != z[:, :-1]], axis=1).astype(bool)
+    assert not np.any(changed & ~sent)
     np.testing.assert_allclose(np.asarray(seg.cost), np.asarray(out.e), rtol=1e-6)
 
 
@@ -204,3 +211,18 @@ def test_policy_checkpoint_round_trip(tiny, tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     with pytest.raises(Exception, match="bad.npz"):
         cppo.load_policy(tmp_path / "bad.npz")
+
+
+def test_initial_policy_sends_rarely_and_favours_the_configured_horizon(tiny):
+    cfg, learner, _ = tiny
+    lcfg = cfg.learn
+    b = cppo.initial_horizon_bin(lcfg, cfg.system)
+    grid = np.asarray(rl.bin_to_horizon(jnp.arange(lcfg.horizon_bins), lcfg.horizon_bins, cfg.system.h))
+    assert grid[b] == min(grid, key=lambda z: abs(z - lcfg.init_horizon_ms))  # 50 slots: the first bin
+    st = cppo.init_state(learner, jax.random.key(0), rl.MinMax(jnp.zeros(35), jnp.ones(35)))
+    s_l, h_l = rl.policy_apply(st.policy.net, learner.pcfg, jax.random.uniform(jax.random.key(1), (64, 35)))
+    np.testing.assert_allclose(np.asarray(jax.nn.sigmoid(s_l)), lcfg.init_send_prob, rtol=0.05)
+    n_b = lcfg.horizon_bins
+    want = math.exp(lcfg.init_horizon_logit) / (math.exp(lcfg.init_horizon_logit) + n_b - 1)
+    np.testing.assert_allclose(np.asarray(jax.nn.softmax(h_l)[..., b]), want, atol=0.02)
+    assert cppo.initial_horizon_bin(dataclasses.replace(lcfg, init_horizon_ms=0.0), cfg.system) is None

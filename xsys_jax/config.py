@@ -258,7 +258,21 @@ class LearnConfig(_Validated):
       update_epochs: passes over each update's batch.
       entropy_coef: weight of the policy's entropy bonus.
       max_grad_norm: gradient clipping (global norm) of every network.
-      init_send_prob: the untrained policy's send probability per joint and slot.
+      init_send_prob: the untrained policy's send probability per joint and slot; 0.01 is 50 packets/s
+        for 5 joints, the paper's starting point (its 8 packets/s are "83.3 % less than at the start").
+      init_horizon_ms, init_horizon_logit: the untrained horizon branch favours the bin nearest
+        ``init_horizon_ms`` by this logit (6: probability 0.89 of 50 bins); 0 ms = uniform. A uniform
+        start spreads z over 1..500 ms, where most choices are far off the useful 5..30 ms and the first
+        hundreds of episodes go into finding them.
+      horizon_with_packet: a joint's horizon z changes only when it sends: z travels with the packet (the
+        paper: "the prediction horizon needs to be transmitted to the server"), and the server applies it
+        from the slot it is sent. False: z is redrawn for every joint every decision, as if the server
+        could read it without a packet. Then one slot's z drives the twin for a single control step, and
+        its effect on the cost is far below the noise of the returns: measured, the correlation between
+        a slot's horizon and its cost advantage was 0.01, and C-PPO's horizons drifted.
+      minibatches: minibatches of ``minibatch`` transitions per epoch, drawn without replacement from the
+        update's batch (0 = every transition once per epoch). Consecutive slots are nearly identical
+        states, so a sample of a long segment carries most of its information at a fraction of the cost.
       lagrange_lr: step size of the Lagrange multiplier (algorithm="lagrangian").
       predictor: the server's predictor during training and evaluation: "linear", "hold" or
         "attention" (the shipped checkpoint).
@@ -293,13 +307,17 @@ class LearnConfig(_Validated):
     horizon_bins: int = 50
     hidden: int = 64
     gae_lambda: float = 0.95
-    update_epochs: int = 4
+    update_epochs: int = 2
     entropy_coef: float = 1e-3
     max_grad_norm: float = 0.5
-    init_send_prob: float = 0.5
+    init_send_prob: float = 0.01
+    init_horizon_ms: float = 10.0
+    init_horizon_logit: float = 6.0
+    minibatches: int = 16
+    horizon_with_packet: bool = True
     lagrange_lr: float = 0.05
     predictor: str = "attention"
-    parallel_episodes: int = 16
+    parallel_episodes: int = 32
     segment_ms: float = 1000.0
     episodes: int = 800
     seeds: int = 10
@@ -314,6 +332,10 @@ class LearnConfig(_Validated):
             self._fail("constraint", 'must be "cvar" or "mean"')
         if self.predictor not in ("linear", "hold", "attention"):
             self._fail("predictor", 'must be "linear", "hold" or "attention"')
+        if self.init_horizon_ms < 0:
+            self._fail("init_horizon_ms", "must be 0 (uniform) or positive")
+        if self.minibatches < 0:
+            self._fail("minibatches", "must be 0 (all) or positive")
         for name in ("horizon_bins", "hidden", "update_epochs", "parallel_episodes", "episodes", "seeds"):
             if getattr(self, name) < 1:
                 self._fail(name, "must be at least 1")

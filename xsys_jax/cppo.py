@@ -74,8 +74,10 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "wdk": {"two_branch": False, "use_jacobian": False, "constraint": "mean"},
     "ppo_lagrangian": {"algorithm": "lagrangian"},
     "ppo": {"algorithm": "ppo"},
+    "cppo_features": {"feature_since_last": True, "feature_deviation": True},
 }
-"""The paper's ablations (section IV-B) and the peers, as changes to :class:`LearnConfig`."""
+"""The paper's ablations (section IV-B), the peers, and C-PPO with the extra (non-paper) state features,
+as changes to :class:`LearnConfig`."""
 
 
 def variant_config(cfg: Config, name: str) -> Config:
@@ -119,10 +121,12 @@ class PolicyParams(NamedTuple):
 
 class SchedState(NamedTuple):
     """The policy scheduler's state per episode. Attributes: last_slot ``[I]`` int32, the slot of each
-    joint's last packet (-1: none yet); last_value ``[I]`` (rad), its value (the initial pose if none)."""
+    joint's last packet (-1: none yet); last_value ``[I]`` (rad), its value (the initial pose if none);
+    horizon ``[I]`` int32, the horizon z sent with each joint's last packet (slots)."""
 
     last_slot: jax.Array
     last_value: jax.Array
+    horizon: jax.Array
 
 
 def base_dim(num_joints: int, use_jacobian: bool) -> int:
@@ -165,10 +169,12 @@ def state_features(lcfg: LearnConfig, h: int, bounds: rl.MinMax, q: jax.Array, j
     return jnp.concatenate(parts, axis=-1)
 
 
-def _advance(st: SchedState, send: jax.Array, t: jax.Array, q: jax.Array) -> SchedState:
+def _advance(st: SchedState, send: jax.Array, t: jax.Array, q: jax.Array, horizon: jax.Array) -> SchedState:
+    """The state after a decision: ``horizon [I]`` is the one in force after it (new where sent)."""
     n_j = st.last_slot.shape[-1]
     tt = jnp.broadcast_to(t.astype(jnp.int32)[..., None], send.shape)
-    return SchedState(jnp.where(send, tt, st.last_slot), jnp.where(send, q[..., :n_j].astype(jnp.float32), st.last_value))
+    return SchedState(jnp.where(send, tt, st.last_slot), jnp.where(send, q[..., :n_j].astype(jnp.float32), st.last_value),
+                      horizon.astype(jnp.int32))
 
 
 @functools.lru_cache(maxsize=None)
@@ -179,8 +185,11 @@ def policy_scheduler(lcfg: LearnConfig, scfg: SystemConfig, greedy: bool = False
     pcfg = policy_config(lcfg, scfg)
     n_j, h = scfg.num_joints, scfg.h
 
+    b0 = initial_horizon_bin(lcfg, scfg)
+    z0 = 1 if b0 is None else int(rl.bin_to_horizon(jnp.asarray(b0), pcfg.num_bins, h))
+
     def init(params: PolicyParams, q0):
-        return SchedState(jnp.full((n_j,), -1, jnp.int32), q0[:n_j].astype(jnp.float32))
+        return SchedState(jnp.full((n_j,), -1, jnp.int32), q0[:n_j].astype(jnp.float32), jnp.full((n_j,), z0, jnp.int32))
 
     def act(params: PolicyParams, st: SchedState, obs: scheduling.Observation, key):
         s = state_features(lcfg, h, params.bounds, obs.q, obs.jac, obs.t, st)
@@ -189,23 +198,39 @@ def policy_scheduler(lcfg: LearnConfig, scfg: SystemConfig, greedy: bool = False
             send, b = send_logits > 0, jnp.argmax(horizon_logits, axis=-1).astype(jnp.int32)
         else:
             send, b = rl.sample_action(key, send_logits, horizon_logits)
-        action = scheduling.Action(send, rl.bin_to_horizon(b, pcfg.num_bins, h))
-        return action, _advance(st, send, obs.t, obs.q)
+        z = rl.bin_to_horizon(b, pcfg.num_bins, h)
+        if lcfg.horizon_with_packet:  # z travels with the packet: a joint that does not send keeps its z
+            z = jnp.where(send, z, st.horizon)
+        return scheduling.Action(send, z), _advance(st, send, obs.t, obs.q, z)
 
     return scheduling.Scheduler("cppo_greedy" if greedy else "cppo", init, act)
 
 
-def init_policy(key: jax.Array, pcfg: rl.PolicyConfig, bounds: rl.MinMax, send_prob: float) -> PolicyParams:
-    """Fresh policy params; the send logits' bias is set so that the untrained policy sends with
-    probability ``send_prob`` (the output kernel is near zero)."""
+def init_policy(key: jax.Array, pcfg: rl.PolicyConfig, bounds: rl.MinMax, send_prob: float,
+                horizon_bin: int | None = None, horizon_logit: float = 0.0) -> PolicyParams:
+    """Fresh policy params. The output kernels are near zero, so the biases set the untrained policy:
+    it sends with probability ``send_prob`` and favours ``horizon_bin`` (None: uniform) by ``horizon_logit``."""
     net = rl.policy_init(key, pcfg)
-    logit = math.log(send_prob / (1.0 - send_prob))
+    n_j, n_b = pcfg.num_joints, pcfg.num_bins
+    send_b = jnp.full((n_j,), math.log(send_prob / (1.0 - send_prob)), jnp.float32)
+    hor_b = jnp.zeros((n_j, n_b), jnp.float32)
+    if horizon_bin is not None:
+        hor_b = hor_b.at[:, horizon_bin].set(horizon_logit)
     if pcfg.two_branch:
-        net["send"][-1]["b"] = jnp.full_like(net["send"][-1]["b"], logit)
+        net["send"][-1]["b"] = send_b
+        net["horizon"][-1]["b"] = hor_b.reshape(-1)
     else:
-        b = net["mlp"][-1]["b"]
-        net["mlp"][-1]["b"] = b.at[: pcfg.num_joints].set(logit)
+        net["mlp"][-1]["b"] = jnp.concatenate([send_b, hor_b.reshape(-1)])
     return PolicyParams(net, bounds)
+
+
+def initial_horizon_bin(lcfg: LearnConfig, scfg: SystemConfig) -> int | None:
+    """The horizon bin nearest ``init_horizon_ms`` (None for a uniform start)."""
+    if lcfg.init_horizon_ms <= 0:
+        return None
+    z = scfg.slots(lcfg.init_horizon_ms)
+    grid = np.asarray(rl.bin_to_horizon(jnp.arange(lcfg.horizon_bins), lcfg.horizon_bins, scfg.h))
+    return int(np.argmin(np.abs(grid - z)))
 
 
 # ------------------------------------------------------------------------------------------- learning
@@ -323,7 +348,8 @@ def init_state(learner: Learner, key: jax.Array, bounds: rl.MinMax) -> TrainStat
     """A fresh learner for one seed (``key``)."""
     lcfg = learner.lcfg
     key_pi, key_r, key_c, key_run = jax.random.split(key, 4)
-    policy = init_policy(key_pi, learner.pcfg, bounds, lcfg.init_send_prob)
+    policy = init_policy(key_pi, learner.pcfg, bounds, lcfg.init_send_prob,
+                         initial_horizon_bin(lcfg, learner.cfg.system), lcfg.init_horizon_logit)
     hidden = (lcfg.hidden, lcfg.hidden)
     # The critics' outputs are scaled by 1 / (1 - gamma): start them near zero, or an untrained critic's
     # O(1) outputs would become O(100) values and swamp the GAE returns (and the CVaR of Q_c) at first.
@@ -375,10 +401,11 @@ def collect(learner: Learner, policy: PolicyParams, eparams: P.EpisodeParams, ke
         dec_send = out.send[:: scfg.decide_every]
 
         def before(st, xs):
-            t, qq, send = xs
-            return _advance(st, send, t, qq), st
+            t, qq, send, z = xs
+            return _advance(st, send, t, qq, z), st
 
-        st_end, sts = jax.lax.scan(before, sched0, (dec_t, dec_q, dec_send))
+        dec_z = out.horizon[:: scfg.decide_every]
+        st_end, sts = jax.lax.scan(before, sched0, (dec_t, dec_q, dec_send, dec_z))
         dec_jac = inputs.jac[:: scfg.decide_every] if lcfg.use_jacobian else None
         states = state_features(lcfg, h, policy.bounds, dec_q, dec_jac, dec_t, sts)
         t_next = start + learner.segment
@@ -439,11 +466,12 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
     adv_r, adv_c = adv_r.T.reshape(-1), adv_c.T.reshape(-1)
     tgt_r, tgt_c = ret_r.T.reshape(-1) / scale, ret_c.T.reshape(-1) / scale
     send_l, hor_l = rl.policy_apply(state.policy.net, pcfg, states)
-    logp_old = rl.action_log_prob(send_l, hor_l, send, bins)
+    hws = lcfg.horizon_with_packet
+    logp_old = rl.action_log_prob(send_l, hor_l, send, bins, hws)
 
     n = e * l
     mb = min(lcfg.minibatch, n)
-    n_mb = n // mb
+    n_mb = n // mb if lcfg.minibatches == 0 else min(lcfg.minibatches, n // mb)
     opt_pi = _adam(hyper.lr_actor, lcfg.max_grad_norm)
     opt_r = _adam(hyper.lr_reward_critic, lcfg.max_grad_norm)
     opt_c = _adam(hyper.lr_cost_critic, lcfg.max_grad_norm)
@@ -451,7 +479,7 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
 
     def policy_loss(net, idx):
         s_l, h_l = rl.policy_apply(net, pcfg, states[idx])
-        logp = rl.action_log_prob(s_l, h_l, send[idx], bins[idx])
+        logp = rl.action_log_prob(s_l, h_l, send[idx], bins[idx], hws)
         a_r, a_c = rl.normalise(adv_r[idx]), rl.normalise(adv_c[idx])
         if lcfg.algorithm == "cppo":
             loss, m = rl.crpo_policy_loss(logp, logp_old[idx], a_r, a_c, statistic, target, lcfg.clip_eps)
@@ -460,7 +488,7 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
         else:
             loss = -rl.ppo_surrogate(logp, logp_old[idx], a_r, lcfg.clip_eps)
             m = rl._ratio_metrics(logp, logp_old[idx], lcfg.clip_eps)
-        ent = jnp.mean(rl.action_entropy(s_l, h_l))
+        ent = jnp.mean(rl.action_entropy(s_l, h_l, hws))
         return loss - hyper.entropy_coef * ent, (ent, m["approx_kl"], m["clip_frac"])
 
     def critic_loss(net, idx, target):

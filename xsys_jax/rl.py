@@ -369,12 +369,15 @@ def sample_action(
 
 
 def action_log_prob(
-    send_logits: jax.Array, horizon_logits: jax.Array, send: jax.Array, bins: jax.Array
+    send_logits: jax.Array, horizon_logits: jax.Array, send: jax.Array, bins: jax.Array,
+    horizon_when_sent: bool = False,
 ) -> jax.Array:
     """``log pi(a|s) = sum_i [log Bernoulli(send_i) + log Categorical(bin_i)]``, ``[...]``.
 
     ``send_logits [..., I]``, ``horizon_logits [..., I, NB]``, ``send [..., I]`` bool, ``bins [..., I]``
-    int. ``log sigmoid(+-l)`` and ``log_softmax`` keep it finite for any finite logits.
+    int. ``log sigmoid(+-l)`` and ``log_softmax`` keep it finite for any finite logits. With
+    ``horizon_when_sent`` a joint's horizon is drawn only when it sends (it travels with the packet), so
+    its term counts only there: ``sum_i [log Bernoulli(send_i) + send_i log Categorical(bin_i)]``.
     """
     log_p_send = jnp.where(
         jnp.asarray(send, bool), jax.nn.log_sigmoid(send_logits), jax.nn.log_sigmoid(-send_logits)
@@ -382,18 +385,23 @@ def action_log_prob(
     log_p_bins = jax.nn.log_softmax(horizon_logits, axis=-1)
     index = jnp.asarray(bins, jnp.int32)[..., None]
     log_p_bin = jnp.take_along_axis(log_p_bins, index, axis=-1)[..., 0]
+    if horizon_when_sent:
+        log_p_bin = jnp.where(jnp.asarray(send, bool), log_p_bin, 0.0)
     return jnp.sum(log_p_send + log_p_bin, axis=-1)
 
 
-def action_entropy(send_logits: jax.Array, horizon_logits: jax.Array) -> jax.Array:
+def action_entropy(send_logits: jax.Array, horizon_logits: jax.Array, horizon_when_sent: bool = False) -> jax.Array:
     """The entropy of the joint action, ``[...]``: the sum over joints of the Bernoulli entropy
     ``-(p log p + (1 - p) log(1 - p))`` and the categorical entropy ``-sum_b p_b log p_b`` (terms with
-    ``p_b = 0`` count 0). ``send_logits [..., I]``, ``horizon_logits [..., I, NB]``."""
+    ``p_b = 0`` count 0). ``send_logits [..., I]``, ``horizon_logits [..., I, NB]``. With
+    ``horizon_when_sent`` the categorical term is weighted by ``p`` (the horizon is drawn only on a send)."""
     p_send = jax.nn.sigmoid(send_logits)
     h_send = -(p_send * jax.nn.log_sigmoid(send_logits) + (1.0 - p_send) * jax.nn.log_sigmoid(-send_logits))
     log_p = jax.nn.log_softmax(horizon_logits, axis=-1)
     p = jnp.exp(log_p)
     h_bins = -jnp.sum(jnp.where(p > 0, p * log_p, jnp.zeros_like(p)), axis=-1)
+    if horizon_when_sent:
+        h_bins = p_send * h_bins
     return jnp.sum(h_send + h_bins, axis=-1)
 
 

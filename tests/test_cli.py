@@ -45,3 +45,13 @@ def test_bad_trajectory_file_is_reported_by_name(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "rec.csv" in err and "line 3" in err and "joint1" in err
     assert not (tmp_path / "y.mcap").exists()
+
+
+def test_train_and_evaluate_refuse_user_mistakes_in_one_line(tmp_path, capsys):
+    assert main(["train", "--variant", "nope", "--out", str(tmp_path)]) == 2
+    assert "unknown variant 'nope'" in capsys.readouterr().err
+    assert main(["train", "learn.segment_ms=700", "--out", str(tmp_path)]) == 2
+    assert "learn.segment_ms=700" in capsys.readouterr().err
+    assert main(["evaluate", "--policy", str(tmp_path / "missing.npz"), "--out", str(tmp_path)]) == 2
+    assert "missing.npz does not exist" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # nothing half-written

@@ -134,12 +134,36 @@ def cmd_demo(args, cfg) -> int:
               f"p99 {s['ee_speed_p99_m_s']:.3f} m/s, workspace {s['ee_workspace_extent_m']} m")
     print(f"  generation {gen_s:.2f} s (incl. compile); kinematics {summary['kinematics_configs_per_s']:.3g} configs/s")
     summary["episodes"] = eval_rows
+    summary["cppo"] = _demo_training(cfg, out)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     for r in eval_rows:
         print(f"  {r['name']:>28s}: {r['packet_rate_hz']:8.1f} packets/s, mean error {r['mean_error']:.5f}, "
               f"CVaR {r['cvar']:.5f}")
     print(f"wrote {log}\nwrote {fig}\nwrote {episodes_log}\nwrote {episodes_fig}\nwrote {out / 'summary.json'}")
     return 0
+
+
+DEMO_TRAINING = ["system.episode_ms=5000", "learn.segment_ms=500", "learn.parallel_episodes=4", "learn.episodes=16",
+                 "learn.seeds=2", "learn.predictor=linear", "learn.eval_episodes=1", "learn.cvar_steps=100"]
+
+
+def _demo_training(cfg, out: Path) -> dict:
+    """C-PPO at a CPU size (2 seeds x 16 episodes of 5 s, the linear predictor): MCAP per seed and the
+    training-curve figure, drawn from the MCAP files."""
+    import numpy as np
+
+    from xsys_jax import cppo
+    from xsys_jax.config import apply_overrides
+
+    small = apply_overrides(cfg, DEMO_TRAINING)
+    res = cppo.train(small, out / "train", "cppo", command="python -m xsys_jax demo")
+    fig = cppo.report(out / "train", "cppo")
+    ev = [r for r in res["eval"] if r]
+    print(f"  C-PPO (CPU-sized: {small.learn.seeds} seeds x {small.learn.episodes} episodes of "
+          f"{small.system.episode_ms / 1000:g} s): {np.mean([r['packet_rate_hz'] for r in ev]):.1f} packets/s, "
+          f"mean error {np.mean([r['mean_error'] for r in ev]):.4f} after {res['train_wall_s']:.0f} s of training")
+    print(f"wrote {out / 'train' / 'cppo'}/seed*.mcap\nwrote {fig}")
+    return dict(train_wall_s=res["train_wall_s"], eval=res["eval"], figure=str(fig))
 
 
 def _demo_episodes(cfg, q, backend, out: Path):
@@ -229,7 +253,7 @@ def main(argv=None) -> int:
             from xsys_jax import train_predictor
 
             return train_predictor.main(args, cfg)
-    except (ConfigError, TrajectoryFileError) as err:
+    except (ConfigError, TrajectoryFileError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

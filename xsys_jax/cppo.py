@@ -723,7 +723,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
         for s in range(n_seeds):
             pol = jax.tree_util.tree_map(lambda a: a[s], states.policy)
             save_policy(out / f"seed{s}_policy.npz", pol, cfg, {"command": command, "variant": variant, "seed": s})
-            writers[s].write("/summary", dict(train_wall_s=train_s, **results[s]))
+            writers[s].write("/summary", dict(train_wall_s=train_s, device=jax.devices()[0].device_kind, **results[s]))
     finally:
         for w in writers:
             w.close()

@@ -1,0 +1,147 @@
+"""C-PPO, its four ablations (paper section IV-B) and the constrained-RL peers, over seeds.
+
+    python experiments/ablation.py                       # CPU-sized: 2 seeds, 5 s episodes, 64 episodes
+    python experiments/ablation.py --scale paper         # GPU: 10 seeds x 800 episodes of 50 s
+    python experiments/ablation.py --variants cppo wjm --seeds 3 learn.gamma_c=0.03
+
+Each variant is one program vmapped over its seeds (``python -m xsys_jax train --variant ...``); every
+seed writes its own MCAP (``OUT/<variant>/seed<k>.mcap``). A variant whose summary exists is skipped on a
+rerun (``--fresh`` recomputes). The figure (packet rate, mean error and CVaR of the cost returns against
+episodes, mean and min-max over seeds, the constraint dashed) and the table of end values with 95 %
+confidence intervals over seeds are made from the MCAP files only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from xsys_jax import logs  # noqa: E402
+from xsys_jax.config import ConfigError, apply_overrides, Config  # noqa: E402
+
+VARIANTS = ["cppo", "w2b", "wjm", "wcvar", "wdk", "ppo_lagrangian", "cppo_features"]
+SCALES = {
+    "cpu": ["system.episode_ms=5000", "learn.segment_ms=500", "learn.parallel_episodes=4", "learn.episodes=64",
+            "learn.seeds=2", "learn.predictor=linear", "learn.eval_episodes=2"],
+    "paper": ["learn.predictor=linear"],
+}
+# two-sided 95 % Student t quantiles for n - 1 degrees of freedom
+_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
+        15: 2.131, 20: 2.086, 30: 2.042}
+
+
+def t95(dof: int) -> float:
+    if dof < 1:
+        return float("nan")
+    keys = sorted(_T95)
+    for k in keys:
+        if dof <= k:
+            return _T95[k]
+    return 1.96
+
+
+def mean_ci(values) -> tuple[float, float]:
+    """Mean and the half-width of its 95 % confidence interval (Student t over seeds)."""
+    v = np.asarray(values, float)
+    if v.size < 2:
+        return float(v.mean()) if v.size else float("nan"), float("nan")
+    return float(v.mean()), float(t95(v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
+
+
+def end_values(runs: dict) -> dict:
+    """Per variant: the evaluation of the final policy of each seed (``/summary``) -> means and CIs."""
+    rows = [r.messages["/summary"][-1] for r in runs.values() if r.messages.get("/summary")]
+    if not rows:
+        return {}
+    out = {"seeds": len(rows), "train_wall_s": float(np.mean([r["train_wall_s"] for r in rows]))}
+    for key in ("packet_rate_hz", "mean_error", "error_cvar", "constraint_statistic"):
+        out[key] = mean_ci([r[key] for r in rows])
+    out["constraint_budget"] = rows[0]["constraint_budget"]
+    out["constraint_ok"] = int(sum(bool(r["constraint_ok"]) for r in rows))
+    out["p_within"] = mean_ci([r["p_cost_return_within_budget"] for r in rows])
+    return out
+
+
+def table(groups: dict, path: Path, note: str) -> None:
+    lines = [note, "",
+             "| variant | seeds | packet rate (1/s) | mean error | CVaR 0.95 of e(t) | constraint statistic (budget) | "
+             "constraint held | P(Q_c <= budget) | training (s) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    fmt = lambda mc, f: f"{mc[0]:{f}} +- {mc[1]:{f}}"  # noqa: E731
+    for name, runs in groups.items():
+        e = end_values(runs)
+        if not e:
+            continue
+        lines.append(f"| {name} | {e['seeds']} | {fmt(e['packet_rate_hz'], '.1f')} | {fmt(e['mean_error'], '.4f')} | "
+                     f"{fmt(e['error_cvar'], '.4f')} | {fmt(e['constraint_statistic'], '.3f')} ({e['constraint_budget']:.3f}) | "
+                     f"{e['constraint_ok']}/{e['seeds']} | {fmt(e['p_within'], '.3f')} | {e['train_wall_s']:.0f} |")
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(path)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("overrides", nargs="*", metavar="key=value")
+    parser.add_argument("--scale", choices=list(SCALES), default="cpu")
+    parser.add_argument("--seeds", type=int, default=None, help="seeds per variant (default: the scale's)")
+    parser.add_argument("--variants", nargs="+", default=VARIANTS)
+    parser.add_argument("--out", default="results/ablation")
+    parser.add_argument("--fresh", action="store_true", help="recompute finished variants")
+    parser.add_argument("--no-train", action="store_true", help="only redraw the figure and the table")
+    args = parser.parse_args(argv)
+    from xsys_jax import cppo
+
+    unknown = [v for v in args.variants if v not in cppo.VARIANTS]
+    if unknown:
+        print(f"error: unknown variants {unknown}; known: {', '.join(cppo.VARIANTS)}", file=sys.stderr)
+        return 2
+    try:
+        cfg = apply_overrides(Config(), SCALES[args.scale] + list(args.overrides))
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    command = "python experiments/ablation.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    for v in args.variants:
+        done = (out / f"{v}_summary.json").exists()
+        if args.no_train or (done and not args.fresh):
+            print(f"{v}: {'finished, skipped' if done else 'not run'}")
+            continue
+        res = cppo.train(cfg, out, v, seeds=args.seeds, command=command)
+        (out / f"{v}_summary.json").write_text(json.dumps(res, indent=2) + "\n")
+    groups = {v: logs.read_runs(out / v, "seed*.mcap") for v in args.variants if (out / v).is_dir()}
+    groups = {k: g for k, g in groups.items() if g}
+    if not groups:
+        print("error: no runs to report", file=sys.stderr)
+        return 2
+    import jax
+
+    first = next(iter(next(iter(groups.values())).values()))
+    device = first.messages.get("/summary", [{}])[-1].get("device") or jax.devices()[0].device_kind
+    meta_note = (f"Made by `{command}` from the MCAP files in {out}/<variant>/ (trained on {device}), "
+                 f"{time.strftime('%Y-%m-%d')}. End values: the final policy of each seed evaluated on fresh episodes; "
+                 f"mean +- 95 % confidence half-width over seeds (Student t).")
+    table(groups, out / "ablation.md", meta_note)
+    try:
+        from xsys_jax import plotting
+
+        fig = plotting.training_curves(groups, out / "ablation.png", title="C-PPO and its ablations")
+        print(f"wrote {fig}")
+    except ImportError as e:
+        print(f"(no figure: {e})")
+    print(f"wrote {out / 'ablation.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -5,14 +5,15 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 OUT ?= results
 
-.PHONY: demo test test-all sweep bench predictor install clean help
+.PHONY: demo test test-all sweep ablation bench predictor install clean help
 
 help:
 	@echo "make demo      - set up, then run the main job at a CPU-sized scale (results/demo)"
 	@echo "make test      - set up, then run the default test suite"
 	@echo "make test-all  - the test suite including slow tests"
 	@echo "make bench     - kinematics throughput benchmark (results/bench)"
-	@echo "make sweep     - hyperparameter sweep (experiments/)"
+	@echo "make sweep     - C-PPO hyperparameter grid (experiments/sweep.toml -> results/sweep)"
+	@echo "make ablation  - C-PPO, its ablations and peers at a CPU size (results/ablation-cpu)"
 	@echo "make predictor - retrain the shipped predictor checkpoint"
 
 $(STAMP): pyproject.toml
@@ -36,8 +37,10 @@ bench: $(STAMP)
 	$(PY) experiments/bench.py --out $(OUT)/bench
 
 sweep: $(STAMP)
-	@echo "make sweep: the hyperparameter grid runs once C-PPO training exists (issue 'Experiments');"
-	@echo "it will read experiments/sweep.toml and write one MCAP per grid point under results/sweep."
+	$(PY) experiments/sweep.py experiments/sweep.toml --out $(OUT)/sweep
+
+ablation: $(STAMP)
+	$(PY) experiments/ablation.py --out $(OUT)/ablation-cpu
 
 predictor: $(STAMP)
 	$(PY) -m xsys_jax train-predictor --scale cpu --out $(OUT)/predictor --checkpoint xsys_jax/data/predictor.npz

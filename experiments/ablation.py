@@ -58,8 +58,14 @@ def mean_ci(values) -> tuple[float, float]:
 
 
 def end_values(runs: dict) -> dict:
-    """Per variant: the evaluation of the final policy of each seed (``/summary``) -> means and CIs."""
+    """Per variant: the evaluation of the final policy of each seed (``/summary``) -> means and CIs. Runs
+    stopped before their evaluation fall back to the last training round (``/train/episodes``; marked
+    ``source = "training"``: the episodes the policy was trained on, its CVaR the update's estimate)."""
     rows = [r.messages["/summary"][-1] for r in runs.values() if r.messages.get("/summary")]
+    source = "evaluation"
+    if not rows:
+        rows = [_from_training(r) for r in runs.values() if r.messages.get("/train/episodes")]
+        source = "training"
     if not rows:
         return {}
     out = {"seeds": len(rows), "train_wall_s": float(np.mean([r["train_wall_s"] for r in rows]))}
@@ -68,22 +74,38 @@ def end_values(runs: dict) -> dict:
     out["constraint_budget"] = rows[0]["constraint_budget"]
     out["constraint_ok"] = int(sum(bool(r["constraint_ok"]) for r in rows))
     out["p_within"] = mean_ci([r["p_cost_return_within_budget"] for r in rows])
+    out["source"] = source
+    out["episodes"] = rows[0].get("episode", None)
     return out
+
+
+def _from_training(run) -> dict:
+    last = run.messages["/train/episodes"][-1]
+    train = run.messages.get("/train", [])
+    tail = train[-50:]
+    return dict(train_wall_s=last["wall_s"], packet_rate_hz=last["packet_rate_hz"], mean_error=last["mean_error"],
+                error_cvar=last["error_cvar"], constraint_statistic=last["cvar"], constraint_budget=last["cvar_threshold"],
+                constraint_ok=last["cvar"] <= last["cvar_threshold"],
+                p_cost_return_within_budget=float(np.mean([m["constraint_ok"] for m in tail])) if tail else float("nan"),
+                episode=last["episode"])
 
 
 def table(groups: dict, path: Path, note: str) -> None:
     lines = [note, "",
-             "| variant | seeds | packet rate (1/s) | mean error | CVaR 0.95 of e(t) | constraint statistic (budget) | "
-             "constraint held | P(Q_c <= budget) | training (s) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| variant | seeds | end values from | packet rate (1/s) | mean error | CVaR 0.95 of e(t) | "
+             "constraint statistic (budget) | constraint held | P(Q_c <= budget) * | training (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     fmt = lambda mc, f: f"{mc[0]:{f}} +- {mc[1]:{f}}"  # noqa: E731
     for name, runs in groups.items():
         e = end_values(runs)
         if not e:
             continue
-        lines.append(f"| {name} | {e['seeds']} | {fmt(e['packet_rate_hz'], '.1f')} | {fmt(e['mean_error'], '.4f')} | "
+        lines.append(f"| {name} | {e['seeds']} | {e['source']} | {fmt(e['packet_rate_hz'], '.1f')} | {fmt(e['mean_error'], '.4f')} | "
                      f"{fmt(e['error_cvar'], '.4f')} | {fmt(e['constraint_statistic'], '.3f')} ({e['constraint_budget']:.3f}) | "
                      f"{e['constraint_ok']}/{e['seeds']} | {fmt(e['p_within'], '.3f')} | {e['train_wall_s']:.0f} |")
+    lines += ["", "* evaluation: the fraction of the evaluation episodes' long-term costs Q_c(t) within the budget "
+              "(the paper's Fig. 9 statistic); training: the fraction of the last round's updates whose estimate "
+              "was within the learner's target."]
     tmp = path.with_name(path.name + ".partial")
     tmp.write_text("\n".join(lines) + "\n")
     tmp.replace(path)
@@ -124,12 +146,13 @@ def main(argv=None) -> int:
     if not groups:
         print("error: no runs to report", file=sys.stderr)
         return 2
-    import jax
-
     first = next(iter(next(iter(groups.values())).values()))
-    device = first.messages.get("/summary", [{}])[-1].get("device") or jax.devices()[0].device_kind
+    device = (first.messages.get("/summary", [{}])[-1].get("device")
+              or first.messages.get("/train/episodes", [{}])[-1].get("device")
+              or first.metadata.get("run", {}).get("device") or "a device not recorded in the log")
     meta_note = (f"Made by `{command}` from the MCAP files in {out}/<variant>/ (trained on {device}), "
-                 f"{time.strftime('%Y-%m-%d')}. End values: the final policy of each seed evaluated on fresh episodes; "
+                 f"{time.strftime('%Y-%m-%d')}. End values: the final policy of each seed evaluated on fresh episodes "
+                 f"(or, for runs stopped before their evaluation, the last training round); "
                  f"mean +- 95 % confidence half-width over seeds (Student t).")
     table(groups, out / "ablation.md", meta_note)
     try:

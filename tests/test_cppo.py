@@ -21,23 +21,35 @@ TINY = ["system.episode_ms=2500", "learn.segment_ms=500", "learn.parallel_episod
 
 
 def test_state_features_against_numpy():
-    lcfg = LearnConfig(feature_since_last=True, feature_deviation=True, deviation_scale_rad=0.1)
+    lcfg = LearnConfig(feature_since_last=True, feature_deviation=True, feature_extrapolation=True,
+                       deviation_scale_rad=0.1)
     rng = np.random.default_rng(0)
     q = rng.uniform(-1, 1, 7).astype(np.float32)
     jac = rng.normal(size=(6, 7)).astype(np.float32)
     lo = rng.uniform(-2, -1, 35).astype(np.float32)
     hi = lo + rng.uniform(1, 3, 35).astype(np.float32)
-    st = cppo.SchedState(jnp.array([-1, 3, 90, 100, 0], jnp.int32), jnp.array([0.0, 0.5, -0.5, 0.2, 0.9], jnp.float32),
-                         jnp.ones(5, jnp.int32))
+    last_slot = np.array([-1, 3, 90, 100, 0], np.int32)
+    last_value = np.array([0.0, 0.5, -0.5, 0.2, 0.9], np.float32)
+    prev_slot = np.array([-1, -1, 80, 40, -1], np.int32)
+    prev_value = np.array([0.0, 0.5, -0.4, 0.5, 0.9], np.float32)
+    st = cppo.SchedState(jnp.asarray(last_slot), jnp.asarray(last_value), jnp.ones(5, jnp.int32),
+                         jnp.asarray(prev_slot), jnp.asarray(prev_value))
     t = jnp.asarray(100, jnp.int32)
     got = np.asarray(cppo.state_features(lcfg, 50, rl.MinMax(jnp.asarray(lo), jnp.asarray(hi)), jnp.asarray(q),
                                          jnp.asarray(jac), t, st))
     raw = np.concatenate([q[:5], jac[:, :5].reshape(-1)])
     base = np.clip((raw - lo) / (hi - lo), 0, 1)
     age = np.array([1.0, 1.0, 10 / 50, 0.0, 1.0])  # never sent -> 1; 97 slots -> clipped at 1
-    dev = 0.5 + 0.5 * np.clip((q[:5] - np.asarray(st.last_value)) / 0.1, -1, 1)
-    np.testing.assert_allclose(got, np.concatenate([base, age, dev]), atol=1e-6)
-    assert cppo.state_dim(lcfg, 5) == got.shape[0] == 45
+    dev = 0.5 + 0.5 * np.clip((q[:5] - last_value) / 0.1, -1, 1)
+    # the line through the last two sent samples, at t = 100 (hand-worked per joint)
+    line = np.array([0.0,                       # none sent: the initial value held
+                     0.5,                       # one sent: held
+                     -0.5 + (-0.1 / 10) * 10,   # slope -0.01 per slot, 10 slots on
+                     0.2,                       # sent at t itself
+                     0.9])
+    ext = 0.5 + 0.5 * np.clip((q[:5] - line) / 0.1, -1, 1)
+    np.testing.assert_allclose(got, np.concatenate([base, age, dev, ext]), atol=1e-6)
+    assert cppo.state_dim(lcfg, 5) == got.shape[0] == 50
     assert cppo.state_dim(LearnConfig(use_jacobian=False), 5) == 5
 
 
@@ -149,6 +161,7 @@ def test_recomputed_states_are_those_the_policy_acted_on(tiny):
     inside the rollout must be exactly what the policy gives on those states with the slot's key."""
     cfg, _, pred = tiny
     cfg = cfg.replace(learn=dataclasses.replace(cfg.learn, feature_since_last=True, feature_deviation=True,
+                                                feature_extrapolation=True,
                                                 init_send_prob=0.05))
     learner, pred = cppo.make_learner(cfg)
     q = cppo._trajectories(cfg, jax.random.key(3), 2)

@@ -72,3 +72,12 @@ def test_read_runs_of_a_folder_and_markdown_table(tmp_path):
     assert sorted(runs) == ["a.mcap", "b.mcap"] and runs["b.mcap"].config["name"] == "b"
     logs.write_table(tmp_path / "t.md", ["a", "b"], [[1, 2], [3, 4]])
     assert (tmp_path / "t.md").read_text() == "| a | b |\n|---|---|\n| 1 | 2 |\n| 3 | 4 |\n"
+
+
+def test_metadata_records_are_read_back(tmp_path):
+    from xsys_jax import logs as L
+
+    with L.RunWriter(tmp_path / "m.mcap", config={"a": 1}, metadata={"device": "X", "seed": 3}) as w:
+        w.write("/train", {"episode": 1})
+    run = L.read_run(tmp_path / "m.mcap")
+    assert run.metadata == {"run": {"device": "X", "seed": "3"}} and run.config == {"a": 1}

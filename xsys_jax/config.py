@@ -251,7 +251,9 @@ class LearnConfig(_Validated):
       use_jacobian: the Jacobian in the state (False: joint angles only, the WJM ablation).
       feature_since_last, feature_deviation: extra state features (not in the paper): slots since each
         joint's last packet (over H) and each joint's deviation from its last sent value.
-      deviation_scale_rad: the deviation feature's scale (rad): it maps [-scale, scale] onto [0, 1].
+      feature_extrapolation: a third extra feature: each joint's deviation from the line through its last
+        two sent samples (what a linearly extrapolating server shows; the predictive deadband's test).
+      deviation_scale_rad: the deviation features' scale (rad): they map [-scale, scale] onto [0, 1].
       horizon_bins: the horizon branch's categories, evenly spaced horizons round((b + 1) H / bins) slots.
       hidden: width of the policy's and critics' hidden layers.
       gae_lambda: GAE's lambda, for reward and cost alike.
@@ -303,7 +305,8 @@ class LearnConfig(_Validated):
     use_jacobian: bool = True
     feature_since_last: bool = False
     feature_deviation: bool = False
-    deviation_scale_rad: float = 0.05
+    feature_extrapolation: bool = False
+    deviation_scale_rad: float = 0.01
     horizon_bins: int = 50
     hidden: int = 64
     gae_lambda: float = 0.95

@@ -74,7 +74,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "wdk": {"two_branch": False, "use_jacobian": False, "constraint": "mean"},
     "ppo_lagrangian": {"algorithm": "lagrangian"},
     "ppo": {"algorithm": "ppo"},
-    "cppo_features": {"feature_since_last": True, "feature_deviation": True},
+    "cppo_features": {"feature_since_last": True, "feature_deviation": True, "feature_extrapolation": True},
 }
 """The paper's ablations (section IV-B), the peers, and C-PPO with the extra (non-paper) state features,
 as changes to :class:`LearnConfig`."""
@@ -122,11 +122,14 @@ class PolicyParams(NamedTuple):
 class SchedState(NamedTuple):
     """The policy scheduler's state per episode. Attributes: last_slot ``[I]`` int32, the slot of each
     joint's last packet (-1: none yet); last_value ``[I]`` (rad), its value (the initial pose if none);
-    horizon ``[I]`` int32, the horizon z sent with each joint's last packet (slots)."""
+    horizon ``[I]`` int32, the horizon z sent with each joint's last packet (slots); prev_slot, prev_value
+    ``[I]``: the packet before the last (-1 / the initial pose if none)."""
 
     last_slot: jax.Array
     last_value: jax.Array
     horizon: jax.Array
+    prev_slot: jax.Array
+    prev_value: jax.Array
 
 
 def base_dim(num_joints: int, use_jacobian: bool) -> int:
@@ -134,7 +137,7 @@ def base_dim(num_joints: int, use_jacobian: bool) -> int:
 
 
 def state_dim(lcfg: LearnConfig, num_joints: int) -> int:
-    extra = num_joints * (int(lcfg.feature_since_last) + int(lcfg.feature_deviation))
+    extra = num_joints * (int(lcfg.feature_since_last) + int(lcfg.feature_deviation) + int(lcfg.feature_extrapolation))
     return base_dim(num_joints, lcfg.use_jacobian) + extra
 
 
@@ -166,7 +169,20 @@ def state_features(lcfg: LearnConfig, h: int, bounds: rl.MinMax, q: jax.Array, j
     if lcfg.feature_deviation:
         dev = (q[..., :n_j] - st.last_value) / lcfg.deviation_scale_rad
         parts.append(0.5 + 0.5 * jnp.clip(dev, -1.0, 1.0))
+    if lcfg.feature_extrapolation:
+        dev = (q[..., :n_j] - sent_extrapolation(st, t)) / lcfg.deviation_scale_rad
+        parts.append(0.5 + 0.5 * jnp.clip(dev, -1.0, 1.0))
     return jnp.concatenate(parts, axis=-1)
+
+
+def sent_extrapolation(st: SchedState, t: jax.Array) -> jax.Array:
+    """``[..., I]``: the line through each joint's last two sent samples at slot ``t`` (the last sample
+    if only one, the initial pose if none), what a server extrapolating linearly would show."""
+    has2 = st.prev_slot >= 0
+    gap = jnp.maximum(st.last_slot - st.prev_slot, 1).astype(jnp.float32)
+    slope = jnp.where(has2, (st.last_value - st.prev_value) / gap, 0.0)
+    age = (t[..., None] - jnp.maximum(st.last_slot, 0)).astype(jnp.float32)
+    return st.last_value + slope * age
 
 
 def _advance(st: SchedState, send: jax.Array, t: jax.Array, q: jax.Array, horizon: jax.Array) -> SchedState:
@@ -174,7 +190,8 @@ def _advance(st: SchedState, send: jax.Array, t: jax.Array, q: jax.Array, horizo
     n_j = st.last_slot.shape[-1]
     tt = jnp.broadcast_to(t.astype(jnp.int32)[..., None], send.shape)
     return SchedState(jnp.where(send, tt, st.last_slot), jnp.where(send, q[..., :n_j].astype(jnp.float32), st.last_value),
-                      horizon.astype(jnp.int32))
+                      horizon.astype(jnp.int32), jnp.where(send, st.last_slot, st.prev_slot),
+                      jnp.where(send, st.last_value, st.prev_value))
 
 
 @functools.lru_cache(maxsize=None)
@@ -189,7 +206,9 @@ def policy_scheduler(lcfg: LearnConfig, scfg: SystemConfig, greedy: bool = False
     z0 = 1 if b0 is None else int(rl.bin_to_horizon(jnp.asarray(b0), pcfg.num_bins, h))
 
     def init(params: PolicyParams, q0):
-        return SchedState(jnp.full((n_j,), -1, jnp.int32), q0[:n_j].astype(jnp.float32), jnp.full((n_j,), z0, jnp.int32))
+        none = jnp.full((n_j,), -1, jnp.int32)
+        q0 = q0[:n_j].astype(jnp.float32)
+        return SchedState(none, q0, jnp.full((n_j,), z0, jnp.int32), none, q0)
 
     def act(params: PolicyParams, st: SchedState, obs: scheduling.Observation, key):
         s = state_features(lcfg, h, params.bounds, obs.q, obs.jac, obs.t, st)
@@ -649,36 +668,55 @@ def _host(tree):
 
 
 def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None = None, progress: bool = True,
-          command: str = "", hyper: Hyper | None = None, resume: bool = True) -> dict:
-    """Train ``seeds`` runs of ``variant`` (one program, vmapped over seeds) and evaluate each; one MCAP
-    per seed, ``OUT/<variant>/seed<k>.mcap``, and the final policies beside them. Returns a summary."""
+          command: str = "", hyper: Hyper | None = None, run_names: list[str] | None = None,
+          run_seeds: list[int] | None = None) -> dict:
+    """Train runs of ``variant`` in one program, vmapped over runs, and evaluate each; one MCAP per run,
+    ``OUT/<variant>/<run name>.mcap`` (default names ``seed<k>``), and the final policies beside them.
+
+    By default the runs are ``seeds`` seeds (``learn.seeds``) with the config's hyperparameters. A sweep
+    passes ``hyper`` with a leading run axis ``[n]`` (one :class:`Hyper` per run), ``run_names`` and
+    ``run_seeds`` (the seed index of each run: equal seeds share their random numbers across points).
+    Returns a summary."""
     from xsys_jax.progress import Progress
 
     cfg = variant_config(cfg, variant)
     lcfg = cfg.learn
-    n_seeds = lcfg.seeds if seeds is None else int(seeds)
     out = Path(out) / variant
     learner, pred_params = make_learner(cfg)
     e_n = lcfg.parallel_episodes
     rounds = lcfg.episodes // e_n
-    hyper = Hyper.of(lcfg) if hyper is None else hyper
-    hyper_s = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n_seeds,) + jnp.shape(a)), hyper)
+    if hyper is not None and jnp.ndim(hyper.gamma_c) == 1:
+        n_seeds = int(hyper.gamma_c.shape[0])
+        hyper_s = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), hyper)
+    else:
+        n_seeds = lcfg.seeds if seeds is None else int(seeds)
+        one = Hyper.of(lcfg) if hyper is None else hyper
+        hyper_s = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n_seeds,) + jnp.shape(a)), one)
+    names = run_names or [f"seed{s}" for s in range(n_seeds)]
+    seeds_of = list(run_seeds) if run_seeds is not None else list(range(n_seeds))
+    if len(names) != n_seeds or len(seeds_of) != n_seeds:
+        raise ValueError(f"train: {n_seeds} runs need as many run names and seeds (got {len(names)}, {len(seeds_of)})")
     eparams = P.EpisodeParams(P.system_params(cfg.system), (), pred_params)
 
     root = jax.random.key(cfg.seed)
     key_bounds, key_seeds = jax.random.split(root)
     bounds = fit_bounds(learner, _trajectories(cfg, key_bounds, min(8, e_n)))
-    seed_keys = jax.random.split(key_seeds, n_seeds)
+    seed_keys = jax.random.split(key_seeds, max(seeds_of) + 1)[jnp.asarray(seeds_of)]
     states = jax.vmap(lambda k: init_state(learner, k, bounds))(seed_keys)
 
     round_fn = _round_program(learner)
     traj_fn = jax.jit(jax.vmap(lambda k: _trajectories(cfg, k, e_n)))
 
-    writers = [logs.RunWriter(out / f"seed{s}.mcap", config=to_dict(cfg),
-                              metadata={"command": command, "variant": variant, "seed": str(s),
+    gammas = np.asarray(hyper_s.gamma_c, float)
+    hyper_host = _host(hyper_s)._asdict()
+    writers = [logs.RunWriter(out / f"{names[s]}.mcap",
+                              config=dict(to_dict(cfg), hyper={k: float(v[s]) for k, v in hyper_host.items()}),
+                              metadata={"command": command, "variant": variant, "seed": str(seeds_of[s]),
                                         "device": jax.devices()[0].device_kind, "platform": jax.default_backend()})
                for s in range(n_seeds)]
-    budget = float(lcfg.gamma_c / (1.0 - lcfg.gamma))
+    budgets = gammas / (1.0 - lcfg.gamma)
+    budget = float(budgets[0])
+    device = jax.devices()[0].device_kind
     seg_eps = 1.0 / learner.num_segments
     t0 = time.perf_counter()
     history = []
@@ -695,7 +733,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                     writers[s].write("/train", dict(
                         episode=(r + (j + 1) * seg_eps) * e_n, update=r * learner.num_segments + j + 1,
                         packet_rate_hz=float(m.segment_packet_rate_hz[s, j]), mean_error=float(m.segment_mean_error[s, j]),
-                        cvar=float(u.cvar[j]), cvar_threshold=budget, v=float(u.v[j]), lam=float(u.lam[j]),
+                        cvar=float(u.cvar[j]), cvar_threshold=float(budgets[s]), v=float(u.v[j]), lam=float(u.lam[j]),
                         mean_cost_return=float(u.mean_cost_return[j]), constraint_ok=bool(u.constraint_ok[j] > 0.5),
                         loss_policy=float(u.loss_policy[j]), loss_reward_critic=float(u.loss_reward_critic[j]),
                         loss_cost_critic=float(u.loss_cost_critic[j]), entropy=float(u.entropy[j]),
@@ -704,10 +742,10 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                 writers[s].write("/train/episodes", dict(
                     episode=(r + 1) * e_n, packet_rate_hz=float(np.mean(m.packet_rate_hz[s])),
                     mean_error=float(np.mean(m.mean_error[s])), error_cvar=float(np.mean(m.error_cvar[s])),
-                    cvar=float(np.mean(m.update.cvar[s])), cvar_threshold=budget,
+                    cvar=float(np.mean(m.update.cvar[s])), cvar_threshold=float(budgets[s]),
                     constraint_ok=bool(np.mean(m.update.cvar[s] if lcfg.constraint == "cvar"
-                                               else m.update.mean_cost_return[s]) <= budget),
-                    mean_horizon=m.mean_horizon[s].tolist(), wall_s=time.perf_counter() - t0,
+                                               else m.update.mean_cost_return[s]) <= budgets[s]),
+                    mean_horizon=m.mean_horizon[s].tolist(), wall_s=time.perf_counter() - t0, device=device,
                 ))
                 writers[s].flush()
             row = dict(packet_rate_hz=float(np.mean(m.packet_rate_hz)), mean_error=float(np.mean(m.mean_error)),
@@ -719,11 +757,15 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
         if bar is not None:
             bar.close()
         train_s = time.perf_counter() - t0
-        results = evaluate(learner, cfg, states, eparams, hyper_s, seed_keys, writers)
-        for s in range(n_seeds):
+        for s in range(n_seeds):  # the policies first: an evaluation cut short leaves them
             pol = jax.tree_util.tree_map(lambda a: a[s], states.policy)
-            save_policy(out / f"seed{s}_policy.npz", pol, cfg, {"command": command, "variant": variant, "seed": s})
-            writers[s].write("/summary", dict(train_wall_s=train_s, device=jax.devices()[0].device_kind, **results[s]))
+            save_policy(out / f"{names[s]}_policy.npz", pol, cfg,
+                        {"command": command, "variant": variant, "seed": seeds_of[s], "run": names[s]})
+        if progress:
+            print(f"evaluating the final policies on {lcfg.eval_episodes} fresh episodes per run", file=sys.stderr)
+        results = evaluate(learner, cfg, states, eparams, hyper_s, seed_keys, writers, budgets)
+        for s in range(n_seeds):
+            writers[s].write("/summary", dict(train_wall_s=train_s, device=device, **results[s]))
     finally:
         for w in writers:
             w.close()
@@ -731,7 +773,8 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                 device=jax.devices()[0].device_kind)
 
 
-def evaluate(learner: Learner, cfg: Config, states: TrainState, eparams, hyper_s, seed_keys, writers) -> list[dict]:
+def evaluate(learner: Learner, cfg: Config, states: TrainState, eparams, hyper_s, seed_keys, writers,
+             budgets) -> list[dict]:
     """``eval_episodes`` fresh episodes per seed with the final (sampled) policy: ``/eval`` messages and
     a per-seed result (packet rate, mean error, slot CVaR, the constraint statistic against its budget)."""
     lcfg = cfg.learn
@@ -743,8 +786,8 @@ def evaluate(learner: Learner, cfg: Config, states: TrainState, eparams, hyper_s
     keys = jax.vmap(lambda k: jax.random.fold_in(k, 10**6))(seed_keys)
     q = jax.jit(jax.vmap(lambda k: _trajectories(cfg, k, n_ev)))(keys)
     m, q_c = _host(eval_fn(hyper_s, eparams, states, q))
-    budget = lcfg.gamma_c / (1.0 - lcfg.gamma)
     for s, w in enumerate(writers):
+        budget = float(budgets[s])
         for k in range(n_ev):
             w.write("/eval", dict(episode=k, packet_rate_hz=float(m.packet_rate_hz[s, k]),
                                   mean_error=float(m.mean_error[s, k]), cvar=float(m.error_cvar[s, k]),

@@ -163,12 +163,14 @@ class RunWriter:
 @dataclass
 class Run:
     """A run read back. Attributes: path; config (the /config message); messages: topic -> list of
-    dicts in log order; complete: False when the file was cut short (a killed run)."""
+    dicts in log order; complete: False when the file was cut short (a killed run); metadata: the file's
+    metadata records, name -> {key: value} (e.g. "run": the command, the device)."""
 
     path: Path
     config: dict
     messages: dict[str, list[dict]] = field(default_factory=dict)
     complete: bool = True
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
 
     def table(self, topic: str) -> dict[str, np.ndarray]:
         """Numeric columns of a topic: field -> array over its messages (nested dicts flattened with '.')."""
@@ -202,12 +204,13 @@ def _flatten(d: Mapping, prefix: str = "") -> dict:
 def read_run(path: str | Path) -> Run:
     """Read a run's MCAP file record by record; a file cut short by a kill (no footer, maybe a partial
     last record) yields every message written before the cut, with ``complete = False``."""
-    from mcap.records import Channel, Footer, Message
+    from mcap.records import Channel, Footer, Message, Metadata
     from mcap.stream_reader import StreamReader
 
     path = Path(path)
     messages: dict[str, list[dict]] = {}
     topics: dict[int, str] = {}
+    metadata: dict[str, dict[str, str]] = {}
     complete = False
     with open(path, "rb") as f:
         try:
@@ -216,12 +219,14 @@ def read_run(path: str | Path) -> Run:
                     topics[record.id] = record.topic
                 elif isinstance(record, Message):
                     messages.setdefault(topics[record.channel_id], []).append(json.loads(record.data))
+                elif isinstance(record, Metadata):
+                    metadata[record.name] = dict(record.metadata)
                 elif isinstance(record, Footer):
                     complete = True
         except Exception:  # the truncated end of a killed run
             complete = False
     config = messages.pop("/config")[0] if "/config" in messages else {}
-    return Run(path, config, messages, complete)
+    return Run(path, config, messages, complete, metadata)
 
 
 def read_runs(folder: str | Path, pattern: str = "**/*.mcap") -> dict[str, Run]:

@@ -1,0 +1,180 @@
+"""A hyperparameter grid of C-PPO (``make sweep``): ``python experiments/sweep.py experiments/sweep.toml``.
+
+The grid file (TOML) names a variant, a number of seeds, ``[vmapped]`` lists of the continuous
+hyperparameters in :class:`xsys_jax.cppo.Hyper` (``gamma_c``, ``beta``, ``lr_actor``,
+``lr_reward_critic``, ``lr_cost_critic``, ``entropy_coef``, ``lagrange_lr``), ``[looped]`` lists of learner
+fields that change the program (``horizon_bins``, ``hidden``, ...) and ``[config] overrides``. Every
+combination of the vmapped values times every seed is one run of a single compiled program; each looped
+value is its own program. One MCAP per run (``OUT/<loop>/<variant>/<point>_seed<k>.mcap``); a loop
+value whose runs all finished is skipped on a rerun. Then ``OUT/sweep.md`` (per grid point: mean over
+seeds of packet rate, mean error, CVaR of the cost returns against the budget) and ``OUT/sweep.png``
+(packet rate against CVaR across the grid), both read from the MCAP files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from xsys_jax import logs  # noqa: E402
+from xsys_jax.config import Config, ConfigError, LearnConfig, apply_overrides  # noqa: E402
+
+HYPER = {"gamma_c": "gamma_c", "beta": "cvar_step_size", "lr_actor": "lr_actor", "lr_reward_critic": "lr_reward_critic",
+         "lr_cost_critic": "lr_cost_critic", "entropy_coef": "entropy_coef", "lagrange_lr": "lagrange_lr"}
+
+
+class GridError(ValueError):
+    pass
+
+
+def read_grid(path: Path) -> dict:
+    try:
+        with open(path, "rb") as f:
+            grid = tomllib.load(f)
+    except FileNotFoundError:
+        raise GridError(f"grid file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as e:
+        raise GridError(f"grid file {path} is not valid TOML: {e}") from None
+    vm = grid.get("vmapped", {})
+    for k, v in vm.items():
+        if k not in HYPER:
+            raise GridError(f"{path}: [vmapped] {k} is not a vmappable hyperparameter; known: {', '.join(HYPER)}")
+        if not isinstance(v, list) or not v or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+            raise GridError(f"{path}: [vmapped] {k} must be a non-empty list of numbers")
+    fields = {f for f in LearnConfig.__dataclass_fields__}
+    for k, v in grid.get("looped", {}).items():
+        if k not in fields:
+            raise GridError(f"{path}: [looped] {k} is not a learn field")
+        if not isinstance(v, list) or not v:
+            raise GridError(f"{path}: [looped] {k} must be a non-empty list")
+    seeds = grid.get("seeds", 1)
+    if not isinstance(seeds, int) or seeds < 1:
+        raise GridError(f"{path}: seeds must be a positive integer")
+    return grid
+
+
+def point_name(values: dict) -> str:
+    return "_".join(f"{k}{v:g}" for k, v in values.items()) or "default"
+
+
+def run_grid(grid: dict, out: Path, command: str, fresh: bool = False) -> list[Path]:
+    import jax.numpy as jnp
+
+    from xsys_jax import cppo
+
+    variant = grid.get("variant", "cppo")
+    seeds = int(grid.get("seeds", 1))
+    base = apply_overrides(Config(), grid.get("config", {}).get("overrides", []))
+    vm = grid.get("vmapped", {})
+    points = [dict(zip(vm, combo)) for combo in itertools.product(*vm.values())] if vm else [{}]
+    looped = grid.get("looped", {})
+    loops = [dict(zip(looped, combo)) for combo in itertools.product(*looped.values())] if looped else [{}]
+    dirs = []
+    for lp in loops:
+        lp_dir = out / (point_name(lp) if lp else "default")
+        dirs.append(lp_dir)
+        cfg = base.replace(learn=dict(lp)) if lp else base
+        names = [f"{point_name(p)}_seed{s}" for p in points for s in range(seeds)]
+        run_dir = lp_dir / variant
+        if not fresh and all(_finished(run_dir / f"{n}.mcap") for n in names):
+            print(f"{lp_dir.name}: {len(names)} runs finished, skipped")
+            continue
+        hyper0 = cppo.Hyper.of(cppo.variant_config(cfg, variant).learn)._asdict()
+        cols = {k: [] for k in hyper0}
+        for p in points:
+            for _ in range(seeds):
+                for k in hyper0:
+                    cols[k].append(p.get(k, float(hyper0[k])))
+        hyper = cppo.Hyper(**{k: jnp.asarray(v, jnp.float32) for k, v in cols.items()})
+        print(f"{lp_dir.name}: {len(points)} grid points x {seeds} seeds = {len(names)} runs in one program")
+        cppo.train(cfg, lp_dir, variant, command=command, hyper=hyper, run_names=names,
+                   run_seeds=[s for _ in points for s in range(seeds)])
+    return dirs
+
+
+def _finished(path: Path) -> bool:
+    return path.exists() and bool(logs.read_run(path).messages.get("/summary"))
+
+
+def summarise(out: Path) -> list[dict]:
+    rows = {}
+    for path in sorted(out.glob("*/*/*_seed*.mcap")):
+        run = logs.read_run(path)
+        if not run.messages.get("/summary"):
+            continue
+        s = run.messages["/summary"][-1]
+        point = path.stem.rsplit("_seed", 1)[0]
+        key = (path.parent.parent.name, point)
+        rows.setdefault(key, []).append(dict(hyper=run.config.get("hyper", {}), **s))
+    table = []
+    for (loop, point), rs in sorted(rows.items()):
+        table.append(dict(loop=loop, point=point, seeds=len(rs), hyper=rs[0]["hyper"],
+                          packet_rate_hz=float(np.mean([r["packet_rate_hz"] for r in rs])),
+                          mean_error=float(np.mean([r["mean_error"] for r in rs])),
+                          cvar=float(np.mean([r["constraint_statistic"] for r in rs])),
+                          budget=float(rs[0]["constraint_budget"]),
+                          held=int(sum(bool(r["constraint_ok"]) for r in rs))))
+    return table
+
+
+def write_outputs(rows: list[dict], out: Path, note: str) -> None:
+    lines = [note, "", "| loop | grid point | seeds | packet rate (1/s) | mean error | CVaR of Q_c (budget) | held |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['loop']} | {r['point']} | {r['seeds']} | {r['packet_rate_hz']:.1f} | {r['mean_error']:.4f} | "
+                     f"{r['cvar']:.3f} ({r['budget']:.3f}) | {r['held']}/{r['seeds']} |")
+    tmp = out / "sweep.md.partial"
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(out / "sweep.md")
+    try:
+        from xsys_jax.plotting import _pyplot
+    except ImportError:
+        return
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 5), constrained_layout=True)
+    budgets = sorted({r["budget"] for r in rows})
+    for b in budgets:
+        sel = [r for r in rows if r["budget"] == b]
+        sc = ax.scatter([r["cvar"] for r in sel], [r["packet_rate_hz"] for r in sel], label=f"budget {b:.2f}")
+        ax.axvline(b, color=sc.get_facecolor()[0], ls="--", lw=1)
+    ax.set(xlabel="CVaR$_{0.95}$ of the cost returns (final policy)", ylabel="packet rate (packets/s)", yscale="log",
+           title="C-PPO across the grid (mean over seeds)")
+    ax.legend(fontsize=8)
+    fig.savefig(out / "sweep.png", dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("grid", nargs="?", default=str(Path(__file__).with_name("sweep.toml")))
+    parser.add_argument("--out", default="results/sweep")
+    parser.add_argument("--fresh", action="store_true")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    command = "python experiments/sweep.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    try:
+        grid = read_grid(Path(args.grid))
+        run_grid(grid, out, command, args.fresh)
+    except (GridError, ConfigError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    import jax
+
+    rows = summarise(out)
+    write_outputs(rows, out, f"Made by `{command}` from the MCAP files under {out}, JAX on {jax.default_backend()} "
+                             f"({jax.devices()[0].device_kind}), {time.strftime('%Y-%m-%d')}; means over seeds of the "
+                             f"final policies' evaluation.")
+    print(f"wrote {out / 'sweep.md'}\nwrote {out / 'sweep.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

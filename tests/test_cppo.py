@@ -80,9 +80,9 @@ def test_variants_are_configs_of_one_learner():
 
 def test_impossible_learner_configs_are_refused():
     with pytest.raises(ConfigError, match="segment_ms"):
-        load_config(None, ["system.episode_ms=3000", "learn.segment_ms=700"])
+        load_config(None, ["system.episode_ms=3000", "learn.segment_ms=700"]).check_learner()
     with pytest.raises(ConfigError, match="horizon_bins"):
-        load_config(None, ["learn.horizon_bins=600"])
+        cppo.make_learner(load_config(None, ["learn.horizon_bins=600"]))
     with pytest.raises(ConfigError, match="multiple of parallel_episodes"):
         load_config(None, ["learn.episodes=10", "learn.parallel_episodes=4"])
     with pytest.raises(ConfigError, match="algorithm"):

@@ -489,6 +489,10 @@ class Config(_Validated):
     def _validate(self) -> None:
         if self.kinematics_backend not in ("auto", "mjx", "brax"):
             self._fail("kinematics_backend", 'must be "auto", "mjx" or "brax"')
+
+    def check_learner(self) -> None:
+        """The learner's fit to the system (checked when training starts, so that a short episode for
+        other uses is not refused): whole segments per episode, no more horizon bins than horizons."""
         sysc, lrn = self.system, self.learn
         if not _is_int_multiple(lrn.segment_ms, sysc.slot_ms):
             raise ConfigError(f"learn.segment_ms={lrn.segment_ms}: must be a whole number of slots of {sysc.slot_ms} ms")

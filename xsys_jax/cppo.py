@@ -334,6 +334,7 @@ def _cached_predictor(lcfg_predictor: str):
 
 def make_learner(cfg: Config) -> tuple[Learner, Any]:
     """``(Learner, predictor params)`` for a config."""
+    cfg.check_learner()
     scfg, lcfg = cfg.system, cfg.learn
     seg = scfg.slots(lcfg.segment_ms)
     if seg % scfg.decide_every:

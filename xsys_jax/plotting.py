@@ -7,7 +7,8 @@ from typing import Mapping
 
 import numpy as np
 
-__all__ = ["trajectory_figure", "episodes_figure", "seed_curves", "training_curves"]
+__all__ = ["trajectory_figure", "episodes_figure", "seed_curves", "training_curves", "ccdf", "local_rate",
+           "ccdf_figure", "shaded_joints_figure"]
 
 
 def _pyplot():
@@ -168,6 +169,80 @@ def training_curves(groups: Mapping[str, Mapping[str, "object"]], path: str | Pa
     axes[0].set_yscale("log")
     axes[2].legend(fontsize=8)
     axes[0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def ccdf(values) -> tuple[np.ndarray, np.ndarray]:
+    """The empirical complementary CDF: sorted values ``x [N]`` and ``P(X > x_k) = 1 - (k + 1) / N``."""
+    x = np.sort(np.asarray(values, float).ravel())
+    n = x.size
+    return x, 1.0 - np.arange(1, n + 1) / n
+
+
+def local_rate(send: np.ndarray, window: int, slot_s: float = 1e-3) -> np.ndarray:
+    """Packets per second of each column of ``send [T, I]`` over a centred window of ``window`` slots."""
+    s = np.asarray(send, float)
+    kernel = np.ones(window) / (window * slot_s)
+    return np.stack([np.convolve(s[:, i], kernel, mode="same") for i in range(s.shape[1])], axis=1)
+
+
+def ccdf_figure(samples: Mapping[str, np.ndarray], path: str | Path, xlabel: str, threshold: float | None = None,
+                title: str = "") -> Path:
+    """CCDFs of several samples on log axes (the paper's Figs. 9 and 11), with an optional threshold and,
+    per sample, P(X <= threshold) in the legend."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.8), constrained_layout=True)
+    for name, v in samples.items():
+        x, p = ccdf(v)
+        label = name
+        if threshold is not None:
+            label += f"  (P(X <= {threshold:.3g}) = {np.mean(np.asarray(v) <= threshold) * 100:.1f} %)"
+        ax.plot(x[:-1], p[:-1], lw=1.4, label=label)
+    if threshold is not None:
+        ax.axvline(threshold, color="k", ls="--", lw=1, label="threshold")
+    ax.set(xscale="log", yscale="log", xlabel=xlabel, ylabel="P(X > x)", title=title)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def shaded_joints_figure(trace: Mapping[str, np.ndarray], path: str | Path, joints=(0, 1), window: int = 200,
+                         slot_s: float = 1e-3, title: str = "") -> Path:
+    """The paper's Fig. 8: two joints' trajectories coloured by their packet rate (top, over a centred
+    ``window``) and by the horizon z in force (bottom). ``trace``: slot, q, send, horizon ``[T, I]``."""
+    from matplotlib.collections import LineCollection
+
+    plt = _pyplot()
+    t = np.asarray(trace["slot"]) * slot_s
+    q = np.asarray(trace["q"])
+    rate = local_rate(trace["send"], window, slot_s)
+    horizon = np.asarray(trace["horizon"], float) * slot_s * 1000.0
+    fig, axes = plt.subplots(2, len(joints), figsize=(6.5 * len(joints), 7), constrained_layout=True, squeeze=False)
+    for row, (values, label, cmap) in enumerate(((rate, "packet rate (1/s)", "viridis"), (horizon, "horizon z (ms)", "plasma"))):
+        for col, j in enumerate(joints):
+            ax = axes[row, col]
+            pts = np.stack([t, q[:, j]], axis=1)
+            segs = np.stack([pts[:-1], pts[1:]], axis=1)
+            lc = LineCollection(segs, cmap=cmap, linewidths=2.0)
+            lc.set_array(values[:-1, j])
+            ax.add_collection(lc)
+            ax.set_xlim(t[0], t[-1])
+            pad = 0.05 * max(np.ptp(q[:, j]), 1e-3)
+            ax.set_ylim(q[:, j].min() - pad, q[:, j].max() + pad)
+            fig.colorbar(lc, ax=ax, label=label)
+            ax.set(xlabel="time (s)", ylabel=f"joint {j + 1} angle (rad)",
+                   title=f"joint {j + 1}: {label.split(' (')[0]} along the trajectory")
+            ax.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
     path = Path(path)

@@ -1,0 +1,128 @@
+"""Figures and tables drawn from MCAP logs: the helpers against hand-worked values, the figure functions
+on tiny logs written and read back, and the ablation / sweep reports (end values, confidence intervals,
+resume, grid validation) on fake runs."""
+
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from xsys_jax import evaluation, logs, plotting
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_ccdf_and_local_rate_hand_worked():
+    x, p = plotting.ccdf([3.0, 1.0, 2.0, 2.0])
+    np.testing.assert_array_equal(x, [1, 2, 2, 3])
+    np.testing.assert_allclose(p, [0.75, 0.5, 0.25, 0.0])
+    send = np.zeros((1000, 2), bool)
+    send[::10, 0] = True  # every 10 ms: 100 packets/s
+    rate = plotting.local_rate(send, 100)
+    np.testing.assert_allclose(rate[200:800, 0], 100.0)
+    np.testing.assert_allclose(rate[:, 1], 0.0)
+
+
+def _fake_training_run(path, seed, n=5, budget=2.0, summary=True):
+    with logs.RunWriter(path, config={"seed": seed}, metadata={"device": "test-device"}) as w:
+        for k in range(n):
+            w.write("/train/episodes", dict(episode=(k + 1) * 4, packet_rate_hz=100.0 - 10 * k + seed,
+                                            mean_error=0.01 + 0.001 * seed, error_cvar=0.05, cvar=3.0 - 0.2 * k,
+                                            cvar_threshold=budget, constraint_ok=False, mean_horizon=[10.0] * 5,
+                                            wall_s=1.0 + k))
+            w.write("/train", dict(episode=(k + 1) * 4, constraint_ok=k % 2 == 0))
+        if summary:
+            w.write("/summary", dict(train_wall_s=5.0, device="test-device", packet_rate_hz=50.0 + seed,
+                                     mean_error=0.01 + 0.002 * seed, error_cvar=0.04, constraint_statistic=1.9 + 0.1 * seed,
+                                     constraint_budget=budget, constraint_ok=1.9 + 0.1 * seed <= budget,
+                                     p_cost_return_within_budget=0.97))
+
+
+def test_training_curves_and_seed_curves_from_logs(tmp_path):
+    for s in range(3):
+        _fake_training_run(tmp_path / "v" / f"seed{s}.mcap", s, n=5 - s)  # ragged: truncated to the shortest
+    runs = logs.read_runs(tmp_path / "v", "seed*.mcap")
+    x, y = plotting.seed_curves(runs, "packet_rate_hz")
+    np.testing.assert_array_equal(x, [4, 8, 12])
+    np.testing.assert_allclose(y, [[100, 90, 80], [101, 91, 81], [102, 92, 82]])
+    png = plotting.training_curves({"v": runs}, tmp_path / "curves.png")
+    assert png.stat().st_size > 20_000
+
+
+def test_ablation_end_values_confidence_intervals_and_resume(tmp_path, capsys):
+    ab = load("ablation")
+    for s in range(3):
+        _fake_training_run(tmp_path / "cppo" / f"seed{s}.mcap", s)
+    (tmp_path / "cppo_summary.json").write_text("{}")
+    e = ab.end_values(logs.read_runs(tmp_path / "cppo", "seed*.mcap"))
+    # packet rates 50, 51, 52: mean 51, sd 1, t(2) = 4.303 -> half-width 4.303 / sqrt(3)
+    assert e["packet_rate_hz"][0] == pytest.approx(51.0)
+    assert e["packet_rate_hz"][1] == pytest.approx(4.303 / math.sqrt(3))
+    assert e["constraint_ok"] == 2 and e["source"] == "evaluation"  # 1.9, 2.0 within 2.0; 2.1 not
+    # a run stopped before its evaluation falls back to the last training round
+    for s in range(2):
+        _fake_training_run(tmp_path / "wjm" / f"seed{s}.mcap", s, summary=False)
+    e2 = ab.end_values(logs.read_runs(tmp_path / "wjm", "seed*.mcap"))
+    assert e2["source"] == "training" and e2["packet_rate_hz"][0] == pytest.approx(60.5)
+    # rerun: finished variants are skipped, the report is rebuilt from the logs
+    assert ab.main(["--out", str(tmp_path), "--variants", "cppo", "wjm", "--no-train"]) == 0
+    out = capsys.readouterr().out
+    assert "cppo: finished, skipped" in out
+    table = (tmp_path / "ablation.md").read_text()
+    assert "test-device" in table and "| cppo | 3 | evaluation | 51.0 +- 2.5 |" in table
+    assert "| wjm | 2 | training |" in table
+    assert (tmp_path / "ablation.png").stat().st_size > 20_000
+    assert ab.main(["--out", str(tmp_path), "--variants", "nope"]) == 2
+
+
+def test_sweep_grid_validation_and_summary(tmp_path):
+    sw = load("sweep")
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[vmapped]\nhidden = [32, 64]\n')
+    with pytest.raises(sw.GridError, match="hidden is not a vmappable"):
+        sw.read_grid(bad)
+    bad.write_text('[vmapped]\ngamma_c = []\n')
+    with pytest.raises(sw.GridError, match="non-empty list"):
+        sw.read_grid(bad)
+    bad.write_text('[looped]\nnot_a_field = [1]\n')
+    with pytest.raises(sw.GridError, match="not a learn field"):
+        sw.read_grid(bad)
+    with pytest.raises(sw.GridError, match="does not exist"):
+        sw.read_grid(tmp_path / "missing.toml")
+    grid = sw.read_grid(ROOT / "experiments" / "sweep.toml")
+    assert grid["vmapped"]["gamma_c"] and grid["seeds"] >= 1
+    assert sw.point_name({"gamma_c": 0.02, "beta": 0.002}) == "gamma_c0.02_beta0.002"
+    for point in ("gamma_c0.01", "gamma_c0.02"):
+        for s in range(2):
+            _fake_training_run(tmp_path / "default" / "cppo" / f"{point}_seed{s}.mcap", s)
+    rows = sw.summarise(tmp_path)
+    assert [r["point"] for r in rows] == ["gamma_c0.01", "gamma_c0.02"]
+    assert rows[0]["seeds"] == 2 and rows[0]["packet_rate_hz"] == pytest.approx(50.5)
+    sw.write_outputs(rows, tmp_path, "note")
+    assert "| default | gamma_c0.01 | 2 | 50.5 |" in (tmp_path / "sweep.md").read_text()
+    assert (tmp_path / "sweep.png").stat().st_size > 10_000
+
+
+def test_paper_style_figures_from_a_logged_trace(tmp_path):
+    """Figs. 8, 9 and 11: a tiny per-slot trace written to MCAP, read back, drawn."""
+    rng = np.random.default_rng(0)
+    n = 600
+    with logs.RunWriter(tmp_path / "t.mcap", config={}) as w:
+        for t in range(n):
+            w.write("/trace/ep", dict(slot=t, e=float(rng.uniform(0, 0.02)), send=(rng.random(5) < 0.05).astype(int).tolist(),
+                                      horizon=[10, 20, 10, 30, 10], q=np.sin(t / 100 + np.arange(5)).tolist(),
+                                      theta=[0.0] * 5, real_pos=[0.0, 0.0, 0.5], disp_pos=[0.0, 0.0, 0.5]))
+    tr = evaluation.trace_table(logs.read_run(tmp_path / "t.mcap"), "ep")
+    assert tr["send"].shape == (n, 5) and tr["q"].shape == (n, 5)
+    assert plotting.shaded_joints_figure(tr, tmp_path / "fig8.png", window=50).stat().st_size > 20_000
+    png = plotting.ccdf_figure({"ep": tr["e"]}, tmp_path / "fig11.png", xlabel="e(t)", threshold=0.01)
+    assert png.stat().st_size > 10_000

@@ -506,7 +506,9 @@ def test_policy_vmaps_over_seeds(cfg):
     if cfg.two_branch:
         # vmap over the init itself: the same parameters as the loop, seed by seed.
         keys = jax.vmap(jax.random.key)(jnp.asarray(seeds))
-        params = jax.jit(jax.vmap(rl.policy_init, in_axes=(0, None)), static_argnums=(1,))(keys, cfg)
+        # eager vmap, as the trainer initialises its seeds (a jitted, vmapped QR can hang XLA:CPU late in a
+        # long test session)
+        params = jax.vmap(lambda k: rl.policy_init(k, cfg))(keys)
         for i, p_i in enumerate(loop):
             for a, b in zip(jax.tree_util.tree_leaves(p_i), jax.tree_util.tree_leaves(params)):
                 np.testing.assert_allclose(b[i], a, atol=1e-6)

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -26,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from xsys_jax import logs  # noqa: E402
+from xsys_jax.fileio import write_text_atomic  # noqa: E402
 from xsys_jax.config import ConfigError, apply_overrides, Config  # noqa: E402
 
 VARIANTS = ["cppo", "w2b", "wjm", "wcvar", "wdk", "ppo_lagrangian", "cppo_features"]
@@ -106,9 +106,7 @@ def table(groups: dict, path: Path, note: str) -> None:
     lines += ["", "* evaluation: the fraction of the evaluation episodes' long-term costs Q_c(t) within the budget "
               "(the paper's Fig. 9 statistic); training: the fraction of the last round's updates whose estimate "
               "was within the learner's target."]
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(path)
+    write_text_atomic(path, "\n".join(lines) + "\n")
 
 
 def main(argv=None) -> int:

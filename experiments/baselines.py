@@ -35,6 +35,7 @@ import numpy as np  # noqa: E402
 
 from xsys_jax import kinematics as K  # noqa: E402
 from xsys_jax import logs, pipeline as P, rl, scheduling as S  # noqa: E402
+from xsys_jax.fileio import write_text_atomic  # noqa: E402
 from xsys_jax.cppo import cost_returns  # noqa: E402
 from xsys_jax.config import ConfigError, apply_overrides, Config, to_dict  # noqa: E402
 from xsys_jax.progress import Progress  # noqa: E402
@@ -167,9 +168,7 @@ def table(rows: list[dict], path: Path, header_note: str) -> None:
             lines.append(f"| {fam} | {val} | {r['horizon']} | {r['packet_rate_hz']:.1f} | "
                          f"{r['mean_error']:.5f} +- {r['mean_error_sd']:.5f} | {r['cvar']:.5f} +- {r['cvar_sd']:.5f} | "
                          f"{r.get('cost_return_cvar', float('nan')):.3f} | {r['per_joint_rate_hz']} |")
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(path)
+    write_text_atomic(path, "\n".join(lines) + "\n")
 
 
 def main(argv=None) -> int:

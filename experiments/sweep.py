@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from xsys_jax import logs  # noqa: E402
+from xsys_jax.fileio import write_text_atomic  # noqa: E402
 from xsys_jax.config import Config, ConfigError, LearnConfig, apply_overrides  # noqa: E402
 
 HYPER = {"gamma_c": "gamma_c", "beta": "cvar_step_size", "lr_actor": "lr_actor", "lr_reward_critic": "lr_reward_critic",
@@ -32,7 +33,7 @@ HYPER = {"gamma_c": "gamma_c", "beta": "cvar_step_size", "lr_actor": "lr_actor",
 
 
 class GridError(ValueError):
-    pass
+    """A grid file that cannot be run: missing, not TOML, or naming unknown or empty hyperparameters."""
 
 
 def read_grid(path: Path) -> dict:
@@ -131,9 +132,7 @@ def write_outputs(rows: list[dict], out: Path, note: str) -> None:
     for r in rows:
         lines.append(f"| {r['loop']} | {r['point']} | {r['seeds']} | {r['packet_rate_hz']:.1f} | {r['mean_error']:.4f} | "
                      f"{r['cvar']:.3f} ({r['budget']:.3f}) | {r['held']}/{r['seeds']} |")
-    tmp = out / "sweep.md.partial"
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(out / "sweep.md")
+    write_text_atomic(out / "sweep.md", "\n".join(lines) + "\n")
     try:
         from xsys_jax.plotting import _pyplot
     except ImportError:

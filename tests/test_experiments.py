@@ -1,6 +1,5 @@
 """The baseline sweep: its MCAP logs, the best-horizon aggregation, the table and the figure."""
 
-import importlib.util
 from pathlib import Path
 
 import jax
@@ -11,14 +10,9 @@ from xsys_jax import kinematics as K, logs
 from xsys_jax.config import Config
 from xsys_jax.trajectories import sources
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT, load_experiment as load
 
 
-def load(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_baseline_family_logs_and_aggregates(tmp_path):

@@ -2,7 +2,6 @@
 on tiny logs written and read back, and the ablation / sweep reports (end values, confidence intervals,
 resume, grid validation) on fake runs."""
 
-import importlib.util
 import math
 from pathlib import Path
 
@@ -11,14 +10,9 @@ import pytest
 
 from xsys_jax import evaluation, logs, plotting
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT, load_experiment as load
 
 
-def load(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_ccdf_and_local_rate_hand_worked():

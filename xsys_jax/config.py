@@ -63,7 +63,7 @@ class _Validated:
         self._validate()
 
     def _validate(self) -> None:  # pragma: no cover - overridden
-        pass
+        """Each section checks its own fields (raising :class:`ConfigError` via :meth:`_fail`)."""
 
     def _fail(self, field: str, why: str) -> None:
         name = f"{self._section}.{field}" if self._section else field

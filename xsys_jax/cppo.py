@@ -34,10 +34,8 @@ import dataclasses
 import functools
 import json
 import math
-import os
 import sys
 import time
-import zipfile
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -46,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from xsys_jax import kinematics, kpi, logs, optim, pipeline as P, rl, scheduling, twin
+from xsys_jax.fileio import open_npz, write_npz_atomic
 from xsys_jax.config import Config, ConfigError, LearnConfig, SystemConfig, to_dict
 from xsys_jax.trajectories import sources
 
@@ -622,25 +621,13 @@ def save_policy(path: str | Path, policy: PolicyParams, cfg: Config, meta: dict 
     arrays["paths"] = np.array(json.dumps([jax.tree_util.keystr(k) for k, _ in flat]))
     arrays["config"] = np.array(json.dumps(to_dict(cfg), sort_keys=True))
     arrays["meta"] = np.array(json.dumps(meta or {}, sort_keys=True))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-    os.replace(tmp, path)
-    return path
+    return write_npz_atomic(path, arrays)
 
 
 def load_policy(path: str | Path) -> tuple[PolicyParams, Config]:
     """Read a :func:`save_policy` file back: ``(PolicyParams, Config)``."""
-    from xsys_jax.config import Config as C
-
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"policy checkpoint {path} does not exist")
-    try:
-        data = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
-        raise ValueError(f"{path} is not a policy checkpoint ({e})") from None
+    data = open_npz(path, "policy checkpoint")
     with data:
         if "paths" not in data.files or "config" not in data.files:
             raise ValueError(f"{path} is not a policy checkpoint (keys {data.files})")
@@ -659,9 +646,7 @@ def load_policy(path: str | Path) -> tuple[PolicyParams, Config]:
 
 
 def _config_from_dict(d: dict) -> Config:
-    from xsys_jax.config import Config as C
-
-    return C().replace(**d)
+    return Config().replace(**d)
 
 
 def _host(tree):

@@ -68,7 +68,6 @@ import dataclasses
 import json
 import math
 import os
-import zipfile
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
@@ -78,6 +77,7 @@ import numpy as np
 
 from xsys_jax import nn
 from xsys_jax import optim
+from xsys_jax.fileio import open_npz, write_npz_atomic
 
 __all__ = [
     "InformerConfig",
@@ -726,18 +726,7 @@ def save(path: str | os.PathLike, params: Params, cfg: InformerConfig, norm: Nor
         norm_std=np.asarray(norm.std, np.float32),
         meta=np.array(meta_json),
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    return write_npz_atomic(path, arrays)
 
 
 def load(path: str | os.PathLike) -> tuple[Params, InformerConfig, Normaliser, dict]:
@@ -747,14 +736,7 @@ def load(path: str | os.PathLike) -> tuple[Params, InformerConfig, Normaliser, d
     Raises FileNotFoundError (no such file) or :class:`CheckpointError` (not an npz, keys missing, or
     leaves that do not match the config), each naming the file."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"informer checkpoint {path} does not exist")
-    try:
-        data = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
-        raise CheckpointError(f"{path} is not an .npz checkpoint ({e})") from None
-    if not isinstance(data, np.lib.npyio.NpzFile):
-        raise CheckpointError(f"{path} is not an .npz checkpoint (it holds a single array)")
+    data = open_npz(path, "informer checkpoint", CheckpointError)
     with data:
         missing = [k for k in _REQUIRED if k not in data.files]
         if missing:

@@ -242,6 +242,6 @@ def write_table(path: str | Path, header: Iterable[str], rows: Iterable[Iterable
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows:
         lines.append("| " + " | ".join(str(c) for c in row) + " |")
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(path)
+    from xsys_jax.fileio import write_text_atomic
+
+    write_text_atomic(path, "\n".join(lines) + "\n")

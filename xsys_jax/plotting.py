@@ -20,6 +20,14 @@ def _pyplot():
     return plt
 
 
+def _save(plt, fig, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def trajectory_figure(
     joints: Mapping[str, np.ndarray],
     ee_pos: Mapping[str, np.ndarray],
@@ -69,11 +77,7 @@ def trajectory_figure(
     axes[1, 1].set_aspect("equal", adjustable="datalim")
     axes[1, 1].grid(alpha=0.3)
     axes[1, 1].legend(fontsize=8)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def episodes_figure(traces: Mapping[str, Mapping[str, np.ndarray]], summaries: Mapping[str, Mapping], path,
@@ -123,11 +127,7 @@ def episodes_figure(traces: Mapping[str, Mapping[str, np.ndarray]], summaries: M
     ymin = min(ax.get_ylim()[0] for ax in axes[2])
     for ax in axes[2]:
         ax.set_ylim(max(ymin, 1e-5), ymax)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def seed_curves(runs: Mapping[str, "object"], field: str, topic: str = "/train/episodes"):
@@ -171,11 +171,7 @@ def training_curves(groups: Mapping[str, Mapping[str, "object"]], path: str | Pa
     axes[0].legend(fontsize=8)
     if title:
         fig.suptitle(title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def ccdf(values) -> tuple[np.ndarray, np.ndarray]:
@@ -209,11 +205,7 @@ def ccdf_figure(samples: Mapping[str, np.ndarray], path: str | Path, xlabel: str
     ax.set(xscale="log", yscale="log", xlabel=xlabel, ylabel="P(X > x)", title=title)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def shaded_joints_figure(trace: Mapping[str, np.ndarray], path: str | Path, joints=(0, 1), window: int = 200,
@@ -245,8 +237,4 @@ def shaded_joints_figure(trace: Mapping[str, np.ndarray], path: str | Path, join
             ax.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)

@@ -28,7 +28,7 @@ from xsys_jax import logs  # noqa: E402
 from xsys_jax.fileio import write_text_atomic  # noqa: E402
 from xsys_jax.config import ConfigError, apply_overrides, Config  # noqa: E402
 
-VARIANTS = ["cppo", "w2b", "wjm", "wcvar", "wdk", "ppo_lagrangian", "cppo_features"]
+VARIANTS = ["cppo", "w2b", "wjm", "wcvar", "wdk", "ppo_lagrangian", "ppo"]
 SCALES = {
     "cpu": ["system.episode_ms=5000", "learn.segment_ms=500", "learn.parallel_episodes=4", "learn.episodes=64",
             "learn.seeds=2", "learn.predictor=linear", "learn.eval_episodes=2"],
@@ -75,7 +75,7 @@ def end_values(runs: dict) -> dict:
     out["constraint_ok"] = int(sum(bool(r["constraint_ok"]) for r in rows))
     out["p_within"] = mean_ci([r["p_cost_return_within_budget"] for r in rows])
     out["source"] = source
-    out["episodes"] = rows[0].get("episode", None)
+    out["episodes"] = int(min(r.get("episodes", r.get("episode", 0)) or 0 for r in rows))
     return out
 
 
@@ -92,21 +92,53 @@ def _from_training(run) -> dict:
 
 def table(groups: dict, path: Path, note: str) -> None:
     lines = [note, "",
-             "| variant | seeds | end values from | packet rate (1/s) | mean error | CVaR 0.95 of e(t) | "
+             "| variant | seeds | episodes | end values from | packet rate (1/s) | mean error | CVaR 0.95 of e(t) | "
              "constraint statistic (budget) | constraint held | P(Q_c <= budget) * | training (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     fmt = lambda mc, f: f"{mc[0]:{f}} +- {mc[1]:{f}}"  # noqa: E731
     for name, runs in groups.items():
         e = end_values(runs)
         if not e:
             continue
-        lines.append(f"| {name} | {e['seeds']} | {e['source']} | {fmt(e['packet_rate_hz'], '.1f')} | {fmt(e['mean_error'], '.4f')} | "
+        lines.append(f"| {name} | {e['seeds']} | {e['episodes']} | {e['source']} | {fmt(e['packet_rate_hz'], '.1f')} | {fmt(e['mean_error'], '.4f')} | "
                      f"{fmt(e['error_cvar'], '.4f')} | {fmt(e['constraint_statistic'], '.3f')} ({e['constraint_budget']:.3f}) | "
                      f"{e['constraint_ok']}/{e['seeds']} | {fmt(e['p_within'], '.3f')} | {e['train_wall_s']:.0f} |")
     lines += ["", "* evaluation: the fraction of the evaluation episodes' long-term costs Q_c(t) within the budget "
               "(the paper's Fig. 9 statistic); training: the fraction of the last round's updates whose estimate "
               "was within the learner's target."]
     write_text_atomic(path, "\n".join(lines) + "\n")
+
+
+def run_in_processes(variants: list[str], args, out: Path) -> list[str]:
+    """Train ``variants`` ``args.jobs`` at a time, each in its own process of this script; returns the
+    variants whose process failed."""
+    import subprocess
+
+    out.mkdir(parents=True, exist_ok=True)
+    base = [sys.executable, str(Path(__file__).resolve()), *args.overrides, "--scale", args.scale, "--out", str(out),
+            "--no-report"]
+    if args.seeds is not None:
+        base += ["--seeds", str(args.seeds)]
+    if args.time_limit is not None:
+        base += ["--time-limit", str(args.time_limit)]
+    if args.fresh:
+        base += ["--fresh"]
+    pending, running, failed = list(variants), {}, []
+    while pending or running:
+        while pending and len(running) < args.jobs:
+            v = pending.pop(0)
+            log = open(out / f"{v}.log", "w")
+            running[v] = (subprocess.Popen(base + ["--variants", v], stdout=log, stderr=subprocess.STDOUT), log)
+            print(f"{v}: started (log {out / (v + '.log')})")
+        time.sleep(2.0)
+        for v, (proc, log) in list(running.items()):
+            if proc.poll() is not None:
+                log.close()
+                del running[v]
+                print(f"{v}: {'finished' if proc.returncode == 0 else f'failed (exit {proc.returncode})'}")
+                if proc.returncode != 0:
+                    failed.append(v)
+    return failed
 
 
 def main(argv=None) -> int:
@@ -118,6 +150,12 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="results/ablation")
     parser.add_argument("--fresh", action="store_true", help="recompute finished variants")
     parser.add_argument("--no-train", action="store_true", help="only redraw the figure and the table")
+    parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                        help="per variant: stop training after the round that passes this time, then evaluate")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="variants trained at once, one process each (a GPU idles between a lone run's "
+                             "small kernels); their output goes to OUT/<variant>.log")
+    parser.add_argument("--no-report", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     from xsys_jax import cppo
 
@@ -132,13 +170,23 @@ def main(argv=None) -> int:
         return 2
     out = Path(args.out)
     command = "python experiments/ablation.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    todo = []
     for v in args.variants:
         done = (out / f"{v}_summary.json").exists()
         if args.no_train or (done and not args.fresh):
             print(f"{v}: {'finished, skipped' if done else 'not run'}")
-            continue
-        res = cppo.train(cfg, out, v, seeds=args.seeds, command=command)
-        (out / f"{v}_summary.json").write_text(json.dumps(res, indent=2) + "\n")
+        else:
+            todo.append(v)
+    if args.jobs > 1 and len(todo) > 1:
+        failed = run_in_processes(todo, args, out)
+        if failed:
+            print(f"error: variants {failed} failed; see {out}/<variant>.log", file=sys.stderr)
+    else:
+        for v in todo:
+            res = cppo.train(cfg, out, v, seeds=args.seeds, command=command, time_limit_s=args.time_limit)
+            write_text_atomic(out / f"{v}_summary.json", json.dumps(res, indent=2) + "\n")
+    if args.no_report:
+        return 0
     groups = {v: logs.read_runs(out / v, "seed*.mcap") for v in args.variants if (out / v).is_dir()}
     groups = {k: g for k, g in groups.items() if g}
     if not groups:

@@ -50,7 +50,10 @@ def test_state_features_against_numpy():
     ext = 0.5 + 0.5 * np.clip((q[:5] - line) / 0.1, -1, 1)
     np.testing.assert_allclose(got, np.concatenate([base, age, dev, ext]), atol=1e-6)
     assert cppo.state_dim(lcfg, 5) == got.shape[0] == 50
-    assert cppo.state_dim(LearnConfig(use_jacobian=False), 5) == 5
+    assert cppo.state_dim(LearnConfig(use_jacobian=False), 5) == 5 + 3 * 5
+    paper = LearnConfig(use_jacobian=False, feature_since_last=False, feature_deviation=False,
+                        feature_extrapolation=False)
+    assert cppo.state_dim(paper, 5) == 5
 
 
 def test_cost_returns_against_a_python_loop():
@@ -219,7 +222,8 @@ def test_policy_checkpoint_round_trip(tiny, tmp_path):
     assert cfg2 == cfg
     for x, y in zip(jax.tree_util.tree_leaves(pol), jax.tree_util.tree_leaves(back)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    p_send = jax.nn.sigmoid(rl.policy_apply(back.net, learner.pcfg, jnp.full((35,), 0.5))[0])
+    d = cppo.state_dim(cfg.learn, cfg.system.num_joints)
+    p_send = jax.nn.sigmoid(rl.policy_apply(back.net, learner.pcfg, jnp.full((d,), 0.5))[0])
     np.testing.assert_allclose(np.asarray(p_send), 0.3, atol=0.02)  # the initial send probability
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     with pytest.raises(Exception, match="bad.npz"):
@@ -233,7 +237,8 @@ def test_initial_policy_sends_rarely_and_favours_the_configured_horizon(tiny):
     grid = np.asarray(rl.bin_to_horizon(jnp.arange(lcfg.horizon_bins), lcfg.horizon_bins, cfg.system.h))
     assert grid[b] == min(grid, key=lambda z: abs(z - lcfg.init_horizon_ms))  # 50 slots: the first bin
     st = cppo.init_state(learner, jax.random.key(0), rl.MinMax(jnp.zeros(35), jnp.ones(35)))
-    s_l, h_l = rl.policy_apply(st.policy.net, learner.pcfg, jax.random.uniform(jax.random.key(1), (64, 35)))
+    d = cppo.state_dim(lcfg, cfg.system.num_joints)
+    s_l, h_l = rl.policy_apply(st.policy.net, learner.pcfg, jax.random.uniform(jax.random.key(1), (64, d)))
     np.testing.assert_allclose(np.asarray(jax.nn.sigmoid(s_l)), lcfg.init_send_prob, rtol=0.05)
     n_b = lcfg.horizon_bins
     want = math.exp(lcfg.init_horizon_logit) / (math.exp(lcfg.init_horizon_logit) + n_b - 1)

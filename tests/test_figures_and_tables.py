@@ -35,7 +35,7 @@ def _fake_training_run(path, seed, n=5, budget=2.0, summary=True):
                                             wall_s=1.0 + k))
             w.write("/train", dict(episode=(k + 1) * 4, constraint_ok=k % 2 == 0))
         if summary:
-            w.write("/summary", dict(train_wall_s=5.0, device="test-device", packet_rate_hz=50.0 + seed,
+            w.write("/summary", dict(train_wall_s=5.0, device="test-device", episodes=4 * n, packet_rate_hz=50.0 + seed,
                                      mean_error=0.01 + 0.002 * seed, error_cvar=0.04, constraint_statistic=1.9 + 0.1 * seed,
                                      constraint_budget=budget, constraint_ok=1.9 + 0.1 * seed <= budget,
                                      p_cost_return_within_budget=0.97))
@@ -72,8 +72,8 @@ def test_ablation_end_values_confidence_intervals_and_resume(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "cppo: finished, skipped" in out
     table = (tmp_path / "ablation.md").read_text()
-    assert "test-device" in table and "| cppo | 3 | evaluation | 51.0 +- 2.5 |" in table
-    assert "| wjm | 2 | training |" in table
+    assert "test-device" in table and "| cppo | 3 | 20 | evaluation | 51.0 +- 2.5 |" in table
+    assert "| wjm | 2 | 20 | training |" in table
     assert (tmp_path / "ablation.png").stat().st_size > 20_000
     assert ab.main(["--out", str(tmp_path), "--variants", "nope"]) == 2
 

@@ -48,8 +48,10 @@ def _parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("train", help="train the C-PPO scheduler")
     common(tr, "results/train")
-    tr.add_argument("--variant", default="cppo", help="cppo (default), w2b, wjm, wcvar, wdk, ppo_lagrangian or ppo")
+    tr.add_argument("--variant", default="cppo", help="cppo (default), w2b, wjm, wcvar, wdk, ppo_lagrangian, ppo or cppo_paper_state")
     tr.add_argument("--seeds", type=int, default=None, help="override learn.seeds")
+    tr.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                    help="stop training after the round that passes this wall-clock time, then save and evaluate")
 
     ev = sub.add_parser("evaluate", help="evaluate a trained policy on fresh episodes")
     common(ev, "results/evaluate")

@@ -249,8 +249,9 @@ class LearnConfig(_Validated):
         (the WCVaR ablation).
       two_branch: the paper's two-branch policy (False: one fully connected network, the W2B ablation).
       use_jacobian: the Jacobian in the state (False: joint angles only, the WJM ablation).
-      feature_since_last, feature_deviation: extra state features (not in the paper): slots since each
-        joint's last packet (over H) and each joint's deviation from its last sent value.
+      feature_since_last, feature_deviation: extra state features (not in the paper; on by default, off
+        in the ``cppo_paper_state`` variant): slots since each joint's last packet (over H) and each
+        joint's deviation from its last sent value. The paper's state cannot tell when the server is wrong.
       feature_extrapolation: a third extra feature: each joint's deviation from the line through its last
         two sent samples (what a linearly extrapolating server shows; the predictive deadband's test).
       deviation_scale_rad: the deviation features' scale (rad): they map [-scale, scale] onto [0, 1].
@@ -298,14 +299,14 @@ class LearnConfig(_Validated):
     cvar_step_size: float = 2e-3
     cvar_level: float = 0.95
     gamma_c: float = 0.02
-    constraint_margin: float = 0.05
+    constraint_margin: float = 0.15
     algorithm: str = "cppo"
     constraint: str = "cvar"
     two_branch: bool = True
     use_jacobian: bool = True
-    feature_since_last: bool = False
-    feature_deviation: bool = False
-    feature_extrapolation: bool = False
+    feature_since_last: bool = True
+    feature_deviation: bool = True
+    feature_extrapolation: bool = True
     deviation_scale_rad: float = 0.01
     horizon_bins: int = 50
     hidden: int = 64

@@ -73,10 +73,10 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "wdk": {"two_branch": False, "use_jacobian": False, "constraint": "mean"},
     "ppo_lagrangian": {"algorithm": "lagrangian"},
     "ppo": {"algorithm": "ppo"},
-    "cppo_features": {"feature_since_last": True, "feature_deviation": True, "feature_extrapolation": True},
+    "cppo_paper_state": {"feature_since_last": False, "feature_deviation": False, "feature_extrapolation": False},
 }
-"""The paper's ablations (section IV-B), the peers, and C-PPO with the extra (non-paper) state features,
-as changes to :class:`LearnConfig`."""
+"""The paper's ablations (section IV-B), the peers, and C-PPO on the paper's state alone (angles and
+Jacobian, without the send-state features that every other variant has), as changes to :class:`LearnConfig`."""
 
 
 def variant_config(cfg: Config, name: str) -> Config:
@@ -655,13 +655,15 @@ def _host(tree):
 
 def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None = None, progress: bool = True,
           command: str = "", hyper: Hyper | None = None, run_names: list[str] | None = None,
-          run_seeds: list[int] | None = None) -> dict:
+          run_seeds: list[int] | None = None, time_limit_s: float | None = None) -> dict:
     """Train runs of ``variant`` in one program, vmapped over runs, and evaluate each; one MCAP per run,
     ``OUT/<variant>/<run name>.mcap`` (default names ``seed<k>``), and the final policies beside them.
 
     By default the runs are ``seeds`` seeds (``learn.seeds``) with the config's hyperparameters. A sweep
     passes ``hyper`` with a leading run axis ``[n]`` (one :class:`Hyper` per run), ``run_names`` and
     ``run_seeds`` (the seed index of each run: equal seeds share their random numbers across points).
+    With ``time_limit_s``, training stops after the first round that ends past that many seconds; the
+    policies are then saved and evaluated as at the end (the summary's ``episodes`` says how far it got).
     Returns a summary."""
     from xsys_jax.progress import Progress
 
@@ -706,6 +708,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     seg_eps = 1.0 / learner.num_segments
     t0 = time.perf_counter()
     history = []
+    episodes_done = 0
     bar = Progress(lcfg.episodes, f"train {variant}", unit="ep") if progress else None
     try:
         for r in range(rounds):
@@ -740,6 +743,14 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
             if bar is not None:
                 bar.update(e_n, pkt_s=row["packet_rate_hz"], err=row["mean_error"], cvar=row["cvar"],
                            limit=budget)
+            episodes_done = (r + 1) * e_n
+            if time_limit_s is not None and r + 1 < rounds and time.perf_counter() - t0 > time_limit_s:
+                if bar is not None:
+                    bar.close()
+                    bar = None
+                print(f"train {variant}: time limit of {time_limit_s:g} s reached after {episodes_done} of "
+                      f"{rounds * e_n} episodes; saving and evaluating the policies as they are", file=sys.stderr)
+                break
         if bar is not None:
             bar.close()
         train_s = time.perf_counter() - t0
@@ -751,12 +762,13 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
             print(f"evaluating the final policies on {lcfg.eval_episodes} fresh episodes per run", file=sys.stderr)
         results = evaluate(learner, cfg, states, eparams, hyper_s, seed_keys, writers, budgets)
         for s in range(n_seeds):
-            writers[s].write("/summary", dict(train_wall_s=train_s, device=device, **results[s]))
+            writers[s].write("/summary", dict(train_wall_s=train_s, device=device, episodes=episodes_done,
+                                              **results[s]))
     finally:
         for w in writers:
             w.close()
-    return dict(variant=variant, seeds=n_seeds, train_wall_s=train_s, eval=results, out=str(out),
-                device=jax.devices()[0].device_kind)
+    return dict(variant=variant, seeds=n_seeds, episodes=episodes_done, episodes_asked=rounds * e_n,
+                train_wall_s=train_s, eval=results, out=str(out), device=jax.devices()[0].device_kind)
 
 
 def evaluate(learner: Learner, cfg: Config, states: TrainState, eparams, hyper_s, seed_keys, writers,
@@ -829,7 +841,7 @@ def main_train(args, cfg: Config) -> int:
     command = "python -m xsys_jax " + " ".join(sys.argv[1:])
     print(f"xsys_jax train: variant {args.variant}, {args.seeds or cfg.learn.seeds} seeds x {cfg.learn.episodes} episodes "
           f"of {cfg.system.episode_ms / 1000:g} s, predictor {cfg.learn.predictor}, JAX on {jax.default_backend()}")
-    res = train(cfg, out, args.variant, seeds=args.seeds, command=command)
+    res = train(cfg, out, args.variant, seeds=args.seeds, command=command, time_limit_s=args.time_limit)
     try:
         fig = report(out, args.variant)
     except ImportError as e:  # a machine without matplotlib: the MCAP logs are there to plot later

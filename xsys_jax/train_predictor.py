@@ -215,7 +215,10 @@ def report(log_path: Path, out: Path) -> None:
                 lines.append(f"| {r['forecaster']} | " + " | ".join(cells) + " |")
             lines.append("")
     (out / "predictor_eval.md").write_text("\n".join(lines) + "\n")
-    _figure(run, out / "predictor_eval.png")
+    try:
+        _figure(run, out / "predictor_eval.png")
+    except ImportError as e:  # a machine without matplotlib: the MCAP log is there to plot later
+        print(f"(no figure: {e})", file=sys.stderr)
 
 
 def _label(m: dict) -> str:

@@ -123,6 +123,7 @@ def aggregate(out: Path) -> list[dict]:
                             mean_error_sd=float(t["mean_error"][m].std()),
                             cvar=float(t["cvar"][m].mean()), cvar_sd=float(t["cvar"][m].std()),
                             cost_return_cvar=float(t["cost_return_cvar"][m].mean()) if "cost_return_cvar" in t else float("nan"),
+                            cost_return_cvar_sd=float(t["cost_return_cvar"][m].std()) if "cost_return_cvar" in t else 0.0,
                             per_joint_rate_hz=np.mean(np.stack(t["per_joint_rate_hz"][m].tolist()), axis=0).round(1).tolist(),
                             param=str(t["param"][m][0]))
                 if best is None or cand["mean_error"] < best["mean_error"]:
@@ -131,11 +132,33 @@ def aggregate(out: Path) -> list[dict]:
     return rows
 
 
-def figure(rows: list[dict], path: Path) -> None:
+def learned_points(folder: Path) -> list[dict]:
+    """The evaluated end points of trained schedulers (``folder/<variant>/seed*.mcap`` as written by
+    ``python -m xsys_jax train`` or ``experiments/ablation.py``): per variant, the mean and sd over seeds
+    of packet rate, mean error, CVaR of e(t) and the constraint statistic (CVaR or mean of Q_c)."""
+    points = []
+    for d in sorted(p for p in Path(folder).iterdir() if p.is_dir()):
+        runs = logs.read_runs(d, "seed*.mcap") if any(d.glob("seed*.mcap")) else {}
+        rows = [r.messages["/summary"][-1] for r in runs.values() if r.messages.get("/summary")]
+        if not rows:
+            continue
+        pt = dict(name=d.name, seeds=len(rows), budget=float(rows[0]["constraint_budget"]))
+        for key, src in (("packet_rate_hz", "packet_rate_hz"), ("mean_error", "mean_error"), ("cvar", "error_cvar"),
+                         ("cost_return_cvar", "constraint_statistic")):
+            v = np.asarray([r[src] for r in rows], float)
+            pt[key], pt[key + "_sd"] = float(v.mean()), float(v.std())
+        points.append(pt)
+    return points
+
+
+def figure(rows: list[dict], path: Path, learned: list[dict] = ()) -> None:
+    """Mean error, CVaR of e(t) and CVaR of Q_c against packet rate for every family (best horizon per
+    point), with the end points of trained schedulers (``learned``, from :func:`learned_points`) and
+    their budget on Q_c."""
     from xsys_jax.plotting import _pyplot
 
     plt = _pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5), constrained_layout=True)
+    fig, axes = plt.subplots(1, 3, figsize=(19, 5.2), constrained_layout=True)
     styles = {"baseline_framework": ("k", "*"), "every_slot_linear": ("0.4", "P"), "periodic_hold": ("C0", "s"),
               "periodic_linear": ("C1", "s"), "deadband_hold": ("C2", "o"), "deadband_linear": ("C3", "o"),
               "predictive_deadband": ("C4", "D")}
@@ -145,15 +168,23 @@ def figure(rows: list[dict], path: Path) -> None:
             continue
         color, marker = styles[fam]
         x = [r["packet_rate_hz"] for r in pts]
-        for ax, key in zip(axes, ("mean_error", "cvar")):
-            ax.errorbar(x, [r[key] for r in pts], yerr=[r[key + "_sd"] for r in pts], color=color, marker=marker,
-                        ms=6 if marker != "*" else 14, lw=1.3, capsize=2, label=fam.replace("_", " "))
-    for ax, label in zip(axes, ("mean error e(t)", "CVaR$_{0.95}$ of e(t)")):
+        for ax, key in zip(axes, ("mean_error", "cvar", "cost_return_cvar")):
+            ax.errorbar(x, [r.get(key, np.nan) for r in pts], yerr=[r.get(key + "_sd", 0.0) for r in pts], color=color,
+                        marker=marker, ms=6 if marker != "*" else 14, lw=1.3, capsize=2, label=fam.replace("_", " "))
+    for k, pt in enumerate(learned):
+        for ax, key in zip(axes, ("mean_error", "cvar", "cost_return_cvar")):
+            ax.errorbar([pt["packet_rate_hz"]], [pt[key]], xerr=[pt["packet_rate_hz_sd"]], yerr=[pt[key + "_sd"]],
+                        color=f"C{(k + 5) % 10}", marker="X", ms=11, mec="k", ls="none", capsize=3,
+                        label=f"{pt['name']} ({pt['seeds']} seeds)")
+    if learned:
+        axes[2].axhline(learned[0]["budget"], color="k", ls="--", lw=1, label="budget on Q$_c$")
+    for ax, label in zip(axes, ("mean error e(t)", "CVaR$_{0.95}$ of e(t)", "CVaR$_{0.95}$ of Q$_c$(t)")):
         ax.set(xscale="log", yscale="log", xlabel="packet rate (packets/s, all joints)", ylabel=label)
         ax.grid(alpha=0.3, which="both")
     axes[0].set_title("mean error against packet rate (best horizon per point)")
     axes[1].set_title("tail error against packet rate")
-    axes[1].legend(fontsize=8)
+    axes[2].set_title("tail of the long-term cost (the constraint)")
+    axes[2].legend(fontsize=7)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -179,6 +210,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="results/baselines")
     parser.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES))
     parser.add_argument("--fresh", action="store_true", help="recompute finished families")
+    parser.add_argument("--learned", default=None, metavar="DIR",
+                        help="also plot the evaluated end points of trained schedulers in DIR/<variant>/seed*.mcap")
     args = parser.parse_args(argv)
     try:
         cfg = apply_overrides(Config(), args.overrides)
@@ -206,8 +239,17 @@ def main(argv=None) -> int:
             f"statistic C-PPO holds under Gamma_c / (1 - gamma). Made by `python experiments/baselines.py "
             f"{' '.join(argv if argv is not None else sys.argv[1:])}` from the MCAP files in runs/, JAX on "
             f"{jax.default_backend()} ({jax.devices()[0].device_kind}), {time.strftime('%Y-%m-%d')}.")
+    learned = []
+    if args.learned:
+        if not Path(args.learned).is_dir():
+            print(f"error: --learned {args.learned}: not a folder", file=sys.stderr)
+            return 2
+        learned = learned_points(Path(args.learned))
+        note += (f" Trained schedulers ({args.learned}): " + "; ".join(
+            f"{p['name']} {p['packet_rate_hz']:.1f} packets/s, mean error {p['mean_error']:.4f}, CVaR of Q_c "
+            f"{p['cost_return_cvar']:.2f} ({p['seeds']} seeds)" for p in learned) + ".") if learned else ""
     table(rows, out / "baselines.md", note)
-    figure(rows, out / "baselines.png")
+    figure(rows, out / "baselines.png", learned)
     print(f"wrote {out / 'baselines.md'}\nwrote {out / 'baselines.png'}")
     return 0
 

@@ -43,3 +43,20 @@ def test_baseline_family_logs_and_aggregates(tmp_path):
     assert text.count("| periodic_linear |") == n_values
     bl.figure(rows, tmp_path / "f.png")
     assert (tmp_path / "f.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_learned_points_average_the_evaluated_seeds(tmp_path):
+    bl = load("baselines")
+    for s, (rate, qc) in enumerate([(10.0, 1.8), (14.0, 2.2)]):
+        with logs.RunWriter(tmp_path / "cppo" / f"seed{s}.mcap", config={}) as w:
+            w.write("/summary", dict(packet_rate_hz=rate, mean_error=0.01 * (s + 1), error_cvar=0.05,
+                                     constraint_statistic=qc, constraint_budget=2.0))
+    with logs.RunWriter(tmp_path / "wjm" / "seed0.mcap", config={}) as w:  # no evaluation: left out
+        w.write("/train/episodes", dict(episode=32, packet_rate_hz=50.0))
+    (tmp_path / "notes").mkdir()
+    pts = bl.learned_points(tmp_path)
+    assert [p["name"] for p in pts] == ["cppo"]
+    p = pts[0]
+    assert p["seeds"] == 2 and p["budget"] == 2.0
+    assert p["packet_rate_hz"] == pytest.approx(12.0) and p["packet_rate_hz_sd"] == pytest.approx(2.0)
+    assert p["cost_return_cvar"] == pytest.approx(2.0) and p["mean_error"] == pytest.approx(0.015)

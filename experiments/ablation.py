@@ -75,8 +75,22 @@ def end_values(runs: dict) -> dict:
     out["constraint_ok"] = int(sum(bool(r["constraint_ok"]) for r in rows))
     out["p_within"] = mean_ci([r["p_cost_return_within_budget"] for r in rows])
     out["source"] = source
+    out["convergence_episode"] = mean_ci([convergence_episode(r) for r in runs.values()
+                                          if r.messages.get("/train/episodes")])
     out["episodes"] = int(min(r.get("episodes", r.get("episode", 0)) or 0 for r in rows))
     return out
+
+
+def convergence_episode(run, tol: float = 0.1, last: int = 3) -> float:
+    """The first episode from which a run's packet rate (``/train/episodes``) stays within ``tol`` of its
+    final value (the mean of the ``last`` rounds): the convergence time of the paper's Fig. 7."""
+    ep = run.table("/train/episodes")
+    if not ep or len(ep["episode"]) < last + 1:
+        return float("nan")
+    rate, episode = np.asarray(ep["packet_rate_hz"], float), np.asarray(ep["episode"], float)
+    final = rate[-last:].mean()
+    outside = np.flatnonzero(np.abs(rate - final) > tol * abs(final))
+    return float(episode[0] if outside.size == 0 else episode[min(outside[-1] + 1, len(episode) - 1)])
 
 
 def _from_training(run) -> dict:
@@ -93,8 +107,9 @@ def _from_training(run) -> dict:
 def table(groups: dict, path: Path, note: str) -> None:
     lines = [note, "",
              "| variant | seeds | episodes | end values from | packet rate (1/s) | mean error | CVaR 0.95 of e(t) | "
-             "constraint statistic (budget) | constraint held | P(Q_c <= budget) * | training (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "constraint statistic (budget) | constraint held | P(Q_c <= budget) * | converged by (episode) ** | "
+             "training (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     fmt = lambda mc, f: f"{mc[0]:{f}} +- {mc[1]:{f}}"  # noqa: E731
     for name, runs in groups.items():
         e = end_values(runs)
@@ -102,10 +117,13 @@ def table(groups: dict, path: Path, note: str) -> None:
             continue
         lines.append(f"| {name} | {e['seeds']} | {e['episodes']} | {e['source']} | {fmt(e['packet_rate_hz'], '.1f')} | {fmt(e['mean_error'], '.4f')} | "
                      f"{fmt(e['error_cvar'], '.4f')} | {fmt(e['constraint_statistic'], '.3f')} ({e['constraint_budget']:.3f}) | "
-                     f"{e['constraint_ok']}/{e['seeds']} | {fmt(e['p_within'], '.3f')} | {e['train_wall_s']:.0f} |")
+                     f"{e['constraint_ok']}/{e['seeds']} | {fmt(e['p_within'], '.3f')} | "
+                     f"{fmt(e['convergence_episode'], '.0f')} | {e['train_wall_s']:.0f} |")
     lines += ["", "* evaluation: the fraction of the evaluation episodes' long-term costs Q_c(t) within the budget "
               "(the paper's Fig. 9 statistic); training: the fraction of the last round's updates whose estimate "
-              "was within the learner's target."]
+              "was within the learner's target.",
+              "** the first episode from which the training packet rate stays within 10 % of its final value (the mean "
+              "of the last three rounds)."]
     write_text_atomic(path, "\n".join(lines) + "\n")
 
 

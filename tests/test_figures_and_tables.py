@@ -120,3 +120,14 @@ def test_paper_style_figures_from_a_logged_trace(tmp_path):
     assert plotting.shaded_joints_figure(tr, tmp_path / "fig8.png", window=50).stat().st_size > 20_000
     png = plotting.ccdf_figure({"ep": tr["e"]}, tmp_path / "fig11.png", xlabel="e(t)", threshold=0.01)
     assert png.stat().st_size > 10_000
+
+
+def test_convergence_episode_is_where_the_rate_settles(tmp_path):
+    ab = load("ablation")
+    rates = [50.0, 40.0, 30.0, 21.0, 19.5, 20.0, 20.5, 20.0, 19.5]  # final 20: within 10 % from the 4th round
+    with logs.RunWriter(tmp_path / "r.mcap", config={}) as w:
+        for k, r in enumerate(rates):
+            w.write("/train/episodes", dict(episode=32 * (k + 1), packet_rate_hz=r))
+    run = logs.read_run(tmp_path / "r.mcap")
+    assert ab.convergence_episode(run) == 32 * 4
+    assert ab.convergence_episode(run, tol=0.01) == 32 * 9  # 20 +- 0.2: only the last round

@@ -285,6 +285,8 @@ class LearnConfig(_Validated):
       episodes: episodes of experience per seed (the training length); a multiple of parallel_episodes.
       seeds: independent training runs, vmapped in one program.
       eval_episodes: evaluation episodes of the final policy per seed.
+      devices: how many of the visible devices the runs (seeds, sweep points) are split over (0: all;
+        the largest count that divides the number of runs is used). Results do not depend on it.
     """
 
     _section = "learn"
@@ -326,6 +328,7 @@ class LearnConfig(_Validated):
     episodes: int = 800
     seeds: int = 10
     eval_episodes: int = 2
+    devices: int = 0
 
     def _validate(self) -> None:
         if not 0.0 <= self.constraint_margin < 1.0:
@@ -345,6 +348,8 @@ class LearnConfig(_Validated):
                 self._fail(name, "must be at least 1")
         if self.eval_episodes < 0:
             self._fail("eval_episodes", "must be 0 or more")
+        if self.devices < 0:
+            self._fail("devices", "must be 0 (all visible) or more")
         if self.episodes % self.parallel_episodes:
             self._fail("episodes", f"must be a multiple of parallel_episodes = {self.parallel_episodes}")
         if self.segment_ms <= 0:

@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsys_jax import kinematics, kpi, logs, optim, pipeline as P, rl, scheduling, twin
+from xsys_jax import kinematics, kpi, logs, optim, pipeline as P, rl, scheduling, sharding, twin
 from xsys_jax.fileio import open_npz, write_npz_atomic
 from xsys_jax.config import Config, ConfigError, LearnConfig, SystemConfig, to_dict
 from xsys_jax.trajectories import sources
@@ -692,6 +692,10 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     seed_keys = jax.random.split(key_seeds, max(seeds_of) + 1)[jnp.asarray(seeds_of)]
     states = jax.vmap(lambda k: init_state(learner, k, bounds))(seed_keys)
 
+    mesh = sharding.run_mesh(n_seeds, lcfg.devices)
+    if mesh.devices.size > 1:  # the runs split over the devices; jit partitions the vmapped program
+        states, hyper_s, seed_keys = sharding.shard_runs((states, hyper_s, seed_keys), mesh)
+        eparams = sharding.replicate(eparams, mesh)
     round_fn = _round_program(learner)
     traj_fn = jax.jit(jax.vmap(lambda k: _trajectories(cfg, k, e_n)))
 
@@ -700,7 +704,8 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     writers = [logs.RunWriter(out / f"{names[s]}.mcap",
                               config=dict(to_dict(cfg), hyper={k: float(v[s]) for k, v in hyper_host.items()}),
                               metadata={"command": command, "variant": variant, "seed": str(seeds_of[s]),
-                                        "device": jax.devices()[0].device_kind, "platform": jax.default_backend()})
+                                        "device": jax.devices()[0].device_kind, "platform": jax.default_backend(),
+                                        "devices": sharding.describe(mesh)})
                for s in range(n_seeds)]
     budgets = gammas / (1.0 - lcfg.gamma)
     budget = float(budgets[0])

@@ -5,7 +5,9 @@ hyperparameters in :class:`xsys_jax.cppo.Hyper` (``gamma_c``, ``beta``, ``lr_act
 ``lr_reward_critic``, ``lr_cost_critic``, ``entropy_coef``, ``lagrange_lr``), ``[looped]`` lists of learner
 fields that change the program (``horizon_bins``, ``hidden``, ...) and ``[config] overrides``. Every
 combination of the vmapped values times every seed is one run of a single compiled program; each looped
-value is its own program. One MCAP per run (``OUT/<loop>/<variant>/<point>_seed<k>.mcap``); a loop
+value is its own program; the runs of that program are split over all visible devices. A grid larger than
+one host runs as independent processes, one per slice (``--slice K/N`` takes every N-th run from the
+K-th, on whatever devices that process sees). One MCAP per run (``OUT/<loop>/<variant>/<point>_seed<k>.mcap``); a loop
 value whose runs all finished is skipped on a rerun. Then ``OUT/sweep.md`` (per grid point: mean over
 seeds of packet rate, mean error, CVaR of the cost returns against the budget) and ``OUT/sweep.png``
 (packet rate against CVaR across the grid), both read from the MCAP files.
@@ -66,7 +68,18 @@ def point_name(values: dict) -> str:
     return "_".join(f"{k}{v:g}" for k, v in values.items()) or "default"
 
 
-def run_grid(grid: dict, out: Path, command: str, fresh: bool = False) -> list[Path]:
+def parse_slice(text: str) -> tuple[int, int]:
+    """``"K/N"`` -> ``(K, N)`` with ``0 <= K < N``."""
+    try:
+        k, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise GridError(f"--slice {text!r}: expected K/N, e.g. 0/4") from None
+    if n < 1 or not 0 <= k < n:
+        raise GridError(f"--slice {text!r}: need 0 <= K < N")
+    return k, n
+
+
+def run_grid(grid: dict, out: Path, command: str, fresh: bool = False, part: tuple[int, int] = (0, 1)) -> list[Path]:
     import jax.numpy as jnp
 
     from xsys_jax import cppo
@@ -83,21 +96,21 @@ def run_grid(grid: dict, out: Path, command: str, fresh: bool = False) -> list[P
         lp_dir = out / (point_name(lp) if lp else "default")
         dirs.append(lp_dir)
         cfg = base.replace(learn=dict(lp)) if lp else base
-        names = [f"{point_name(p)}_seed{s}" for p in points for s in range(seeds)]
+        runs = [(p, s) for p in points for s in range(seeds)][part[0]::part[1]]
+        if not runs:
+            continue
+        names = [f"{point_name(p)}_seed{s}" for p, s in runs]
         run_dir = lp_dir / variant
         if not fresh and all(_finished(run_dir / f"{n}.mcap") for n in names):
             print(f"{lp_dir.name}: {len(names)} runs finished, skipped")
             continue
         hyper0 = cppo.Hyper.of(cppo.variant_config(cfg, variant).learn)._asdict()
-        cols = {k: [] for k in hyper0}
-        for p in points:
-            for _ in range(seeds):
-                for k in hyper0:
-                    cols[k].append(p.get(k, float(hyper0[k])))
-        hyper = cppo.Hyper(**{k: jnp.asarray(v, jnp.float32) for k, v in cols.items()})
-        print(f"{lp_dir.name}: {len(points)} grid points x {seeds} seeds = {len(names)} runs in one program")
+        hyper = cppo.Hyper(**{k: jnp.asarray([p.get(k, float(hyper0[k])) for p, _ in runs], jnp.float32)
+                              for k in hyper0})
+        where = f" (slice {part[0]}/{part[1]})" if part[1] > 1 else ""
+        print(f"{lp_dir.name}: {len(names)} of {len(points)} grid points x {seeds} seeds{where} in one program")
         cppo.train(cfg, lp_dir, variant, command=command, hyper=hyper, run_names=names,
-                   run_seeds=[s for _ in points for s in range(seeds)])
+                   run_seeds=[s for _, s in runs])
     return dirs
 
 
@@ -156,12 +169,14 @@ def main(argv=None) -> int:
     parser.add_argument("grid", nargs="?", default=str(Path(__file__).with_name("sweep.toml")))
     parser.add_argument("--out", default="results/sweep")
     parser.add_argument("--fresh", action="store_true")
+    parser.add_argument("--slice", default="0/1", metavar="K/N",
+                        help="run only every N-th run from the K-th (one process per slice; default all)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     command = "python experiments/sweep.py " + " ".join(argv if argv is not None else sys.argv[1:])
     try:
         grid = read_grid(Path(args.grid))
-        run_grid(grid, out, command, args.fresh)
+        run_grid(grid, out, command, args.fresh, parse_slice(args.slice))
     except (GridError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -131,3 +131,23 @@ def test_convergence_episode_is_where_the_rate_settles(tmp_path):
     run = logs.read_run(tmp_path / "r.mcap")
     assert ab.convergence_episode(run) == 32 * 4
     assert ab.convergence_episode(run, tol=0.01) == 32 * 9  # 20 +- 0.2: only the last round
+
+
+def test_sweep_slices_partition_the_runs(tmp_path, monkeypatch):
+    sw = load("sweep")
+    from xsys_jax import cppo
+
+    calls = []
+    monkeypatch.setattr(cppo, "train", lambda cfg, out, variant, **kw: calls.append(kw))
+    grid = {"variant": "cppo", "seeds": 2, "vmapped": {"gamma_c": [0.01, 0.02, 0.03]}}
+    for k in range(3):
+        sw.run_grid(grid, tmp_path, "cmd", part=(k, 3))
+    names = [n for c in calls for n in c["run_names"]]
+    assert sorted(names) == sorted(f"gamma_c{g:g}_seed{s}" for g in (0.01, 0.02, 0.03) for s in range(2))
+    for c in calls:  # each run keeps its own hyperparameters and seed
+        for n, g, s in zip(c["run_names"], np.asarray(c["hyper"].gamma_c), c["run_seeds"]):
+            assert n == f"gamma_c{float(g):.3g}_seed{s}"
+    with pytest.raises(sw.GridError, match="K/N"):
+        sw.parse_slice("2")
+    with pytest.raises(sw.GridError, match="0 <= K < N"):
+        sw.parse_slice("3/3")

@@ -45,6 +45,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="data and training size (default cpu; paper: for the GPU machine)")
     tp.add_argument("--epochs", type=int, default=None, help="override the scale's epochs")
     tp.add_argument("--checkpoint", default=None, help="where to write the checkpoint (default OUT/predictor.npz)")
+    tp.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                    help="stop training after the epoch that passes this wall-clock time, then evaluate")
 
     tr = sub.add_parser("train", help="train the C-PPO scheduler")
     common(tr, "results/train")

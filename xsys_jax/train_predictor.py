@@ -105,8 +105,13 @@ def model_config(cfg: Config, s: TrainSettings) -> informer.InformerConfig:
                                    **dict(s.model))
 
 
-def train(cfg: Config, s: TrainSettings, out: Path, command: str, checkpoint: Path | None = None):
-    """The whole job: data, training, checkpoint, evaluation. Returns the checkpoint path."""
+def train(cfg: Config, s: TrainSettings, out: Path, command: str, checkpoint: Path | None = None,
+          time_limit_s: float | None = None):
+    """The whole job: data, training, checkpoint, evaluation. Returns the checkpoint path.
+
+    The checkpoint is rewritten whenever the held-out loss improves, so a job killed midway leaves its
+    best model so far; with ``time_limit_s``, training stops after the epoch that passes that many
+    seconds and goes on to the evaluation."""
     out.mkdir(parents=True, exist_ok=True)
     key = jax.random.key(cfg.seed)
     key_data, key_init, key_epochs = jax.random.split(key, 3)
@@ -127,6 +132,13 @@ def train(cfg: Config, s: TrainSettings, out: Path, command: str, checkpoint: Pa
           f"({time.perf_counter() - t0:.1f} s to make), {nn.count_params(params)} parameters, "
           f"{s.epochs} epochs of batch {s.batch}, JAX on {jax.default_backend()}")
     log_path = out / "train_predictor.mcap"
+    ckpt = checkpoint or (out / "predictor.npz")
+
+    def meta(kept: dict, last: dict) -> dict:
+        return dict(command=command, trained=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+                    device=str(jax.devices()[0]), data=data_info, settings=dataclasses.asdict(s),
+                    kept_epoch=kept, last_epoch=last)
+
     best = None
     with logs.RunWriter(log_path, config=dict(system=to_dict(cfg), settings=dataclasses.asdict(s),
                                               model=dataclasses.asdict(mcfg), data=data_info)) as log, \
@@ -146,13 +158,14 @@ def train(cfg: Config, s: TrainSettings, out: Path, command: str, checkpoint: Pa
             log.flush()
             if best is None or msg["val_mse_rad2"] < best[0]["val_mse_rad2"]:
                 best = (msg, params)  # early stopping: keep the epoch with the lowest held-out mse
+                informer.save(ckpt, params, mcfg, norm, meta(msg, msg))
             bar.update(1, loss=msg["loss"], val_mse=msg["val_mse_rad2"], hold=msg["val_hold_mse_rad2"])
+            if time_limit_s is not None and e + 1 < s.epochs and time.perf_counter() - t0 > time_limit_s:
+                print(f"train-predictor: time limit of {time_limit_s:g} s reached after epoch {e + 1} of {s.epochs}",
+                      file=sys.stderr)
+                break
         best_msg, params = best
-        ckpt = checkpoint or (out / "predictor.npz")
-        meta = dict(command=command, trained=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
-                    device=str(jax.devices()[0]), data=data_info, settings=dataclasses.asdict(s),
-                    kept_epoch=best_msg, last_epoch=msg)
-        informer.save(ckpt, params, mcfg, norm, meta)
+        informer.save(ckpt, params, mcfg, norm, meta(best_msg, msg))
         log.write("/checkpoint", dict(path=str(ckpt), kept_epoch=best_msg["epoch"],
                                       val_mse_rad2=best_msg["val_mse_rad2"], parameters=nn.count_params(params)))
         evaluate(params, mcfg, norm, held_out, log, cfg.system.slot_ms)
@@ -290,7 +303,7 @@ def main(args, cfg: Config) -> int:
     out = Path(args.out)
     command = "python -m xsys_jax train-predictor " + " ".join(sys.argv[2:] if len(sys.argv) > 2 else [])
     ckpt = Path(args.checkpoint) if args.checkpoint else None
-    path = train(cfg, s, out, command.strip(), ckpt)
+    path = train(cfg, s, out, command.strip(), ckpt, getattr(args, "time_limit", None))
     print(f"wrote {path}\nwrote {out / 'train_predictor.mcap'}\nwrote {out / 'predictor_eval.md'}\n"
           f"wrote {out / 'predictor_eval.png'}")
     return 0

@@ -41,7 +41,7 @@ def _parser() -> argparse.ArgumentParser:
 
     tp = sub.add_parser("train-predictor", help="train and evaluate the attention predictor")
     common(tp, "results/predictor")
-    tp.add_argument("--scale", choices=["tiny", "cpu", "paper"], default="cpu",
+    tp.add_argument("--scale", choices=["tiny", "cpu", "cpu-large", "paper"], default="cpu",
                     help="data and training size (default cpu; paper: for the GPU machine)")
     tp.add_argument("--epochs", type=int, default=None, help="override the scale's epochs")
     tp.add_argument("--checkpoint", default=None, help="where to write the checkpoint (default OUT/predictor.npz)")

@@ -58,6 +58,7 @@ class TrainSettings:
 
 SCALES = {
     "cpu": TrainSettings(),
+    "cpu-large": TrainSettings(synthetic_train=24, human_train=24, stride=250),
     "tiny": TrainSettings(data_seconds=4.0, synthetic_train=2, human_train=1, synthetic_test=1, human_test=1,
                           stride=400, epochs=2, batch=16),
     "paper": TrainSettings(data_seconds=50.0, synthetic_train=64, human_train=48, synthetic_test=8, human_test=8,

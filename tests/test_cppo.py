@@ -109,6 +109,43 @@ def _probe_segment(pcfg, policy, key, e=32, l=64):
     return cppo.Segment(s[:, :l], send, bins, reward, cost, s[:, l])
 
 
+def _probe_state(lcfg, pcfg, key):
+    bounds = rl.MinMax(jnp.zeros(1), jnp.ones(1))
+    st = cppo.TrainState(cppo.init_policy(key, pcfg, bounds, lcfg.init_send_prob),
+                         *[rl.value_init(k, 1, (16, 16)) for k in jax.random.split(key, 2)],
+                         None, None, None, jnp.zeros(()), jnp.zeros(()), key, jnp.zeros((), jnp.int32))
+    opt = cppo._adam(1.0, 1.0)
+    return st._replace(opt_policy=opt.init(st.policy.net), opt_r=opt.init(st.critic_r), opt_c=opt.init(st.critic_c))
+
+
+def test_constraint_statistic_is_taken_over_monte_carlo_cost_returns():
+    """Q_c(t) = sum_k gamma^k c(t + k) to the segment's end, V_c(boot) discounted past it (a Python loop),
+    less the last cvar_skip_end / (1 - gamma) decisions; the lambda-returns the critic learns from differ
+    whenever V_c is not exact."""
+    gamma, l = 0.9, 30
+    pcfg = rl.PolicyConfig(state_dim=1, num_joints=1, num_bins=2, hidden=(16, 16), branch_hidden=16)
+    seg = _probe_segment(pcfg, cppo.init_policy(jax.random.key(2), pcfg, rl.MinMax(jnp.zeros(1), jnp.ones(1)), 0.5),
+                         jax.random.key(3), e=4, l=l)
+    got = {}
+    for kind, skip_end in (("monte_carlo", 0.0), ("monte_carlo", 1.0), ("lambda", 0.0)):
+        lcfg = LearnConfig(gamma=gamma, cvar_returns=kind, cvar_skip_end=skip_end, cvar_steps=10, horizon_bins=2,
+                           hidden=16, minibatch=8, minibatches=1, update_epochs=1)
+        st = _probe_state(lcfg, pcfg, jax.random.key(4))
+        _, m = cppo.update_step(lcfg, pcfg, cppo.Hyper.of(lcfg), st, seg)
+        got[kind, skip_end] = float(m.mean_cost_return)
+    boot = np.asarray(rl.value_apply(st.critic_c, seg.boot)) / (1 - gamma)
+    cost = np.asarray(seg.cost, np.float64)
+    ret = np.zeros_like(cost)
+    for e in range(cost.shape[0]):
+        g = boot[e]
+        for t in reversed(range(l)):
+            g = cost[e, t] + gamma * g
+            ret[e, t] = g
+    assert got["monte_carlo", 0.0] == pytest.approx(ret.mean(), rel=1e-5)
+    assert got["monte_carlo", 1.0] == pytest.approx(ret[:, : l - 10].mean(), rel=1e-5)  # 1 / (1 - 0.9) = 10 left out
+    assert abs(got["lambda", 0.0] - ret.mean()) > 1e-3
+
+
 def test_constrained_learner_on_a_probe_problem(constraint="cvar"):
     lcfg = LearnConfig(gamma=0.9, gamma_c=0.1, cvar_steps=100, cvar_step_size=0.01, init_send_prob=0.99, constraint_margin=0.1,
                        constraint=constraint, lr_actor=3e-3, lr_reward_critic=3e-3, lr_cost_critic=3e-3,

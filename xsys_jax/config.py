@@ -240,6 +240,12 @@ class LearnConfig(_Validated):
       cvar_step_size: beta, the step size of v.
       cvar_level: confidence level 1 - alpha of the CVaR (0.95 = mean of the worst 5 %).
       gamma_c: Gamma_c, the per-slot error budget; the constraint is CVaR <= Gamma_c / (1 - gamma).
+      cvar_returns: the cost-return samples the constraint statistic is taken over: "monte_carlo" (the
+        discounted sum of each transition's costs to the segment's end, V_c bootstrapped only there: the
+        Q_c(t) the evaluation measures) or "lambda" (the cost critic's GAE lambda-returns, whose tail is
+        shrunk towards V_c's mean: on an H100 their CVaR read 1.9 while the evaluation measured 3.4).
+      cvar_skip_end: with Monte Carlo returns, those of each segment's last ``cvar_skip_end / (1 - gamma)``
+        decisions (at most half the segment), which lean on V_c's bootstrap, are left out of the samples.
       constraint_margin: the learner steers the statistic under ``(1 - margin) Gamma_c / (1 - gamma)``, a
         little inside the budget, because its per-update estimate is noisy and CRPO oscillates about the
         line it is given; the budget itself (reported, and checked at evaluation) is unchanged.
@@ -301,6 +307,8 @@ class LearnConfig(_Validated):
     cvar_step_size: float = 2e-3
     cvar_level: float = 0.95
     gamma_c: float = 0.02
+    cvar_returns: str = "monte_carlo"
+    cvar_skip_end: float = 2.0
     constraint_margin: float = 0.15
     algorithm: str = "cppo"
     constraint: str = "cvar"
@@ -331,6 +339,10 @@ class LearnConfig(_Validated):
     devices: int = 0
 
     def _validate(self) -> None:
+        if self.cvar_returns not in ("monte_carlo", "lambda"):
+            self._fail("cvar_returns", 'must be "monte_carlo" or "lambda"')
+        if self.cvar_skip_end < 0.0:
+            self._fail("cvar_skip_end", "must be 0 or more")
         if not 0.0 <= self.constraint_margin < 1.0:
             self._fail("constraint_margin", "must be in [0, 1)")
         if self.algorithm not in ("cppo", "lagrangian", "ppo"):

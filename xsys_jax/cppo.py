@@ -473,7 +473,12 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
     boot_c = rl.value_apply(state.critic_c, seg.boot) * scale
     adv_r, ret_r = rl.gae(seg.reward.T, values_r.T, boot_r, gamma, lcfg.gae_lambda)  # [L, E]
     adv_c, ret_c = rl.gae(seg.cost.T, values_c.T, boot_c, gamma, lcfg.gae_lambda)
-    q_c = ret_c.reshape(-1)
+    if lcfg.cvar_returns == "monte_carlo":  # Q_c(t) as evaluated: discounted sums, V_c only past the segment
+        _, mc_c = rl.gae(seg.cost.T, values_c.T, boot_c, gamma, 1.0)  # [L, E]
+        skip = min(int(round(lcfg.cvar_skip_end / (1.0 - gamma))), l // 2)  # returns mostly bootstrap: left out
+        q_c = mc_c[: l - skip].reshape(-1)
+    else:  # the critic's lambda-returns: their tail is shrunk towards V_c's mean
+        q_c = ret_c.reshape(-1)
     alpha = lcfg.cvar_tail
     v, cvar = rl.cvar_update(state.v, q_c, alpha, hyper.beta, lcfg.cvar_steps)
     budget = hyper.gamma_c / (1.0 - gamma)

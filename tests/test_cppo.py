@@ -248,6 +248,15 @@ def test_training_is_deterministic_and_logged(tiny, tmp_path):
     assert ta["cvar_threshold"][0] == pytest.approx(cfg.learn.gamma_c / (1 - cfg.learn.gamma))
     pol, cfg2 = cppo.load_policy(tmp_path / "a/cppo/seed1_policy.npz")
     assert cfg2 == cfg and pol.bounds.lo.shape == (35,)
+    # a time limit already passed stops after the first round: the same first round, then saved and evaluated
+    c = cppo.train(cfg, tmp_path / "c", "cppo", progress=False, time_limit_s=0.0)
+    e_n = cfg.learn.parallel_episodes
+    assert c["episodes"] == e_n and c["episodes_asked"] == cfg.learn.episodes
+    rc = logs.read_run(tmp_path / "c/cppo/seed1.mcap")
+    tc = rc.table("/train")
+    assert len(tc["episode"]) == 5 and rc.messages["/summary"][-1]["episodes"] == e_n
+    np.testing.assert_array_equal(tc["packet_rate_hz"], ta["packet_rate_hz"][:5])
+    assert (tmp_path / "c/cppo/seed1_policy.npz").exists()
 
 
 def test_policy_checkpoint_round_trip(tiny, tmp_path):

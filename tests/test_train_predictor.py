@@ -25,3 +25,8 @@ def test_train_predictor_tiny(tmp_path):
     assert predictor.name == "attention"
     assert (tmp_path / "predictor_eval.md").read_text().count("| attention |") == len(run.messages["/eval"]) // 4
     assert (tmp_path / "predictor_eval.png").stat().st_size > 10_000
+    # a time limit already passed: one epoch, its model checkpointed and evaluated
+    ckpt2 = train(Config(), SCALES["tiny"], tmp_path / "limited", "test", tmp_path / "q.npz", time_limit_s=0.0)
+    run2 = logs.read_run(tmp_path / "limited" / "train_predictor.mcap")
+    np.testing.assert_array_equal(run2.table("/train")["epoch"], [1])
+    assert informer.load(ckpt2)[3]["kept_epoch"]["epoch"] == 1 and run2.messages["/eval"]

@@ -171,8 +171,9 @@ def main(argv=None) -> int:
     parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                         help="per variant: stop training after the round that passes this time, then evaluate")
     parser.add_argument("--jobs", type=int, default=1,
-                        help="variants trained at once, one process each (a GPU idles between a lone run's "
-                             "small kernels); their output goes to OUT/<variant>.log")
+                        help="variants trained at once, one process each; their output goes to "
+                             "OUT/<variant>.log. On one H100 four at once made no more episodes/s in total than one "
+                             "alone (results/bench/ablation-jobs-gpu.json): it pays only where processes do not share one GPU")
     parser.add_argument("--no-report", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     from xsys_jax import cppo

@@ -50,6 +50,8 @@ def test_impossible_learn_and_trajectory_values():
         Config().replace(learn=dict(gamma=1.0))
     with pytest.raises(ConfigError, match=r"learn\.cvar_level"):
         LearnConfig(cvar_level=1.5)
+    with pytest.raises(ConfigError, match=r"learn\.cvar_gradient"):
+        LearnConfig(cvar_gradient="worst")
     with pytest.raises(ConfigError, match=r"trajectory\.path"):
         Config().replace(trajectory=dict(source="file"))
     with pytest.raises(ConfigError, match=r"trajectory\.synthetic\.move_max_s"):

@@ -246,6 +246,11 @@ class LearnConfig(_Validated):
         shrunk towards V_c's mean: on an H100 their CVaR read 1.9 while the evaluation measured 3.4).
       cvar_skip_end: with Monte Carlo returns, those of each segment's last ``cvar_skip_end / (1 - gamma)``
         decisions (at most half the segment), which lean on V_c's bootstrap, are left out of the samples.
+      cvar_gradient: what the cost side of the update descends when the constraint is the CVaR: "tail"
+        (the cost advantages of the transitions whose cost return is at or above the threshold v, the
+        others weighted 0: the CVaR's policy gradient, which is the mean cost's gradient over the tail
+        alone) or "mean" (every transition's cost advantage: the mean cost's gradient, which lowers the
+        CVaR only as far as the tail moves with the mean).
       constraint_margin: the learner steers the statistic under ``(1 - margin) Gamma_c / (1 - gamma)``, a
         little inside the budget, because its per-update estimate is noisy and CRPO oscillates about the
         line it is given; the budget itself (reported, and checked at evaluation) is unchanged.
@@ -309,6 +314,7 @@ class LearnConfig(_Validated):
     gamma_c: float = 0.02
     cvar_returns: str = "monte_carlo"
     cvar_skip_end: float = 2.0
+    cvar_gradient: str = "mean"
     constraint_margin: float = 0.15
     algorithm: str = "cppo"
     constraint: str = "cvar"
@@ -341,6 +347,8 @@ class LearnConfig(_Validated):
     def _validate(self) -> None:
         if self.cvar_returns not in ("monte_carlo", "lambda"):
             self._fail("cvar_returns", 'must be "monte_carlo" or "lambda"')
+        if self.cvar_gradient not in ("tail", "mean"):
+            self._fail("cvar_gradient", 'must be "tail" or "mean"')
         if self.cvar_skip_end < 0.0:
             self._fail("cvar_skip_end", "must be 0 or more")
         if not 0.0 <= self.constraint_margin < 1.0:

@@ -473,8 +473,8 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
     boot_c = rl.value_apply(state.critic_c, seg.boot) * scale
     adv_r, ret_r = rl.gae(seg.reward.T, values_r.T, boot_r, gamma, lcfg.gae_lambda)  # [L, E]
     adv_c, ret_c = rl.gae(seg.cost.T, values_c.T, boot_c, gamma, lcfg.gae_lambda)
+    _, mc_c = rl.gae(seg.cost.T, values_c.T, boot_c, gamma, 1.0)  # [L, E] Q_c(t): V_c only past the segment
     if lcfg.cvar_returns == "monte_carlo":  # Q_c(t) as evaluated: discounted sums, V_c only past the segment
-        _, mc_c = rl.gae(seg.cost.T, values_c.T, boot_c, gamma, 1.0)  # [L, E]
         skip = min(int(round(lcfg.cvar_skip_end / (1.0 - gamma))), l // 2)  # returns mostly bootstrap: left out
         q_c = mc_c[: l - skip].reshape(-1)
     else:  # the critic's lambda-returns: their tail is shrunk towards V_c's mean
@@ -488,6 +488,10 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
     flat = lambda x: x.reshape((e * l,) + x.shape[2:])  # noqa: E731  [E, L, ...] -> [N, ...]
     states, send, bins = flat(seg.states), flat(seg.send), flat(seg.bins)
     adv_r, adv_c = adv_r.T.reshape(-1), adv_c.T.reshape(-1)
+    # The CVaR's gradient is the mean cost's gradient over the tail {Q_c >= v}: the other transitions'
+    # cost advantages get weight 0 (Rockafellar-Uryasev: d/dtheta E[(Q_c - v)+] at the current v).
+    tail = (mc_c.T.reshape(-1) >= v).astype(adv_c.dtype)
+    use_tail = lcfg.cvar_gradient == "tail" and lcfg.constraint == "cvar"
     tgt_r, tgt_c = ret_r.T.reshape(-1) / scale, ret_c.T.reshape(-1) / scale
     send_l, hor_l = rl.policy_apply(state.policy.net, pcfg, states)
     hws = lcfg.horizon_with_packet
@@ -505,6 +509,8 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
         s_l, h_l = rl.policy_apply(net, pcfg, states[idx])
         logp = rl.action_log_prob(s_l, h_l, send[idx], bins[idx], hws)
         a_r, a_c = rl.normalise(adv_r[idx]), rl.normalise(adv_c[idx])
+        if use_tail:
+            a_c = rl.tail_advantages(adv_c[idx], tail[idx])
         if lcfg.algorithm == "cppo":
             loss, m = rl.crpo_policy_loss(logp, logp_old[idx], a_r, a_c, statistic, target, lcfg.clip_eps)
         elif lcfg.algorithm == "lagrangian":

@@ -226,6 +226,22 @@ def normalise(adv: jax.Array, eps: float = 1e-8) -> jax.Array:
     return (adv - jnp.mean(adv)) / (jnp.std(adv) + eps)
 
 
+def tail_advantages(adv: jax.Array, tail: jax.Array, eps: float = 1e-8) -> jax.Array:
+    """Cost advantages ``adv [N]`` for the CVaR's policy gradient: those of the tail transitions (``tail [N]``,
+    1 where the transition's cost return is at or above the threshold v) standardised over the tail, and 0
+    elsewhere; all 0 when the minibatch holds no tail transition.
+
+    The tail's own mean is subtracted. Tail states are worse than V_c predicts for every action (that is
+    how they got into the tail), so unshifted advantages would push away from whichever action was taken
+    there, which is mostly "do not send": measured on the CPU, that drove the packet rate from 50 to
+    3000 /s and the CVaR up, since linear extrapolation through samples 1 ms apart amplifies their noise."""
+    adv, tail = jnp.asarray(adv), jnp.asarray(tail)
+    n = jnp.maximum(jnp.sum(tail), 1.0)
+    mean = jnp.sum(tail * adv) / n
+    std = jnp.sqrt(jnp.sum(tail * (adv - mean) ** 2) / n)
+    return tail * (adv - mean) / (std + eps)
+
+
 def _ratio(logp_new: jax.Array, logp_old: jax.Array) -> jax.Array:
     return jnp.exp(logp_new - logp_old)
 

@@ -146,6 +146,36 @@ def test_constraint_statistic_is_taken_over_monte_carlo_cost_returns():
     assert abs(got["lambda", 0.0] - ret.mean()) > 1e-3
 
 
+@pytest.mark.parametrize("algorithm", ["cppo", "lagrangian"])
+def test_reward_steps_leave_the_horizon_branch_alone(algorithm):
+    """The reward does not depend on the horizons, so with ``reward_ratio_sends_only`` a reward step (the
+    constraint met) gives the horizon branch's own parameters exactly zero gradient, entropy bonus
+    included: Adam leaves them bit-identical. A cost step, or the whole action's ratio, moves them."""
+    pcfg = rl.PolicyConfig(state_dim=1, num_joints=1, num_bins=4, hidden=(16, 16), branch_hidden=16)
+    policy = cppo.init_policy(jax.random.key(2), pcfg, rl.MinMax(jnp.zeros(1), jnp.ones(1)), 0.5)
+    seg = _probe_segment(pcfg, policy, jax.random.key(3), e=4, l=32)
+    step = jax.jit(cppo.update_step, static_argnums=(0, 1))
+
+    def moved(sends_only, gamma_c, lam=0.0):
+        lcfg = LearnConfig(gamma=0.9, algorithm=algorithm, reward_ratio_sends_only=sends_only, entropy_coef=0.01,
+                           cvar_steps=2, horizon_bins=4, hidden=16, minibatch=64, minibatches=2, update_epochs=1)
+        st = _probe_state(lcfg, pcfg, jax.random.key(4))._replace(policy=policy, lam=jnp.asarray(lam))
+        hyper = cppo.Hyper.of(lcfg)._replace(gamma_c=jnp.asarray(gamma_c, jnp.float32))  # traced: one compile
+        new, _ = step(lcfg, pcfg, hyper, st, seg)
+        diff = lambda a, b: max(float(jnp.max(jnp.abs(x - y)))  # noqa: E731
+                                for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+        return diff(new.policy.net["horizon"], policy.net["horizon"]), diff(new.policy.net["send"], policy.net["send"])
+
+    if algorithm == "cppo":  # a huge budget: a reward step; a tiny one: a cost step
+        reward_step, cost_step = moved(True, 1e3), moved(True, 1e-6)
+    else:  # PPO-Lagrangian: the cost term is weighted by the multiplier, so lam = 0 is a pure reward step
+        reward_step, cost_step = moved(True, 1e3, lam=0.0), moved(True, 1e3, lam=1.0)
+    whole_action = moved(False, 1e3)
+    assert reward_step[0] == 0.0 and reward_step[1] > 1e-4
+    assert cost_step[0] > 1e-4
+    assert whole_action[0] > 1e-4
+
+
 def test_constrained_learner_on_a_probe_problem(constraint="cvar"):
     lcfg = LearnConfig(gamma=0.9, gamma_c=0.1, cvar_steps=100, cvar_step_size=0.01, init_send_prob=0.99, constraint_margin=0.1,
                        constraint=constraint, lr_actor=3e-3, lr_reward_critic=3e-3, lr_cost_critic=3e-3,

@@ -287,6 +287,36 @@ def test_tail_advantages_standardise_the_tail_and_zero_the_rest():
     np.testing.assert_array_equal(rl.tail_advantages(jnp.asarray(adv), jnp.zeros(200)), np.zeros(200))
 
 
+def test_send_parts_of_log_prob_and_entropy_against_numpy():
+    logits = _RNG.normal(scale=3.0, size=(6, 5)).astype(np.float32)
+    send = _RNG.random((6, 5)) < 0.3
+    p = 1.0 / (1.0 + np.exp(-logits.astype(np.float64)))
+    want_lp = np.sum(np.where(send, np.log(p), np.log(1.0 - p)), axis=-1)
+    want_h = np.sum(-(p * np.log(p) + (1.0 - p) * np.log(1.0 - p)), axis=-1)
+    np.testing.assert_allclose(rl.send_log_prob(jnp.asarray(logits), jnp.asarray(send)), want_lp, rtol=1e-5)
+    np.testing.assert_allclose(rl.send_entropy(jnp.asarray(logits)), want_h, rtol=1e-5)
+    # with one horizon bin the whole action's terms reduce to the sends'
+    one_bin = jnp.zeros((6, 5, 1))
+    np.testing.assert_allclose(rl.action_log_prob(jnp.asarray(logits), one_bin, jnp.asarray(send), jnp.zeros((6, 5))),
+                               want_lp, rtol=1e-5)
+    np.testing.assert_allclose(rl.action_entropy(jnp.asarray(logits), one_bin), want_h, rtol=1e-5)
+
+
+def test_split_lagrangian_loss_against_hand_values():
+    logp_old = jnp.zeros(4)
+    logp_new = jnp.log(jnp.array([1.5, 0.5, 1.0, 1.1]))
+    logp_send_new = jnp.log(jnp.array([1.1, 0.9, 1.3, 0.7]))
+    a_r, a_c, lam, eps = jnp.array([1.0, -1.0, 2.0, 0.5]), jnp.array([0.5, 1.0, -1.0, 2.0]), 0.5, 0.2
+    loss, _ = rl.lagrangian_policy_loss(logp_new, logp_old, a_r, a_c, lam, eps, logp_send_new, logp_old)
+
+    def surrogate(ratio, adv):
+        return np.mean(np.minimum(ratio * adv, np.clip(ratio, 1 - eps, 1 + eps) * adv))
+
+    want = -(surrogate(np.array([1.1, 0.9, 1.3, 0.7]), np.asarray(a_r))
+             + surrogate(np.array([1.5, 0.5, 1.0, 1.1]), -lam * np.asarray(a_c))) / (1 + lam)
+    assert float(loss) == pytest.approx(want, rel=1e-5)
+
+
 def test_lagrangian_loss_and_update():
     n = 16
     logp_old = jnp.zeros(n)

@@ -250,7 +250,9 @@ class LearnConfig(_Validated):
         (the cost advantages of the transitions whose cost return is at or above the threshold v, the
         others weighted 0: the CVaR's policy gradient, which is the mean cost's gradient over the tail
         alone) or "mean" (every transition's cost advantage: the mean cost's gradient, which lowers the
-        CVaR only as far as the tail moves with the mean).
+        CVaR only as far as the tail moves with the mean). Measured on the CPU (2 seeds x 96 episodes of
+        10 s): "tail" ends at 4,500 packets/s, horizons near 200 ms and a mean error of 0.05, "mean" at
+        68 packets/s and 0.0097.
       constraint_margin: the learner steers the statistic under ``(1 - margin) Gamma_c / (1 - gamma)``, a
         little inside the budget, because its per-update estimate is noisy and CRPO oscillates about the
         line it is given; the budget itself (reported, and checked at evaluation) is unchanged.
@@ -284,6 +286,14 @@ class LearnConfig(_Validated):
         could read it without a packet. Then one slot's z drives the twin for a single control step, and
         its effect on the cost is far below the noise of the returns: measured, the correlation between
         a slot's horizon and its cost advantage was 0.01, and C-PPO's horizons drifted.
+      reward_ratio_sends_only: the reward side of the update takes its PPO ratio over the sends' probability
+        alone, leaving the horizons out. The reward (the load saved) and the state do not depend on z, so
+        the reward advantage carries no information about it: with the whole action's ratio, every reward
+        step moves the horizon branch at random. Measured on an H100 with it off: the mean horizon drifted
+        from 10 to 26-35 ms in some seeds, the error rose, and the cost steps answered with bursts of
+        several hundred packets/s. The cost side always uses the whole action (z changes the error), and
+        the horizons' entropy bonus is weighted like the cost term (CRPO: only in cost steps; Lagrangian:
+        by lam / (1 + lam)), since the entropy alone would pull them towards uniform (a 250 ms mean).
       minibatches: minibatches of ``minibatch`` transitions per epoch, drawn without replacement from the
         update's batch (0 = every transition once per epoch). Consecutive slots are nearly identical
         states, so a sample of a long segment carries most of its information at a fraction of the cost.
@@ -335,6 +345,7 @@ class LearnConfig(_Validated):
     init_horizon_logit: float = 6.0
     minibatches: int = 16
     horizon_with_packet: bool = True
+    reward_ratio_sends_only: bool = True
     lagrange_lr: float = 0.05
     predictor: str = "attention"
     parallel_episodes: int = 32

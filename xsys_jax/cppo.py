@@ -496,6 +496,8 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
     send_l, hor_l = rl.policy_apply(state.policy.net, pcfg, states)
     hws = lcfg.horizon_with_packet
     logp_old = rl.action_log_prob(send_l, hor_l, send, bins, hws)
+    sends_only = lcfg.reward_ratio_sends_only
+    logp_send_old = rl.send_log_prob(send_l, send) if sends_only else None
 
     n = e * l
     mb = min(lcfg.minibatch, n)
@@ -508,18 +510,29 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
     def policy_loss(net, idx):
         s_l, h_l = rl.policy_apply(net, pcfg, states[idx])
         logp = rl.action_log_prob(s_l, h_l, send[idx], bins[idx], hws)
+        # the reward side's ratio: over the sends alone (the reward does not depend on z), or the action's
+        lr_new, lr_old = (rl.send_log_prob(s_l, send[idx]), logp_send_old[idx]) if sends_only else (None, None)
         a_r, a_c = rl.normalise(adv_r[idx]), rl.normalise(adv_c[idx])
         if use_tail:
             a_c = rl.tail_advantages(adv_c[idx], tail[idx])
         if lcfg.algorithm == "cppo":
-            loss, m = rl.crpo_policy_loss(logp, logp_old[idx], a_r, a_c, statistic, target, lcfg.clip_eps)
+            loss, m = rl.crpo_policy_loss(logp, logp_old[idx], a_r, a_c, statistic, target, lcfg.clip_eps,
+                                          lr_new, lr_old)
         elif lcfg.algorithm == "lagrangian":
-            loss, m = rl.lagrangian_policy_loss(logp, logp_old[idx], a_r, a_c, lam, lcfg.clip_eps)
+            loss, m = rl.lagrangian_policy_loss(logp, logp_old[idx], a_r, a_c, lam, lcfg.clip_eps, lr_new, lr_old)
         else:
-            loss = -rl.ppo_surrogate(logp, logp_old[idx], a_r, lcfg.clip_eps)
+            lr_new, lr_old = (logp, logp_old[idx]) if lr_new is None else (lr_new, lr_old)
+            loss = -rl.ppo_surrogate(lr_new, lr_old, a_r, lcfg.clip_eps)
             m = rl._ratio_metrics(logp, logp_old[idx], lcfg.clip_eps)
         ent = jnp.mean(rl.action_entropy(s_l, h_l, hws))
-        return loss - hyper.entropy_coef * ent, (ent, m["approx_kl"], m["clip_frac"])
+        bonus = ent
+        if sends_only and lcfg.algorithm != "ppo":
+            # the horizons' entropy bonus is weighted like the cost term, the only one that trains them: a
+            # CRPO reward step leaves the horizon branch alone altogether
+            ent_send = jnp.mean(rl.send_entropy(s_l))
+            w_cost = 1.0 - m["constraint_ok"] if lcfg.algorithm == "cppo" else lam / (1.0 + lam)
+            bonus = ent_send + w_cost * (ent - ent_send)
+        return loss - hyper.entropy_coef * bonus, (ent, m["approx_kl"], m["clip_frac"])
 
     def critic_loss(net, idx, target):
         return rl.value_loss(rl.value_apply(net, states[idx]), target[idx])

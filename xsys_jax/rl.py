@@ -232,9 +232,8 @@ def tail_advantages(adv: jax.Array, tail: jax.Array, eps: float = 1e-8) -> jax.A
     elsewhere; all 0 when the minibatch holds no tail transition.
 
     The tail's own mean is subtracted. Tail states are worse than V_c predicts for every action (that is
-    how they got into the tail), so unshifted advantages would push away from whichever action was taken
-    there, which is mostly "do not send": measured on the CPU, that drove the packet rate from 50 to
-    3000 /s and the CVaR up, since linear extrapolation through samples 1 ms apart amplifies their noise."""
+    how they got into the tail), so unshifted advantages push away from whichever action was taken
+    there, mostly "do not send" (measured on the CPU: the packet rate went from 50 to 3,000 /s)."""
     adv, tail = jnp.asarray(adv), jnp.asarray(tail)
     n = jnp.maximum(jnp.sum(tail), 1.0)
     mean = jnp.sum(tail * adv) / n
@@ -283,6 +282,8 @@ def crpo_policy_loss(
     cvar: jax.Array,
     budget: float | jax.Array,
     clip_eps: float | jax.Array,
+    logp_reward_new: jax.Array | None = None,
+    logp_reward_old: jax.Array | None = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The CRPO switch of Algorithm 1 / eq. 15 (``vf cost``, ``pu_s``), as a loss to *minimise*, for
     ``jax.value_and_grad(..., has_aux=True)``.
@@ -293,6 +294,8 @@ def crpo_policy_loss(
       adv_r, adv_c: ``[N]``, reward and cost advantages (normalised by the caller if wanted).
       cvar: ``[]``, the CVaR from :func:`cvar_update`; budget: ``[]``, ``Gamma_c / (1 - gamma)``.
       clip_eps: the PPO clip ``epsilon``.
+      logp_reward_new, logp_reward_old: ``[N]``, the log-probabilities the reward side's ratio is taken
+        over, if not the whole action's (:func:`send_log_prob`: the reward depends on the sends alone).
 
     Returns:
       ``(loss [], metrics)``. While ``cvar <= budget`` the loss is ``-ppo_surrogate(A_r)`` (maximise
@@ -312,7 +315,9 @@ def crpo_policy_loss(
     ``loss_cost`` (both branches' losses), ``approx_kl`` and ``clip_frac`` (see
     :func:`ratio_metrics`).
     """
-    loss_reward = -ppo_surrogate(logp_new, logp_old, adv_r, clip_eps)
+    lr_new = logp_new if logp_reward_new is None else logp_reward_new
+    lr_old = logp_old if logp_reward_old is None else logp_reward_old
+    loss_reward = -ppo_surrogate(lr_new, lr_old, adv_r, clip_eps)
     loss_cost = -ppo_surrogate(logp_new, logp_old, -adv_c, clip_eps)
     ok = jnp.asarray(cvar) <= jnp.asarray(budget)
     loss = jnp.where(ok, loss_reward, loss_cost)
@@ -332,17 +337,26 @@ def lagrangian_policy_loss(
     adv_c: jax.Array,
     lam: jax.Array,
     clip_eps: float | jax.Array,
+    logp_reward_new: jax.Array | None = None,
+    logp_reward_old: jax.Array | None = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """PPO-Lagrangian (Ray et al. 2019), the standard constrained-RL peer: the loss
     ``-ppo_surrogate((A_r - lam A_c) / (1 + lam))``; the ``1 / (1 + lam)`` keeps the advantage's scale
     bounded as the multiplier grows. ``logp_new, logp_old, adv_r, adv_c: [N]``, ``lam`` ``[]`` (>= 0).
+    With ``logp_reward_new, logp_reward_old`` (as in :func:`crpo_policy_loss`) the reward and the cost
+    terms are two clipped surrogates, each over its own ratio:
+    ``-(ppo_surrogate(A_r; logp_reward) + ppo_surrogate(-lam A_c; logp)) / (1 + lam)``.
 
     Returns ``(loss [], metrics)`` like :func:`crpo_policy_loss`, so the two are interchangeable in the
     training loop; metrics: ``lam``, ``approx_kl``, ``clip_frac``.
     """
     lam = jnp.asarray(lam, jnp.asarray(adv_r).dtype)
-    adv = (adv_r - lam * adv_c) / (1.0 + lam)
-    loss = -ppo_surrogate(logp_new, logp_old, adv, clip_eps)
+    if logp_reward_new is None:
+        adv = (adv_r - lam * adv_c) / (1.0 + lam)
+        loss = -ppo_surrogate(logp_new, logp_old, adv, clip_eps)
+    else:
+        loss = -(ppo_surrogate(logp_reward_new, logp_reward_old, adv_r, clip_eps)
+                 + ppo_surrogate(logp_new, logp_old, -lam * adv_c, clip_eps)) / (1.0 + lam)
     return loss, {"lam": lam, **ratio_metrics(logp_new, logp_old, clip_eps)}
 
 
@@ -404,6 +418,20 @@ def action_log_prob(
     if horizon_when_sent:
         log_p_bin = jnp.where(jnp.asarray(send, bool), log_p_bin, 0.0)
     return jnp.sum(log_p_send + log_p_bin, axis=-1)
+
+
+def send_log_prob(send_logits: jax.Array, send: jax.Array) -> jax.Array:
+    """``sum_i log Bernoulli(send_i)``, ``[...]``: the scheduling branch's part of :func:`action_log_prob`
+    (``send_logits [..., I]``, ``send [..., I]`` bool), without the horizons' terms."""
+    log_p = jnp.where(jnp.asarray(send, bool), jax.nn.log_sigmoid(send_logits), jax.nn.log_sigmoid(-send_logits))
+    return jnp.sum(log_p, axis=-1)
+
+
+def send_entropy(send_logits: jax.Array) -> jax.Array:
+    """The sends' part of :func:`action_entropy`: ``sum_i`` of the Bernoulli entropies, ``[...]``."""
+    p_send = jax.nn.sigmoid(send_logits)
+    h = -(p_send * jax.nn.log_sigmoid(send_logits) + (1.0 - p_send) * jax.nn.log_sigmoid(-send_logits))
+    return jnp.sum(h, axis=-1)
 
 
 def action_entropy(send_logits: jax.Array, horizon_logits: jax.Array, horizon_when_sent: bool = False) -> jax.Array:

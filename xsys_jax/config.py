@@ -251,8 +251,8 @@ class LearnConfig(_Validated):
         others weighted 0: the CVaR's policy gradient, which is the mean cost's gradient over the tail
         alone) or "mean" (every transition's cost advantage: the mean cost's gradient, which lowers the
         CVaR only as far as the tail moves with the mean). Measured on the CPU (2 seeds x 96 episodes of
-        10 s): "tail" ends at 4,500 packets/s, horizons near 200 ms and a mean error of 0.05, "mean" at
-        68 packets/s and 0.0097.
+        10 s, results/cppo-cpu-checks/): "tail" ends at 4,500 packets/s, horizons near 200 ms and a mean
+        error of 0.05, "mean" at 68 packets/s and 0.0097.
       constraint_margin: the learner steers the statistic under ``(1 - margin) Gamma_c / (1 - gamma)``, a
         little inside the budget, because its per-update estimate is noisy and CRPO oscillates about the
         line it is given; the budget itself (reported, and checked at evaluation) is unchanged.

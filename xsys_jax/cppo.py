@@ -490,8 +490,8 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
     adv_r, adv_c = adv_r.T.reshape(-1), adv_c.T.reshape(-1)
     # The CVaR's gradient is the mean cost's gradient over the tail {Q_c >= v}: the other transitions'
     # cost advantages get weight 0 (Rockafellar-Uryasev: d/dtheta E[(Q_c - v)+] at the current v).
-    tail = (mc_c.T.reshape(-1) >= v).astype(adv_c.dtype)
     use_tail = lcfg.cvar_gradient == "tail" and lcfg.constraint == "cvar"
+    tail = (mc_c.T.reshape(-1) >= v).astype(adv_c.dtype) if use_tail else None
     tgt_r, tgt_c = ret_r.T.reshape(-1) / scale, ret_c.T.reshape(-1) / scale
     send_l, hor_l = rl.policy_apply(state.policy.net, pcfg, states)
     hws = lcfg.horizon_with_packet

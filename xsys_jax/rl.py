@@ -409,15 +409,12 @@ def action_log_prob(
     ``horizon_when_sent`` a joint's horizon is drawn only when it sends (it travels with the packet), so
     its term counts only there: ``sum_i [log Bernoulli(send_i) + send_i log Categorical(bin_i)]``.
     """
-    log_p_send = jnp.where(
-        jnp.asarray(send, bool), jax.nn.log_sigmoid(send_logits), jax.nn.log_sigmoid(-send_logits)
-    )
     log_p_bins = jax.nn.log_softmax(horizon_logits, axis=-1)
     index = jnp.asarray(bins, jnp.int32)[..., None]
     log_p_bin = jnp.take_along_axis(log_p_bins, index, axis=-1)[..., 0]
     if horizon_when_sent:
         log_p_bin = jnp.where(jnp.asarray(send, bool), log_p_bin, 0.0)
-    return jnp.sum(log_p_send + log_p_bin, axis=-1)
+    return send_log_prob(send_logits, send) + jnp.sum(log_p_bin, axis=-1)
 
 
 def send_log_prob(send_logits: jax.Array, send: jax.Array) -> jax.Array:
@@ -439,14 +436,12 @@ def action_entropy(send_logits: jax.Array, horizon_logits: jax.Array, horizon_wh
     ``-(p log p + (1 - p) log(1 - p))`` and the categorical entropy ``-sum_b p_b log p_b`` (terms with
     ``p_b = 0`` count 0). ``send_logits [..., I]``, ``horizon_logits [..., I, NB]``. With
     ``horizon_when_sent`` the categorical term is weighted by ``p`` (the horizon is drawn only on a send)."""
-    p_send = jax.nn.sigmoid(send_logits)
-    h_send = -(p_send * jax.nn.log_sigmoid(send_logits) + (1.0 - p_send) * jax.nn.log_sigmoid(-send_logits))
     log_p = jax.nn.log_softmax(horizon_logits, axis=-1)
     p = jnp.exp(log_p)
     h_bins = -jnp.sum(jnp.where(p > 0, p * log_p, jnp.zeros_like(p)), axis=-1)
     if horizon_when_sent:
-        h_bins = p_send * h_bins
-    return jnp.sum(h_send + h_bins, axis=-1)
+        h_bins = jax.nn.sigmoid(send_logits) * h_bins
+    return send_entropy(send_logits) + jnp.sum(h_bins, axis=-1)
 
 
 def bin_to_horizon(bins: jax.Array, num_bins: int, h: int) -> jax.Array:

@@ -4,6 +4,8 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 OUT ?= results
+GRID ?= experiments/sweep.toml
+SWEEP_OUT ?= $(OUT)/sweep
 
 .PHONY: demo test test-all sweep ablation bench predictor install clean help
 
@@ -12,7 +14,8 @@ help:
 	@echo "make test      - set up, then run the default test suite"
 	@echo "make test-all  - the test suite including slow tests"
 	@echo "make bench     - kinematics throughput benchmark (results/bench)"
-	@echo "make sweep     - C-PPO hyperparameter grid (experiments/sweep.toml -> results/sweep)"
+	@echo "make sweep     - C-PPO hyperparameter grid (experiments/sweep.toml -> results/sweep; on a GPU:"
+	@echo "                 make sweep GRID=experiments/sweep-paper.toml SWEEP_OUT=results/sweep-paper)"
 	@echo "make ablation  - C-PPO, its ablations and peers at a CPU size (results/ablation-cpu)"
 	@echo "make predictor - retrain the shipped predictor checkpoint"
 
@@ -37,7 +40,7 @@ bench: $(STAMP)
 	$(PY) experiments/bench.py --out $(OUT)/bench
 
 sweep: $(STAMP)
-	$(PY) experiments/sweep.py experiments/sweep.toml --out $(OUT)/sweep
+	$(PY) experiments/sweep.py $(GRID) --out $(SWEEP_OUT)
 
 ablation: $(STAMP)
 	$(PY) experiments/ablation.py --out $(OUT)/ablation-cpu

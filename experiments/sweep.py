@@ -2,7 +2,8 @@
 
 The grid file (TOML) names a variant, a number of seeds, ``[vmapped]`` lists of the continuous
 hyperparameters in :class:`xsys_jax.cppo.Hyper` (``gamma_c``, ``beta``, ``lr_actor``,
-``lr_reward_critic``, ``lr_cost_critic``, ``entropy_coef``, ``lagrange_lr``), ``[looped]`` lists of learner
+``lr_reward_critic``, ``lr_cost_critic``, ``entropy_coef``, ``lagrange_lr``, ``cvar_smoothing``,
+``horizon_entropy_coef``), ``[looped]`` lists of learner
 fields that change the program (``horizon_bins``, ``hidden``, ...) and ``[config] overrides``. Every
 combination of the vmapped values times every seed is one run of a single compiled program; each looped
 value is its own program; the runs of that program are split over all visible devices. A grid larger than
@@ -31,7 +32,8 @@ from xsys_jax.fileio import write_text_atomic  # noqa: E402
 from xsys_jax.config import Config, ConfigError, LearnConfig, apply_overrides  # noqa: E402
 
 HYPER = {"gamma_c": "gamma_c", "beta": "cvar_step_size", "lr_actor": "lr_actor", "lr_reward_critic": "lr_reward_critic",
-         "lr_cost_critic": "lr_cost_critic", "entropy_coef": "entropy_coef", "lagrange_lr": "lagrange_lr"}
+         "lr_cost_critic": "lr_cost_critic", "entropy_coef": "entropy_coef", "lagrange_lr": "lagrange_lr",
+         "cvar_smoothing": "cvar_smoothing", "horizon_entropy_coef": "horizon_entropy_coef"}
 
 
 class GridError(ValueError):
@@ -79,7 +81,8 @@ def parse_slice(text: str) -> tuple[int, int]:
     return k, n
 
 
-def run_grid(grid: dict, out: Path, command: str, fresh: bool = False, part: tuple[int, int] = (0, 1)) -> list[Path]:
+def run_grid(grid: dict, out: Path, command: str, fresh: bool = False, part: tuple[int, int] = (0, 1),
+             time_limit_s: float | None = None) -> list[Path]:
     import jax.numpy as jnp
 
     from xsys_jax import cppo
@@ -110,7 +113,7 @@ def run_grid(grid: dict, out: Path, command: str, fresh: bool = False, part: tup
         where = f" (slice {part[0]}/{part[1]})" if part[1] > 1 else ""
         print(f"{lp_dir.name}: {len(names)} of {len(points)} grid points x {seeds} seeds{where} in one program")
         cppo.train(cfg, lp_dir, variant, command=command, hyper=hyper, run_names=names,
-                   run_seeds=[s for _, s in runs])
+                   run_seeds=[s for _, s in runs], time_limit_s=time_limit_s)
     return dirs
 
 
@@ -135,7 +138,10 @@ def summarise(out: Path) -> list[dict]:
                           mean_error=float(np.mean([r["mean_error"] for r in rs])),
                           cvar=float(np.mean([r["constraint_statistic"] for r in rs])),
                           budget=float(rs[0]["constraint_budget"]),
-                          held=int(sum(bool(r["constraint_ok"]) for r in rs))))
+                          held=int(sum(bool(r["constraint_ok"]) for r in rs)),
+                          device=rs[0].get("device", ""),
+                          seed_packet_rate_hz=[float(r["packet_rate_hz"]) for r in rs],
+                          seed_cvar=[float(r["constraint_statistic"]) for r in rs]))
     return table
 
 
@@ -154,12 +160,18 @@ def write_outputs(rows: list[dict], out: Path, note: str) -> None:
     fig, ax = plt.subplots(figsize=(7, 5), constrained_layout=True)
     budgets = sorted({r["budget"] for r in rows})
     for b in budgets:
-        sel = [r for r in rows if r["budget"] == b]
-        sc = ax.scatter([r["cvar"] for r in sel], [r["packet_rate_hz"] for r in sel], label=f"budget {b:.2f}")
-        ax.axvline(b, color=sc.get_facecolor()[0], ls="--", lw=1)
+        ax.axvline(b, color="k", ls="--", lw=1, label=f"budget {b:.2f}")
+    for r in rows:  # each seed faint, the mean over seeds bold and named
+        label = r["point"] if r["loop"] == "default" else f"{r['loop']} {r['point']}"
+        sc = ax.scatter(r["seed_cvar"], r["seed_packet_rate_hz"], s=14, alpha=0.35)
+        ax.scatter([r["cvar"]], [r["packet_rate_hz"]], s=70, marker="D", color=sc.get_facecolor()[0],
+                   edgecolor="k", label=f"{label} ({r['held']}/{r['seeds']} held)")
     ax.set(xlabel="CVaR$_{0.95}$ of the cost returns (final policy)", ylabel="packet rate (packets/s)", yscale="log",
-           title="C-PPO across the grid (mean over seeds)")
-    ax.legend(fontsize=8)
+           xscale="log", title="C-PPO across the grid (dots: seeds; diamonds: mean over seeds)")
+    from matplotlib.ticker import ScalarFormatter
+
+    ax.xaxis.set_major_formatter(ScalarFormatter())
+    ax.legend(fontsize=7, loc="upper left")
     fig.savefig(out / "sweep.png", dpi=110)
     plt.close(fig)
 
@@ -171,21 +183,21 @@ def main(argv=None) -> int:
     parser.add_argument("--fresh", action="store_true")
     parser.add_argument("--slice", default="0/1", metavar="K/N",
                         help="run only every N-th run from the K-th (one process per slice; default all)")
+    parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                        help="stop each program's training after this many seconds, then save and evaluate")
     args = parser.parse_args(argv)
     out = Path(args.out)
     command = "python experiments/sweep.py " + " ".join(argv if argv is not None else sys.argv[1:])
     try:
         grid = read_grid(Path(args.grid))
-        run_grid(grid, out, command, args.fresh, parse_slice(args.slice))
+        run_grid(grid, out, command, args.fresh, parse_slice(args.slice), args.time_limit)
     except (GridError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    import jax
-
     rows = summarise(out)
-    write_outputs(rows, out, f"Made by `{command}` from the MCAP files under {out}, JAX on {jax.default_backend()} "
-                             f"({jax.devices()[0].device_kind}), {time.strftime('%Y-%m-%d')}; means over seeds of the "
-                             f"final policies' evaluation.")
+    devices = sorted({r["device"] for r in rows if r.get("device")}) or ["unknown device"]
+    write_outputs(rows, out, f"Made by `{command}` from the MCAP files under {out} (trained on {', '.join(devices)}), "
+                             f"{time.strftime('%Y-%m-%d')}; means over seeds of the final policies' evaluation.")
     print(f"wrote {out / 'sweep.md'}\nwrote {out / 'sweep.png'}")
     return 0
 

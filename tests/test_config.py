@@ -52,6 +52,10 @@ def test_impossible_learn_and_trajectory_values():
         LearnConfig(cvar_level=1.5)
     with pytest.raises(ConfigError, match=r"learn\.cvar_gradient"):
         LearnConfig(cvar_gradient="worst")
+    with pytest.raises(ConfigError, match=r"learn\.cvar_smoothing"):
+        LearnConfig(cvar_smoothing=1.0)
+    with pytest.raises(ConfigError, match=r"learn\.horizon_entropy_coef"):
+        LearnConfig(horizon_entropy_coef=-1e-3)
     with pytest.raises(ConfigError, match=r"trajectory\.path"):
         Config().replace(trajectory=dict(source="file"))
     with pytest.raises(ConfigError, match=r"trajectory\.synthetic\.move_max_s"):

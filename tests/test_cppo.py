@@ -113,7 +113,7 @@ def _probe_state(lcfg, pcfg, key):
     bounds = rl.MinMax(jnp.zeros(1), jnp.ones(1))
     st = cppo.TrainState(cppo.init_policy(key, pcfg, bounds, lcfg.init_send_prob),
                          *[rl.value_init(k, 1, (16, 16)) for k in jax.random.split(key, 2)],
-                         None, None, None, jnp.zeros(()), jnp.zeros(()), key, jnp.zeros((), jnp.int32))
+                         None, None, None, jnp.zeros(()), jnp.zeros(()), key, jnp.zeros((), jnp.int32), jnp.zeros(()))
     opt = cppo._adam(1.0, 1.0)
     return st._replace(opt_policy=opt.init(st.policy.net), opt_r=opt.init(st.critic_r), opt_c=opt.init(st.critic_c))
 
@@ -176,7 +176,78 @@ def test_reward_steps_leave_the_horizon_branch_alone(algorithm):
     assert whole_action[0] > 1e-4
 
 
-def test_constrained_learner_on_a_probe_problem(constraint="cvar"):
+def _probe_step(sends_only=True, **kw):
+    lcfg = LearnConfig(gamma=0.9, reward_ratio_sends_only=sends_only, cvar_steps=2, horizon_bins=4, hidden=16,
+                       minibatch=64, minibatches=2, update_epochs=1, **kw)
+    pcfg = rl.PolicyConfig(state_dim=1, num_joints=1, num_bins=4, hidden=(16, 16), branch_hidden=16)
+    policy = cppo.init_policy(jax.random.key(2), pcfg, rl.MinMax(jnp.zeros(1), jnp.ones(1)), 0.5)
+    seg = _probe_segment(pcfg, policy, jax.random.key(3), e=4, l=32)
+    st = _probe_state(lcfg, pcfg, jax.random.key(4))._replace(policy=policy)
+    return lcfg, pcfg, seg, st, jax.jit(cppo.update_step, static_argnums=(0, 1))
+
+
+def _max_diff(a, b):
+    return max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+def test_constraint_statistic_is_a_moving_average_over_updates():
+    """statistic_1 = x_1, statistic_k = rho statistic_(k-1) + (1 - rho) x_k, with x_k each update's own CVaR
+    estimate (a Python loop over the reported values); rho = 0 gives the estimates themselves."""
+    lcfg, pcfg, seg, st0, step = _probe_step()
+    for rho in (0.0, 0.8):
+        hyper = cppo.Hyper.of(lcfg)._replace(cvar_smoothing=jnp.asarray(rho, jnp.float32))
+        st, raw, smoothed = st0, [], []
+        for k in range(4):
+            seg_k = seg._replace(cost=seg.cost * (1.0 + k))  # a different estimate each update
+            st, m = step(lcfg, pcfg, hyper, st, seg_k)
+            raw.append(float(m.cvar))
+            smoothed.append(float(m.statistic))
+        want = [raw[0]]
+        for x in raw[1:]:
+            want.append(rho * want[-1] + (1.0 - rho) * x)
+        np.testing.assert_allclose(smoothed, want, rtol=1e-5)
+        assert float(st.statistic) == smoothed[-1]
+    assert len(set(np.round(raw, 4))) == 4
+
+
+def test_crpo_switch_acts_on_the_smoothed_statistic():
+    """A batch whose own CVaR is within a huge budget, after updates that put the moving average over it:
+    with rho = 0.99 the update is a cost step (it trains the horizon branch); with rho = 0, a reward step
+    (with send-only ratios it leaves that branch bit-identical)."""
+    lcfg, pcfg, seg, st, step = _probe_step(gamma_c=10.0, entropy_coef=0.01)  # budget 100
+    st = st._replace(statistic=jnp.asarray(1e3, jnp.float32), updates=jnp.asarray(5, jnp.int32))
+    for rho, cost_step in ((0.99, True), (0.0, False)):
+        hyper = cppo.Hyper.of(lcfg)._replace(cvar_smoothing=jnp.asarray(rho, jnp.float32))
+        new, m = step(lcfg, pcfg, hyper, st, seg)
+        assert float(m.cvar) < 100.0
+        assert (float(m.statistic) > 100.0) == cost_step
+        assert (_max_diff(new.policy.net["horizon"], st.policy.net["horizon"]) > 0.0) == cost_step
+
+
+def test_horizon_entropy_coef_alone_moves_the_horizons_when_cost_advantages_vanish():
+    """A cost step on a batch without cost (zero cost advantages): the horizon branch's only gradient is its
+    entropy bonus, so horizon_entropy_coef = 0 leaves it bit-identical and a positive one raises the
+    horizons' entropy. (The cost critic is zeroed, so the cost advantages are exactly 0.)"""
+    lcfg, pcfg, seg, st, step = _probe_step(gamma_c=1.0, entropy_coef=0.0)
+    seg = seg._replace(cost=jnp.zeros_like(seg.cost))
+    st = st._replace(statistic=jnp.asarray(1e3, jnp.float32), updates=jnp.asarray(5, jnp.int32),
+                     critic_c=jax.tree_util.tree_map(jnp.zeros_like, st.critic_c))
+    ent = lambda net: float(jnp.mean(rl.action_entropy(*rl.policy_apply(net, pcfg, seg.states.reshape(-1, 1)), True)))  # noqa: E731
+    for coef in (0.0, 0.5):
+        hyper = cppo.Hyper.of(lcfg)._replace(cvar_smoothing=jnp.asarray(0.99, jnp.float32),
+                                             horizon_entropy_coef=jnp.asarray(coef, jnp.float32))
+        new, m = step(lcfg, pcfg, hyper, st, seg)
+        assert float(m.statistic) > 10.0  # a cost step
+        moved = _max_diff(new.policy.net["horizon"], st.policy.net["horizon"])
+        if coef == 0.0:
+            assert moved == 0.0
+        else:
+            assert moved > 0.0 and ent(new.policy.net) > ent(st.policy.net) + 1e-4
+
+
+def test_constrained_learner_on_a_probe_problem(constraint="cvar", updates=300):
+    """The start sends almost always and sits near the budget; the optimum (send at s = 1 only) is well
+    inside it and reached in about 50 updates."""
     lcfg = LearnConfig(gamma=0.9, gamma_c=0.1, cvar_steps=100, cvar_step_size=0.01, init_send_prob=0.99, constraint_margin=0.1,
                        constraint=constraint, lr_actor=3e-3, lr_reward_critic=3e-3, lr_cost_critic=3e-3,
                        update_epochs=2, entropy_coef=0.0, lagrange_lr=0.05, horizon_bins=2, hidden=16,
@@ -187,7 +258,7 @@ def test_constrained_learner_on_a_probe_problem(constraint="cvar"):
     key = jax.random.key(0)
     st = cppo.TrainState(cppo.init_policy(key, pcfg, bounds, lcfg.init_send_prob),
                          *[cppo._small_head(rl.value_init(k, 1, (16, 16))) for k in jax.random.split(key, 2)],
-                         None, None, None, jnp.zeros(()), jnp.zeros(()), key, jnp.zeros((), jnp.int32))
+                         None, None, None, jnp.zeros(()), jnp.zeros(()), key, jnp.zeros((), jnp.int32), jnp.zeros(()))
     opt = cppo._adam(1.0, 1.0)
     st = st._replace(opt_policy=opt.init(st.policy.net), opt_r=opt.init(st.critic_r), opt_c=opt.init(st.critic_c))
 
@@ -206,7 +277,7 @@ def test_constrained_learner_on_a_probe_problem(constraint="cvar"):
     budget = lcfg.gamma_c / (1 - lcfg.gamma)
     r0, cvar0 = measure(st.policy, jax.random.key(99))
     assert cvar0 <= budget and r0 < 0.05  # feasible, wasteful start
-    for k in jax.random.split(jax.random.key(1), 300):
+    for k in jax.random.split(jax.random.key(1), updates):
         st, _ = step(st, k)
     r1, cvar1 = measure(st.policy, jax.random.key(100))
     assert cvar1 <= budget, (r1, cvar1, budget)

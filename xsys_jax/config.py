@@ -256,6 +256,18 @@ class LearnConfig(_Validated):
       constraint_margin: the learner steers the statistic under ``(1 - margin) Gamma_c / (1 - gamma)``, a
         little inside the budget, because its per-update estimate is noisy and CRPO oscillates about the
         line it is given; the budget itself (reported, and checked at evaluation) is unchanged.
+      cvar_smoothing: rho, the weight of the past in an exponential moving average of the constraint
+        statistic over updates (``s_k = rho s_(k-1) + (1 - rho) x_k``, the first update's ``x_1`` alone);
+        the CRPO switch and the Lagrange multiplier act on ``s_k``. 0: each update's own estimate (the
+        paper). A segment's cost returns overlap, so one update holds few independent tail samples: on an
+        H100 (80 episodes x 400 ms per update) the estimate swung between 0.8 and 4.4 from one update to the
+        next while the policy barely moved, and CRPO took reward steps on the low draws. Measured on an H100
+        (results/sweep-paper/: 5 seeds x 800 episodes of 50 s, 16 evaluation episodes each): rho = 0.9
+        held the budget in 3 of 5 seeds (CVaR 1.93 on average, 63.5 packets/s), rho = 0 in none (2.50,
+        37.6 packets/s). But the average lags: the switch then cycles (cost steps for ~10 updates, then
+        a few large reward steps), and on the probe problem of tests/test_cppo.py rho = 0.9 needs about
+        450 updates where rho = 0 needs 50, and its final policy (700 updates) was over the budget. So
+        the default stays the paper's 0.
       algorithm: "cppo" (the CRPO switch of Algorithm 1), "lagrangian" (PPO-Lagrangian, a multiplier on
         the constrained statistic) or "ppo" (unconstrained: reward only).
       constraint: the statistic of the cost returns held under the budget: "cvar" (the paper) or "mean"
@@ -272,7 +284,12 @@ class LearnConfig(_Validated):
       hidden: width of the policy's and critics' hidden layers.
       gae_lambda: GAE's lambda, for reward and cost alike.
       update_epochs: passes over each update's batch.
-      entropy_coef: weight of the policy's entropy bonus.
+      entropy_coef: weight of the policy's entropy bonus (with ``reward_ratio_sends_only``, of the sends'
+        entropy alone; the horizons' is weighted by ``horizon_entropy_coef``).
+      horizon_entropy_coef: with ``reward_ratio_sends_only``, the weight of the horizons' entropy bonus
+        (in CRPO's cost steps; PPO-Lagrangian scales it by lambda / (1 + lambda)). It pulls the horizon
+        branch towards uniform, whose mean horizon is 250 ms; in the cost steps it is the only steady
+        force on that branch, since the cost advantages are mostly noise.
       max_grad_norm: gradient clipping (global norm) of every network.
       init_send_prob: the untrained policy's send probability per joint and slot; 0.01 is 50 packets/s
         for 5 joints, the paper's starting point (its 8 packets/s are "83.3 % less than at the start").
@@ -302,10 +319,16 @@ class LearnConfig(_Validated):
         "attention" (the shipped checkpoint).
       parallel_episodes: episodes rolled out side by side per seed (the batch of one update is
         parallel_episodes x segment_ms / slot_ms transitions).
-      segment_ms: slots (ms) rolled out between two updates.
+      segment_ms: slots (ms) rolled out between two updates. The defaults (80 x 400 ms) give the paper's
+        32,000 transitions per update and 1,250 updates in 800 episodes in 10 rounds; 32 x 1000 ms, the
+        same batch in 25 rounds, took 1.8x as long per episode on an H100 (10 seeds; 4.5 against 8.1
+        episodes/s, compilation included; two H100s on two days), since a wider batch costs the GPU little
+        more per slot.
       episodes: episodes of experience per seed (the training length); a multiple of parallel_episodes.
       seeds: independent training runs, vmapped in one program.
-      eval_episodes: evaluation episodes of the final policy per seed.
+      eval_episodes: evaluation episodes of the final policy per seed (cheap on a GPU, where they run side
+        by side; each seed's CVaR of Q_c rests on these episodes' overlapping cost returns, and a single
+        50 s episode's error CVaR varied by a factor of up to 2 between episodes of one policy on an H100).
       devices: how many of the visible devices the runs (seeds, sweep points) are split over (0: all;
         the largest count that divides the number of runs is used). Results do not depend on it.
     """
@@ -326,6 +349,7 @@ class LearnConfig(_Validated):
     cvar_skip_end: float = 2.0
     cvar_gradient: str = "mean"
     constraint_margin: float = 0.15
+    cvar_smoothing: float = 0.0
     algorithm: str = "cppo"
     constraint: str = "cvar"
     two_branch: bool = True
@@ -339,6 +363,7 @@ class LearnConfig(_Validated):
     gae_lambda: float = 0.95
     update_epochs: int = 2
     entropy_coef: float = 1e-3
+    horizon_entropy_coef: float = 1e-3
     max_grad_norm: float = 0.5
     init_send_prob: float = 0.01
     init_horizon_ms: float = 10.0
@@ -348,11 +373,11 @@ class LearnConfig(_Validated):
     reward_ratio_sends_only: bool = True
     lagrange_lr: float = 0.05
     predictor: str = "attention"
-    parallel_episodes: int = 32
-    segment_ms: float = 1000.0
+    parallel_episodes: int = 80
+    segment_ms: float = 400.0
     episodes: int = 800
     seeds: int = 10
-    eval_episodes: int = 2
+    eval_episodes: int = 16
     devices: int = 0
 
     def _validate(self) -> None:
@@ -364,6 +389,8 @@ class LearnConfig(_Validated):
             self._fail("cvar_skip_end", "must be 0 or more")
         if not 0.0 <= self.constraint_margin < 1.0:
             self._fail("constraint_margin", "must be in [0, 1)")
+        if not 0.0 <= self.cvar_smoothing < 1.0:
+            self._fail("cvar_smoothing", "must be in [0, 1)")
         if self.algorithm not in ("cppo", "lagrangian", "ppo"):
             self._fail("algorithm", 'must be "cppo", "lagrangian" or "ppo"')
         if self.constraint not in ("cvar", "mean"):
@@ -389,7 +416,7 @@ class LearnConfig(_Validated):
             self._fail("gae_lambda", "must be in [0, 1]")
         if not 0.0 < self.init_send_prob < 1.0:
             self._fail("init_send_prob", "must be in (0, 1)")
-        for name in ("entropy_coef", "lagrange_lr"):
+        for name in ("entropy_coef", "horizon_entropy_coef", "lagrange_lr"):
             if getattr(self, name) < 0:
                 self._fail(name, "must be 0 or more")
         for name in ("max_grad_norm", "deviation_scale_rad"):

@@ -93,7 +93,8 @@ class Hyper(NamedTuple):
     """The continuous hyperparameters, array leaves that may be ``vmap``ped (float32 scalars).
 
     Attributes: gamma_c (per-slot error budget); beta (step of v); lr_actor, lr_reward_critic,
-    lr_cost_critic; entropy_coef; lagrange_lr."""
+    lr_cost_critic; entropy_coef; lagrange_lr; cvar_smoothing (rho of the statistic's moving average);
+    horizon_entropy_coef."""
 
     gamma_c: jax.Array
     beta: jax.Array
@@ -102,12 +103,15 @@ class Hyper(NamedTuple):
     lr_cost_critic: jax.Array
     entropy_coef: jax.Array
     lagrange_lr: jax.Array
+    cvar_smoothing: jax.Array
+    horizon_entropy_coef: jax.Array
 
     @staticmethod
     def of(lcfg: LearnConfig) -> "Hyper":
         f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
         return Hyper(f(lcfg.gamma_c), f(lcfg.cvar_step_size), f(lcfg.lr_actor), f(lcfg.lr_reward_critic),
-                     f(lcfg.lr_cost_critic), f(lcfg.entropy_coef), f(lcfg.lagrange_lr))
+                     f(lcfg.lr_cost_critic), f(lcfg.entropy_coef), f(lcfg.lagrange_lr),
+                     f(lcfg.cvar_smoothing), f(lcfg.horizon_entropy_coef))
 
 
 class PolicyParams(NamedTuple):
@@ -257,7 +261,8 @@ def initial_horizon_bin(lcfg: LearnConfig, scfg: SystemConfig) -> int | None:
 class TrainState(NamedTuple):
     """One seed's learner. Attributes: policy (:class:`PolicyParams`); critic_r, critic_c (value nets);
     opt_policy, opt_r, opt_c (Adam states); v (the CVaR threshold, []); lam (the Lagrange multiplier,
-    []); key; updates (int32 [], updates done)."""
+    []); key; updates (int32 [], updates done); statistic (the constraint statistic's moving average, [],
+    ``LearnConfig.cvar_smoothing``; meaningful once ``updates > 0``)."""
 
     policy: PolicyParams
     critic_r: Any
@@ -269,6 +274,7 @@ class TrainState(NamedTuple):
     lam: jax.Array
     key: jax.Array
     updates: jax.Array
+    statistic: jax.Array
 
 
 class Segment(NamedTuple):
@@ -375,7 +381,8 @@ def init_state(learner: Learner, key: jax.Array, bounds: rl.MinMax) -> TrainStat
     critic_r, critic_c = (_small_head(rl.value_init(k, learner.pcfg.state_dim, hidden)) for k in (key_r, key_c))
     opt = _adam(1.0, lcfg.max_grad_norm)  # the state does not depend on the learning rate
     return TrainState(policy, critic_r, critic_c, opt.init(policy.net), opt.init(critic_r), opt.init(critic_c),
-                      jnp.zeros((), jnp.float32), jnp.zeros((), jnp.float32), key_run, jnp.zeros((), jnp.int32))
+                      jnp.zeros((), jnp.float32), jnp.zeros((), jnp.float32), key_run, jnp.zeros((), jnp.int32),
+                      jnp.zeros((), jnp.float32))
 
 
 def _segment_inputs(learner: Learner, q: jax.Array, start: jax.Array) -> tuple[P.SlotInput, jax.Array, Any]:
@@ -440,7 +447,8 @@ def collect(learner: Learner, policy: PolicyParams, eparams: P.EpisodeParams, ke
 class UpdateMetrics(NamedTuple):
     """Per update (scalars): cvar (of the cost returns, at the new v); mean_cost_return; v; lam;
     constraint_ok (1: the statistic within the budget); loss_policy, loss_reward_critic,
-    loss_cost_critic, entropy, approx_kl, clip_frac (means over minibatches)."""
+    loss_cost_critic, entropy, approx_kl, clip_frac (means over minibatches); statistic (what the learner
+    acted on: the CVaR or the mean of Q_c, smoothed over updates by ``cvar_smoothing``)."""
 
     cvar: jax.Array
     mean_cost_return: jax.Array
@@ -453,6 +461,7 @@ class UpdateMetrics(NamedTuple):
     entropy: jax.Array
     approx_kl: jax.Array
     clip_frac: jax.Array
+    statistic: jax.Array
 
 
 def update(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment) -> tuple[TrainState, UpdateMetrics]:
@@ -483,7 +492,8 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
     v, cvar = rl.cvar_update(state.v, q_c, alpha, hyper.beta, lcfg.cvar_steps)
     budget = hyper.gamma_c / (1.0 - gamma)
     target = budget * (1.0 - lcfg.constraint_margin)
-    statistic = cvar if lcfg.constraint == "cvar" else jnp.mean(q_c)
+    statistic = smoothed_statistic(state.statistic, cvar if lcfg.constraint == "cvar" else jnp.mean(q_c),
+                                   hyper.cvar_smoothing, state.updates == 0)
 
     flat = lambda x: x.reshape((e * l,) + x.shape[2:])  # noqa: E731  [E, L, ...] -> [N, ...]
     states, send, bins = flat(seg.states), flat(seg.send), flat(seg.bins)
@@ -525,14 +535,14 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
             loss = -rl.ppo_surrogate(lr_new, lr_old, a_r, lcfg.clip_eps)
             m = rl._ratio_metrics(logp, logp_old[idx], lcfg.clip_eps)
         ent = jnp.mean(rl.action_entropy(s_l, h_l, hws))
-        bonus = ent
+        bonus = hyper.entropy_coef * ent
         if sends_only and lcfg.algorithm != "ppo":
             # the horizons' entropy bonus is weighted like the cost term, the only one that trains them: a
             # CRPO reward step leaves the horizon branch alone altogether
             ent_send = jnp.mean(rl.send_entropy(s_l))
             w_cost = 1.0 - m["constraint_ok"] if lcfg.algorithm == "cppo" else lam / (1.0 + lam)
-            bonus = ent_send + w_cost * (ent - ent_send)
-        return loss - hyper.entropy_coef * bonus, (ent, m["approx_kl"], m["clip_frac"])
+            bonus = hyper.entropy_coef * ent_send + hyper.horizon_entropy_coef * w_cost * (ent - ent_send)
+        return loss - bonus, (ent, m["approx_kl"], m["clip_frac"])
 
     def critic_loss(net, idx, target):
         return rl.value_loss(rl.value_apply(net, states[idx]), target[idx])
@@ -559,9 +569,15 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
     if lcfg.algorithm == "lagrangian":
         lam = rl.lagrange_update(state.lam, statistic, target, hyper.lagrange_lr)
     ok = statistic <= budget
-    state = state._replace(v=v, lam=lam, updates=state.updates + 1)
+    state = state._replace(v=v, lam=lam, updates=state.updates + 1, statistic=statistic)
     return state, UpdateMetrics(cvar, jnp.mean(q_c), v, lam, ok.astype(jnp.float32), ms[0], ms[1], ms[2], ms[3],
-                                ms[4], ms[5])
+                                ms[4], ms[5], statistic)
+
+
+def smoothed_statistic(previous: jax.Array, estimate: jax.Array, rho: jax.Array, first: jax.Array) -> jax.Array:
+    """The constraint statistic the learner acts on: ``rho previous + (1 - rho) estimate``, or ``estimate``
+    alone at the first update (``first``)."""
+    return jnp.where(first, estimate, rho * previous + (1.0 - rho) * estimate)
 
 
 class RoundMetrics(NamedTuple):
@@ -756,6 +772,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                         loss_policy=float(u.loss_policy[j]), loss_reward_critic=float(u.loss_reward_critic[j]),
                         loss_cost_critic=float(u.loss_cost_critic[j]), entropy=float(u.entropy[j]),
                         approx_kl=float(u.approx_kl[j]), clip_frac=float(u.clip_frac[j]),
+                        statistic=float(u.statistic[j]),
                     ))
                 writers[s].write("/train/episodes", dict(
                     episode=(r + 1) * e_n, packet_rate_hz=float(np.mean(m.packet_rate_hz[s])),

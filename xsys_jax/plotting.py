@@ -166,7 +166,8 @@ def training_curves(groups: Mapping[str, Mapping[str, "object"]], path: str | Pa
         threshold = float(thr[0, -1])
     if threshold is not None:
         axes[2].axhline(threshold, color="k", ls="--", lw=1, label="constraint $\\Gamma_c/(1-\\gamma)$")
-    axes[0].set_yscale("log")
+    for ax in axes:  # an unconstrained learner's error is 100x the others': log scales keep both legible
+        ax.set_yscale("log")
     axes[2].legend(fontsize=8)
     axes[0].legend(fontsize=8)
     if title:

@@ -169,8 +169,11 @@ def bench_predictor_pipeline(batches, repeats: int, num_slots: int, every_list, 
     rows = []
     for every in every_list:
         cfg = SystemConfig(episode_ms=float(num_slots), predict_every=every)
-        for label, pred, pp in (("linear", "linear", ()), ("attention", predictor, pparams)):
-            pipe = P.Pipeline.build(cfg, pred, "deadband_linear", num_slots=num_slots)
+        # predict_every > 1: the block scan (the default) and, beside it, one scan over slots
+        scans = (True,) if every == 1 else (True, False)
+        for label, pred, pp, block in [(lab, pr, pp, b) for lab, pr, pp in (("linear", "linear", ()),
+                                       ("attention", predictor, pparams)) for b in scans]:
+            pipe = P.Pipeline.build(cfg, pred, "deadband_linear", num_slots=num_slots, block_scan=block)
             ep = P.EpisodeParams(P.system_params(cfg), S.deadband_params(0.005, 20), pp)
             run = jax.jit(jax.vmap(lambda k, q, pos, quat: P.episode(
                 pipe, ep, k, q, K.ArmKinematics(pos, quat, None))[0].mean_error))
@@ -183,10 +186,11 @@ def bench_predictor_pipeline(batches, repeats: int, num_slots: int, every_list, 
                 compile_s = time.perf_counter() - t1
                 sec = timed(run, *args, repeats=repeats)
                 rate = batch * num_slots / sec
+                scan = "blocks" if block and every > 1 else "slots"
                 rows.append(dict(op="pipeline+predictor", predictor=label, predict_every=every, batch=batch,
-                                 num_slots=num_slots, seconds_median=sec, slots_per_s=rate,
-                                 mean_error=float(np.mean(err)), first_call_s=compile_s))
-                print(f"pipeline {label:9s} predict_every {every:3d} batch {batch:>5d}: {rate:12.4g} slots/s, "
+                                 num_slots=num_slots, seconds_median=sec, slots_per_s=rate, scan=scan,
+                                 branchless=pipe.branchless, mean_error=float(np.mean(err)), first_call_s=compile_s))
+                print(f"pipeline {label:9s} predict_every {every:3d} scan {scan:6s} batch {batch:>5d}: {rate:12.4g} slots/s, "
                       f"mean error {float(np.mean(err)):.5f}, median {sec:.3f} s", flush=True)
     return rows
 

@@ -288,14 +288,48 @@ def test_rollout_in_segments_equals_the_whole_episode(arm):
     kin = K.along_trajectory(arm, with_jacobian=False)
     key = jax.random.key(4)
     whole, tr = jax.jit(lambda: P.episode(pipe, ep, key, arm, kin, trace=True))()
-    seg = jax.jit(lambda c, x: P.rollout(pipe, ep, key, arm[0], c, x))
+    carry, errors = _in_three_segments(pipe, ep, key, arm, kin)
+    np.testing.assert_allclose(errors, np.asarray(tr.e), atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(carry.packets), np.asarray(whole.packets_per_joint))
+
+
+def _in_three_segments(pipe, ep, key, arm, kin, aligned=False):
+    """Roll ``arm`` out in segments of 400, 700 and 400 slots, carried over: (final carry, e(t) [T])."""
+    seg = jax.jit(lambda c, x: P.rollout(pipe, ep, key, arm[0], c, x, aligned))
     carry = P.init_carry(pipe, ep, arm[0])
     errors = []
     for start, length in ((0, 400), (400, 700), (1100, 400)):
         carry, out = seg(carry, P.slot_inputs(pipe, arm, kin, start, length))
         errors.append(np.asarray(out.e))
-    np.testing.assert_allclose(np.concatenate(errors), np.asarray(tr.e), atol=1e-7)
-    np.testing.assert_array_equal(np.asarray(carry.packets), np.asarray(whole.packets_per_joint))
+    return carry, np.concatenate(errors)
+
+
+@pytest.mark.parametrize("branchless", [False, True])
+def test_block_scan_over_prediction_slots_equals_the_per_slot_scan(arm, branchless):
+    """predict_every = 10: the episode scans blocks of 10 slots, predicting at each block's first slot
+    (static); the per-slot scan decides each slot with lax.cond, or computes and selects (branchless).
+    Same sends, same errors; segments rolled out aligned give the same again."""
+    cfg = SystemConfig(**SHORT, predict_every=10)
+    pipe = P.Pipeline.build(cfg, "linear", "deadband_linear", num_slots=1500, branchless=branchless)
+    ep = P.EpisodeParams(P.system_params(cfg), S.deadband_params(0.003, 10))
+    kin = K.along_trajectory(arm, with_jacobian=False)
+    key = jax.random.key(4)
+    blocks, tr = jax.jit(lambda: P.episode(pipe, ep, key, arm, kin, trace=True))()
+
+    def per_slot():
+        carry = P.init_carry(pipe, ep, arm[0])
+        body = lambda c, x, p: P.step(pipe, ep, key, arm[0], c, x, p)  # noqa: E731
+        return P.scan_slots(pipe, body, carry, P.slot_inputs(pipe, arm, kin), aligned=False)
+
+    carry, ref = jax.jit(per_slot)()
+    np.testing.assert_array_equal(np.asarray(tr.send), np.asarray(ref.send))
+    # the select computes the same floats in another fusion: rounding apart
+    np.testing.assert_allclose(np.asarray(tr.e), np.asarray(ref.e), atol=1e-6 if branchless else 1e-7)
+    np.testing.assert_array_equal(np.asarray(blocks.packets_per_joint), np.asarray(carry.packets))
+    assert int(blocks.packets) > 10  # the deadband sent, so the forecasts mattered
+
+    _, errors = _in_three_segments(pipe, ep, key, arm, kin, aligned=True)
+    np.testing.assert_allclose(errors, np.asarray(tr.e), atol=1e-7)
 
 
 def test_window_forecasts_by_hand():

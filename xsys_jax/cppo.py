@@ -420,7 +420,9 @@ def collect(learner: Learner, policy: PolicyParams, eparams: P.EpisodeParams, ke
     def one(key, qe, c):
         inputs, q_next, jac_next = _segment_inputs(learner, qe, start)
         sched0 = c.sched
-        c, out = P.rollout(learner.pipe, eparams, key, qe[0], c, inputs)
+        # segments start at multiples of their length
+        aligned = learner.segment % scfg.predict_every == 0
+        c, out = P.rollout(learner.pipe, eparams, key, qe[0], c, inputs, aligned)
         # The scheduler states before each decision, recomputed from the sends.
         dec_t = inputs.t[:: scfg.decide_every]
         dec_q = inputs.q[:: scfg.decide_every]

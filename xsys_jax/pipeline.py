@@ -99,6 +99,9 @@ class Pipeline:
         select, instead of ``lax.cond``. Faster on a GPU, where a conditional costs a host round trip;
         on the CPU a skipped branch saves its work. Default: by platform. Decisions are identical;
         floats differ only by rounding.
+      block_scan: with ``predict_every > 1``, scan blocks of ``predict_every`` slots whose first slot alone
+        runs the predictor (:func:`scan_slots`); False: one scan over slots, the predictor's slots picked
+        by ``branchless``'s rule.
     """
 
     cfg: SystemConfig
@@ -109,11 +112,13 @@ class Pipeline:
     num_slots: int
     unroll: int = 1
     branchless: bool = False
+    block_scan: bool = True
 
     @staticmethod
     def build(cfg: SystemConfig, predictor: str | prediction.Predictor = "hold",
               scheduler: str | scheduling.Scheduler = "every_slot", num_slots: int | None = None,
-              backend: str | None = None, unroll: int = 1, branchless: bool | None = None) -> "Pipeline":
+              backend: str | None = None, unroll: int = 1, branchless: bool | None = None,
+              block_scan: bool = True) -> "Pipeline":
         pred = prediction.get(predictor) if isinstance(predictor, str) else predictor
         sched = scheduling.get(scheduler, cfg.num_joints) if isinstance(scheduler, str) else scheduler
         be = kinematics.default_backend() if backend in (None, "auto") else backend
@@ -122,7 +127,7 @@ class Pipeline:
             raise ValueError(f"an episode of {n} slots must be longer than the reconstruction window W_l = {cfg.w_l}")
         if branchless is None:
             branchless = jax.default_backend() in ("gpu", "cuda", "rocm")
-        return Pipeline(cfg, pred, sched, be, network.capacity(cfg), n, unroll, bool(branchless))
+        return Pipeline(cfg, pred, sched, be, network.capacity(cfg), n, unroll, bool(branchless), bool(block_scan))
 
     @property
     def num_joints(self) -> int:
@@ -247,8 +252,9 @@ def _maybe(pipe: "Pipeline", always: bool, pred, true_fn, false_fn):
 
 
 def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, carry: Carry,
-         inp: SlotInput) -> tuple[Carry, SlotOutput]:
-    """One slot of docs/pipeline.md, steps 1-8."""
+         inp: SlotInput, predict_now: bool | None = None) -> tuple[Carry, SlotOutput]:
+    """One slot of docs/pipeline.md, steps 1-8. ``predict_now``: whether this slot runs the predictor,
+    if known when tracing (:func:`scan_slots`); None: decided from ``t`` and ``predict_every``."""
     cfg, sp = pipe.cfg, eparams.system
     n_j = pipe.num_joints
     t = inp.t
@@ -267,8 +273,11 @@ def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, 
         win = reconstruction.window(history, received, t, cfg.w_p, init_q) if pipe.predictor.needs_window else None
         return pipe.predictor.predict(eparams.predictor, received, win, t, init_q), t.astype(jnp.int32)
 
-    forecast, t1 = _maybe(pipe, cfg.predict_every == 1, _every(t, cfg.predict_every), predict,
-                          lambda: (carry.forecast, carry.t1))
+    if predict_now is None:
+        forecast, t1 = _maybe(pipe, cfg.predict_every == 1, _every(t, cfg.predict_every), predict,
+                              lambda: (carry.forecast, carry.t1))
+    else:
+        forecast, t1 = predict() if predict_now else (carry.forecast, carry.t1)
 
     # 3. Decision.
     obs = scheduling.Observation(t, inp.q, inp.jac)
@@ -336,10 +345,35 @@ def slot_inputs(pipe: Pipeline, q: jax.Array, kin: kinematics.ArmKinematics, sta
                      kin.quat[sl], jac)
 
 
+def scan_slots(pipe: Pipeline, body, carry, inputs: SlotInput, aligned: bool):
+    """``lax.scan`` of ``body(carry, slot_input, predict_now) -> (carry, y)`` over the slots of ``inputs``.
+
+    With ``predict_every = n > 1``, and the slots in whole blocks of ``n`` whose first slot is a multiple of
+    ``n`` (``aligned``, the caller's promise), it scans over blocks instead: each block's first slot runs
+    the predictor and the other ``n - 1`` do not, both known when tracing. No slot then computes a
+    prediction only to discard it, as the branchless select does (the GPU default), and no slot pays for
+    a conditional. The results are those of the per-slot scan with ``lax.cond``."""
+    n = pipe.cfg.predict_every
+    length = inputs.t.shape[0]
+    if n == 1 or not aligned or length % n or not pipe.block_scan:
+        return jax.lax.scan(lambda c, x: body(c, x, None), carry, inputs, unroll=pipe.unroll)
+    tree = jax.tree_util.tree_map
+    blocks = tree(lambda a: a.reshape((length // n, n) + a.shape[1:]), inputs)
+
+    def block(c, xb):
+        c, y0 = body(c, tree(lambda a: a[0], xb), True)
+        c, ys = jax.lax.scan(lambda c, x: body(c, x, False), c, tree(lambda a: a[1:], xb), unroll=pipe.unroll)
+        return c, tree(lambda a, b: jnp.concatenate([a[None], b]), y0, ys)
+
+    carry, ys = jax.lax.scan(block, carry, blocks)
+    return carry, tree(lambda a: a.reshape((length,) + a.shape[2:]), ys)
+
+
 def rollout(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, carry: Carry,
-            inputs: SlotInput) -> tuple[Carry, SlotOutput]:
-    """Run the slots of ``inputs`` from ``carry`` (a segment, for RL)."""
-    return jax.lax.scan(lambda c, x: step(pipe, eparams, key, q0, c, x), carry, inputs, unroll=pipe.unroll)
+            inputs: SlotInput, aligned: bool = False) -> tuple[Carry, SlotOutput]:
+    """Run the slots of ``inputs`` from ``carry`` (a segment, for RL). ``aligned``: the segment's first slot
+    is a multiple of ``predict_every`` (see :func:`scan_slots`)."""
+    return scan_slots(pipe, lambda c, x, p: step(pipe, eparams, key, q0, c, x, p), carry, inputs, aligned)
 
 
 def summarise(pipe: Pipeline, carry: Carry, errors: jax.Array, rewards: jax.Array) -> Summary:
@@ -366,10 +400,10 @@ def episode(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q: jax.Array
     carry = init_carry(pipe, eparams, q[0])
     inputs = slot_inputs(pipe, q, kin)
 
-    def body(c, x):
-        c, out = step(pipe, eparams, key, q[0], c, x)
+    def body(c, x, predict_now):
+        c, out = step(pipe, eparams, key, q[0], c, x, predict_now)
         return c, (out if trace else (out.e, out.r))
 
-    carry, ys = jax.lax.scan(body, carry, inputs, unroll=pipe.unroll)
+    carry, ys = scan_slots(pipe, body, carry, inputs, aligned=True)
     errors, rewards = (ys.e, ys.r) if trace else ys
     return summarise(pipe, carry, errors, rewards), (ys if trace else None)

@@ -30,3 +30,27 @@ def test_train_predictor_tiny(tmp_path):
     run2 = logs.read_run(tmp_path / "limited" / "train_predictor.mcap")
     np.testing.assert_array_equal(run2.table("/train")["epoch"], [1])
     assert informer.load(ckpt2)[3]["kept_epoch"]["epoch"] == 1 and run2.messages["/eval"]
+
+
+@pytest.mark.parametrize("power", [1.0, 2.0])
+def test_horizon_weights_against_numpy(power):
+    """w_h = 1 / RMS_h^power of linear extrapolation's normalised error over windows and joints, mean 1;
+    linear extrapolation here is a NumPy line through the window's last two samples."""
+    import jax
+    import jax.numpy as jnp
+
+    from xsys_jax import predictor_data as D
+    from xsys_jax.train_predictor import horizon_weights
+
+    cfg = informer.InformerConfig(w_p=40, h=20, num_joints=2, token_slots=5, d_model=16, num_heads=2, d_ff=32,
+                                  encoder_layers=1, label_tokens=2)
+    x = jnp.cumsum(jax.random.normal(jax.random.key(1), (6, 40, 2)) * 0.01, axis=1)
+    y = x[:, -1:, :] + jnp.cumsum(jax.random.normal(jax.random.key(2), (6, 20, 2)) * 0.01, axis=1)
+    norm = informer.fit_normaliser(x)
+    w = np.asarray(horizon_weights(D.Windows(x, y, jnp.zeros(6)), norm, cfg, power))
+    xn, yn, std = np.asarray(x, np.float64), np.asarray(y, np.float64), np.asarray(norm.std, np.float64)
+    k = np.arange(2, 22)[None, :, None]  # tau_hat(t1 + n) lies n + 1 slots past the window (t1 - 1)
+    lin = xn[:, -1:, :] + k * (xn[:, -1:, :] - xn[:, -2:-1, :])
+    rms = np.sqrt(np.mean(((lin - yn) / std) ** 2, axis=(0, 2)))
+    want = 1.0 / rms ** power
+    np.testing.assert_allclose(w, want / want.mean(), rtol=2e-4)

@@ -40,7 +40,10 @@ class TrainSettings:
     and human train / test episodes; stride (slots between windows); epochs; batch; lr; max_grad_norm;
     weight_by_linear (weight each horizon's loss term by 1 / linear extrapolation's RMS error there on
     the training windows, mean 1: the loss then asks to beat linear by the same factor at every
-    horizon instead of being dominated by the longest); model (InformerConfig field overrides)."""
+    horizon instead of being dominated by the longest); weight_power (the weights are 1 / RMS^power:
+    1 weights each horizon's squared error by 1 / RMS, so a horizon's pull still grows with its RMS;
+    2 by 1 / MSE, each horizon's term is its MSE relative to linear's); model (InformerConfig field
+    overrides)."""
 
     data_seconds: float = 20.0
     synthetic_train: int = 8
@@ -53,6 +56,7 @@ class TrainSettings:
     lr: float = 3e-4
     max_grad_norm: float = 1.0
     weight_by_linear: bool = True
+    weight_power: float = 1.0
     model: tuple = (("baseline", "mixture"), ("offset_ramp_slots", 100), ("mixture_offsets", False))
 
 
@@ -123,7 +127,7 @@ def train(cfg: Config, s: TrainSettings, out: Path, command: str, checkpoint: Pa
     params = informer.init(key_init, mcfg)
     opt = optim.adam_with_clipping(s.lr, s.max_grad_norm)
     opt_state = opt.init(params)
-    weights = horizon_weights(train_set, norm, mcfg) if s.weight_by_linear else None
+    weights = horizon_weights(train_set, norm, mcfg, s.weight_power) if s.weight_by_linear else None
     epoch = jax.jit(informer.make_epoch(mcfg, norm, opt, s.batch, weights))
     val = next(iter(held_out.values()))[0][2]  # every-slot windows of the first held-out set
     val_n = min(512, val.x.shape[0])
@@ -174,12 +178,13 @@ def train(cfg: Config, s: TrainSettings, out: Path, command: str, checkpoint: Pa
     return ckpt
 
 
-def horizon_weights(data: D.Windows, norm: informer.Normaliser, mcfg: informer.InformerConfig) -> jax.Array:
-    """``[H]``: 1 / RMS error (normalised units) of linear extrapolation at each horizon on ``data``,
-    scaled to mean 1."""
+def horizon_weights(data: D.Windows, norm: informer.Normaliser, mcfg: informer.InformerConfig,
+                    power: float = 1.0) -> jax.Array:
+    """``[H]``: 1 / RMS^power of linear extrapolation's error (normalised units) at each horizon on
+    ``data``, scaled to mean 1."""
     lin = E.forecast_all(lambda w: prediction.window_linear(w, mcfg.h), data.x)
     rms = jnp.sqrt(jnp.mean(jnp.square((lin - data.y) / norm.std[None, None, :]), axis=(0, 2)))
-    w = 1.0 / jnp.maximum(rms, 1e-6)
+    w = 1.0 / jnp.maximum(rms, 1e-6) ** power
     return w / jnp.mean(w)
 
 
@@ -301,6 +306,8 @@ def main(args, cfg: Config) -> int:
     s = SCALES[args.scale]
     if args.epochs is not None:
         s = dataclasses.replace(s, epochs=args.epochs)
+    if getattr(args, "weight_power", None) is not None:
+        s = dataclasses.replace(s, weight_power=args.weight_power)
     out = Path(args.out)
     command = "python -m xsys_jax train-predictor " + " ".join(sys.argv[2:] if len(sys.argv) > 2 else [])
     ckpt = Path(args.checkpoint) if args.checkpoint else None

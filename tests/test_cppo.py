@@ -245,6 +245,22 @@ def test_horizon_entropy_coef_alone_moves_the_horizons_when_cost_advantages_vani
             assert moved > 0.0 and ent(new.policy.net) > ent(st.policy.net) + 1e-4
 
 
+def test_target_kl_stops_the_policy_after_the_first_minibatch_that_passes_it():
+    """A tiny target_kl: the first minibatch starts at the behaviour policy (KL 0) and steps; the second
+    sees KL > 1.5 target and stops, so the policy equals one minibatch's step (minibatches = 1, same
+    permutation). The critics go on: they match the run without the cap. target_kl = 0 takes every step."""
+    lcfg, pcfg, seg, st, step = _probe_step(gamma_c=10.0, entropy_coef=0.01)
+    lcfg1 = dataclasses.replace(lcfg, minibatches=1)
+    base = cppo.Hyper.of(lcfg)
+    capped, _ = step(lcfg, pcfg, base._replace(target_kl=jnp.asarray(1e-12, jnp.float32)), st, seg)
+    one, _ = step(lcfg1, pcfg, base, st, seg)
+    free, _ = step(lcfg, pcfg, base, st, seg)
+    assert _max_diff(capped.policy.net, one.policy.net) == 0.0
+    assert _max_diff(capped.opt_policy, one.opt_policy) == 0.0
+    assert _max_diff(free.policy.net, one.policy.net) > 0.0
+    assert _max_diff(capped.critic_r, free.critic_r) == 0.0 and _max_diff(capped.critic_c, free.critic_c) == 0.0
+
+
 def test_constrained_learner_on_a_probe_problem(constraint="cvar", updates=300):
     """The start sends almost always and sits near the budget; the optimum (send at s = 1 only) is well
     inside it and reached in about 50 updates."""

@@ -284,6 +284,11 @@ class LearnConfig(_Validated):
       hidden: width of the policy's and critics' hidden layers.
       gae_lambda: GAE's lambda, for reward and cost alike.
       update_epochs: passes over each update's batch.
+      target_kl: early stopping of the policy's passes (Stable-Baselines3's rule): once a minibatch's
+        approximate KL from the behaviour policy exceeds 1.5 target_kl, the policy is left as it is for
+        the rest of the update (the critics go on). 0: off, the paper. On an H100 a reward step moved the
+        policy about 20x as far as a cost step (approx. KL 0.015 against 0.0007); a cap makes them
+        comparable. Not yet measured at paper scale.
       entropy_coef: weight of the policy's entropy bonus (with ``reward_ratio_sends_only``, of the sends'
         entropy alone; the horizons' is weighted by ``horizon_entropy_coef``).
       horizon_entropy_coef: with ``reward_ratio_sends_only``, the weight of the horizons' entropy bonus
@@ -364,6 +369,7 @@ class LearnConfig(_Validated):
     update_epochs: int = 2
     entropy_coef: float = 1e-3
     horizon_entropy_coef: float = 1e-3
+    target_kl: float = 0.0
     max_grad_norm: float = 0.5
     init_send_prob: float = 0.01
     init_horizon_ms: float = 10.0
@@ -416,7 +422,7 @@ class LearnConfig(_Validated):
             self._fail("gae_lambda", "must be in [0, 1]")
         if not 0.0 < self.init_send_prob < 1.0:
             self._fail("init_send_prob", "must be in (0, 1)")
-        for name in ("entropy_coef", "horizon_entropy_coef", "lagrange_lr"):
+        for name in ("entropy_coef", "horizon_entropy_coef", "target_kl", "lagrange_lr"):
             if getattr(self, name) < 0:
                 self._fail(name, "must be 0 or more")
         for name in ("max_grad_norm", "deviation_scale_rad"):

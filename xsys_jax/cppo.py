@@ -94,7 +94,7 @@ class Hyper(NamedTuple):
 
     Attributes: gamma_c (per-slot error budget); beta (step of v); lr_actor, lr_reward_critic,
     lr_cost_critic; entropy_coef; lagrange_lr; cvar_smoothing (rho of the statistic's moving average);
-    horizon_entropy_coef."""
+    horizon_entropy_coef; target_kl (0: no early stopping)."""
 
     gamma_c: jax.Array
     beta: jax.Array
@@ -105,13 +105,14 @@ class Hyper(NamedTuple):
     lagrange_lr: jax.Array
     cvar_smoothing: jax.Array
     horizon_entropy_coef: jax.Array
+    target_kl: jax.Array
 
     @staticmethod
     def of(lcfg: LearnConfig) -> "Hyper":
         f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
         return Hyper(f(lcfg.gamma_c), f(lcfg.cvar_step_size), f(lcfg.lr_actor), f(lcfg.lr_reward_critic),
                      f(lcfg.lr_cost_critic), f(lcfg.entropy_coef), f(lcfg.lagrange_lr),
-                     f(lcfg.cvar_smoothing), f(lcfg.horizon_entropy_coef))
+                     f(lcfg.cvar_smoothing), f(lcfg.horizon_entropy_coef), f(lcfg.target_kl))
 
 
 class PolicyParams(NamedTuple):
@@ -549,24 +550,30 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
     def critic_loss(net, idx, target):
         return rl.value_loss(rl.value_apply(net, states[idx]), target[idx])
 
-    def minibatch(st: TrainState, idx):
+    def minibatch(carry, idx):
+        st, stopped = carry
         (lp, (ent, kl, cf)), g_pi = jax.value_and_grad(policy_loss, has_aux=True)(st.policy.net, idx)
         lr_, g_r = jax.value_and_grad(critic_loss)(st.critic_r, idx, tgt_r)
         lc_, g_c = jax.value_and_grad(critic_loss)(st.critic_c, idx, tgt_c)
         u_pi, o_pi = opt_pi.update(g_pi, st.opt_policy, st.policy.net)
         u_r, o_r = opt_r.update(g_r, st.opt_r, st.critic_r)
         u_c, o_c = opt_c.update(g_c, st.opt_c, st.critic_c)
-        st = st._replace(policy=st.policy._replace(net=optim.apply_updates(st.policy.net, u_pi)),
+        # early stopping of the policy's epochs (as Stable-Baselines3): once this minibatch's approx. KL from
+        # the behaviour policy passes 1.5 target_kl, the policy (and its Adam state) stays for the update
+        stopped = stopped | ((hyper.target_kl > 0.0) & (kl > 1.5 * hyper.target_kl))
+        keep = lambda old, new: jax.tree_util.tree_map(lambda a, b: jnp.where(stopped, a, b), old, new)  # noqa: E731
+        st = st._replace(policy=st.policy._replace(net=keep(st.policy.net, optim.apply_updates(st.policy.net, u_pi))),
                          critic_r=optim.apply_updates(st.critic_r, u_r), critic_c=optim.apply_updates(st.critic_c, u_c),
-                         opt_policy=o_pi, opt_r=o_r, opt_c=o_c)
-        return st, jnp.stack([lp, lr_, lc_, ent, kl, cf])
+                         opt_policy=keep(st.opt_policy, o_pi), opt_r=o_r, opt_c=o_c)
+        return (st, stopped), jnp.stack([lp, lr_, lc_, ent, kl, cf])
 
-    def epoch(st: TrainState, key):
+    def epoch(carry, key):
         order = jax.random.permutation(key, n)[: n_mb * mb].reshape(n_mb, mb)
-        return jax.lax.scan(minibatch, st, order)
+        return jax.lax.scan(minibatch, carry, order)
 
     key, key_epochs = jax.random.split(state.key)
-    state, ms = jax.lax.scan(epoch, state._replace(key=key), jax.random.split(key_epochs, lcfg.update_epochs))
+    (state, _), ms = jax.lax.scan(epoch, (state._replace(key=key), jnp.zeros((), bool)),
+                                  jax.random.split(key_epochs, lcfg.update_epochs))
     ms = jnp.mean(ms.reshape(-1, 6), axis=0)
     if lcfg.algorithm == "lagrangian":
         lam = rl.lagrange_update(state.lam, statistic, target, hyper.lagrange_lr)

@@ -304,11 +304,11 @@ def _in_three_segments(pipe, ep, key, arm, kin, aligned=False):
     return carry, np.concatenate(errors)
 
 
-@pytest.mark.parametrize("branchless", [False, True])
-def test_block_scan_over_prediction_slots_equals_the_per_slot_scan(arm, branchless):
+def test_block_scan_over_prediction_slots_equals_the_per_slot_scan(arm, branchless=False):
     """predict_every = 10: the episode scans blocks of 10 slots, predicting at each block's first slot
-    (static); the per-slot scan decides each slot with lax.cond, or computes and selects (branchless).
-    Same sends, same errors; segments rolled out aligned give the same again."""
+    (static); the per-slot scan decides each slot with lax.cond (the select path equals the cond path:
+    tests/test_pipeline_reference.py). Same sends, same errors; segments rolled out aligned give the
+    same again."""
     cfg = SystemConfig(**SHORT, predict_every=10)
     pipe = P.Pipeline.build(cfg, "linear", "deadband_linear", num_slots=1500, branchless=branchless)
     ep = P.EpisodeParams(P.system_params(cfg), S.deadband_params(0.003, 10))

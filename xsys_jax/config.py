@@ -326,9 +326,9 @@ class LearnConfig(_Validated):
         parallel_episodes x segment_ms / slot_ms transitions).
       segment_ms: slots (ms) rolled out between two updates. The defaults (80 x 400 ms) give the paper's
         32,000 transitions per update and 1,250 updates in 800 episodes in 10 rounds; 32 x 1000 ms, the
-        same batch in 25 rounds, took 1.8x as long per episode on an H100 (10 seeds; 4.5 against 8.1
-        episodes/s, compilation included; two H100s on two days), since a wider batch costs the GPU little
-        more per slot.
+        same batch in 25 rounds, took 1.6x as long per episode on an H100 (C-PPO, 10 seeds: 4.5 against
+        7.0 episodes/s, compilation included; two H100s on two days; results/ablation-h100-wide/), since a
+        wider batch costs the GPU little more per slot.
       episodes: episodes of experience per seed (the training length); a multiple of parallel_episodes.
       seeds: independent training runs, vmapped in one program.
       eval_episodes: evaluation episodes of the final policy per seed (cheap on a GPU, where they run side

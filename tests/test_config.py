@@ -56,6 +56,8 @@ def test_impossible_learn_and_trajectory_values():
         LearnConfig(cvar_smoothing=1.0)
     with pytest.raises(ConfigError, match=r"learn\.horizon_entropy_coef"):
         LearnConfig(horizon_entropy_coef=-1e-3)
+    with pytest.raises(ConfigError, match=r"learn\.horizon_lr_scale"):
+        LearnConfig(horizon_lr_scale=-1.0)
     with pytest.raises(ConfigError, match=r"learn\.target_kl"):
         LearnConfig(target_kl=-0.01)
     with pytest.raises(ConfigError, match=r"trajectory\.path"):

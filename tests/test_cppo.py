@@ -261,6 +261,28 @@ def test_target_kl_stops_the_policy_after_the_first_minibatch_that_passes_it():
     assert _max_diff(capped.critic_r, free.critic_r) == 0.0 and _max_diff(capped.critic_c, free.critic_c) == 0.0
 
 
+def test_horizon_lr_scale_scales_the_horizon_branch_step_alone():
+    """A cost step in one minibatch: horizon_lr_scale = 0.25 moves the horizon branch by exactly a quarter
+    of the unscaled step, 0 leaves it bit-identical; the trunk, the send branch and the Adam moments are the
+    unscaled run's (the scale acts on Adam's step, not on the gradient, which Adam would normalise away)."""
+    lcfg, pcfg, seg, st, step = _probe_step(gamma_c=1.0, entropy_coef=0.01)
+    lcfg = dataclasses.replace(lcfg, minibatches=1)
+    st = st._replace(statistic=jnp.asarray(1e3, jnp.float32), updates=jnp.asarray(5, jnp.int32))
+    base = cppo.Hyper.of(lcfg)._replace(cvar_smoothing=jnp.asarray(0.99, jnp.float32))
+    runs = {k: step(lcfg, pcfg, base._replace(horizon_lr_scale=jnp.asarray(k, jnp.float32)), st, seg)[0]
+            for k in (1.0, 0.25, 0.0)}
+    delta = lambda new: jax.tree_util.tree_map(lambda a, b: a - b, new.policy.net["horizon"], st.policy.net["horizon"])  # noqa: E731
+    full, quarter = delta(runs[1.0]), delta(runs[0.25])
+    assert _max_diff(full, jax.tree_util.tree_map(jnp.zeros_like, full)) > 1e-5  # a cost step moves it
+    for a, b in zip(jax.tree_util.tree_leaves(quarter), jax.tree_util.tree_leaves(full)):
+        np.testing.assert_allclose(np.asarray(a), 0.25 * np.asarray(b), rtol=0, atol=1e-7)  # float32 differences of ~0.3
+    assert _max_diff(runs[0.0].policy.net["horizon"], st.policy.net["horizon"]) == 0.0
+    for k in (0.25, 0.0):
+        for part in ("trunk", "send"):
+            assert _max_diff(runs[k].policy.net[part], runs[1.0].policy.net[part]) == 0.0
+        assert _max_diff(runs[k].opt_policy, runs[1.0].opt_policy) == 0.0
+
+
 def test_constrained_learner_on_a_probe_problem(constraint="cvar", updates=300):
     """The start sends almost always and sits near the budget; the optimum (send at s = 1 only) is well
     inside it and reached in about 50 updates."""

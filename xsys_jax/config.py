@@ -289,6 +289,11 @@ class LearnConfig(_Validated):
         the rest of the update (the critics go on). 0: off, the paper. On an H100 a reward step moved the
         policy about 20x as far as a cost step (approx. KL 0.015 against 0.0007); a cap makes them
         comparable. Not yet measured at paper scale.
+      horizon_lr_scale: the horizon branch's Adam step as a fraction of the rest of the policy's (1: the
+        paper; 0: the horizons stay at their initial ones, though the shared trunk still moves). Adam's
+        step does not shrink with the gradient, so the cost steps' mostly-noise gradient walks the
+        horizons at full speed; on an H100 about one seed in ten jumped from 10 to over 100 ms within
+        125 updates. The W2B network has no separate horizon branch: it ignores this.
       entropy_coef: weight of the policy's entropy bonus (with ``reward_ratio_sends_only``, of the sends'
         entropy alone; the horizons' is weighted by ``horizon_entropy_coef``).
       horizon_entropy_coef: with ``reward_ratio_sends_only``, the weight of the horizons' entropy bonus
@@ -370,6 +375,7 @@ class LearnConfig(_Validated):
     entropy_coef: float = 1e-3
     horizon_entropy_coef: float = 1e-3
     target_kl: float = 0.0
+    horizon_lr_scale: float = 1.0
     max_grad_norm: float = 0.5
     init_send_prob: float = 0.01
     init_horizon_ms: float = 10.0
@@ -422,7 +428,7 @@ class LearnConfig(_Validated):
             self._fail("gae_lambda", "must be in [0, 1]")
         if not 0.0 < self.init_send_prob < 1.0:
             self._fail("init_send_prob", "must be in (0, 1)")
-        for name in ("entropy_coef", "horizon_entropy_coef", "target_kl", "lagrange_lr"):
+        for name in ("entropy_coef", "horizon_entropy_coef", "target_kl", "horizon_lr_scale", "lagrange_lr"):
             if getattr(self, name) < 0:
                 self._fail(name, "must be 0 or more")
         for name in ("max_grad_norm", "deviation_scale_rad"):

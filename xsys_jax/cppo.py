@@ -94,7 +94,8 @@ class Hyper(NamedTuple):
 
     Attributes: gamma_c (per-slot error budget); beta (step of v); lr_actor, lr_reward_critic,
     lr_cost_critic; entropy_coef; lagrange_lr; cvar_smoothing (rho of the statistic's moving average);
-    horizon_entropy_coef; target_kl (0: no early stopping)."""
+    horizon_entropy_coef; target_kl (0: no early stopping); horizon_lr_scale (the horizon branch's step
+    as a fraction of the policy's)."""
 
     gamma_c: jax.Array
     beta: jax.Array
@@ -106,13 +107,15 @@ class Hyper(NamedTuple):
     cvar_smoothing: jax.Array
     horizon_entropy_coef: jax.Array
     target_kl: jax.Array
+    horizon_lr_scale: jax.Array
 
     @staticmethod
     def of(lcfg: LearnConfig) -> "Hyper":
         f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
         return Hyper(f(lcfg.gamma_c), f(lcfg.cvar_step_size), f(lcfg.lr_actor), f(lcfg.lr_reward_critic),
                      f(lcfg.lr_cost_critic), f(lcfg.entropy_coef), f(lcfg.lagrange_lr),
-                     f(lcfg.cvar_smoothing), f(lcfg.horizon_entropy_coef), f(lcfg.target_kl))
+                     f(lcfg.cvar_smoothing), f(lcfg.horizon_entropy_coef), f(lcfg.target_kl),
+                     f(lcfg.horizon_lr_scale))
 
 
 class PolicyParams(NamedTuple):
@@ -556,6 +559,8 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
         lr_, g_r = jax.value_and_grad(critic_loss)(st.critic_r, idx, tgt_r)
         lc_, g_c = jax.value_and_grad(critic_loss)(st.critic_c, idx, tgt_c)
         u_pi, o_pi = opt_pi.update(g_pi, st.opt_policy, st.policy.net)
+        if pcfg.two_branch:  # Adam's step is scale-free in the gradient: the horizon branch's step is scaled
+            u_pi = {**u_pi, "horizon": jax.tree_util.tree_map(lambda u: u * hyper.horizon_lr_scale, u_pi["horizon"])}
         u_r, o_r = opt_r.update(g_r, st.opt_r, st.critic_r)
         u_c, o_c = opt_c.update(g_c, st.opt_c, st.critic_c)
         # early stopping of the policy's epochs (as Stable-Baselines3): once this minibatch's approx. KL from

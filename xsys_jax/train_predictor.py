@@ -306,6 +306,11 @@ def main(args, cfg: Config) -> int:
     s = SCALES[args.scale]
     if args.epochs is not None:
         s = dataclasses.replace(s, epochs=args.epochs)
+    if getattr(args, "lr", None) is not None:
+        if not args.lr > 0:
+            print(f"error: --lr must be positive, got {args.lr}", file=sys.stderr)
+            return 2
+        s = dataclasses.replace(s, lr=args.lr)
     if getattr(args, "weight_power", None) is not None:
         s = dataclasses.replace(s, weight_power=args.weight_power)
     out = Path(args.out)

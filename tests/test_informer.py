@@ -475,3 +475,32 @@ def test_mixture_config_is_checked():
     with pytest.raises(ValueError, match="residual_to_last"):
         inf.InformerConfig(w_p=40, h=20, token_slots=5, label_tokens=2, baseline="mixture", mixture_span=5,
                            residual_to_last=False)
+
+
+def test_fitted_mixture_prior_picks_the_exact_expert_and_old_checkpoints_still_load(tmp_path):
+    """Windows of parabolas (each joint a t^2 + b t + c, continued into the future): constant acceleration
+    is exact and hold and linear are not, so the prior fitted on them puts nearly all weight on it at every
+    output slot and brings the loss to near zero (from the untrained blend's). A checkpoint written
+    without the prior loads with a zero one."""
+    cfg = inf.InformerConfig(w_p=60, h=20, num_joints=2, token_slots=5, d_model=16, num_heads=2, d_ff=32,
+                             encoder_layers=1, label_tokens=2, baseline="mixture", mixture_span=10,
+                             mixture_offsets=False)
+    k = jax.random.split(jax.random.key(5), 3)
+    a, b, c = (jax.random.normal(kk, (64, 1, 2)) for kk in k)
+    t = jnp.arange(81.0)[None, :, None] / 80.0
+    traj = 0.5 * a * t ** 2 + 0.3 * b * t + 0.1 * c
+    x, y = traj[:, :60], traj[:, 61:]  # output slot k lies k + 2 slots past the window's last
+    norm = inf.fit_normaliser(x)
+    params = inf.init(jax.random.key(0), cfg)
+    fitted = jax.jit(lambda p: inf.fit_mixture_prior(p, cfg, norm, x, y, steps=300))(params)
+    before = float(inf.loss(params, cfg, norm, x, y)[0])
+    after = float(inf.loss(fitted, cfg, norm, x, y)[0])
+    assert after < 0.05 * before
+    w = jax.nn.softmax(fitted["mixture_prior"] + fitted["output"]["b"][None, 2:].reshape(1, 2, 3), axis=-1)
+    assert float(jnp.min(w[..., inf.EXPERTS.index("const_accel")])) > 0.9
+    np.testing.assert_allclose(np.asarray(params["mixture_prior"]), 0.0)
+    # a checkpoint of the earlier format (no mixture_prior leaf) loads with the prior at zero
+    path = inf.save(tmp_path / "old.npz", {k_: v for k_, v in params.items() if k_ != "mixture_prior"}, cfg, norm, {})
+    loaded, _, _, _ = inf.load(path)
+    np.testing.assert_allclose(np.asarray(loaded["mixture_prior"]), 0.0)
+    np.testing.assert_allclose(np.asarray(inf.apply(loaded, cfg, norm, x)), np.asarray(inf.apply(params, cfg, norm, x)))

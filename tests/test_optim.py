@@ -1,6 +1,8 @@
 """The optimiser (xsys_jax.optim) against a plain NumPy Adam, hand-worked clipping, a quadratic it must
 solve, and the jit / vmap / schedule behaviour the training loop relies on."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -263,3 +265,20 @@ def test_scale_by_schedule_and_apply_updates_keep_dtype():
     out = optim.apply_updates(p, {"a": jnp.full(2, 0.5, jnp.float32)})
     assert out["a"].dtype == jnp.bfloat16
     np.testing.assert_allclose(np.asarray(out["a"], np.float32), [1.5, 1.5])
+
+
+def test_warmup_cosine_schedule_against_the_formula():
+    """Linear warm-up 0 -> peak over 10 updates, then a half cosine to 0.1 peak at 110, flat after; a
+    hand-worked value (the cosine's midpoint, update 60, is halfway between peak and end)."""
+    peak, total, warm, endf = 1e-3, 110, 10, 0.1
+    sched = jax.jit(optim.warmup_cosine_schedule(peak, total, warm, endf))
+    for c in [0, 1, 5, 9, 10, 11, 37, 60, 109, 110, 500]:
+        if c < warm:
+            want = peak * c / warm
+        else:
+            frac = min(1.0, (c - warm) / (total - warm))
+            want = endf * peak + 0.5 * (1 - endf) * peak * (1 + math.cos(math.pi * frac))
+        np.testing.assert_allclose(float(sched(jnp.asarray(c, jnp.int32))), want, rtol=1e-5, atol=1e-12)
+    np.testing.assert_allclose(float(sched(jnp.asarray(60))), 0.5 * (peak + endf * peak), rtol=1e-5)
+    with pytest.raises(ValueError, match="warmup_steps"):
+        optim.warmup_cosine_schedule(1.0, 10, 10)

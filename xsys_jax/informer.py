@@ -86,6 +86,7 @@ __all__ = [
     "EpochCarry",
     "CheckpointError",
     "fit_normaliser",
+    "fit_mixture_prior",
     "decimate",
     "interpolation_matrix",
     "upsample",
@@ -495,7 +496,9 @@ def init(key: jax.Array, cfg: InformerConfig) -> Params:
          "encoder": [encoder layer] * encoder_layers, "distil": [distilling] * (encoder_layers - 1 or 0),
          "decoder": [decoder layer] * decoder_layers, "output": dense d -> I}
 
-    With ``residual_to_last`` the output dense is all zeros (the untrained model is hold).
+    With ``residual_to_last`` the output dense is all zeros (the untrained model is hold). The "mixture"
+    head adds ``"mixture_prior": [H / s, I, K]``, per output token and joint the experts' logits added to
+    the network's (zeros; :func:`fit_mixture_prior` fits them to data).
     """
     key_enc_emb, key_dec_emb, key_enc, key_distil, key_dec, key_out = jax.random.split(key, 6)
     d, i_n = cfg.d_model, cfg.num_joints
@@ -516,6 +519,7 @@ def init(key: jax.Array, cfg: InformerConfig) -> Params:
         "decoder": [decoder_layer_init(k, d, cfg.num_heads, cfg.d_ff)
                     for k in jax.random.split(key_dec, cfg.decoder_layers)],
         "output": output,
+        **({"mixture_prior": jnp.zeros((cfg.output_tokens, i_n, k_e), jnp.float32)} if mix else {}),
     }
 
 
@@ -619,7 +623,8 @@ def _apply_mixture(params: Params, cfg: InformerConfig, xn: jax.Array, x: jax.Ar
     ex_tokens = decimate(rel.reshape(rel.shape[:-2] + (i_n * k_e,)), cfg.token_slots)
     out = forward_tokens(params, cfg, decimate(xn, cfg.token_slots), ex_tokens)  # [..., H / s, I (1 + K)]
     offsets = upsample(out[..., :i_n], cfg.token_slots, anchor=jnp.zeros_like(out[..., 0, :i_n]))
-    logits = upsample(out[..., i_n:], cfg.token_slots)  # [..., H, I K]
+    prior = params["mixture_prior"].reshape(cfg.output_tokens, i_n * k_e)
+    logits = upsample(out[..., i_n:] + _lead(prior, out.ndim), cfg.token_slots)  # [..., H, I K]
     weights = jax.nn.softmax(logits.reshape(logits.shape[:-1] + (i_n, k_e)), axis=-1)
     base = jnp.sum(weights * ex, axis=-1)
     if not cfg.mixture_offsets:
@@ -627,11 +632,40 @@ def _apply_mixture(params: Params, cfg: InformerConfig, xn: jax.Array, x: jax.Ar
     return base + offsets * _ramp(cfg, offsets.ndim, x.dtype) * std
 
 
+def fit_mixture_prior(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array, y: jax.Array,
+                      horizon_weights: jax.Array | None = None, window_power: float = 0.0, steps: int = 200,
+                      lr: float = 0.05) -> Params:
+    """The "mixture" head's ``mixture_prior`` fitted by ``steps`` of Adam on :func:`loss` over the windows
+    ``x [B, W_p, I]``, ``y [B, H, I]`` (rad), every other parameter held: for a freshly initialised model
+    (whose network adds nothing yet) the result is the best blend of the classical forecasters per output
+    token and joint, the model's starting point. Data-dependent, like the normaliser."""
+    if cfg.baseline != "mixture":
+        raise ValueError(f'fit_mixture_prior needs the "mixture" head, not baseline={cfg.baseline!r}')
+    opt = optim.adam(lr)
+
+    def objective(prior):
+        return loss({**params, "mixture_prior": prior}, cfg, norm, x, y, horizon_weights, window_power)[0]
+
+    def body(carry, _):
+        prior, state = carry
+        g = jax.grad(objective)(prior)
+        u, state = opt.update(g, state)
+        return (optim.apply_updates(prior, u), state), None
+
+    prior0 = params["mixture_prior"]
+    (prior, _), _ = jax.lax.scan(body, (prior0, opt.init(prior0)), None, length=steps)
+    return {**params, "mixture_prior": prior}
+
+
 def loss(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array, y: jax.Array,
-         horizon_weights: jax.Array | None = None) -> tuple[jax.Array, dict[str, jax.Array]]:
+         horizon_weights: jax.Array | None = None, window_power: float = 0.0) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The paper's eq. 3 for ``x [B, W_p, I]``, ``y [B, H, I]`` (rad): the mean over batch, horizon and
     joints of the squared error in *normalised* units, ``((y_hat - y) / std)^2``; with
-    ``horizon_weights [H]`` each output slot's term is weighted (mean 1 keeps the scale).
+    ``horizon_weights [H]`` each output slot's term is weighted (mean 1 keeps the scale). With
+    ``window_power`` p > 0 each window's terms are weighted by ``(e + 1e-4)^(-p / 2)``, e being linear
+    extrapolation's mean normalised squared error on that window, the weights scaled to mean 1 over the
+    batch: windows of stale data (whose errors are orders of magnitude larger) then no longer drown the
+    fresh ones.
 
     Returns ``(loss [], metrics)``; metrics (all scalars): ``loss`` (normalised), ``mse_rad2`` (the same
     mean in rad^2), ``hold_mse_rad2`` (the hold predictor's mse on this batch, rad^2, for comparison).
@@ -645,6 +679,11 @@ def loss(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array, y:
     sq = jnp.square(err / _lead(norm.std, err.ndim))
     if horizon_weights is not None:
         sq = sq * _lead(horizon_weights.astype(sq.dtype)[:, None], sq.ndim)
+    if window_power:
+        lin = experts(cfg, x)[..., EXPERTS.index("linear")]
+        e = jnp.mean(jnp.square((lin - y) / _lead(norm.std, y.ndim)), axis=(-2, -1))  # [B]
+        w = jax.lax.stop_gradient((e + 1e-4) ** (-0.5 * window_power))
+        sq = sq * (w / jnp.mean(w))[..., None, None]
     value = jnp.mean(sq)
     metrics = {
         "loss": value,
@@ -658,19 +697,19 @@ def loss(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array, y:
 
 
 def train_step(params: Params, opt_state: Any, batch: Batch, cfg: InformerConfig, norm: Normaliser,
-               optimiser: optim.GradientTransformation, horizon_weights: jax.Array | None = None
-               ) -> tuple[Params, Any, dict[str, jax.Array]]:
+               optimiser: optim.GradientTransformation, horizon_weights: jax.Array | None = None,
+               window_power: float = 0.0) -> tuple[Params, Any, dict[str, jax.Array]]:
     """One gradient step on ``batch`` (:class:`Batch`, ``[B, ...]``): returns ``(params, opt_state,
     metrics)`` (the metrics of :func:`loss` *before* the step). Pure; jit it with ``cfg`` and
     ``optimiser`` closed over (or static)."""
     grad_fn = jax.value_and_grad(loss, has_aux=True)
-    (_, metrics), grads = grad_fn(params, cfg, norm, batch.x, batch.y, horizon_weights)
+    (_, metrics), grads = grad_fn(params, cfg, norm, batch.x, batch.y, horizon_weights, window_power)
     updates, opt_state = optimiser.update(grads, opt_state, params)
     return optim.apply_updates(params, updates), opt_state, metrics
 
 
 def make_epoch(cfg: InformerConfig, norm: Normaliser, optimiser: optim.GradientTransformation,
-               batch_size: int, horizon_weights: jax.Array | None = None
+               batch_size: int, horizon_weights: jax.Array | None = None, window_power: float = 0.0
                ) -> Callable[..., tuple[Params, Any, dict[str, jax.Array]]]:
     """``epoch(params, opt_state, data: Batch [N, ...], key) -> (params, opt_state, metrics)``: one pass
     over ``N // batch_size`` minibatches of a permutation of ``data`` drawn from ``key`` (the remainder
@@ -689,7 +728,7 @@ def make_epoch(cfg: InformerConfig, norm: Normaliser, optimiser: optim.GradientT
         def body(carry: EpochCarry, idx):
             batch = Batch(x=data.x[idx], y=data.y[idx])
             params, opt_state, metrics = train_step(carry.params, carry.opt_state, batch, cfg, norm, optimiser,
-                                                    horizon_weights)
+                                                    horizon_weights, window_power)
             return EpochCarry(params, opt_state), metrics
 
         carry, metrics = jax.lax.scan(body, EpochCarry(params, opt_state), order)
@@ -760,6 +799,9 @@ def load(path: str | os.PathLike) -> tuple[Params, InformerConfig, Normaliser, d
     template = jax.eval_shape(lambda k: init(k, cfg), jax.random.PRNGKey(0))
     flat, treedef = jax.tree_util.tree_flatten_with_path(template)
     want = [jax.tree_util.keystr(kp) for kp, _ in flat]
+    prior_key = "['mixture_prior']"
+    if prior_key in want and prior_key not in stored:  # a checkpoint from before the fitted prior: zeros
+        stored[prior_key] = np.zeros(flat[want.index(prior_key)][1].shape, np.float32)
     if sorted(want) != sorted(stored):
         extra, lacking = sorted(set(stored) - set(want)), sorted(set(want) - set(stored))
         raise CheckpointError(f"{path}: params do not match the config (unexpected {extra}, missing {lacking})")

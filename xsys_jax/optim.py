@@ -45,6 +45,7 @@ __all__ = [
     "clip_by_global_norm",
     "adam",
     "adam_with_clipping",
+    "warmup_cosine_schedule",
 ]
 
 Params = Any  # a pytree of arrays
@@ -261,3 +262,21 @@ def adam_with_clipping(
     """``chain(clip_by_global_norm(max_grad_norm), adam(learning_rate, ...))``, the PPO optimiser; its
     state is ``(EmptyState(), ScaleByAdamState)``."""
     return chain(clip_by_global_norm(max_grad_norm), adam(learning_rate, b1, b2, eps, eps_root))
+
+
+def warmup_cosine_schedule(peak: float, total_steps: int, warmup_steps: int = 0, end_fraction: float = 0.0) -> Schedule:
+    """A learning-rate schedule ``count -> lr``: a linear warm-up from 0 to ``peak`` over ``warmup_steps``
+    updates, then a half cosine from ``peak`` down to ``end_fraction * peak`` at ``total_steps``, constant
+    after (optax's ``warmup_cosine_decay_schedule`` with ``init_value = 0``)."""
+    if total_steps < 1 or not 0 <= warmup_steps < total_steps:
+        raise ValueError(f"warmup_cosine_schedule needs 0 <= warmup_steps ({warmup_steps}) < total_steps ({total_steps})")
+    end = end_fraction * peak
+
+    def schedule(count):
+        c = jnp.asarray(count, jnp.float32)
+        warm = peak * c / max(warmup_steps, 1)
+        frac = jnp.clip((c - warmup_steps) / (total_steps - warmup_steps), 0.0, 1.0)
+        decay = end + 0.5 * (peak - end) * (1.0 + jnp.cos(jnp.pi * frac))
+        return jnp.where(c < warmup_steps, warm, decay)
+
+    return schedule

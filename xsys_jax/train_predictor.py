@@ -37,12 +37,20 @@ DEFAULT_CHECKPOINT = "data/predictor.npz"  # inside the package
 @dataclasses.dataclass(frozen=True)
 class TrainSettings:
     """How much data and training. Attributes: data_seconds (episode length of the data, s); synthetic
-    and human train / test episodes; stride (slots between windows); epochs; batch; lr; max_grad_norm;
+    and human train / test episodes; synthetic_val (synthetic episodes of their own, neither trained on
+    nor reported, whose windows under the evaluation schedules pick the epoch kept); stride (slots
+    between windows); epochs; batch; lr (the peak learning rate); lr_decay (a linear warm-up over the
+    first 5 % of the updates, then a half cosine to 0.1 lr at the last epoch; False: lr throughout);
+    fit_prior (the "mixture" head's per-horizon blend of hold, linear and constant acceleration fitted
+    to 1024 training windows before training, :func:`informer.fit_mixture_prior`); max_grad_norm;
     weight_by_linear (weight each horizon's loss term by 1 / linear extrapolation's RMS error there on
     the training windows, mean 1: the loss then asks to beat linear by the same factor at every
     horizon instead of being dominated by the longest); weight_power (the weights are 1 / RMS^power:
     1 weights each horizon's squared error by 1 / RMS, so a horizon's pull still grows with its RMS;
-    2 by 1 / MSE, each horizon's term is its MSE relative to linear's); model (InformerConfig field
+    2 by 1 / MSE, each horizon's term is its MSE relative to linear's); window_power (each window's
+    terms weighted by its own linear-extrapolation RMS error^-power, mean 1 over the batch: without it the
+    windows of stale data, whose errors are up to 10^4 times larger, decide the loss and the model learns
+    to hedge towards hold on fresh windows too); model (InformerConfig field
     overrides)."""
 
     data_seconds: float = 20.0
@@ -50,13 +58,17 @@ class TrainSettings:
     human_train: int = 8
     synthetic_test: int = 3
     human_test: int = 3
+    synthetic_val: int = 2
     stride: int = 500
     epochs: int = 12
     batch: int = 64
     lr: float = 3e-4
+    lr_decay: bool = True
+    fit_prior: bool = True
     max_grad_norm: float = 1.0
     weight_by_linear: bool = True
     weight_power: float = 1.0
+    window_power: float = 1.0
     model: tuple = (("baseline", "mixture"), ("offset_ramp_slots", 100), ("mixture_offsets", False))
 
 
@@ -79,12 +91,15 @@ def _human_q(ids, num_slots: int, count: int, key) -> jax.Array:
 
 
 def make_data(cfg: Config, s: TrainSettings, key: jax.Array, schedules=D.SCHEDULES):
-    """Train windows and the held-out sets: ``(train Windows, {name: (Windows per schedule)})``."""
+    """Train windows, the held-out sets and the validation windows: ``(train Windows, {name: [(schedule,
+    params, Windows)]}, info, validation Windows)``; the validation windows come from synthetic episodes
+    of their own under the evaluation schedules."""
     sysc = cfg.system
     n = int(round(s.data_seconds * 1000.0 / sysc.slot_ms))
     if n <= sysc.w_l + sysc.h:
         raise ValueError(f"data episodes of {n} slots are too short for W_l + H = {sysc.w_l + sysc.h}")
     k_syn_train, k_syn_test, k_hum_train, k_hum_test, k_data = jax.random.split(key, 5)
+    k_syn_val = jax.random.fold_in(key, 7)
     train_ids, test_ids = human.split_participants(0.25, seed=cfg.seed)
     syn_train = synthetic.generate_batch(k_syn_train, s.synthetic_train, n, cfg.trajectory.synthetic, sysc.num_joints).q
     syn_test = synthetic.generate_batch(k_syn_test, s.synthetic_test, n, cfg.trajectory.synthetic, sysc.num_joints).q
@@ -102,7 +117,11 @@ def make_data(cfg: Config, s: TrainSettings, key: jax.Array, schedules=D.SCHEDUL
         held_out[name] = [(sched, params, D.build_dataset(sysc, jax.random.fold_in(k_data, 99), q, s.stride,
                                                           [(sched, params)]))
                           for sched, params in EVAL_SCHEDULES]
-    return train, held_out, dict(train_ids=train_ids, test_ids=test_ids, train_windows=int(train.x.shape[0]))
+    syn_val = synthetic.generate_batch(k_syn_val, max(1, s.synthetic_val), n, cfg.trajectory.synthetic, sysc.num_joints).q
+    val = D.build_dataset(sysc, jax.random.fold_in(k_data, 98), syn_val, s.stride, EVAL_SCHEDULES)
+    info = dict(train_ids=train_ids, test_ids=test_ids, train_windows=int(train.x.shape[0]),
+                val_windows=int(val.x.shape[0]))
+    return train, held_out, info, val
 
 
 def model_config(cfg: Config, s: TrainSettings) -> informer.InformerConfig:
@@ -121,17 +140,23 @@ def train(cfg: Config, s: TrainSettings, out: Path, command: str, checkpoint: Pa
     key = jax.random.key(cfg.seed)
     key_data, key_init, key_epochs = jax.random.split(key, 3)
     t0 = time.perf_counter()
-    train_set, held_out, data_info = make_data(cfg, s, key_data)
+    train_set, held_out, data_info, val = make_data(cfg, s, key_data)
     mcfg = model_config(cfg, s)
     norm = informer.fit_normaliser(train_set.x)
     params = informer.init(key_init, mcfg)
-    opt = optim.adam_with_clipping(s.lr, s.max_grad_norm)
+    steps = s.epochs * (int(train_set.x.shape[0]) // s.batch)
+    lr = optim.warmup_cosine_schedule(s.lr, steps, steps // 20, 0.1) if s.lr_decay and steps > 1 else s.lr
+    opt = optim.adam_with_clipping(lr, s.max_grad_norm)
     opt_state = opt.init(params)
     weights = horizon_weights(train_set, norm, mcfg, s.weight_power) if s.weight_by_linear else None
-    epoch = jax.jit(informer.make_epoch(mcfg, norm, opt, s.batch, weights))
-    val = next(iter(held_out.values()))[0][2]  # every-slot windows of the first held-out set
-    val_n = min(512, val.x.shape[0])
-    val_loss = jax.jit(lambda p: informer.loss(p, mcfg, norm, val.x[:val_n], val.y[:val_n])[1])
+    if s.fit_prior and mcfg.baseline == "mixture":
+        sub = np.sort(np.asarray(jax.random.permutation(jax.random.fold_in(key_init, 1), train_set.x.shape[0])[:1024]))
+        fit = jax.jit(lambda p, x, y: informer.fit_mixture_prior(p, mcfg, norm, x, y, weights, s.window_power))
+        params = fit(params, train_set.x[sub], train_set.y[sub])
+    epoch = jax.jit(informer.make_epoch(mcfg, norm, opt, s.batch, weights, s.window_power))
+    pick = np.sort(np.asarray(jax.random.permutation(jax.random.fold_in(key_data, 3), val.x.shape[0])[:1024]))
+    val_x, val_y = val.x[pick], val.y[pick]  # at most 1024 validation windows, all schedules
+    val_loss = jax.jit(lambda p: informer.loss(p, mcfg, norm, val_x, val_y)[1])
     data = informer.Batch(train_set.x, train_set.y)
     print(f"train-predictor: {data_info['train_windows']} training windows "
           f"({time.perf_counter() - t0:.1f} s to make), {nn.count_params(params)} parameters, "
@@ -162,7 +187,7 @@ def train(cfg: Config, s: TrainSettings, out: Path, command: str, checkpoint: Pa
             log.write("/train", msg)
             log.flush()
             if best is None or msg["val_mse_rad2"] < best[0]["val_mse_rad2"]:
-                best = (msg, params)  # early stopping: keep the epoch with the lowest held-out mse
+                best = (msg, params)  # early stopping: keep the epoch with the lowest validation mse
                 informer.save(ckpt, params, mcfg, norm, meta(msg, msg))
             bar.update(1, loss=msg["loss"], val_mse=msg["val_mse_rad2"], hold=msg["val_hold_mse_rad2"])
             if time_limit_s is not None and e + 1 < s.epochs and time.perf_counter() - t0 > time_limit_s:
@@ -270,8 +295,8 @@ def _figure(run: logs.Run, path: Path) -> None:
     ax = axes[-1, 0]
     if "epoch" in train:
         ax.plot(train["epoch"], train["mse_rad2"], label="train mse")
-        ax.plot(train["epoch"], train["val_mse_rad2"], label="held-out mse")
-        ax.plot(train["epoch"], train["val_hold_mse_rad2"], ls="--", label="held-out hold")
+        ax.plot(train["epoch"], train["val_mse_rad2"], label="validation mse")
+        ax.plot(train["epoch"], train["val_hold_mse_rad2"], ls="--", label="validation hold")
         ax.set(xlabel="epoch", ylabel="mse (rad$^2$)", yscale="log", title="training")
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
@@ -306,6 +331,8 @@ def main(args, cfg: Config) -> int:
     s = SCALES[args.scale]
     if args.epochs is not None:
         s = dataclasses.replace(s, epochs=args.epochs)
+    if getattr(args, "window_power", None) is not None:
+        s = dataclasses.replace(s, window_power=args.window_power)
     if getattr(args, "lr", None) is not None:
         if not args.lr > 0:
             print(f"error: --lr must be positive, got {args.lr}", file=sys.stderr)

@@ -504,3 +504,30 @@ def test_fitted_mixture_prior_picks_the_exact_expert_and_old_checkpoints_still_l
     loaded, _, _, _ = inf.load(path)
     np.testing.assert_allclose(np.asarray(loaded["mixture_prior"]), 0.0)
     np.testing.assert_allclose(np.asarray(inf.apply(loaded, cfg, norm, x)), np.asarray(inf.apply(params, cfg, norm, x)))
+
+
+def test_window_power_weights_each_window_by_its_linear_error():
+    """loss(..., window_power=p) against NumPy: each window's mean squared (normalised) error weighted by
+    (e_b + 1e-4)^(-p/2), e_b linear extrapolation's own mean normalised squared error on that window (the
+    line through its last two samples, output slot k at k + 2 slots), the weights scaled to mean 1."""
+    cfg = inf.InformerConfig(w_p=60, h=20, num_joints=2, token_slots=5, d_model=16, num_heads=2, d_ff=32,
+                             encoder_layers=1, label_tokens=2, baseline="mixture", mixture_span=10,
+                             mixture_offsets=False)
+    x = jnp.cumsum(jax.random.normal(jax.random.key(1), (4, 60, 2)) * 0.05, axis=1)
+    x = x.at[0].multiply(10.0)  # one window far rougher than the others
+    y = x[:, -1:, :] + jnp.cumsum(jax.random.normal(jax.random.key(2), (4, 20, 2)) * 0.05, axis=1)
+    norm = inf.fit_normaliser(x)
+    params = inf.init(jax.random.key(0), cfg)
+    xn, yn, std = np.asarray(x, np.float64), np.asarray(y, np.float64), np.asarray(norm.std, np.float64)
+    pred = np.asarray(inf.apply(params, cfg, norm, x), np.float64)
+    per_window = np.mean(((pred - yn) / std) ** 2, axis=(1, 2))
+    n = np.arange(2, 22)[None, :, None]
+    lin = xn[:, -1:, :] + (xn[:, -1:, :] - xn[:, -2:-1, :]) * n
+    for p in (0.0, 1.0, 2.0):
+        e = np.mean(((lin - yn) / std) ** 2, axis=(1, 2))
+        w = (e + 1e-4) ** (-p / 2)
+        want = np.mean(w / w.mean() * per_window)
+        got = float(inf.loss(params, cfg, norm, x, y, window_power=p)[0])
+        np.testing.assert_allclose(got, want, rtol=2e-4)
+    assert float(inf.loss(params, cfg, norm, x, y, window_power=1.0)[0]) != pytest.approx(
+        float(inf.loss(params, cfg, norm, x, y)[0]), rel=1e-3)

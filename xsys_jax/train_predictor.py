@@ -332,6 +332,9 @@ def main(args, cfg: Config) -> int:
     if args.epochs is not None:
         s = dataclasses.replace(s, epochs=args.epochs)
     if getattr(args, "window_power", None) is not None:
+        if not args.window_power >= 0:
+            print(f"error: --window-power must be 0 or more, got {args.window_power}", file=sys.stderr)
+            return 2
         s = dataclasses.replace(s, window_power=args.window_power)
     if getattr(args, "lr", None) is not None:
         if not args.lr > 0:

@@ -47,7 +47,7 @@ def _parser() -> argparse.ArgumentParser:
     tp.add_argument("--weight-power", type=float, default=None, metavar="P",
                     help="horizon weights 1 / RMS^P of linear extrapolation's error (default: the scale's, 1)")
     tp.add_argument("--window-power", type=float, default=None, metavar="P",
-                    help="weight each window by its linear extrapolation's RMS error^-P (default: the scale's, 1)")
+                    help="weight each window by its linear extrapolation's RMS error^-P (default: the scale's, 2)")
     tp.add_argument("--lr", type=float, default=None, help="override the scale's Adam learning rate (3e-4)")
     tp.add_argument("--checkpoint", default=None, help="where to write the checkpoint (default OUT/predictor.npz)")
     tp.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",

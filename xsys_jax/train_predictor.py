@@ -48,9 +48,10 @@ class TrainSettings:
     horizon instead of being dominated by the longest); weight_power (the weights are 1 / RMS^power:
     1 weights each horizon's squared error by 1 / RMS, so a horizon's pull still grows with its RMS;
     2 by 1 / MSE, each horizon's term is its MSE relative to linear's); window_power (each window's
-    terms weighted by its own linear-extrapolation RMS error^-power, mean 1 over the batch: without it the
-    windows of stale data, whose errors are up to 10^4 times larger, decide the loss and the model learns
-    to hedge towards hold on fresh windows too); model (InformerConfig field
+    terms weighted by its own linear-extrapolation RMS error^-power, mean 1 over the batch; 2: each
+    window's term is its error relative to linear's. Without it the windows of stale data, whose errors
+    are up to 10^4 times larger, decide the loss and the model learns to hedge towards hold on fresh
+    windows too); model (InformerConfig field
     overrides)."""
 
     data_seconds: float = 20.0
@@ -68,7 +69,7 @@ class TrainSettings:
     max_grad_norm: float = 1.0
     weight_by_linear: bool = True
     weight_power: float = 1.0
-    window_power: float = 1.0
+    window_power: float = 2.0
     model: tuple = (("baseline", "mixture"), ("offset_ramp_slots", 100), ("mixture_offsets", False))
 
 

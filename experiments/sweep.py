@@ -122,6 +122,19 @@ def _finished(path: Path) -> bool:
     return path.exists() and bool(logs.read_run(path).messages.get("/summary"))
 
 
+def switch_stats(run, tail: float = 0.5) -> dict:
+    """What the learner did over the last ``tail`` of its updates (the ``/train`` topic): the share of updates
+    whose statistic was within its target (for C-PPO, the reward steps of the CRPO switch) and the mean
+    approximate KL of the policy from its behaviour policy on those updates and on the others (the cost
+    steps)."""
+    tr = run.messages.get("/train", [])
+    tr = tr[int(len(tr) * (1.0 - tail)):]
+    ok = np.array([bool(m.get("constraint_ok")) for m in tr], bool)
+    kl = np.array([float(m.get("approx_kl", np.nan)) for m in tr])
+    mean = lambda a: float(np.mean(a)) if a.size else float("nan")  # noqa: E731
+    return dict(reward_share=mean(ok.astype(float)), kl_reward=mean(kl[ok]), kl_cost=mean(kl[~ok]))
+
+
 def summarise(out: Path) -> list[dict]:
     rows = {}
     for path in sorted(out.glob("*/*/*_seed*.mcap")):
@@ -131,7 +144,7 @@ def summarise(out: Path) -> list[dict]:
         s = run.messages["/summary"][-1]
         point = path.stem.rsplit("_seed", 1)[0]
         key = (path.parent.parent.name, point)
-        rows.setdefault(key, []).append(dict(hyper=run.config.get("hyper", {}), **s))
+        rows.setdefault(key, []).append(dict(hyper=run.config.get("hyper", {}), **s, **switch_stats(run)))
     table = []
     for (loop, point), rs in sorted(rows.items()):
         table.append(dict(loop=loop, point=point, seeds=len(rs), hyper=rs[0]["hyper"],
@@ -141,17 +154,27 @@ def summarise(out: Path) -> list[dict]:
                           budget=float(rs[0]["constraint_budget"]),
                           held=int(sum(bool(r["constraint_ok"]) for r in rs)),
                           device=rs[0].get("device", ""),
+                          reward_share=float(np.mean([r["reward_share"] for r in rs])),
+                          kl_reward=float(np.nanmean([r["kl_reward"] for r in rs])) if any(
+                              np.isfinite(r["kl_reward"]) for r in rs) else float("nan"),
+                          kl_cost=float(np.nanmean([r["kl_cost"] for r in rs])) if any(
+                              np.isfinite(r["kl_cost"]) for r in rs) else float("nan"),
                           seed_packet_rate_hz=[float(r["packet_rate_hz"]) for r in rs],
                           seed_cvar=[float(r["constraint_statistic"]) for r in rs]))
     return table
 
 
 def write_outputs(rows: list[dict], out: Path, note: str) -> None:
-    lines = [note, "", "| loop | grid point | seeds | packet rate (1/s) | mean error | CVaR of Q_c (budget) | held |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [note, "", "| loop | grid point | seeds | packet rate (1/s) | mean error | CVaR of Q_c (budget) | held | "
+             "updates within target * | approx. KL within / over target * |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['loop']} | {r['point']} | {r['seeds']} | {r['packet_rate_hz']:.1f} | {r['mean_error']:.4f} | "
-                     f"{r['cvar']:.3f} ({r['budget']:.3f}) | {r['held']}/{r['seeds']} |")
+                     f"{r['cvar']:.3f} ({r['budget']:.3f}) | {r['held']}/{r['seeds']} | {r['reward_share']:.2f} | "
+                     f"{r['kl_reward']:.2g} / {r['kl_cost']:.2g} |")
+    lines += ["", "* over the second half of the updates, mean over seeds: the share of updates whose constraint "
+              "statistic was within the learner's target (C-PPO's reward steps; the rest are cost steps), and the "
+              "policy's mean approximate KL from its behaviour policy on each kind."]
     write_text_atomic(out / "sweep.md", "\n".join(lines) + "\n")
     try:
         from xsys_jax.plotting import _pyplot

@@ -33,7 +33,7 @@ def _fake_training_run(path, seed, n=5, budget=2.0, summary=True):
                                             mean_error=0.01 + 0.001 * seed, error_cvar=0.05, cvar=3.0 - 0.2 * k,
                                             cvar_threshold=budget, constraint_ok=False, mean_horizon=[10.0] * 5,
                                             wall_s=1.0 + k))
-            w.write("/train", dict(episode=(k + 1) * 4, constraint_ok=k % 2 == 0))
+            w.write("/train", dict(episode=(k + 1) * 4, constraint_ok=k % 2 == 0, approx_kl=0.01 if k % 2 == 0 else 0.001))
         if summary:
             w.write("/summary", dict(train_wall_s=5.0, device="test-device", episodes=4 * n, packet_rate_hz=50.0 + seed,
                                      mean_error=0.01 + 0.002 * seed, error_cvar=0.04, constraint_statistic=1.9 + 0.1 * seed,
@@ -101,8 +101,12 @@ def test_sweep_grid_validation_and_summary(tmp_path):
     rows = sw.summarise(tmp_path)
     assert [r["point"] for r in rows] == ["gamma_c0.01", "gamma_c0.02"]
     assert rows[0]["seeds"] == 2 and rows[0]["packet_rate_hz"] == pytest.approx(50.5)
+    # the switch over the second half (updates 2, 3, 4 of 0..4): reward steps at 2 and 4 (KL 0.01), a cost step at 3
+    assert rows[0]["reward_share"] == pytest.approx(2 / 3)
+    assert rows[0]["kl_reward"] == pytest.approx(0.01) and rows[0]["kl_cost"] == pytest.approx(0.001)
     sw.write_outputs(rows, tmp_path, "note")
-    assert "| default | gamma_c0.01 | 2 | 50.5 |" in (tmp_path / "sweep.md").read_text()
+    md = (tmp_path / "sweep.md").read_text()
+    assert "| default | gamma_c0.01 | 2 | 50.5 |" in md and "| 2/2 | 0.67 | 0.01 / 0.001 |" in md
     assert (tmp_path / "sweep.png").stat().st_size > 10_000
 
 

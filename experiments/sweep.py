@@ -135,6 +135,13 @@ def switch_stats(run, tail: float = 0.5) -> dict:
     return dict(reward_share=mean(ok.astype(float)), kl_reward=mean(kl[ok]), kl_cost=mean(kl[~ok]))
 
 
+def _finite_mean(values) -> float:
+    """The mean of the finite values (nan if there are none: no update of that kind)."""
+    a = np.asarray(values, float)
+    a = a[np.isfinite(a)]
+    return float(np.mean(a)) if a.size else float("nan")
+
+
 def summarise(out: Path) -> list[dict]:
     rows = {}
     for path in sorted(out.glob("*/*/*_seed*.mcap")):
@@ -154,11 +161,7 @@ def summarise(out: Path) -> list[dict]:
                           budget=float(rs[0]["constraint_budget"]),
                           held=int(sum(bool(r["constraint_ok"]) for r in rs)),
                           device=rs[0].get("device", ""),
-                          reward_share=float(np.mean([r["reward_share"] for r in rs])),
-                          kl_reward=float(np.nanmean([r["kl_reward"] for r in rs])) if any(
-                              np.isfinite(r["kl_reward"]) for r in rs) else float("nan"),
-                          kl_cost=float(np.nanmean([r["kl_cost"] for r in rs])) if any(
-                              np.isfinite(r["kl_cost"]) for r in rs) else float("nan"),
+                          **{k: _finite_mean([r[k] for r in rs]) for k in ("reward_share", "kl_reward", "kl_cost")},
                           seed_packet_rate_hz=[float(r["packet_rate_hz"]) for r in rs],
                           seed_cvar=[float(r["constraint_statistic"]) for r in rs]))
     return table

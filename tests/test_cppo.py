@@ -224,6 +224,20 @@ def test_crpo_switch_acts_on_the_smoothed_statistic():
         assert (_max_diff(new.policy.net["horizon"], st.policy.net["horizon"]) > 0.0) == cost_step
 
 
+def test_crpo_switch_steers_under_the_margin_below_the_budget():
+    """The learner's target is (1 - margin) budget (a traced Hyper leaf, so a sweep can vmap it): with the
+    budget at twice the batch's CVaR, margin 0 takes a reward step (the horizon branch stays bit-identical)
+    and margin 0.9, a target at a fifth of the CVaR, a cost step."""
+    lcfg, pcfg, seg, st, step = _probe_step(gamma_c=1.0, entropy_coef=0.01)
+    _, m = step(lcfg, pcfg, cppo.Hyper.of(lcfg), st, seg)
+    gamma_c = 2.0 * float(m.cvar) * (1.0 - lcfg.gamma)
+    for margin, cost_step in ((0.0, False), (0.9, True)):
+        hyper = cppo.Hyper.of(lcfg)._replace(gamma_c=jnp.asarray(gamma_c, jnp.float32),
+                                             constraint_margin=jnp.asarray(margin, jnp.float32))
+        new, m2 = step(lcfg, pcfg, hyper, st, seg)
+        assert float(m2.constraint_ok) == 1.0  # within the budget itself either way
+        assert (_max_diff(new.policy.net["horizon"], st.policy.net["horizon"]) > 0.0) == cost_step
+
 def test_horizon_entropy_coef_alone_moves_the_horizons_when_cost_advantages_vanish():
     """A cost step on a batch without cost (zero cost advantages): the horizon branch's only gradient is its
     entropy bonus, so horizon_entropy_coef = 0 leaves it bit-identical and a positive one raises the
@@ -325,6 +339,86 @@ def test_constrained_learner_on_a_probe_problem(constraint="cvar", updates=300):
     assert p[1] > 0.95 and p[0] < 0.5, p
 
 
+
+def test_joint_shares_split_the_error_by_first_order_contribution():
+    """w_i = |q_i - theta_i| (omega_p ||J_p[:, i]|| + omega_r ||J_r[:, i]|| / 2), shares w_i / sum w times e,
+    by hand on a 3-joint Jacobian; equal shares where no joint is off."""
+    jac = np.zeros((6, 4))
+    jac[:3, 0] = [3.0, 4.0, 0.0]          # ||J_p|| = 5
+    jac[3:, 1] = [0.0, 0.0, 2.0]          # ||J_r|| = 2
+    jac[:3, 2], jac[3:, 2] = [1.0, 0, 0], [0, 2.0, 0]  # 1 and 2
+    jac[:, 3] = 7.0                        # a fourth column that is not scheduled
+    q = np.array([0.1, 0.2, 0.3, 9.0])
+    theta = np.array([0.1 - 0.2, 0.2 + 0.5, 0.3 - 1.0])
+    e = 0.6
+    w = np.array([0.2 * 0.5 * 5.0, 0.5 * 0.25 * 2.0, 1.0 * (0.5 * 1.0 + 0.25 * 2.0)])  # 0.5, 0.25, 1.0
+    got = cppo.joint_shares(jnp.asarray(e), jnp.asarray(q), jnp.asarray(theta), jnp.asarray(jac), 0.5, 0.5)
+    np.testing.assert_allclose(np.asarray(got), e * w / w.sum(), rtol=1e-6)
+    assert math.isclose(float(jnp.sum(got)), e, rel_tol=1e-6)
+    same = cppo.joint_shares(jnp.asarray(e), jnp.asarray(q), jnp.asarray(q[:3]), jnp.asarray(jac), 0.5, 0.5)
+    np.testing.assert_allclose(np.asarray(same), np.full(3, e / 3), rtol=1e-6)
+
+
+def test_joint_log_probs_against_numpy():
+    """Each joint's term log Bernoulli(x_i) + x_i log Categorical(b_i); their sum is action_log_prob."""
+    rng = np.random.default_rng(0)
+    sl, hl = rng.normal(size=(5, 3)), rng.normal(size=(5, 3, 4))
+    send, bins = rng.random((5, 3)) < 0.5, rng.integers(0, 4, (5, 3))
+    p = 1.0 / (1.0 + np.exp(-sl))
+    logsm = hl - np.log(np.exp(hl).sum(-1, keepdims=True))
+    ref = np.where(send, np.log(p), np.log(1 - p)) + send * np.take_along_axis(logsm, bins[..., None], -1)[..., 0]
+    got = rl.joint_log_probs(jnp.asarray(sl), jnp.asarray(hl), jnp.asarray(send), jnp.asarray(bins), True)
+    np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-5, atol=1e-6)
+    whole = rl.action_log_prob(jnp.asarray(sl), jnp.asarray(hl), jnp.asarray(send), jnp.asarray(bins), True)
+    np.testing.assert_allclose(np.asarray(whole), ref.sum(-1), rtol=1e-5, atol=1e-6)
+
+
+def _two_joint_segment(pcfg, policy, key, e=32, l=64):
+    """Joint 0's sends remove the cost at s = 1; joint 1's sends change nothing. Shares: all on joint 0."""
+    key_s, key_a = jax.random.split(key)
+    s = jax.random.bernoulli(key_s, 0.5, (e, l + 1, 1)).astype(jnp.float32)
+    send_l, hor_l = rl.policy_apply(policy.net, pcfg, s[:, :l])
+    send, bins = rl.sample_action(key_a, send_l, hor_l)
+    x = send.astype(jnp.float32)
+    cost = (1.0 - x[..., 0]) * s[:, :l, 0]
+    cost_j = jnp.stack([cost, jnp.zeros_like(cost)], axis=-1)
+    return cppo.Segment(s[:, :l], send, bins, 1.0 - jnp.mean(x, -1), cost, s[:, l], (1.0 - x) / 2.0, cost_j)
+
+
+def test_joint_credit_learns_which_joint_matters_on_a_probe_problem(updates=200):
+    """Two joints, one of which matters: with per-joint credit the learner stops the idle joint's sends,
+    keeps the other sending where it removes the cost, and holds the constraint."""
+    lcfg = LearnConfig(gamma=0.9, gamma_c=0.1, cvar_steps=100, cvar_step_size=0.01, init_send_prob=0.99,
+                       constraint_margin=0.1, lr_actor=3e-3, lr_reward_critic=3e-3, lr_cost_critic=3e-3,
+                       update_epochs=2, entropy_coef=0.0, horizon_bins=2, hidden=16, max_grad_norm=1.0,
+                       joint_credit=True)
+    pcfg = rl.PolicyConfig(state_dim=1, num_joints=2, num_bins=2, hidden=(16, 16), branch_hidden=16)
+    hyper = cppo.Hyper.of(lcfg)
+    key = jax.random.key(0)
+    st = cppo.TrainState(cppo.init_policy(key, pcfg, rl.MinMax(jnp.zeros(1), jnp.ones(1)), lcfg.init_send_prob),
+                         *[cppo._small_head(rl.value_init(k, 1, (16, 16), 2)) for k in jax.random.split(key, 2)],
+                         None, None, None, jnp.zeros(()), jnp.zeros(()), key, jnp.zeros((), jnp.int32), jnp.zeros(()))
+    opt = cppo._adam(1.0, 1.0)
+    st = st._replace(opt_policy=opt.init(st.policy.net), opt_r=opt.init(st.critic_r), opt_c=opt.init(st.critic_c))
+    assert rl.value_apply(st.critic_c, jnp.zeros((3, 1))).shape == (3, 2)
+
+    @jax.jit
+    def step(st, k):
+        st, m = cppo.update_step(lcfg, pcfg, hyper, st, _two_joint_segment(pcfg, st.policy, k))
+        return st, m
+
+    for k in jax.random.split(jax.random.key(1), updates):
+        st, m = step(st, k)
+    seg = _two_joint_segment(pcfg, st.policy, jax.random.key(100), e=256, l=200)
+    q_c = cppo.cost_returns(seg.cost, lcfg.gamma, 1, drop_tail=50)
+    assert float(rl.cvar_sorted(q_c, lcfg.cvar_tail)) <= lcfg.gamma_c / (1 - lcfg.gamma)
+    p = np.asarray(jax.nn.sigmoid(rl.policy_apply(st.policy.net, pcfg, jnp.array([[0.0], [1.0]]))[0]))
+    assert p[1, 0] > 0.95, p                   # joint 0 keeps sending where it matters
+    assert p[0, 1] < 0.1 and p[1, 1] < 0.1, p  # joint 1: never
+    # the start is about 0.01; 0.5 with joint 1 silent; 0.75 once joint 0 sends at s = 1 alone, which both
+    # this and the whole-action learner find after 300-600 updates (2 seeds each), more than a test affords
+    assert float(jnp.mean(seg.reward)) > 0.45
+
 # --- the learner on the pipeline ---------------------------------------------------------------------
 
 
@@ -368,6 +462,36 @@ def test_recomputed_states_are_those_the_policy_acted_on(tiny):
     assert not np.any(changed & ~sent)
     np.testing.assert_allclose(np.asarray(seg.cost), np.asarray(out.e), rtol=1e-6)
 
+
+
+def test_joint_credit_segment_splits_reward_and_cost_by_joint(tiny):
+    """With joint credit the segment carries per-joint rewards (1 - x_i) / I and per-joint costs, the
+    pose error split by joint_shares on the twin's angles and the arm's Jacobian; both sum to the whole."""
+    cfg, _, _ = tiny
+    cfg = cfg.replace(learn=dataclasses.replace(cfg.learn, joint_credit=True, use_jacobian=False, init_send_prob=0.05))
+    learner, pred = cppo.make_learner(cfg)
+    q = cppo._trajectories(cfg, jax.random.key(3), 2)
+    st = cppo.init_state(learner, jax.random.key(4), cppo.fit_bounds(learner, q))
+    from xsys_jax import pipeline as P
+
+    ep = P.EpisodeParams(P.system_params(cfg.system), st.policy, pred)
+    carry = jax.vmap(lambda qe: P.init_carry(learner.pipe, ep, qe[0]))(q)
+    keys = jax.random.split(jax.random.key(5), 2)
+    _, seg, out = jax.jit(lambda c: cppo.collect(learner, st.policy, ep, keys, q, c, jnp.int32(0)))(carry)
+    n_j = cfg.system.num_joints
+    np.testing.assert_allclose(np.asarray(seg.reward_joint),
+                               (1.0 - np.asarray(seg.send, np.float32)) / n_j, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(seg.reward_joint.sum(-1)), np.asarray(seg.reward), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(seg.cost_joint.sum(-1)), np.asarray(seg.cost), rtol=1e-4, atol=1e-8)
+    kin = kinematics.along_trajectory(q[:, : learner.segment], backend=learner.backend, with_jacobian=True)
+    ref = cppo.joint_shares(out.e, q[:, : learner.segment], out.theta, kin.jac, cfg.system.omega_pos, cfg.system.omega_rot)
+    np.testing.assert_allclose(np.asarray(seg.cost_joint), np.asarray(ref), rtol=1e-4, atol=1e-8)
+    assert float(jnp.min(seg.cost_joint)) >= 0.0 and float(jnp.max(seg.cost_joint)) > 0.0
+    # the critics predict one value per joint; an update on the segment keeps everything finite
+    assert rl.value_apply(st.critic_c, seg.states).shape == seg.cost_joint.shape
+    st2, m = jax.jit(lambda s_, g: cppo.update(learner, cppo.Hyper.of(cfg.learn), s_, g))(st, seg)
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves((st2._replace(key=None), m)))
+    assert _max_diff(st2.policy.net, st.policy.net) > 0.0
 
 def test_training_is_deterministic_and_logged(tiny, tmp_path):
     cfg, *_ = tiny

@@ -321,6 +321,15 @@ class LearnConfig(_Validated):
         several hundred packets/s. The cost side always uses the whole action (z changes the error), and
         the horizons' entropy bonus is weighted like the cost term (CRPO: only in cost steps; Lagrangian:
         by lam / (1 + lam)), since the entropy alone would pull them towards uniform (a 250 ms mean).
+      joint_credit: credit each joint's decisions with its own reward and cost instead of the whole
+        action's. The reward splits exactly, ``r = sum_i (1 - x_i) / I``; the cost ``e(t)`` is apportioned
+        to the joints by their first-order share of the pose error, ``w_i = |q_i - theta_i| (omega_pos
+        ||J_p[:, i]|| + omega_rot ||J_r[:, i]|| / 2)`` (``theta`` the twin, ``J`` the arm's Jacobian), so
+        that the shares sum to ``e(t)``. Both critics then predict one value per joint, GAE runs per joint,
+        and the PPO objectives take one ratio per joint (each joint's send and horizon) with that joint's
+        advantages. The constraint statistic is still the CVaR of the whole cost's returns. Off: the
+        paper's single advantage for the whole action, where a joint's send is credited with the other
+        joints' errors and sends.
       minibatches: minibatches of ``minibatch`` transitions per epoch, drawn without replacement from the
         update's batch (0 = every transition once per epoch). Consecutive slots are nearly identical
         states, so a sample of a long segment carries most of its information at a fraction of the cost.
@@ -383,6 +392,7 @@ class LearnConfig(_Validated):
     minibatches: int = 16
     horizon_with_packet: bool = True
     reward_ratio_sends_only: bool = True
+    joint_credit: bool = False
     lagrange_lr: float = 0.05
     predictor: str = "attention"
     parallel_episodes: int = 80

@@ -95,7 +95,7 @@ class Hyper(NamedTuple):
     Attributes: gamma_c (per-slot error budget); beta (step of v); lr_actor, lr_reward_critic,
     lr_cost_critic; entropy_coef; lagrange_lr; cvar_smoothing (rho of the statistic's moving average);
     horizon_entropy_coef; target_kl (0: no early stopping); horizon_lr_scale (the horizon branch's step
-    as a fraction of the policy's)."""
+    as a fraction of the policy's); constraint_margin (the learner's target is ``(1 - margin)`` budget)."""
 
     gamma_c: jax.Array
     beta: jax.Array
@@ -108,6 +108,7 @@ class Hyper(NamedTuple):
     horizon_entropy_coef: jax.Array
     target_kl: jax.Array
     horizon_lr_scale: jax.Array
+    constraint_margin: jax.Array
 
     @staticmethod
     def of(lcfg: LearnConfig) -> "Hyper":
@@ -115,7 +116,7 @@ class Hyper(NamedTuple):
         return Hyper(f(lcfg.gamma_c), f(lcfg.cvar_step_size), f(lcfg.lr_actor), f(lcfg.lr_reward_critic),
                      f(lcfg.lr_cost_critic), f(lcfg.entropy_coef), f(lcfg.lagrange_lr),
                      f(lcfg.cvar_smoothing), f(lcfg.horizon_entropy_coef), f(lcfg.target_kl),
-                     f(lcfg.horizon_lr_scale))
+                     f(lcfg.horizon_lr_scale), f(lcfg.constraint_margin))
 
 
 class PolicyParams(NamedTuple):
@@ -284,7 +285,8 @@ class TrainState(NamedTuple):
 class Segment(NamedTuple):
     """One segment's transitions of ``E`` episodes and ``L`` decisions. Attributes: states ``[E, L, D]``;
     send ``[E, L, I]`` bool; bins ``[E, L, I]`` int32; reward, cost ``[E, L]``; boot ``[E, D]`` (the
-    state after the segment)."""
+    state after the segment); reward_joint, cost_joint ``[E, L, I]``, their shares per joint
+    (``LearnConfig.joint_credit``; ``None`` without it), which sum to reward and cost."""
 
     states: jax.Array
     send: jax.Array
@@ -292,6 +294,8 @@ class Segment(NamedTuple):
     reward: jax.Array
     cost: jax.Array
     boot: jax.Array
+    reward_joint: jax.Array | None = None
+    cost_joint: jax.Array | None = None
 
 
 class RoundCarry(NamedTuple):
@@ -382,7 +386,8 @@ def init_state(learner: Learner, key: jax.Array, bounds: rl.MinMax) -> TrainStat
     hidden = (lcfg.hidden, lcfg.hidden)
     # The critics' outputs are scaled by 1 / (1 - gamma): start them near zero, or an untrained critic's
     # O(1) outputs would become O(100) values and swamp the GAE returns (and the CVaR of Q_c) at first.
-    critic_r, critic_c = (_small_head(rl.value_init(k, learner.pcfg.state_dim, hidden)) for k in (key_r, key_c))
+    outputs = learner.cfg.system.num_joints if lcfg.joint_credit else 1  # one value per joint
+    critic_r, critic_c = (_small_head(rl.value_init(k, learner.pcfg.state_dim, hidden, outputs)) for k in (key_r, key_c))
     opt = _adam(1.0, lcfg.max_grad_norm)  # the state does not depend on the learning rate
     return TrainState(policy, critic_r, critic_c, opt.init(policy.net), opt.init(critic_r), opt.init(critic_c),
                       jnp.zeros((), jnp.float32), jnp.zeros((), jnp.float32), key_run, jnp.zeros((), jnp.int32),
@@ -395,7 +400,8 @@ def _segment_inputs(learner: Learner, q: jax.Array, start: jax.Array) -> tuple[P
     pipe, n = learner.pipe, learner.segment
     idx = jnp.minimum(start + jnp.arange(n + 1), pipe.num_slots - 1)
     qs = q[idx]
-    kin = kinematics.along_trajectory(qs, backend=learner.backend, with_jacobian=learner.lcfg.use_jacobian)
+    kin = kinematics.along_trajectory(qs, backend=learner.backend,
+                                      with_jacobian=learner.lcfg.use_jacobian or learner.lcfg.joint_credit)
     mask = jnp.asarray(twin.refresh_mask(pipe.cfg, pipe.num_slots))
     jac = kin.jac[:n] if kin.jac is not None else ()
     inputs = P.SlotInput(start + jnp.arange(n, dtype=jnp.int32), mask[idx[:n]], qs[:n], kin.pos[:n], kin.quat[:n], jac)
@@ -408,9 +414,25 @@ def _decision_view(learner: Learner, x: jax.Array) -> jax.Array:
 
 
 def _block_mean(learner: Learner, x: jax.Array) -> jax.Array:
-    """``[E, L_slots]`` -> per-decision means ``[E, L]``."""
+    """``[E, L_slots, ...]`` -> per-decision means ``[E, L, ...]``."""
     d = learner.cfg.system.decide_every
-    return x.reshape(x.shape[0], -1, d).mean(axis=-1)
+    return x.reshape((x.shape[0], -1, d) + x.shape[2:]).mean(axis=2)
+
+
+def joint_shares(e: jax.Array, q: jax.Array, theta: jax.Array, jac: jax.Array, omega_pos: float,
+                 omega_rot: float) -> jax.Array:
+    """The pose error ``e [...]`` apportioned to the joints, ``[..., I]`` (summing to ``e``): by their
+    first-order shares ``w_i = |q_i - theta_i| (omega_pos ||J_p[:, i]|| + omega_rot ||J_r[:, i]|| / 2)``,
+    with ``q [..., >= I]`` the arm, ``theta [..., I]`` the twin and ``jac [..., 6, >= I]`` the arm's
+    Jacobian (linear rows first). The quaternion distance of a small rotation by angle ``phi`` is about
+    ``phi / 2``, hence the half. Equal shares where every ``w_i`` is 0."""
+    n_j = theta.shape[-1]
+    col_p = jnp.linalg.norm(jac[..., :3, :n_j], axis=-2)
+    col_r = jnp.linalg.norm(jac[..., 3:, :n_j], axis=-2)
+    w = jnp.abs(q[..., :n_j] - theta) * (omega_pos * col_p + 0.5 * omega_rot * col_r)
+    total = jnp.sum(w, axis=-1, keepdims=True)
+    share = jnp.where(total > 0, w / jnp.where(total > 0, total, 1.0), 1.0 / n_j)
+    return e[..., None] * share
 
 
 def collect(learner: Learner, policy: PolicyParams, eparams: P.EpisodeParams, keys: jax.Array, q: jax.Array,
@@ -443,10 +465,16 @@ def collect(learner: Learner, policy: PolicyParams, eparams: P.EpisodeParams, ke
         t_next = start + learner.segment
         boot = state_features(lcfg, h, policy.bounds, q_next, jac_next if lcfg.use_jacobian else None, t_next, st_end)
         bins = rl.horizon_to_bin(out.horizon[:: scfg.decide_every], learner.pcfg.num_bins, h)
-        return c, (states, dec_send, bins, boot), out
+        shares = (joint_shares(out.e, inputs.q, out.theta, inputs.jac, scfg.omega_pos, scfg.omega_rot)
+                  if lcfg.joint_credit else None)
+        return c, (states, dec_send, bins, boot, shares), out
 
-    carry, (states, send, bins, boot), out = jax.vmap(one)(keys, q, carry)
+    carry, (states, send, bins, boot, shares), out = jax.vmap(one)(keys, q, carry)
     seg = Segment(states, send, bins, _block_mean(learner, out.r), _block_mean(learner, out.e), boot)
+    if lcfg.joint_credit:  # r = sum_i (1 - x_i) / I splits exactly
+        n_j = scfg.num_joints
+        seg = seg._replace(reward_joint=_block_mean(learner, (1.0 - out.send.astype(jnp.float32)) / n_j),
+                           cost_joint=_block_mean(learner, shares))
     return carry, seg, out
 
 
@@ -482,38 +510,47 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
     scale = 1.0 / (1.0 - gamma)
     e, l = seg.reward.shape
 
-    values_r = rl.value_apply(state.critic_r, seg.states) * scale  # [E, L]
+    jc = lcfg.joint_credit  # per joint: the critics' values, GAE, advantages and targets carry a trailing [I]
+    values_r = rl.value_apply(state.critic_r, seg.states) * scale  # [E, L] ([E, L, I] with joint credit)
     values_c = rl.value_apply(state.critic_c, seg.states) * scale
     boot_r = rl.value_apply(state.critic_r, seg.boot) * scale
     boot_c = rl.value_apply(state.critic_c, seg.boot) * scale
-    adv_r, ret_r = rl.gae(seg.reward.T, values_r.T, boot_r, gamma, lcfg.gae_lambda)  # [L, E]
-    adv_c, ret_c = rl.gae(seg.cost.T, values_c.T, boot_c, gamma, lcfg.gae_lambda)
-    _, mc_c = rl.gae(seg.cost.T, values_c.T, boot_c, gamma, 1.0)  # [L, E] Q_c(t): V_c only past the segment
+    tm = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [E, L, ...] <-> [L, E, ...]
+    reward, cost = (seg.reward_joint, seg.cost_joint) if jc else (seg.reward, seg.cost)
+    adv_r, ret_r = rl.gae(tm(reward), tm(values_r), boot_r, gamma, lcfg.gae_lambda)  # [L, E(, I)]
+    adv_c, ret_c = rl.gae(tm(cost), tm(values_c), boot_c, gamma, lcfg.gae_lambda)
+    v_c_total, boot_c_total = (values_c.sum(-1), boot_c.sum(-1)) if jc else (values_c, boot_c)
+    _, mc_c = rl.gae(seg.cost.T, v_c_total.T, boot_c_total, gamma, 1.0)  # [L, E] Q_c(t): V_c only past the segment
     if lcfg.cvar_returns == "monte_carlo":  # Q_c(t) as evaluated: discounted sums, V_c only past the segment
         skip = min(int(round(lcfg.cvar_skip_end / (1.0 - gamma))), l // 2)  # returns mostly bootstrap: left out
         q_c = mc_c[: l - skip].reshape(-1)
     else:  # the critic's lambda-returns: their tail is shrunk towards V_c's mean
-        q_c = ret_c.reshape(-1)
+        q_c = (ret_c.sum(-1) if jc else ret_c).reshape(-1)
     alpha = lcfg.cvar_tail
     v, cvar = rl.cvar_update(state.v, q_c, alpha, hyper.beta, lcfg.cvar_steps)
     budget = hyper.gamma_c / (1.0 - gamma)
-    target = budget * (1.0 - lcfg.constraint_margin)
+    target = budget * (1.0 - hyper.constraint_margin)
     statistic = smoothed_statistic(state.statistic, cvar if lcfg.constraint == "cvar" else jnp.mean(q_c),
                                    hyper.cvar_smoothing, state.updates == 0)
 
     flat = lambda x: x.reshape((e * l,) + x.shape[2:])  # noqa: E731  [E, L, ...] -> [N, ...]
     states, send, bins = flat(seg.states), flat(seg.send), flat(seg.bins)
-    adv_r, adv_c = adv_r.T.reshape(-1), adv_c.T.reshape(-1)
+    adv_r, adv_c = flat(tm(adv_r)), flat(tm(adv_c))  # [N(, I)]
     # The CVaR's gradient is the mean cost's gradient over the tail {Q_c >= v}: the other transitions'
     # cost advantages get weight 0 (Rockafellar-Uryasev: d/dtheta E[(Q_c - v)+] at the current v).
     use_tail = lcfg.cvar_gradient == "tail" and lcfg.constraint == "cvar"
     tail = (mc_c.T.reshape(-1) >= v).astype(adv_c.dtype) if use_tail else None
-    tgt_r, tgt_c = ret_r.T.reshape(-1) / scale, ret_c.T.reshape(-1) / scale
+    if use_tail and jc:
+        tail = jnp.broadcast_to(tail[:, None], adv_c.shape)
+    tgt_r, tgt_c = flat(tm(ret_r)) / scale, flat(tm(ret_c)) / scale
     send_l, hor_l = rl.policy_apply(state.policy.net, pcfg, states)
     hws = lcfg.horizon_with_packet
-    logp_old = rl.action_log_prob(send_l, hor_l, send, bins, hws)
+    # with joint credit every joint's factor of the policy has its own ratio (log-probabilities [N, I])
+    log_prob = rl.joint_log_probs if jc else rl.action_log_prob
+    log_prob_send = rl.send_log_probs if jc else rl.send_log_prob
+    logp_old = log_prob(send_l, hor_l, send, bins, hws)
     sends_only = lcfg.reward_ratio_sends_only
-    logp_send_old = rl.send_log_prob(send_l, send) if sends_only else None
+    logp_send_old = log_prob_send(send_l, send) if sends_only else None
 
     n = e * l
     mb = min(lcfg.minibatch, n)
@@ -525,9 +562,9 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
 
     def policy_loss(net, idx):
         s_l, h_l = rl.policy_apply(net, pcfg, states[idx])
-        logp = rl.action_log_prob(s_l, h_l, send[idx], bins[idx], hws)
+        logp = log_prob(s_l, h_l, send[idx], bins[idx], hws)
         # the reward side's ratio: over the sends alone (the reward does not depend on z), or the action's
-        lr_new, lr_old = (rl.send_log_prob(s_l, send[idx]), logp_send_old[idx]) if sends_only else (None, None)
+        lr_new, lr_old = (log_prob_send(s_l, send[idx]), logp_send_old[idx]) if sends_only else (None, None)
         a_r, a_c = rl.normalise(adv_r[idx]), rl.normalise(adv_c[idx])
         if use_tail:
             a_c = rl.tail_advantages(adv_c[idx], tail[idx])
@@ -540,6 +577,10 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
             lr_new, lr_old = (logp, logp_old[idx]) if lr_new is None else (lr_new, lr_old)
             loss = -rl.ppo_surrogate(lr_new, lr_old, a_r, lcfg.clip_eps)
             m = rl._ratio_metrics(logp, logp_old[idx], lcfg.clip_eps)
+        if jc:  # the surrogates are means over joints too: summed over them as the whole action's are; the
+            # diagnostics (and target_kl) are the whole action's
+            loss = loss * logp.shape[-1]
+            m = {**m, **rl.ratio_metrics(jnp.sum(logp, -1), jnp.sum(logp_old[idx], -1), lcfg.clip_eps)}
         ent = jnp.mean(rl.action_entropy(s_l, h_l, hws))
         bonus = hyper.entropy_coef * ent
         if sends_only and lcfg.algorithm != "ppo":

@@ -70,6 +70,8 @@ __all__ = [
     "value_loss",
     "sample_action",
     "action_log_prob",
+    "joint_log_probs",
+    "send_log_probs",
     "action_entropy",
     "bin_to_horizon",
     "horizon_to_bin",
@@ -409,19 +411,33 @@ def action_log_prob(
     ``horizon_when_sent`` a joint's horizon is drawn only when it sends (it travels with the packet), so
     its term counts only there: ``sum_i [log Bernoulli(send_i) + send_i log Categorical(bin_i)]``.
     """
+    return jnp.sum(joint_log_probs(send_logits, horizon_logits, send, bins, horizon_when_sent), axis=-1)
+
+
+def joint_log_probs(
+    send_logits: jax.Array, horizon_logits: jax.Array, send: jax.Array, bins: jax.Array,
+    horizon_when_sent: bool = False,
+) -> jax.Array:
+    """The terms of :func:`action_log_prob` per joint, ``[..., I]``: ``log Bernoulli(send_i) +
+    log Categorical(bin_i)`` (the second times ``send_i`` with ``horizon_when_sent``). The joints'
+    factors are independent given the state, so each term is joint ``i``'s own policy."""
     log_p_bins = jax.nn.log_softmax(horizon_logits, axis=-1)
     index = jnp.asarray(bins, jnp.int32)[..., None]
     log_p_bin = jnp.take_along_axis(log_p_bins, index, axis=-1)[..., 0]
     if horizon_when_sent:
         log_p_bin = jnp.where(jnp.asarray(send, bool), log_p_bin, 0.0)
-    return send_log_prob(send_logits, send) + jnp.sum(log_p_bin, axis=-1)
+    return send_log_probs(send_logits, send) + log_p_bin
+
+
+def send_log_probs(send_logits: jax.Array, send: jax.Array) -> jax.Array:
+    """``log Bernoulli(send_i)`` per joint, ``[..., I]``."""
+    return jnp.where(jnp.asarray(send, bool), jax.nn.log_sigmoid(send_logits), jax.nn.log_sigmoid(-send_logits))
 
 
 def send_log_prob(send_logits: jax.Array, send: jax.Array) -> jax.Array:
     """``sum_i log Bernoulli(send_i)``, ``[...]``: the scheduling branch's part of :func:`action_log_prob`
     (``send_logits [..., I]``, ``send [..., I]`` bool), without the horizons' terms."""
-    log_p = jnp.where(jnp.asarray(send, bool), jax.nn.log_sigmoid(send_logits), jax.nn.log_sigmoid(-send_logits))
-    return jnp.sum(log_p, axis=-1)
+    return jnp.sum(send_log_probs(send_logits, send), axis=-1)
 
 
 def send_entropy(send_logits: jax.Array) -> jax.Array:
@@ -550,10 +566,11 @@ def policy_apply(
     return send_logits, horizon_flat.reshape(lead + (cfg.num_joints, cfg.num_bins))
 
 
-def value_init(key: jax.Array, state_dim: int, hidden: tuple[int, ...] = (64, 64)) -> dict[str, list]:
-    """A critic ``state_dim -> hidden... -> 1``: ``{"mlp": layers}``, orthogonal ``sqrt(2)`` hidden
-    kernels, ``1.0`` on the output kernel, zero biases."""
-    sizes = (int(state_dim), *(int(w) for w in hidden), 1)
+def value_init(key: jax.Array, state_dim: int, hidden: tuple[int, ...] = (64, 64), outputs: int = 1) -> dict[str, list]:
+    """A critic ``state_dim -> hidden... -> outputs``: ``{"mlp": layers}``, orthogonal ``sqrt(2)`` hidden
+    kernels, ``1.0`` on the output kernel, zero biases. ``outputs > 1``: one value per component of a
+    signal that splits into parts (per joint)."""
+    sizes = (int(state_dim), *(int(w) for w in hidden), int(outputs))
     layers = nn.mlp_init(
         key, sizes, w_init=nn.orthogonal(_HIDDEN_SCALE), final_w_init=nn.orthogonal(_VALUE_HEAD_SCALE)
     )
@@ -561,8 +578,10 @@ def value_init(key: jax.Array, state_dim: int, hidden: tuple[int, ...] = (64, 64
 
 
 def value_apply(params: dict[str, list], state: jax.Array) -> jax.Array:
-    """``state [..., state_dim]`` -> ``V(s) [...]`` (tanh hidden layers, linear output)."""
-    return nn.mlp_apply(params["mlp"], state)[..., 0]
+    """``state [..., state_dim]`` -> ``V(s) [...]`` (tanh hidden layers, linear output), or ``[..., K]``
+    for a critic of ``K > 1`` outputs."""
+    out = nn.mlp_apply(params["mlp"], state)
+    return out[..., 0] if params["mlp"][-1]["w"].shape[-1] == 1 else out
 
 
 # ------------------------------------------------------------------------------- state normalisation

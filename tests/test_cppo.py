@@ -238,6 +238,35 @@ def test_crpo_switch_steers_under_the_margin_below_the_budget():
         assert float(m2.constraint_ok) == 1.0  # within the budget itself either way
         assert (_max_diff(new.policy.net["horizon"], st.policy.net["horizon"]) > 0.0) == cost_step
 
+def test_constraint_statistic_pools_the_last_updates_cost_returns():
+    """cvar_pool = 3: the first update fills the pool with its own returns, later ones overwrite it as a
+    ring; the statistic is the CVaR objective over the pool at the new v, an upper bound on the pool's
+    sorted-tail CVaR. A zero, frozen cost critic makes the returns the discounted sums to the segment's end."""
+    lcfg, pcfg, seg, st, step = _probe_step(cvar_pool=3)
+    zero_head = lambda c: {"mlp": c["mlp"][:-1] + [jax.tree_util.tree_map(jnp.zeros_like, c["mlp"][-1])]}  # noqa: E731
+    skip = min(round(lcfg.cvar_skip_end / (1 - lcfg.gamma)), 32 // 2)
+    e = seg.reward.shape[0]
+    hyper = cppo.Hyper.of(lcfg)._replace(lr_cost_critic=jnp.zeros((), jnp.float32))
+    st = st._replace(critic_c=zero_head(st.critic_c),
+                     pool=jnp.zeros((3, cppo.constraint_samples(lcfg, e, 32)), jnp.float32))
+    policy = st.policy
+    refs = []
+    for k in range(4):
+        seg_k = _probe_segment(pcfg, policy, jax.random.key(10 + k), e=e, l=32)
+        ref = cppo.cost_returns(seg_k.cost, lcfg.gamma, 1, drop_tail=skip)  # [E * L'] episode-major
+        refs.append(np.asarray(ref).reshape(e, -1).T.reshape(-1))       # the update's time-major order
+        st, m = step(lcfg, pcfg, hyper, st, seg_k)
+        if k == 0:
+            for row in np.asarray(st.pool):
+                np.testing.assert_allclose(row, refs[0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(st.pool), np.stack([refs[3], refs[1], refs[2]]), rtol=1e-5, atol=1e-6)
+    pooled = jnp.asarray(np.concatenate([refs[3], refs[1], refs[2]]))
+    assert math.isclose(float(m.cvar), float(rl.cvar_objective(m.v, pooled, lcfg.cvar_tail)), rel_tol=1e-5)
+    assert float(m.cvar) >= float(rl.cvar_sorted(pooled, lcfg.cvar_tail)) - 1e-5
+    # a state without a pool of the right shape is refused, naming the option
+    with pytest.raises(ValueError, match="cvar_pool"):
+        step(lcfg, pcfg, hyper, st._replace(pool=None), seg)
+
 def test_horizon_entropy_coef_alone_moves_the_horizons_when_cost_advantages_vanish():
     """A cost step on a batch without cost (zero cost advantages): the horizon branch's only gradient is its
     entropy bonus, so horizon_entropy_coef = 0 leaves it bit-identical and a positive one raises the

@@ -256,6 +256,12 @@ class LearnConfig(_Validated):
       constraint_margin: the learner steers the statistic under ``(1 - margin) Gamma_c / (1 - gamma)``, a
         little inside the budget, because its per-update estimate is noisy and CRPO oscillates about the
         line it is given; the budget itself (reported, and checked at evaluation) is unchanged.
+      cvar_pool: the constraint statistic is taken over the cost-return samples of the last ``cvar_pool``
+        updates together (1: each update's own, the paper). One update's 5 % tail holds few independent
+        events, so its estimate is noisy and, being the mean of the worst few, biased low; CRPO acts on
+        its sign, so the learner settles where the *median* estimate meets the target while the true CVaR
+        is near the *mean* estimate, well above it (CPU, margin 0.45: the estimates' mean 2.4 with 57 % of
+        them under the target of 1.1; the evaluated CVaR 2.9). The first update fills the whole pool.
       cvar_smoothing: rho, the weight of the past in an exponential moving average of the constraint
         statistic over updates (``s_k = rho s_(k-1) + (1 - rho) x_k``, the first update's ``x_1`` alone);
         the CRPO switch and the Lagrange multiplier act on ``s_k``. 0: each update's own estimate (the
@@ -369,6 +375,7 @@ class LearnConfig(_Validated):
     cvar_gradient: str = "mean"
     constraint_margin: float = 0.15
     cvar_smoothing: float = 0.0
+    cvar_pool: int = 1
     algorithm: str = "cppo"
     constraint: str = "cvar"
     two_branch: bool = True
@@ -411,6 +418,8 @@ class LearnConfig(_Validated):
             self._fail("cvar_skip_end", "must be 0 or more")
         if not 0.0 <= self.constraint_margin < 1.0:
             self._fail("constraint_margin", "must be in [0, 1)")
+        if self.cvar_pool < 1:
+            self._fail("cvar_pool", "must be at least 1 (updates whose cost returns are pooled)")
         if not 0.0 <= self.cvar_smoothing < 1.0:
             self._fail("cvar_smoothing", "must be in [0, 1)")
         if self.algorithm not in ("cppo", "lagrangian", "ppo"):

@@ -267,7 +267,8 @@ class TrainState(NamedTuple):
     """One seed's learner. Attributes: policy (:class:`PolicyParams`); critic_r, critic_c (value nets);
     opt_policy, opt_r, opt_c (Adam states); v (the CVaR threshold, []); lam (the Lagrange multiplier,
     []); key; updates (int32 [], updates done); statistic (the constraint statistic's moving average, [],
-    ``LearnConfig.cvar_smoothing``; meaningful once ``updates > 0``)."""
+    ``LearnConfig.cvar_smoothing``; meaningful once ``updates > 0``); pool (``[cvar_pool, M]``, the last
+    updates' cost-return samples, a ring indexed by ``updates``; ``None`` when ``cvar_pool = 1``)."""
 
     policy: PolicyParams
     critic_r: Any
@@ -280,6 +281,7 @@ class TrainState(NamedTuple):
     key: jax.Array
     updates: jax.Array
     statistic: jax.Array
+    pool: Any = None
 
 
 class Segment(NamedTuple):
@@ -389,9 +391,22 @@ def init_state(learner: Learner, key: jax.Array, bounds: rl.MinMax) -> TrainStat
     outputs = learner.cfg.system.num_joints if lcfg.joint_credit else 1  # one value per joint
     critic_r, critic_c = (_small_head(rl.value_init(k, learner.pcfg.state_dim, hidden, outputs)) for k in (key_r, key_c))
     opt = _adam(1.0, lcfg.max_grad_norm)  # the state does not depend on the learning rate
+    pool = None
+    if lcfg.cvar_pool > 1:
+        pool = jnp.zeros((lcfg.cvar_pool, constraint_samples(lcfg, lcfg.parallel_episodes, learner.decisions)), jnp.float32)
     return TrainState(policy, critic_r, critic_c, opt.init(policy.net), opt.init(critic_r), opt.init(critic_c),
                       jnp.zeros((), jnp.float32), jnp.zeros((), jnp.float32), key_run, jnp.zeros((), jnp.int32),
-                      jnp.zeros((), jnp.float32))
+                      jnp.zeros((), jnp.float32), pool)
+
+
+def _skipped(lcfg: LearnConfig, l: int) -> int:
+    """Decisions at a segment's end whose Monte Carlo cost returns are left out (``cvar_skip_end``)."""
+    return min(int(round(lcfg.cvar_skip_end / (1.0 - lcfg.gamma))), l // 2)
+
+
+def constraint_samples(lcfg: LearnConfig, e: int, l: int) -> int:
+    """How many cost-return samples one update of ``e`` episodes x ``l`` decisions gives the statistic."""
+    return e * (l - _skipped(lcfg, l) if lcfg.cvar_returns == "monte_carlo" else l)
 
 
 def _segment_inputs(learner: Learner, q: jax.Array, start: jax.Array) -> tuple[P.SlotInput, jax.Array, Any]:
@@ -522,15 +537,22 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
     v_c_total, boot_c_total = (values_c.sum(-1), boot_c.sum(-1)) if jc else (values_c, boot_c)
     _, mc_c = rl.gae(seg.cost.T, v_c_total.T, boot_c_total, gamma, 1.0)  # [L, E] Q_c(t): V_c only past the segment
     if lcfg.cvar_returns == "monte_carlo":  # Q_c(t) as evaluated: discounted sums, V_c only past the segment
-        skip = min(int(round(lcfg.cvar_skip_end / (1.0 - gamma))), l // 2)  # returns mostly bootstrap: left out
-        q_c = mc_c[: l - skip].reshape(-1)
+        q_c = mc_c[: l - _skipped(lcfg, l)].reshape(-1)  # the end's returns are mostly bootstrap: left out
     else:  # the critic's lambda-returns: their tail is shrunk towards V_c's mean
         q_c = (ret_c.sum(-1) if jc else ret_c).reshape(-1)
     alpha = lcfg.cvar_tail
-    v, cvar = rl.cvar_update(state.v, q_c, alpha, hyper.beta, lcfg.cvar_steps)
+    pool, samples = state.pool, q_c
+    if lcfg.cvar_pool > 1:  # the last cvar_pool updates' samples together; the first update fills the pool
+        if pool is None or pool.shape != (lcfg.cvar_pool, q_c.shape[0]):
+            raise ValueError(f"learn.cvar_pool={lcfg.cvar_pool}: the state's pool must be [{lcfg.cvar_pool}, "
+                             f"{q_c.shape[0]}], got {None if pool is None else pool.shape}")
+        pool = jnp.where(state.updates == 0, jnp.broadcast_to(q_c, pool.shape),
+                         pool.at[state.updates % lcfg.cvar_pool].set(q_c))
+        samples = pool.reshape(-1)
+    v, cvar = rl.cvar_update(state.v, samples, alpha, hyper.beta, lcfg.cvar_steps)
     budget = hyper.gamma_c / (1.0 - gamma)
     target = budget * (1.0 - hyper.constraint_margin)
-    statistic = smoothed_statistic(state.statistic, cvar if lcfg.constraint == "cvar" else jnp.mean(q_c),
+    statistic = smoothed_statistic(state.statistic, cvar if lcfg.constraint == "cvar" else jnp.mean(samples),
                                    hyper.cvar_smoothing, state.updates == 0)
 
     flat = lambda x: x.reshape((e * l,) + x.shape[2:])  # noqa: E731  [E, L, ...] -> [N, ...]
@@ -624,7 +646,7 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
     if lcfg.algorithm == "lagrangian":
         lam = rl.lagrange_update(state.lam, statistic, target, hyper.lagrange_lr)
     ok = statistic <= budget
-    state = state._replace(v=v, lam=lam, updates=state.updates + 1, statistic=statistic)
+    state = state._replace(v=v, lam=lam, updates=state.updates + 1, statistic=statistic, pool=pool)
     return state, UpdateMetrics(cvar, jnp.mean(q_c), v, lam, ok.astype(jnp.float32), ms[0], ms[1], ms[2], ms[3],
                                 ms[4], ms[5], statistic)
 

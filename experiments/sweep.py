@@ -3,7 +3,7 @@
 The grid file (TOML) names a variant, a number of seeds, ``[vmapped]`` lists of the continuous
 hyperparameters in :class:`xsys_jax.cppo.Hyper` (``gamma_c``, ``beta``, ``lr_actor``,
 ``lr_reward_critic``, ``lr_cost_critic``, ``entropy_coef``, ``lagrange_lr``, ``cvar_smoothing``,
-``horizon_entropy_coef``, ``target_kl``, ``horizon_lr_scale``, ``constraint_margin``), ``[looped]`` lists of learner
+``horizon_entropy_coef``, ``target_kl``, ``horizon_lr_scale``, ``constraint_margin``, ``cost_lr_scale``), ``[looped]`` lists of learner
 fields that change the program (``horizon_bins``, ``hidden``, ...) and ``[config] overrides``. Every
 combination of the vmapped values times every seed is one run of a single compiled program; each looped
 value is its own program; the runs of that program are split over all visible devices. A grid larger than
@@ -35,7 +35,7 @@ HYPER = {"gamma_c": "gamma_c", "beta": "cvar_step_size", "lr_actor": "lr_actor",
          "lr_cost_critic": "lr_cost_critic", "entropy_coef": "entropy_coef", "lagrange_lr": "lagrange_lr",
          "cvar_smoothing": "cvar_smoothing", "horizon_entropy_coef": "horizon_entropy_coef",
          "target_kl": "target_kl", "horizon_lr_scale": "horizon_lr_scale",
-         "constraint_margin": "constraint_margin"}
+         "constraint_margin": "constraint_margin", "cost_lr_scale": "cost_lr_scale"}
 
 
 class GridError(ValueError):

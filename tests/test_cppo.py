@@ -90,6 +90,10 @@ def test_impossible_learner_configs_are_refused():
         load_config(None, ["learn.episodes=10", "learn.parallel_episodes=4"])
     with pytest.raises(ConfigError, match="algorithm"):
         load_config(None, ["learn.algorithm=sac"])
+    with pytest.raises(ConfigError, match="learn.cvar_pool = 0"):
+        load_config(None, ["learn.cvar_pool=0"])
+    with pytest.raises(ConfigError, match="learn.cost_lr_scale = 0.0"):
+        load_config(None, ["learn.cost_lr_scale=0"])
 
 
 # --- the probe problem ---------------------------------------------------------------------------------
@@ -266,6 +270,32 @@ def test_constraint_statistic_pools_the_last_updates_cost_returns():
     # a state without a pool of the right shape is refused, naming the option
     with pytest.raises(ValueError, match="cvar_pool"):
         step(lcfg, pcfg, hyper, st._replace(pool=None), seg)
+
+def test_cost_lr_scale_scales_the_cost_steps_alone():
+    """One minibatch, one epoch: Adam's first step is linear in its scale, so a cost step (tiny budget)
+    with cost_lr_scale = 2 moves every policy parameter exactly twice as far; a reward step (huge
+    budget) is bit-identical whatever the scale, and the critics never change with it."""
+    pcfg = rl.PolicyConfig(state_dim=1, num_joints=1, num_bins=4, hidden=(16, 16), branch_hidden=16)
+    lcfg = LearnConfig(gamma=0.9, cvar_steps=2, horizon_bins=4, hidden=16, minibatch=64, minibatches=1, update_epochs=1)
+    policy = cppo.init_policy(jax.random.key(2), pcfg, rl.MinMax(jnp.zeros(1), jnp.ones(1)), 0.5)
+    seg = _probe_segment(pcfg, policy, jax.random.key(3), e=4, l=32)
+    st = _probe_state(lcfg, pcfg, jax.random.key(4))._replace(policy=policy)
+    step = jax.jit(cppo.update_step, static_argnums=(0, 1))
+
+    def moved(gamma_c, scale):
+        hyper = cppo.Hyper.of(lcfg)._replace(gamma_c=jnp.asarray(gamma_c, jnp.float32),
+                                             cost_lr_scale=jnp.asarray(scale, jnp.float32))
+        new, _ = step(lcfg, pcfg, hyper, st, seg)
+        sub = lambda a, b: jax.tree_util.tree_map(lambda x, y: np.asarray(x) - np.asarray(y), a, b)  # noqa: E731
+        return sub(new.policy.net, policy.net), new.critic_c
+
+    (c1, cc1), (c2, cc2) = moved(1e-6, 1.0), moved(1e-6, 2.0)
+    for a, b in zip(jax.tree_util.tree_leaves(c1), jax.tree_util.tree_leaves(c2)):
+        np.testing.assert_allclose(b, 2.0 * a, rtol=1e-4, atol=1e-9)
+    assert max(float(np.max(np.abs(a))) for a in jax.tree_util.tree_leaves(c1)) > 1e-5
+    assert _max_diff(cc1, cc2) == 0.0
+    (r1, _), (r2, _) = moved(1e3, 1.0), moved(1e3, 2.0)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(r1), jax.tree_util.tree_leaves(r2)))
 
 def test_horizon_entropy_coef_alone_moves_the_horizons_when_cost_advantages_vanish():
     """A cost step on a batch without cost (zero cost advantages): the horizon branch's only gradient is its

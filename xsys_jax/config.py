@@ -300,6 +300,10 @@ class LearnConfig(_Validated):
         step does not shrink with the gradient, so the cost steps' mostly-noise gradient walks the
         horizons at full speed; on an H100 about one seed in ten jumped from 10 to over 100 ms within
         125 updates. The W2B network has no separate horizon branch: it ignores this.
+      cost_lr_scale: CRPO's cost steps take a policy step this many times its reward steps' (1: the paper).
+        The cost advantages are mostly noise, so at equal learning rates a cost step moves the policy
+        about a tenth as far as a reward step (approx. KL 0.0003 against 0.003, CPU) and a run of reward
+        steps can cut the packet rate further than the cost steps bring it back.
       entropy_coef: weight of the policy's entropy bonus (with ``reward_ratio_sends_only``, of the sends'
         entropy alone; the horizons' is weighted by ``horizon_entropy_coef``).
       horizon_entropy_coef: with ``reward_ratio_sends_only``, the weight of the horizons' entropy bonus
@@ -392,6 +396,7 @@ class LearnConfig(_Validated):
     horizon_entropy_coef: float = 1e-3
     target_kl: float = 0.0
     horizon_lr_scale: float = 1.0
+    cost_lr_scale: float = 1.0
     max_grad_norm: float = 0.5
     init_send_prob: float = 0.01
     init_horizon_ms: float = 10.0
@@ -418,6 +423,8 @@ class LearnConfig(_Validated):
             self._fail("cvar_skip_end", "must be 0 or more")
         if not 0.0 <= self.constraint_margin < 1.0:
             self._fail("constraint_margin", "must be in [0, 1)")
+        if self.cost_lr_scale <= 0.0:
+            self._fail("cost_lr_scale", "must be positive")
         if self.cvar_pool < 1:
             self._fail("cvar_pool", "must be at least 1 (updates whose cost returns are pooled)")
         if not 0.0 <= self.cvar_smoothing < 1.0:

@@ -95,7 +95,8 @@ class Hyper(NamedTuple):
     Attributes: gamma_c (per-slot error budget); beta (step of v); lr_actor, lr_reward_critic,
     lr_cost_critic; entropy_coef; lagrange_lr; cvar_smoothing (rho of the statistic's moving average);
     horizon_entropy_coef; target_kl (0: no early stopping); horizon_lr_scale (the horizon branch's step
-    as a fraction of the policy's); constraint_margin (the learner's target is ``(1 - margin)`` budget)."""
+    as a fraction of the policy's); constraint_margin (the learner's target is ``(1 - margin)`` budget);
+    cost_lr_scale (CRPO's cost steps' policy step as a multiple of its reward steps')."""
 
     gamma_c: jax.Array
     beta: jax.Array
@@ -109,6 +110,7 @@ class Hyper(NamedTuple):
     target_kl: jax.Array
     horizon_lr_scale: jax.Array
     constraint_margin: jax.Array
+    cost_lr_scale: jax.Array
 
     @staticmethod
     def of(lcfg: LearnConfig) -> "Hyper":
@@ -116,7 +118,7 @@ class Hyper(NamedTuple):
         return Hyper(f(lcfg.gamma_c), f(lcfg.cvar_step_size), f(lcfg.lr_actor), f(lcfg.lr_reward_critic),
                      f(lcfg.lr_cost_critic), f(lcfg.entropy_coef), f(lcfg.lagrange_lr),
                      f(lcfg.cvar_smoothing), f(lcfg.horizon_entropy_coef), f(lcfg.target_kl),
-                     f(lcfg.horizon_lr_scale), f(lcfg.constraint_margin))
+                     f(lcfg.horizon_lr_scale), f(lcfg.constraint_margin), f(lcfg.cost_lr_scale))
 
 
 class PolicyParams(NamedTuple):
@@ -581,6 +583,7 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
     opt_r = _adam(hyper.lr_reward_critic, lcfg.max_grad_norm)
     opt_c = _adam(hyper.lr_cost_critic, lcfg.max_grad_norm)
     lam = state.lam
+    step_scale = jnp.where(statistic <= target, 1.0, hyper.cost_lr_scale)
 
     def policy_loss(net, idx):
         s_l, h_l = rl.policy_apply(net, pcfg, states[idx])
@@ -622,6 +625,8 @@ def update_step(lcfg: LearnConfig, pcfg: rl.PolicyConfig, hyper: Hyper, state: T
         lr_, g_r = jax.value_and_grad(critic_loss)(st.critic_r, idx, tgt_r)
         lc_, g_c = jax.value_and_grad(critic_loss)(st.critic_c, idx, tgt_c)
         u_pi, o_pi = opt_pi.update(g_pi, st.opt_policy, st.policy.net)
+        if lcfg.algorithm == "cppo":  # CRPO's cost steps may take a larger step than its reward steps
+            u_pi = jax.tree_util.tree_map(lambda u: u * step_scale, u_pi)
         if pcfg.two_branch:  # Adam's step is scale-free in the gradient: the horizon branch's step is scaled
             u_pi = {**u_pi, "horizon": jax.tree_util.tree_map(lambda u: u * hyper.horizon_lr_scale, u_pi["horizon"])}
         u_r, o_r = opt_r.update(g_r, st.opt_r, st.critic_r)

@@ -113,10 +113,13 @@ def _probe_segment(pcfg, policy, key, e=32, l=64):
     return cppo.Segment(s[:, :l], send, bins, reward, cost, s[:, l])
 
 
-def _probe_state(lcfg, pcfg, key):
+def _probe_state(lcfg, pcfg, key, small_head=False, outputs=1):
+    """A fresh learner on the 1-d probe state; ``small_head`` starts the critics near zero (as
+    ``cppo.init_state``), ``outputs`` is their number of values (one per joint with joint credit)."""
     bounds = rl.MinMax(jnp.zeros(1), jnp.ones(1))
+    head = cppo._small_head if small_head else (lambda c: c)
     st = cppo.TrainState(cppo.init_policy(key, pcfg, bounds, lcfg.init_send_prob),
-                         *[rl.value_init(k, 1, (16, 16)) for k in jax.random.split(key, 2)],
+                         *[head(rl.value_init(k, 1, (16, 16), outputs)) for k in jax.random.split(key, 2)],
                          None, None, None, jnp.zeros(()), jnp.zeros(()), key, jnp.zeros((), jnp.int32), jnp.zeros(()))
     opt = cppo._adam(1.0, 1.0)
     return st._replace(opt_policy=opt.init(st.policy.net), opt_r=opt.init(st.critic_r), opt_c=opt.init(st.critic_c))
@@ -364,14 +367,8 @@ def test_constrained_learner_on_a_probe_problem(constraint="cvar", updates=300):
                        update_epochs=2, entropy_coef=0.0, lagrange_lr=0.05, horizon_bins=2, hidden=16,
                        max_grad_norm=1.0)
     pcfg = rl.PolicyConfig(state_dim=1, num_joints=1, num_bins=2, hidden=(16, 16), branch_hidden=16)
-    bounds = rl.MinMax(jnp.zeros(1), jnp.ones(1))
     hyper = cppo.Hyper.of(lcfg)
-    key = jax.random.key(0)
-    st = cppo.TrainState(cppo.init_policy(key, pcfg, bounds, lcfg.init_send_prob),
-                         *[cppo._small_head(rl.value_init(k, 1, (16, 16))) for k in jax.random.split(key, 2)],
-                         None, None, None, jnp.zeros(()), jnp.zeros(()), key, jnp.zeros((), jnp.int32), jnp.zeros(()))
-    opt = cppo._adam(1.0, 1.0)
-    st = st._replace(opt_policy=opt.init(st.policy.net), opt_r=opt.init(st.critic_r), opt_c=opt.init(st.critic_c))
+    st = _probe_state(lcfg, pcfg, jax.random.key(0), small_head=True)
 
     @jax.jit
     def step(st, k):
@@ -453,12 +450,7 @@ def test_joint_credit_learns_which_joint_matters_on_a_probe_problem(updates=200)
                        joint_credit=True)
     pcfg = rl.PolicyConfig(state_dim=1, num_joints=2, num_bins=2, hidden=(16, 16), branch_hidden=16)
     hyper = cppo.Hyper.of(lcfg)
-    key = jax.random.key(0)
-    st = cppo.TrainState(cppo.init_policy(key, pcfg, rl.MinMax(jnp.zeros(1), jnp.ones(1)), lcfg.init_send_prob),
-                         *[cppo._small_head(rl.value_init(k, 1, (16, 16), 2)) for k in jax.random.split(key, 2)],
-                         None, None, None, jnp.zeros(()), jnp.zeros(()), key, jnp.zeros((), jnp.int32), jnp.zeros(()))
-    opt = cppo._adam(1.0, 1.0)
-    st = st._replace(opt_policy=opt.init(st.policy.net), opt_r=opt.init(st.critic_r), opt_c=opt.init(st.critic_c))
+    st = _probe_state(lcfg, pcfg, jax.random.key(0), small_head=True, outputs=2)
     assert rl.value_apply(st.critic_c, jnp.zeros((3, 1))).shape == (3, 2)
 
     @jax.jit

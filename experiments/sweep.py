@@ -113,7 +113,7 @@ def run_grid(grid: dict, out: Path, command: str, fresh: bool = False, part: tup
         hyper = cppo.Hyper(**{k: jnp.asarray([p.get(k, float(hyper0[k])) for p, _ in runs], jnp.float32)
                               for k in hyper0})
         where = f" (slice {part[0]}/{part[1]})" if part[1] > 1 else ""
-        print(f"{lp_dir.name}: {len(names)} of {len(points)} grid points x {seeds} seeds{where} in one program")
+        print(f"{lp_dir.name}: {len(names)} runs of {len(points)} grid points x {seeds} seeds{where} in one program")
         cppo.train(cfg, lp_dir, variant, command=command, hyper=hyper, run_names=names,
                    run_seeds=[s for _, s in runs], time_limit_s=time_limit_s)
     return dirs
@@ -165,6 +165,11 @@ def summarise(out: Path) -> list[dict]:
                           **{k: _finite_mean([r[k] for r in rs]) for k in ("reward_share", "kl_reward", "kl_cost")},
                           seed_packet_rate_hz=[float(r["packet_rate_hz"]) for r in rs],
                           seed_cvar=[float(r["constraint_statistic"]) for r in rs]))
+        if all("last_packet_rate_hz" in r for r in rs):  # learn.select_episodes: the last iterates beside them
+            table[-1].update(last_packet_rate_hz=float(np.mean([r["last_packet_rate_hz"] for r in rs])),
+                             last_cvar=float(np.mean([r["last_constraint_statistic"] for r in rs])),
+                             last_held=int(sum(bool(r["last_constraint_ok"]) for r in rs)),
+                             selected=int(sum(int(r["selected_episode"]) >= 0 for r in rs)))
     return table
 
 
@@ -179,6 +184,14 @@ def write_outputs(rows: list[dict], out: Path, note: str) -> None:
     lines += ["", "* over the second half of the updates, mean over seeds: the share of updates whose constraint "
               "statistic was within the learner's target (C-PPO's reward steps; the rest are cost steps), and the "
               "policy's mean approximate KL from its behaviour policy on each kind."]
+    chosen = [r for r in rows if "last_held" in r]
+    if chosen:  # learn.select_episodes: the output is a validated snapshot; the last iterates on the same episodes
+        lines += ["", "With a validated output policy (learn.select_episodes), the rows above are the chosen snapshots; "
+                  "the last iterates, evaluated on the same episodes:", "",
+                  "| loop | grid point | seeds with a snapshot | last iterate: packet rate (1/s) | CVaR of Q_c | held |",
+                  "|---|---|---|---|---|---|"]
+        lines += [f"| {r['loop']} | {r['point']} | {r['selected']}/{r['seeds']} | {r['last_packet_rate_hz']:.1f} | "
+                  f"{r['last_cvar']:.3f} | {r['last_held']}/{r['seeds']} |" for r in chosen]
     write_text_atomic(out / "sweep.md", "\n".join(lines) + "\n")
     try:
         from xsys_jax.plotting import _pyplot

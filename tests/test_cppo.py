@@ -94,6 +94,12 @@ def test_impossible_learner_configs_are_refused():
         load_config(None, ["learn.cvar_pool=0"])
     with pytest.raises(ConfigError, match="learn.cost_lr_scale = 0.0"):
         load_config(None, ["learn.cost_lr_scale=0"])
+    with pytest.raises(ConfigError, match="learn.select_every = 0"):
+        load_config(None, ["learn.select_every=0"])
+    with pytest.raises(ConfigError, match="learn.select_margin = 1.0"):
+        load_config(None, ["learn.select_margin=1"])
+    with pytest.raises(ConfigError, match="learn.select_confidence = 1.0"):
+        load_config(None, ["learn.select_confidence=1"])
 
 
 # --- the probe problem ---------------------------------------------------------------------------------
@@ -480,6 +486,21 @@ def tiny():
     return cfg, learner, pred
 
 
+def test_learners_differing_only_in_the_drivers_fields_share_their_programs(tiny):
+    """How long, how many seeds, how evaluated and selected: the compiled programs never read these, so a
+    learner that differs in them alone is equal (and reuses the compiled round); a network field is not."""
+    cfg, learner, _ = tiny
+    lc = cfg.learn
+    other = cfg.replace(learn=dataclasses.replace(lc, episodes=3 * lc.parallel_episodes, seeds=5, eval_episodes=7,
+                                                  select_episodes=2, select_every=3, select_margin=0.4, devices=1))
+    la, lb = cppo.make_learner(other)[0], cppo.make_learner(cfg)[0]
+    assert la == learner == lb and hash(la) == hash(learner)
+    assert cppo._round_program(la) is cppo._round_program(learner)
+    assert la.cfg.learn.episodes == 3 * lc.parallel_episodes  # the learner still carries its own config
+    wider = cppo.make_learner(cfg.replace(learn=dataclasses.replace(lc, hidden=lc.hidden + 1)))[0]
+    assert wider != learner and cppo._round_program(wider) is not cppo._round_program(learner)
+
+
 def test_recomputed_states_are_those_the_policy_acted_on(tiny):
     """collect() recomputes each decision's state after the rollout; the actions the scheduler sampled
     inside the rollout must be exactly what the policy gives on those states with the slot's key."""
@@ -571,6 +592,88 @@ def test_training_is_deterministic_and_logged(tiny, tmp_path):
     assert len(tc["episode"]) == 5 and rc.messages["/summary"][-1]["episodes"] == e_n
     np.testing.assert_array_equal(tc["packet_rate_hz"], ta["packet_rate_hz"][:5])
     assert (tmp_path / "c/cppo/seed1_policy.npz").exists()
+
+
+def _policy_leaves(path):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(cppo.load_policy(path)[0])]
+
+
+def test_statistic_spread_is_a_bootstrap_over_whole_episodes():
+    """The selection's upper bound: quantile - median of the statistic over resamples of whole episodes,
+    against a plain loop; zero where the episodes cannot differ; linear in the returns' scale."""
+    lcfg = LearnConfig()
+    rng = np.random.default_rng(0)
+    q = rng.gamma(2.0, 1.0, (6, 40)) * rng.uniform(0.5, 2.0, (6, 1))  # episodes of different severity
+    got = cppo.statistic_spread(lcfg, q, 0.9, np.random.default_rng(5), resamples=50, per_episode=40)
+    pick = np.random.default_rng(5).integers(0, 6, (50, 6))
+    boot = []
+    for row in pick:
+        x = np.sort(np.concatenate([q[i] for i in row]))[::-1]
+        boot.append(x[: int(np.ceil(0.05 * x.size))].mean())
+    assert got == pytest.approx(np.quantile(boot, 0.9) - np.median(boot), rel=1e-12)
+    assert got > 0.0
+    assert cppo.statistic_spread(lcfg, 2.0 * q, 0.9, np.random.default_rng(5), 50, 40) == pytest.approx(2.0 * got)
+    same = np.broadcast_to(q[:1], q.shape)
+    assert cppo.statistic_spread(lcfg, same, 0.9, np.random.default_rng(5), 50, 40) == 0.0
+    assert cppo.statistic_spread(lcfg, q, 0.0, np.random.default_rng(5)) == 0.0
+    assert cppo.statistic_spread(lcfg, q[:1], 0.9, np.random.default_rng(5)) == 0.0
+    # the mean constraint (WCVaR) bootstraps the mean; thinning keeps every k-th return of each episode
+    mean = cppo.statistic_spread(dataclasses.replace(lcfg, constraint="mean"), q, 0.9, np.random.default_rng(5), 50, 20)
+    b = [np.mean(q[row][:, ::2]) for row in pick]
+    assert mean == pytest.approx(max(0.0, np.quantile(b, 0.9) - np.median(b)), rel=1e-12)
+
+
+def test_validated_output_is_the_cheapest_snapshot_within_the_margin(tiny, tmp_path):
+    """learn.select_episodes: after every round each seed's policy is validated on fresh episodes; the output
+    is the snapshot of lowest validation packet rate among those within (1 - margin) of the budget: the very
+    policy a run stopped at that round ends with. Without a qualifying snapshot the output is the last iterate."""
+    cfg, *_ = tiny
+    lc = cfg.learn
+    sel = cfg.replace(learn=dataclasses.replace(lc, episodes=4 * lc.parallel_episodes, select_episodes=1,
+                                                select_margin=0.5, gamma_c=0.2))
+    res = cppo.train(sel, tmp_path / "sel", "cppo", progress=False)
+    budget = 0.2 / (1 - lc.gamma)
+    assert sorted(e["selected_episode"] > 0 for e in res["eval"]) == [True] * lc.seeds  # a loose budget: all qualify
+    for s in range(lc.seeds):
+        run = logs.read_run(tmp_path / f"sel/cppo/seed{s}.mcap")
+        v = run.table("/select")
+        np.testing.assert_array_equal(v["episode"], lc.parallel_episodes * np.arange(1, 5))
+        np.testing.assert_allclose(v["limit"], 0.5 * budget, rtol=1e-6)
+        np.testing.assert_array_equal(v["upper_bound"], v["statistic"])  # one validation episode: no spread
+        ok = v["upper_bound"] <= v["limit"]
+        best, chosen, picked = np.inf, [], -1  # the running choice, by hand
+        for k in range(4):
+            better = bool(ok[k] and v["packet_rate_hz"][k] < best)
+            chosen.append(better)
+            if better:
+                best, picked = v["packet_rate_hz"][k], int(v["episode"][k])
+        np.testing.assert_array_equal(v["chosen"], chosen)
+        summ = run.messages["/summary"][-1]
+        assert summ["selected_episode"] == picked == res["eval"][s]["selected_episode"]
+        for k in ("packet_rate_hz", "constraint_statistic", "constraint_ok"):
+            assert f"last_{k}" in summ
+        sel_pol = _policy_leaves(tmp_path / f"sel/cppo/seed{s}_policy.npz")
+        last_pol = _policy_leaves(tmp_path / f"sel/cppo/seed{s}_last_policy.npz")
+        if picked < 0:  # nothing qualified: the last iterate, evaluated alike
+            for a, b in zip(sel_pol, last_pol):
+                np.testing.assert_array_equal(a, b)
+            assert summ["packet_rate_hz"] == summ["last_packet_rate_hz"]
+            continue
+        # the chosen snapshot is what training stopped after `picked` episodes ends with
+        short = cfg.replace(learn=dataclasses.replace(lc, episodes=picked, gamma_c=0.2))
+        cppo.train(short, tmp_path / f"short{s}", "cppo", progress=False)
+        ref = _policy_leaves(tmp_path / f"short{s}/cppo/seed{s}_policy.npz")
+        for a, b in zip(sel_pol, ref):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    # an impossible margin leaves every seed its last iterate
+    none = sel.replace(learn=dataclasses.replace(sel.learn, select_margin=0.999))
+    res = cppo.train(none, tmp_path / "none", "cppo", progress=False)
+    for s in range(lc.seeds):
+        assert res["eval"][s]["selected_episode"] == -1
+        for a, b in zip(_policy_leaves(tmp_path / f"none/cppo/seed{s}_policy.npz"),
+                        _policy_leaves(tmp_path / f"none/cppo/seed{s}_last_policy.npz")):
+            np.testing.assert_array_equal(a, b)
+        assert res["eval"][s]["packet_rate_hz"] == res["eval"][s]["last_packet_rate_hz"]
 
 
 def test_policy_checkpoint_round_trip(tiny, tmp_path):

@@ -355,6 +355,23 @@ class LearnConfig(_Validated):
         wider batch costs the GPU little more per slot.
       episodes: episodes of experience per seed (the training length); a multiple of parallel_episodes.
       seeds: independent training runs, vmapped in one program.
+      select_episodes: CRPO's output rule (Xu et al. 2021 return an iterate drawn from those that met the
+        constraint, not the last one). With a positive count, after every ``select_every`` rounds each
+        seed's current policy is validated on this many fresh episodes (its CVaR of Q_c as the final
+        evaluation takes it), and the run's output is the validated policy of lowest packet rate whose
+        statistic was within ``(1 - select_margin)`` of the budget; the last iterate is still evaluated
+        and reported beside it (``last_*`` in the summary). A seed with no such snapshot outputs its last
+        iterate. 0: the last iterate (the paper's Algorithm 1). CRPO's switch oscillates about its target
+        and its per-update statistic is noisy, so the last iterate lands on either side of the budget.
+      select_every: rounds between two validations (the last round is always validated).
+      select_margin: a snapshot qualifies when its validation statistic's upper bound (below) is at most
+        ``(1 - margin)`` times the budget.
+      select_confidence: the upper bound is the statistic plus the spread of its bootstrap over the
+        validation episodes up to this quantile (``q_conf - median`` of 200 resamples of whole episodes);
+        0: the statistic itself. The cheapest snapshot whose few validation episodes happened to be mild
+        is otherwise the one picked: on the CPU one policy's CVaR of Q_c over 4 episodes of 10 s had a
+        standard deviation of 0.33 at a mean of 1.6 (10 draws), and picked by the point estimate with a
+        margin of 0.1, the chosen snapshots measured 1.1-1.8 on validation and 1.6-3.4 on fresh episodes.
       eval_episodes: evaluation episodes of the final policy per seed (cheap on a GPU, where they run side
         by side; each seed's CVaR of Q_c rests on these episodes' overlapping cost returns, and a single
         50 s episode's error CVaR varied by a factor of up to 2 between episodes of one policy on an H100).
@@ -412,6 +429,10 @@ class LearnConfig(_Validated):
     episodes: int = 800
     seeds: int = 10
     eval_episodes: int = 16
+    select_episodes: int = 0
+    select_every: int = 1
+    select_margin: float = 0.0
+    select_confidence: float = 0.9
     devices: int = 0
 
     def _validate(self) -> None:
@@ -444,6 +465,14 @@ class LearnConfig(_Validated):
                 self._fail(name, "must be at least 1")
         if self.eval_episodes < 0:
             self._fail("eval_episodes", "must be 0 or more")
+        if self.select_episodes < 0:
+            self._fail("select_episodes", "must be 0 (the last iterate) or more")
+        if self.select_every < 1:
+            self._fail("select_every", "must be at least 1 (rounds between validations)")
+        if not 0.0 <= self.select_margin < 1.0:
+            self._fail("select_margin", "must be in [0, 1)")
+        if not 0.0 <= self.select_confidence < 1.0:
+            self._fail("select_confidence", "must be in [0, 1) (0: the point estimate)")
         if self.devices < 0:
             self._fail("devices", "must be 0 (all visible) or more")
         if self.episodes % self.parallel_episodes:

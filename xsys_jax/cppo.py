@@ -310,18 +310,39 @@ class RoundCarry(NamedTuple):
     episodes: P.Carry
 
 
-@dataclasses.dataclass(frozen=True)
+# learn fields only the driver reads (how long, how many runs, how evaluated): learners that differ in
+# these alone compare equal, so that they share their compiled programs
+def _program_learn(lcfg: LearnConfig) -> LearnConfig:
+    """``lcfg`` with the fields only the driver reads set to fixed values."""
+    return dataclasses.replace(lcfg, episodes=lcfg.parallel_episodes, seeds=1, eval_episodes=0, select_episodes=0,
+                               select_every=1, select_margin=0.0, select_confidence=0.0, devices=0)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class Learner:
     """Everything static of a training run (hashable): the config, the pipeline, the policy's shape.
 
     Attributes: cfg; pipe (:class:`pipeline.Pipeline`, the policy as its scheduler); pcfg
-    (:class:`rl.PolicyConfig`); segment (slots per segment); backend (kinematics)."""
+    (:class:`rl.PolicyConfig`); segment (slots per segment); backend (kinematics). Two learners are equal
+    when they differ at most in the driver's fields (``episodes``, ``seeds``, evaluation, selection,
+    devices), which the compiled programs never read."""
 
     cfg: Config
     pipe: P.Pipeline
     pcfg: rl.PolicyConfig
     segment: int
     backend: str
+
+    def _key(self):
+        cfg = self.cfg
+        rest = tuple(getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "learn")
+        return (rest, _program_learn(cfg.learn), self.pipe, self.pcfg, self.segment, self.backend)
+
+    def __eq__(self, other):
+        return isinstance(other, Learner) and self._key() == other._key()
+
+    def __hash__(self):
+        return hash(self._key())
 
     @property
     def lcfg(self) -> LearnConfig:
@@ -359,7 +380,8 @@ def make_learner(cfg: Config) -> tuple[Learner, Any]:
                           f"(system.decide_every={scfg.decide_every})")
     predictor, pred_params = _cached_predictor(lcfg.predictor)
     backend = kinematics.default_backend() if cfg.kinematics_backend == "auto" else cfg.kinematics_backend
-    pipe = P.Pipeline.build(scfg, predictor=predictor, scheduler=policy_scheduler(lcfg, scfg), backend=backend)
+    pipe = P.Pipeline.build(scfg, predictor=predictor, scheduler=policy_scheduler(_program_learn(lcfg), scfg),
+                        backend=backend)
     return Learner(cfg, pipe, policy_config(lcfg, scfg), seg, backend), pred_params
 
 
@@ -819,7 +841,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
         states, hyper_s, seed_keys = sharding.shard_runs((states, hyper_s, seed_keys), mesh)
         eparams = sharding.replicate(eparams, mesh)
     round_fn = _round_program(learner)
-    traj_fn = jax.jit(jax.vmap(lambda k: _trajectories(cfg, k, e_n)))
+    traj_fn = _trajectory_program(cfg, e_n)
 
     gammas = np.asarray(hyper_s.gamma_c, float)
     hyper_host = _host(hyper_s)._asdict()
@@ -837,6 +859,8 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     history = []
     episodes_done = 0
     bar = Progress(lcfg.episodes, f"train {variant}", unit="ep") if progress else None
+    select = (Selection(learner, cfg, states.policy, eparams, hyper_s, seed_keys, budgets, e_n)
+              if lcfg.select_episodes else None)
     try:
         for r in range(rounds):
             keys = jax.vmap(lambda k: jax.random.fold_in(k, r))(seed_keys)
@@ -872,7 +896,12 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                 bar.update(e_n, pkt_s=row["packet_rate_hz"], err=row["mean_error"], cvar=row["cvar"],
                            limit=budget)
             episodes_done = (r + 1) * e_n
-            if time_limit_s is not None and r + 1 < rounds and time.perf_counter() - t0 > time_limit_s:
+            stop = time_limit_s is not None and r + 1 < rounds and time.perf_counter() - t0 > time_limit_s
+            if select is not None and ((r + 1) % lcfg.select_every == 0 or r + 1 == rounds or stop):
+                select.validate(r, states, writers)
+                for w in writers:
+                    w.flush()
+            if stop:
                 if bar is not None:
                     bar.close()
                     bar = None
@@ -882,13 +911,27 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
         if bar is not None:
             bar.close()
         train_s = time.perf_counter() - t0
+        last = states
+        if select is not None:  # the output is each seed's chosen snapshot; the last iterate is kept beside it
+            states = select.output(last)
         for s in range(n_seeds):  # the policies first: an evaluation cut short leaves them
+            meta = {"command": command, "variant": variant, "seed": seeds_of[s], "run": names[s]}
             pol = jax.tree_util.tree_map(lambda a: a[s], states.policy)
-            save_policy(out / f"{names[s]}_policy.npz", pol, cfg,
-                        {"command": command, "variant": variant, "seed": seeds_of[s], "run": names[s]})
+            if select is not None:
+                meta["selected_episode"] = int(select.episode[s])
+                save_policy(out / f"{names[s]}_last_policy.npz", jax.tree_util.tree_map(lambda a: a[s], last.policy),
+                            cfg, {k: v for k, v in meta.items() if k != "selected_episode"})
+            save_policy(out / f"{names[s]}_policy.npz", pol, cfg, meta)
         if progress:
             print(f"evaluating the final policies on {lcfg.eval_episodes} fresh episodes per run", file=sys.stderr)
         results = evaluate(learner, cfg, states, eparams, hyper_s, seed_keys, writers, budgets)
+        if select is not None and lcfg.eval_episodes:  # the last iterates on the same episodes
+            keys = jax.vmap(lambda k: jax.random.fold_in(k, 10**6))(seed_keys)
+            m, q_c = _rollout_fresh(learner, cfg, last, eparams, hyper_s, keys, lcfg.eval_episodes)
+            for s in range(n_seeds):
+                results[s].update({f"last_{k}": v for k, v in _seed_result(lcfg, m, q_c, s, budgets[s]).items()
+                                   if k != "constraint_budget"})
+                results[s]["selected_episode"] = int(select.episode[s])
         for s in range(n_seeds):
             writers[s].write("/summary", dict(train_wall_s=train_s, device=device, episodes=episodes_done,
                                               **results[s]))
@@ -905,27 +948,114 @@ def evaluate(learner: Learner, cfg: Config, states: TrainState, eparams, hyper_s
     a per-seed result (packet rate, mean error, slot CVaR, the constraint statistic against its budget)."""
     lcfg = cfg.learn
     n_ev = lcfg.eval_episodes
-    results = [dict() for _ in writers]
     if n_ev == 0:
-        return results
-    eval_fn = _eval_program(learner)
+        return [dict() for _ in writers]
     keys = jax.vmap(lambda k: jax.random.fold_in(k, 10**6))(seed_keys)
-    q = jax.jit(jax.vmap(lambda k: _trajectories(cfg, k, n_ev)))(keys)
-    m, q_c = _host(eval_fn(hyper_s, eparams, states, q))
+    m, q_c = _rollout_fresh(learner, cfg, states, eparams, hyper_s, keys, n_ev)
+    results = []
     for s, w in enumerate(writers):
         budget = float(budgets[s])
         for k in range(n_ev):
             w.write("/eval", dict(episode=k, packet_rate_hz=float(m.packet_rate_hz[s, k]),
                                   mean_error=float(m.mean_error[s, k]), cvar=float(m.error_cvar[s, k]),
                                   mean_horizon=m.mean_horizon[s].tolist()))
-        qc = q_c[s]
-        stat = float(rl.cvar_sorted(jnp.asarray(qc), lcfg.cvar_tail)) if lcfg.constraint == "cvar" else float(np.mean(qc))
-        results[s] = dict(packet_rate_hz=float(np.mean(m.packet_rate_hz[s])), mean_error=float(np.mean(m.mean_error[s])),
-                          error_cvar=float(np.mean(m.error_cvar[s])), constraint_statistic=stat,
-                          constraint_budget=float(budget), constraint_ok=bool(stat <= budget),
-                          p_cost_return_within_budget=float(np.mean(qc <= budget)))
-        w.write("/eval/cost_returns", dict(q_c=np.quantile(qc, np.linspace(0, 1, 201)).tolist(), budget=float(budget)))
+        results.append(_seed_result(lcfg, m, q_c, s, budget))
+        w.write("/eval/cost_returns", dict(q_c=np.quantile(q_c[s], np.linspace(0, 1, 201)).tolist(), budget=budget))
     return results
+
+
+def _rollout_fresh(learner: Learner, cfg: Config, states: TrainState, eparams, hyper_s, keys, n: int):
+    """``n`` episodes per seed drawn from ``keys [S]``, run by ``states``' policies without learning:
+    the round's metrics and every decision's cost return ``[S, ...]``, on the host."""
+    q = _trajectory_program(cfg, n)(keys)
+    return _host(_eval_program(learner)(hyper_s, eparams, states, q))
+
+
+_TRAJECTORY_PROGRAMS: dict = {}
+
+
+def _trajectory_program(cfg: Config, n: int):
+    """``keys [S] -> [S, n, T, 7]``: ``n`` episodes per seed, compiled once per count and the config's
+    system and trajectory sections (all that the episodes depend on)."""
+    key = (cfg.system, cfg.trajectory, n)
+    if key not in _TRAJECTORY_PROGRAMS:
+        if len(_TRAJECTORY_PROGRAMS) >= 16:
+            _TRAJECTORY_PROGRAMS.pop(next(iter(_TRAJECTORY_PROGRAMS)))
+        _TRAJECTORY_PROGRAMS[key] = jax.jit(jax.vmap(lambda k: _trajectories(cfg, k, n)))
+    return _TRAJECTORY_PROGRAMS[key]
+
+
+def _seed_result(lcfg: LearnConfig, m, q_c, s: int, budget: float) -> dict:
+    qc = q_c[s]
+    stat = float(rl.cvar_sorted(jnp.asarray(qc), lcfg.cvar_tail)) if lcfg.constraint == "cvar" else float(np.mean(qc))
+    return dict(packet_rate_hz=float(np.mean(m.packet_rate_hz[s])), mean_error=float(np.mean(m.mean_error[s])),
+                error_cvar=float(np.mean(m.error_cvar[s])), constraint_statistic=stat,
+                constraint_budget=float(budget), constraint_ok=bool(stat <= budget),
+                p_cost_return_within_budget=float(np.mean(qc <= budget)))
+
+
+def statistic_spread(lcfg: LearnConfig, q_c: np.ndarray, confidence: float, rng: np.random.Generator,
+                     resamples: int = 200, per_episode: int = 1000) -> float:
+    """How far the constraint statistic of cost returns ``q_c [episodes, K]`` may be above its estimate:
+    ``quantile_confidence - median`` of its bootstrap over whole episodes (0 for ``confidence`` 0 or a
+    single episode). Consecutive returns overlap, so each episode is thinned to ``per_episode`` of them."""
+    n = q_c.shape[0]
+    if confidence <= 0.0 or n < 2:
+        return 0.0
+    x = q_c[:, :: max(1, q_c.shape[1] // per_episode)]
+    picks = x[rng.integers(0, n, (resamples, n))].reshape(resamples, -1)  # [B, n K']
+    if lcfg.constraint == "cvar":
+        k = max(1, int(math.ceil(lcfg.cvar_tail * picks.shape[1] * (1.0 - 1e-6))))  # as rl.cvar_sorted
+        boot = -np.mean(np.partition(-picks, k - 1, axis=1)[:, :k], axis=1)
+    else:
+        boot = np.mean(picks, axis=1)
+    return float(max(0.0, np.quantile(boot, confidence) - np.median(boot)))
+
+
+class Selection:
+    """CRPO's output rule as ``learn.select_episodes`` configures it: each seed's best validated policy
+    so far (lowest packet rate among those whose validation statistic was within the margin)."""
+
+    def __init__(self, learner: Learner, cfg: Config, policy, eparams, hyper_s, seed_keys, budgets, e_n: int):
+        self.learner, self.cfg, self.eparams, self.hyper_s = learner, cfg, eparams, hyper_s
+        self.seed_keys, self.e_n = seed_keys, e_n
+        self.limits = np.asarray(budgets, float) * (1.0 - cfg.learn.select_margin)
+        self.policy = policy
+        self.rate = np.full(len(budgets), np.inf)
+        self.episode = np.full(len(budgets), -1, int)
+
+    def validate(self, r: int, states: TrainState, writers) -> None:
+        """Validate the policies after round ``r`` (``(r + 1) e_n`` episodes of experience); keep the better."""
+        lcfg = self.cfg.learn
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, 2 * 10**6 + r))(self.seed_keys)
+        m, q_c = _rollout_fresh(self.learner, self.cfg, states, self.eparams, self.hyper_s, keys, lcfg.select_episodes)
+        n_s = len(writers)
+        res = [_seed_result(lcfg, m, q_c, s, self.limits[s]) for s in range(n_s)]
+        rate = np.array([x["packet_rate_hz"] for x in res])
+        stat = np.array([x["constraint_statistic"] for x in res])
+        spread = np.array([statistic_spread(lcfg, q_c[s].reshape(lcfg.select_episodes, -1), lcfg.select_confidence,
+                                            np.random.default_rng([r, s])) for s in range(n_s)])
+        bound = stat + spread
+        better = (bound <= self.limits) & (rate < self.rate)
+        episode = (r + 1) * self.e_n
+        for s, w in enumerate(writers):
+            w.write("/select", dict(episode=episode, packet_rate_hz=res[s]["packet_rate_hz"],
+                                    mean_error=res[s]["mean_error"], statistic=float(stat[s]),
+                                    upper_bound=float(bound[s]), limit=float(self.limits[s]), chosen=bool(better[s])))
+        if better.any():
+            keep = jnp.asarray(better)
+            self.policy = jax.tree_util.tree_map(
+                lambda old, new: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), new, old), self.policy,
+                states.policy)
+            self.rate = np.where(better, rate, self.rate)
+            self.episode = np.where(better, episode, self.episode)
+
+    def output(self, states: TrainState) -> TrainState:
+        """The states with each seed's chosen policy (its last iterate where no snapshot qualified)."""
+        found = jnp.asarray(self.episode >= 0)
+        pol = jax.tree_util.tree_map(lambda sel, last: jnp.where(found.reshape((-1,) + (1,) * (last.ndim - 1)), sel, last),
+                                     self.policy, states.policy)
+        return states._replace(policy=pol)
 
 
 def cost_returns(errors: jax.Array, gamma: float, decide_every: int = 1, drop_tail: int = 0) -> jax.Array:
@@ -981,6 +1111,11 @@ def main_train(args, cfg: Config) -> int:
     if rates:
         print(f"  evaluation: {np.mean(rates):.1f} packets/s (seeds {min(rates):.1f}..{max(rates):.1f}), mean error "
               f"{np.mean(errs):.4f}, constraint held in {ok}/{len(rates)} seeds; training {res['train_wall_s']:.0f} s")
+    if rates and "last_packet_rate_hz" in res["eval"][0]:  # the output is a validated snapshot
+        n_sel = sum(r["selected_episode"] >= 0 for r in res["eval"])
+        ok_last = sum(r["last_constraint_ok"] for r in res["eval"])
+        print(f"  (validated snapshots in {n_sel}/{len(rates)} seeds; the last iterates: "
+              f"{np.mean([r['last_packet_rate_hz'] for r in res['eval']]):.1f} packets/s, held in {ok_last}/{len(rates)})")
     print(f"wrote {out / args.variant}/seed*.mcap\nwrote {fig}\nwrote {out / (args.variant + '_summary.json')}")
     return 0
 

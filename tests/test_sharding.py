@@ -43,6 +43,7 @@ def test_run_mesh_divides_the_runs():
         sharding.run_mesh(0)
 
 
+@pytest.mark.slow  # about a minute on two cores: a child process compiles the sharded and unsharded rounds
 def test_sharded_training_equals_unsharded_on_four_cpu_devices(tmp_path):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
                PYTHONPATH=f"{ROOT}{os.pathsep}{ROOT / 'tests'}")

@@ -363,6 +363,9 @@ class LearnConfig(_Validated):
         and reported beside it (``last_*`` in the summary). A seed with no such snapshot outputs its last
         iterate. 0: the last iterate (the paper's Algorithm 1). CRPO's switch oscillates about its target
         and its per-update statistic is noisy, so the last iterate lands on either side of the budget.
+        Measured on the CPU (8 seeds x 192 episodes of 10 s, results/cppo-cpu-checks/): 4-6 of 8 seeds
+        held against 1-4 for the last iterates of the same runs, but in one run 5 against 7: the cheapest
+        qualifying snapshot is partly a lucky draw of its validation episodes.
       select_every: rounds between two validations (the last round is always validated).
       select_margin: a snapshot qualifies when its validation statistic's upper bound (below) is at most
         ``(1 - margin)`` times the budget.

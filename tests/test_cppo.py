@@ -88,18 +88,14 @@ def test_impossible_learner_configs_are_refused():
         cppo.make_learner(load_config(None, ["learn.horizon_bins=600"]))
     with pytest.raises(ConfigError, match="multiple of parallel_episodes"):
         load_config(None, ["learn.episodes=10", "learn.parallel_episodes=4"])
-    with pytest.raises(ConfigError, match="algorithm"):
-        load_config(None, ["learn.algorithm=sac"])
-    with pytest.raises(ConfigError, match="learn.cvar_pool = 0"):
-        load_config(None, ["learn.cvar_pool=0"])
-    with pytest.raises(ConfigError, match="learn.cost_lr_scale = 0.0"):
-        load_config(None, ["learn.cost_lr_scale=0"])
-    with pytest.raises(ConfigError, match="learn.select_every = 0"):
-        load_config(None, ["learn.select_every=0"])
-    with pytest.raises(ConfigError, match="learn.select_margin = 1.0"):
-        load_config(None, ["learn.select_margin=1"])
-    with pytest.raises(ConfigError, match="learn.select_confidence = 1.0"):
-        load_config(None, ["learn.select_confidence=1"])
+    for override, message in (("learn.algorithm=sac", "algorithm"), ("learn.cvar_pool=0", "learn.cvar_pool = 0"),
+                              ("learn.cost_lr_scale=0", "learn.cost_lr_scale = 0.0"),
+                              ("learn.select_every=0", "learn.select_every = 0"),
+                              ("learn.select_margin=1", "learn.select_margin = 1.0"),
+                              ("learn.select_confidence=1", "learn.select_confidence = 1.0"),
+                              ("learn.select_episodes=-1", "learn.select_episodes = -1")):
+        with pytest.raises(ConfigError, match=message):
+            load_config(None, [override])
 
 
 # --- the probe problem ---------------------------------------------------------------------------------

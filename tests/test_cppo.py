@@ -93,7 +93,9 @@ def test_impossible_learner_configs_are_refused():
                               ("learn.select_every=0", "learn.select_every = 0"),
                               ("learn.select_margin=1", "learn.select_margin = 1.0"),
                               ("learn.select_confidence=1", "learn.select_confidence = 1.0"),
-                              ("learn.select_episodes=-1", "learn.select_episodes = -1")):
+                              ("learn.select_episodes=-1", "learn.select_episodes = -1"),
+                              ("learn.select_confirm=2", "needs select_episodes"),
+                              ("learn.select_confirm=-1", "learn.select_confirm = -1")):
         with pytest.raises(ConfigError, match=message):
             load_config(None, [override])
 
@@ -488,7 +490,8 @@ def test_learners_differing_only_in_the_drivers_fields_share_their_programs(tiny
     cfg, learner, _ = tiny
     lc = cfg.learn
     other = cfg.replace(learn=dataclasses.replace(lc, episodes=3 * lc.parallel_episodes, seeds=5, eval_episodes=7,
-                                                  select_episodes=2, select_every=3, select_margin=0.4, devices=1))
+                                                  select_episodes=2, select_every=3, select_margin=0.4,
+                                                  select_confirm=3, devices=1))
     la, lb = cppo.make_learner(other)[0], cppo.make_learner(cfg)[0]
     assert la == learner == lb and hash(la) == hash(learner)
     assert cppo._round_program(la) is cppo._round_program(learner)
@@ -670,6 +673,38 @@ def test_validated_output_is_the_cheapest_snapshot_within_the_margin(tiny, tmp_p
                         _policy_leaves(tmp_path / f"none/cppo/seed{s}_last_policy.npz")):
             np.testing.assert_array_equal(a, b)
         assert res["eval"][s]["packet_rate_hz"] == res["eval"][s]["last_packet_rate_hz"]
+
+
+def test_confirmed_output_is_the_cheapest_snapshot_passing_a_second_validation(tiny, tmp_path):
+    """learn.select_confirm: every snapshot within the limit on validation is a candidate; after training
+    the candidates are run again on fresh episodes, each seed's cheapest first, and the output is the first
+    that passes again (the last iterate where none does). Checked against the /select and /confirm logs."""
+    cfg, *_ = tiny
+    lc = cfg.learn
+    sel = cfg.replace(learn=dataclasses.replace(lc, episodes=4 * lc.parallel_episodes, select_episodes=1,
+                                                select_confirm=1, select_margin=0.5, gamma_c=0.072))
+    res = cppo.train(sel, tmp_path / "conf", "cppo", progress=False)
+    outcomes = []
+    for s in range(lc.seeds):
+        run = logs.read_run(tmp_path / f"conf/cppo/seed{s}.mcap")
+        v = run.table("/select")
+        np.testing.assert_array_equal(v["chosen"], v["upper_bound"] <= v["limit"])  # every qualifier kept
+        cand = sorted(zip(v["packet_rate_hz"][v["chosen"]], v["episode"][v["chosen"]]))
+        conf = run.messages.get("/confirm", [])
+        outcomes += [c["passed"] for c in conf]
+        # the tries: the candidates in order of validation packet rate, up to the first that passed
+        n_try = next((k + 1 for k, c in enumerate(conf) if c["passed"]), len(cand))
+        assert len(conf) == n_try
+        for c, (rate, ep) in zip(conf, cand):
+            assert c["episode"] == ep and c["validation_packet_rate_hz"] == pytest.approx(rate, rel=1e-12)
+            assert c["passed"] == (c["upper_bound"] <= c["limit"])
+        picked = conf[-1]["episode"] if conf and conf[-1]["passed"] else -1
+        assert res["eval"][s]["selected_episode"] == picked == run.messages["/summary"][-1]["selected_episode"]
+        sel_pol = _policy_leaves(tmp_path / f"conf/cppo/seed{s}_policy.npz")
+        last_pol = _policy_leaves(tmp_path / f"conf/cppo/seed{s}_last_policy.npz")
+        same = all(np.array_equal(a, b) for a, b in zip(sel_pol, last_pol))
+        assert same == (picked < 0 or picked == 4 * lc.parallel_episodes)
+    assert sorted(set(outcomes)) == [False, True]  # the budget is tight enough that a candidate fails
 
 
 def test_policy_checkpoint_round_trip(tiny, tmp_path):

@@ -375,6 +375,10 @@ class LearnConfig(_Validated):
         is otherwise the one picked: on the CPU one policy's CVaR of Q_c over 4 episodes of 10 s had a
         standard deviation of 0.33 at a mean of 1.6 (10 draws), and picked by the point estimate with a
         margin of 0.1, the chosen snapshots measured 1.1-1.8 on validation and 1.6-3.4 on fresh episodes.
+      select_confirm: the guard against that luck: with a positive count every qualifying snapshot is
+        kept, and after training each seed's, cheapest first, is validated again on this many fresh,
+        independent episodes until one's upper bound is again within the limit (a ``/confirm`` message
+        per try); a seed none of whose snapshots confirms outputs its last iterate. 0: no second validation.
       eval_episodes: evaluation episodes of the final policy per seed (cheap on a GPU, where they run side
         by side; each seed's CVaR of Q_c rests on these episodes' overlapping cost returns, and a single
         50 s episode's error CVaR varied by a factor of up to 2 between episodes of one policy on an H100).
@@ -436,6 +440,7 @@ class LearnConfig(_Validated):
     select_every: int = 1
     select_margin: float = 0.0
     select_confidence: float = 0.9
+    select_confirm: int = 0
     devices: int = 0
 
     def _validate(self) -> None:
@@ -476,6 +481,10 @@ class LearnConfig(_Validated):
             self._fail("select_margin", "must be in [0, 1)")
         if not 0.0 <= self.select_confidence < 1.0:
             self._fail("select_confidence", "must be in [0, 1) (0: the point estimate)")
+        if self.select_confirm < 0:
+            self._fail("select_confirm", "must be 0 (no second validation) or more")
+        if self.select_confirm and not self.select_episodes:
+            self._fail("select_confirm", "confirms validated snapshots: needs select_episodes > 0")
         if self.devices < 0:
             self._fail("devices", "must be 0 (all visible) or more")
         if self.episodes % self.parallel_episodes:

@@ -315,7 +315,8 @@ class RoundCarry(NamedTuple):
 def _program_learn(lcfg: LearnConfig) -> LearnConfig:
     """``lcfg`` with the fields only the driver reads set to fixed values."""
     return dataclasses.replace(lcfg, episodes=lcfg.parallel_episodes, seeds=1, eval_episodes=0, select_episodes=0,
-                               select_every=1, select_margin=0.0, select_confidence=0.0, devices=0)
+                               select_every=1, select_margin=0.0, select_confidence=0.0, select_confirm=0,
+                               devices=0)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -913,6 +914,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
         train_s = time.perf_counter() - t0
         last = states
         if select is not None:  # the output is each seed's chosen snapshot; the last iterate is kept beside it
+            select.confirm(last, writers)
             states = select.output(last)
         for s in range(n_seeds):  # the policies first: an evaluation cut short leaves them
             meta = {"command": command, "variant": variant, "seed": seeds_of[s], "run": names[s]}
@@ -1014,7 +1016,10 @@ def statistic_spread(lcfg: LearnConfig, q_c: np.ndarray, confidence: float, rng:
 
 class Selection:
     """CRPO's output rule as ``learn.select_episodes`` configures it: each seed's best validated policy
-    so far (lowest packet rate among those whose validation statistic was within the margin)."""
+    so far (lowest packet rate among those whose validation statistic was within the margin). With
+    ``select_confirm`` every qualifying snapshot is kept, and the output is the cheapest one that also
+    passes a second validation on as many independent episodes (the winner's curse of picking the
+    cheapest of many noisy validations)."""
 
     def __init__(self, learner: Learner, cfg: Config, policy, eparams, hyper_s, seed_keys, budgets, e_n: int):
         self.learner, self.cfg, self.eparams, self.hyper_s = learner, cfg, eparams, hyper_s
@@ -1023,25 +1028,36 @@ class Selection:
         self.policy = policy
         self.rate = np.full(len(budgets), np.inf)
         self.episode = np.full(len(budgets), -1, int)
+        self.snapshots: list[tuple[int, object, np.ndarray, np.ndarray]] = []  # (episode, policy, qualified, rate)
+
+    def _bounds(self, states: TrainState, salt: int, n: int, rng_seed: int):
+        """Per seed: the result over ``n`` fresh episodes (keys folded with ``salt``) and the upper bound."""
+        lcfg = self.cfg.learn
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, salt))(self.seed_keys)
+        m, q_c = _rollout_fresh(self.learner, self.cfg, states, self.eparams, self.hyper_s, keys, n)
+        res = [_seed_result(lcfg, m, q_c, s, self.limits[s]) for s in range(len(self.limits))]
+        stat = np.array([x["constraint_statistic"] for x in res])
+        spread = np.array([statistic_spread(lcfg, q_c[s].reshape(n, -1), lcfg.select_confidence,
+                                            np.random.default_rng([rng_seed, s])) for s in range(len(res))])
+        return res, stat, stat + spread
 
     def validate(self, r: int, states: TrainState, writers) -> None:
-        """Validate the policies after round ``r`` (``(r + 1) e_n`` episodes of experience); keep the better."""
+        """Validate the policies after round ``r`` (``(r + 1) e_n`` episodes of experience); keep the better
+        (with ``select_confirm``: keep every qualifying snapshot for :meth:`output` to confirm)."""
         lcfg = self.cfg.learn
-        keys = jax.vmap(lambda k: jax.random.fold_in(k, 2 * 10**6 + r))(self.seed_keys)
-        m, q_c = _rollout_fresh(self.learner, self.cfg, states, self.eparams, self.hyper_s, keys, lcfg.select_episodes)
-        n_s = len(writers)
-        res = [_seed_result(lcfg, m, q_c, s, self.limits[s]) for s in range(n_s)]
+        res, stat, bound = self._bounds(states, 2 * 10**6 + r, lcfg.select_episodes, r)
         rate = np.array([x["packet_rate_hz"] for x in res])
-        stat = np.array([x["constraint_statistic"] for x in res])
-        spread = np.array([statistic_spread(lcfg, q_c[s].reshape(lcfg.select_episodes, -1), lcfg.select_confidence,
-                                            np.random.default_rng([r, s])) for s in range(n_s)])
-        bound = stat + spread
-        better = (bound <= self.limits) & (rate < self.rate)
+        ok = bound <= self.limits
+        better = ok if lcfg.select_confirm else ok & (rate < self.rate)
         episode = (r + 1) * self.e_n
         for s, w in enumerate(writers):
             w.write("/select", dict(episode=episode, packet_rate_hz=res[s]["packet_rate_hz"],
                                     mean_error=res[s]["mean_error"], statistic=float(stat[s]),
                                     upper_bound=float(bound[s]), limit=float(self.limits[s]), chosen=bool(better[s])))
+        if lcfg.select_confirm:
+            if ok.any():
+                self.snapshots.append((episode, states.policy, ok, rate))
+            return
         if better.any():
             keep = jnp.asarray(better)
             self.policy = jax.tree_util.tree_map(
@@ -1049,6 +1065,43 @@ class Selection:
                 states.policy)
             self.rate = np.where(better, rate, self.rate)
             self.episode = np.where(better, episode, self.episode)
+
+    def confirm(self, states: TrainState, writers) -> None:
+        """``select_confirm``: each seed's qualifying snapshots, cheapest (on validation) first, are run on
+        fresh, independent episodes until one's upper bound is again within the limit; ``/confirm`` logs
+        every try. A seed none of whose snapshots confirms keeps its last iterate."""
+        lcfg = self.cfg.learn
+        if not lcfg.select_confirm or not self.snapshots:
+            return
+        n_s = len(self.limits)
+        rates = np.stack([np.where(q, r, np.inf) for _, _, q, r in self.snapshots])  # [N, S]
+        order = np.argsort(rates, axis=0, kind="stable")  # each seed's candidates, cheapest first
+        tries = np.zeros(n_s, int)
+        stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[p for _, p, _, _ in self.snapshots])
+        for j in range(len(self.snapshots)):
+            idx = order[np.minimum(tries, len(self.snapshots) - 1), np.arange(n_s)]
+            pending = (self.episode < 0) & np.isfinite(rates[idx, np.arange(n_s)])
+            if not pending.any():
+                break
+            pol = jax.tree_util.tree_map(lambda a: a[jnp.asarray(idx), jnp.arange(n_s)], stacked)
+            res, stat, bound = self._bounds(states._replace(policy=pol), 3 * 10**6 + j, lcfg.select_confirm,
+                                            10**6 + j)
+            passed = pending & (bound <= self.limits)
+            for s in np.flatnonzero(pending):
+                writers[s].write("/confirm", dict(episode=int(self.snapshots[idx[s]][0]),
+                                                  validation_packet_rate_hz=float(rates[idx[s], s]),
+                                                  packet_rate_hz=res[s]["packet_rate_hz"],
+                                                  mean_error=res[s]["mean_error"], statistic=float(stat[s]),
+                                                  upper_bound=float(bound[s]), limit=float(self.limits[s]),
+                                                  passed=bool(passed[s])))
+            if passed.any():
+                keep = jnp.asarray(passed)
+                self.policy = jax.tree_util.tree_map(
+                    lambda old, new: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
+                    self.policy, pol)
+                self.rate = np.where(passed, rates[idx, np.arange(n_s)], self.rate)
+                self.episode = np.where(passed, [self.snapshots[i][0] for i in idx], self.episode)
+            tries = tries + pending
 
     def output(self, states: TrainState) -> TrainState:
         """The states with each seed's chosen policy (its last iterate where no snapshot qualified)."""

@@ -914,6 +914,9 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
         train_s = time.perf_counter() - t0
         last = states
         if select is not None:  # the output is each seed's chosen snapshot; the last iterate is kept beside it
+            if progress and lcfg.select_confirm and select.snapshots:
+                print(f"confirming the validated snapshots on {lcfg.select_confirm} fresh episodes per try, "
+                      "each run's cheapest first", file=sys.stderr)
             select.confirm(last, writers)
             states = select.output(last)
         for s in range(n_seeds):  # the policies first: an evaluation cut short leaves them

@@ -379,8 +379,9 @@ class LearnConfig(_Validated):
         kept, and after training each seed's, cheapest first, is validated again on this many fresh,
         independent episodes until one's upper bound is again within the limit (a ``/confirm`` message
         per try); a seed none of whose snapshots confirms outputs its last iterate. 0: no second validation.
-        On the CPU (the pool of 10 and target_kl 0.001; 3 x 8 seeds x 192 episodes of 10 s) the confirmed
-        outputs held 23/24 seeds, against 16/24 for validation alone and 15/24 for the last iterates.
+        On the CPU (the pool of 10 and target_kl 0.001; 4 x 8 seeds x 192 episodes of 10 s) the confirmed
+        outputs held 31/32 seeds and the last iterates 17/32; in the 24 where it was measured, validation
+        alone held 16.
       eval_episodes: evaluation episodes of the final policy per seed (cheap on a GPU, where they run side
         by side; each seed's CVaR of Q_c rests on these episodes' overlapping cost returns, and a single
         50 s episode's error CVaR varied by a factor of up to 2 between episodes of one policy on an H100).

@@ -155,3 +155,27 @@ def test_sweep_slices_partition_the_runs(tmp_path, monkeypatch):
         sw.parse_slice("2")
     with pytest.raises(sw.GridError, match="0 <= K < N"):
         sw.parse_slice("3/3")
+
+
+def test_every_shipped_grid_and_config_file_is_valid():
+    """The grid files under experiments/ and results/ and the config presets load, and each grid's overrides
+    and looped values make a valid config (a typo there would otherwise surface only when a run starts)."""
+    from xsys_jax.config import Config, apply_overrides, load_config
+
+    sw = load("sweep")
+    files = sorted((ROOT / "experiments").glob("*.toml")) + sorted((ROOT / "results").glob("*/*.toml"))
+    grids = 0
+    for path in files:
+        text = path.read_text()
+        if "[vmapped]" in text or "[looped]" in text or "variant" in text:
+            grid = sw.read_grid(path)
+            base = apply_overrides(Config(), grid.get("config", {}).get("overrides", []))
+            for k, values in grid.get("looped", {}).items():
+                for v in values:
+                    assert getattr(base.replace(learn={k: v}).learn, k) == v, path
+            grids += 1
+        else:
+            load_config(path)
+    assert grids >= 10
+    held = load_config(ROOT / "experiments" / "cppo-held.toml").learn
+    assert (held.cvar_pool, held.target_kl, held.select_episodes, held.select_confirm) == (25, 0.001, 8, 8)

@@ -1017,6 +1017,12 @@ def statistic_spread(lcfg: LearnConfig, q_c: np.ndarray, confidence: float, rng:
     return float(max(0.0, np.quantile(boot, confidence) - np.median(boot)))
 
 
+def _where_runs(mask, new, old):
+    """Per run (the leading axis of every leaf): ``new`` where ``mask``, else ``old``."""
+    keep = jnp.asarray(mask)
+    return jax.tree_util.tree_map(lambda n, o: jnp.where(keep.reshape((-1,) + (1,) * (n.ndim - 1)), n, o), new, old)
+
+
 class Selection:
     """CRPO's output rule as ``learn.select_episodes`` configures it: each seed's best validated policy
     so far (lowest packet rate among those whose validation statistic was within the margin). With
@@ -1046,7 +1052,7 @@ class Selection:
 
     def validate(self, r: int, states: TrainState, writers) -> None:
         """Validate the policies after round ``r`` (``(r + 1) e_n`` episodes of experience); keep the better
-        (with ``select_confirm``: keep every qualifying snapshot for :meth:`output` to confirm)."""
+        (with ``select_confirm``: keep every qualifying snapshot for :meth:`confirm`)."""
         lcfg = self.cfg.learn
         res, stat, bound = self._bounds(states, 2 * 10**6 + r, lcfg.select_episodes, r)
         rate = np.array([x["packet_rate_hz"] for x in res])
@@ -1062,10 +1068,7 @@ class Selection:
                 self.snapshots.append((episode, states.policy, ok, rate))
             return
         if better.any():
-            keep = jnp.asarray(better)
-            self.policy = jax.tree_util.tree_map(
-                lambda old, new: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), new, old), self.policy,
-                states.policy)
+            self.policy = _where_runs(better, states.policy, self.policy)
             self.rate = np.where(better, rate, self.rate)
             self.episode = np.where(better, episode, self.episode)
 
@@ -1098,10 +1101,7 @@ class Selection:
                                                   upper_bound=float(bound[s]), limit=float(self.limits[s]),
                                                   passed=bool(passed[s])))
             if passed.any():
-                keep = jnp.asarray(passed)
-                self.policy = jax.tree_util.tree_map(
-                    lambda old, new: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
-                    self.policy, pol)
+                self.policy = _where_runs(passed, pol, self.policy)
                 self.rate = np.where(passed, rates[idx, np.arange(n_s)], self.rate)
                 self.episode = np.where(passed, [self.snapshots[i][0] for i in idx], self.episode)
             tries = tries + pending

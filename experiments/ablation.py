@@ -3,6 +3,7 @@
     python experiments/ablation.py                       # CPU-sized: 2 seeds, 5 s episodes, 64 episodes
     python experiments/ablation.py --scale paper         # GPU: 10 seeds x 800 episodes of 50 s
     python experiments/ablation.py --variants cppo wjm --seeds 3 learn.gamma_c=0.03
+    python experiments/ablation.py --scale paper --config experiments/cppo-held.toml   # every variant on a preset
 
 Each variant is one program vmapped over its seeds (``python -m xsys_jax train --variant ...``); every
 seed writes its own MCAP (``OUT/<variant>/seed<k>.mcap``). A variant whose summary exists is skipped on a
@@ -26,7 +27,7 @@ import numpy as np  # noqa: E402
 
 from xsys_jax import logs  # noqa: E402
 from xsys_jax.fileio import write_text_atomic  # noqa: E402
-from xsys_jax.config import ConfigError, apply_overrides, Config  # noqa: E402
+from xsys_jax.config import ConfigError, load_config  # noqa: E402
 
 VARIANTS = ["cppo", "w2b", "wjm", "wcvar", "wdk", "ppo_lagrangian", "ppo"]
 SCALES = {
@@ -57,12 +58,20 @@ def mean_ci(values) -> tuple[float, float]:
     return float(v.mean()), float(t95(v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
 
 
-def end_values(runs: dict) -> dict:
+def end_values(runs: dict, prefix: str = "") -> dict:
     """Per variant: the evaluation of the final policy of each seed (``/summary``) -> means and CIs. Runs
     stopped before their evaluation fall back to the last training round (``/train/episodes``; marked
-    ``source = "training"``: the episodes the policy was trained on, its CVaR the update's estimate)."""
+    ``source = "training"``: the episodes the policy was trained on, its CVaR the update's estimate).
+    ``prefix="last_"``: the last iterates of runs whose output was a validated snapshot (``{}`` if none)."""
     rows = [r.messages["/summary"][-1] for r in runs.values() if r.messages.get("/summary")]
     source = "evaluation"
+    if prefix:
+        if not rows or not all(prefix + "packet_rate_hz" in r for r in rows):
+            return {}
+        rows = [dict(r, **{k[len(prefix):]: v for k, v in r.items() if k.startswith(prefix)}) for r in rows]
+        source = "evaluation, last iterate"
+    elif rows and all("last_packet_rate_hz" in r for r in rows):
+        source = "evaluation, validated output"
     if not rows:
         rows = [_from_training(r) for r in runs.values() if r.messages.get("/train/episodes")]
         source = "training"
@@ -111,8 +120,8 @@ def table(groups: dict, path: Path, note: str) -> None:
              "training (s) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     fmt = lambda mc, f: f"{mc[0]:{f}} +- {mc[1]:{f}}"  # noqa: E731
-    for name, runs in groups.items():
-        e = end_values(runs)
+    for (name, runs), prefix in ((g, p) for g in groups.items() for p in ("", "last_")):
+        e = end_values(runs, prefix)
         if not e:
             continue
         lines.append(f"| {name} | {e['seeds']} | {e['episodes']} | {e['source']} | {fmt(e['packet_rate_hz'], '.1f')} | {fmt(e['mean_error'], '.4f')} | "
@@ -127,14 +136,27 @@ def table(groups: dict, path: Path, note: str) -> None:
     write_text_atomic(path, "\n".join(lines) + "\n")
 
 
+def child_command(args, out: Path) -> list[str]:
+    """The command line of one ``--jobs`` child process (its ``--variants`` appended by the caller)."""
+    base = [sys.executable, str(Path(__file__).resolve()), *args.overrides, "--scale", args.scale, "--out", str(out),
+            "--no-report"]
+    if args.config is not None:
+        base += ["--config", str(args.config)]
+    return base
+
+
+def ablation_config(args):
+    """The base config of every variant: ``--config`` (a TOML file), then the scale, then the overrides."""
+    return load_config(args.config, SCALES[args.scale] + list(args.overrides))
+
+
 def run_in_processes(variants: list[str], args, out: Path) -> list[str]:
     """Train ``variants`` ``args.jobs`` at a time, each in its own process of this script; returns the
     variants whose process failed."""
     import subprocess
 
     out.mkdir(parents=True, exist_ok=True)
-    base = [sys.executable, str(Path(__file__).resolve()), *args.overrides, "--scale", args.scale, "--out", str(out),
-            "--no-report"]
+    base = child_command(args, out)
     if args.seeds is not None:
         base += ["--seeds", str(args.seeds)]
     if args.time_limit is not None:
@@ -159,10 +181,13 @@ def run_in_processes(variants: list[str], args, out: Path) -> list[str]:
     return failed
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("overrides", nargs="*", metavar="key=value")
     parser.add_argument("--scale", choices=list(SCALES), default="cpu")
+    parser.add_argument("--config", default=None,
+                        help="a TOML config applied to every variant before the scale and the overrides, "
+                             "e.g. experiments/cppo-held.toml")
     parser.add_argument("--seeds", type=int, default=None, help="seeds per variant (default: the scale's)")
     parser.add_argument("--variants", nargs="+", default=VARIANTS)
     parser.add_argument("--out", default="results/ablation")
@@ -175,7 +200,11 @@ def main(argv=None) -> int:
                              "OUT/<variant>.log. On one H100 four at once made no more episodes/s in total than one "
                              "alone (results/bench/ablation-jobs-gpu.json): it pays only where processes do not share one GPU")
     parser.add_argument("--no-report", action="store_true", help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
     from xsys_jax import cppo
 
     unknown = [v for v in args.variants if v not in cppo.VARIANTS]
@@ -183,7 +212,7 @@ def main(argv=None) -> int:
         print(f"error: unknown variants {unknown}; known: {', '.join(cppo.VARIANTS)}", file=sys.stderr)
         return 2
     try:
-        cfg = apply_overrides(Config(), SCALES[args.scale] + list(args.overrides))
+        cfg = ablation_config(args)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

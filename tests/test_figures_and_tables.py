@@ -26,7 +26,7 @@ def test_ccdf_and_local_rate_hand_worked():
     np.testing.assert_allclose(rate[:, 1], 0.0)
 
 
-def _fake_training_run(path, seed, n=5, budget=2.0, summary=True):
+def _fake_training_run(path, seed, n=5, budget=2.0, summary=True, last=False):
     with logs.RunWriter(path, config={"seed": seed}, metadata={"device": "test-device"}) as w:
         for k in range(n):
             w.write("/train/episodes", dict(episode=(k + 1) * 4, packet_rate_hz=100.0 - 10 * k + seed,
@@ -38,7 +38,10 @@ def _fake_training_run(path, seed, n=5, budget=2.0, summary=True):
             w.write("/summary", dict(train_wall_s=5.0, device="test-device", episodes=4 * n, packet_rate_hz=50.0 + seed,
                                      mean_error=0.01 + 0.002 * seed, error_cvar=0.04, constraint_statistic=1.9 + 0.1 * seed,
                                      constraint_budget=budget, constraint_ok=1.9 + 0.1 * seed <= budget,
-                                     p_cost_return_within_budget=0.97))
+                                     p_cost_return_within_budget=0.97,
+                                     **(dict(last_packet_rate_hz=80.0 + 2 * seed, last_mean_error=0.02, last_error_cvar=0.06,
+                                             last_constraint_statistic=2.5, last_constraint_ok=seed == 0,
+                                             last_p_cost_return_within_budget=0.9, selected_episode=8) if last else {})))
 
 
 def test_training_curves_and_seed_curves_from_logs(tmp_path):
@@ -76,6 +79,35 @@ def test_ablation_end_values_confidence_intervals_and_resume(tmp_path, capsys):
     assert "| wjm | 2 | 20 | training |" in table
     assert (tmp_path / "ablation.png").stat().st_size > 20_000
     assert ab.main(["--out", str(tmp_path), "--variants", "nope"]) == 2
+    # a validated output: its evaluation, then the last iterate's on the same episodes as a second row
+    for s in range(2):
+        _fake_training_run(tmp_path / "sel" / f"seed{s}.mcap", s, last=True)
+    assert ab.end_values(logs.read_runs(tmp_path / "cppo", "seed*.mcap"), "last_") == {}
+    e3 = ab.end_values(logs.read_runs(tmp_path / "sel", "seed*.mcap"), "last_")
+    assert e3["packet_rate_hz"][0] == pytest.approx(81.0) and e3["constraint_ok"] == 1
+    assert e3["source"] == "evaluation, last iterate" and e3["constraint_budget"] == 2.0
+    ab.table({"sel": logs.read_runs(tmp_path / "sel", "seed*.mcap")}, tmp_path / "sel.md", "note")
+    md = (tmp_path / "sel.md").read_text()
+    assert "| sel | 2 | 20 | evaluation, validated output | 50.5 +- " in md
+    assert "| sel | 2 | 20 | evaluation, last iterate | 81.0 +- " in md and "| 1/2 |" in md
+
+
+def test_ablation_config_file_applies_to_every_variant_and_child(tmp_path, capsys):
+    ab = load("ablation")
+    preset = ROOT / "experiments" / "cppo-held.toml"
+    args = ab.build_parser().parse_args(["--scale", "paper", "--config", str(preset), "learn.select_confirm=4"])
+    cfg = ab.ablation_config(args)
+    # the file, then the scale, then the overrides (the last word wins)
+    assert cfg.learn.cvar_pool == 25 and cfg.learn.target_kl == pytest.approx(0.001)
+    assert cfg.learn.select_episodes == 8 and cfg.learn.select_confirm == 4 and cfg.learn.predictor == "linear"
+    child = ab.child_command(args, tmp_path)
+    assert child[child.index("--config") + 1] == str(preset) and "learn.select_confirm=4" in child
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[learn]\ncvar_pool = 0\n")
+    assert ab.main(["--config", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.toml" in err and "cvar_pool" in err
+    assert not (tmp_path / "o").exists()
 
 
 def test_sweep_grid_validation_and_summary(tmp_path):

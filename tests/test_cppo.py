@@ -681,8 +681,10 @@ def test_confirmed_output_is_the_cheapest_snapshot_passing_a_second_validation(t
     that passes again (the last iterate where none does). Checked against the /select and /confirm logs."""
     cfg, *_ = tiny
     lc = cfg.learn
+    # gamma_c as in the test above (the same compiled programs); the limit 0.18 x budget is tight enough
+    # that one seed's only candidate fails its second validation (3.75 against 3.6) and the other's passes
     sel = cfg.replace(learn=dataclasses.replace(lc, episodes=4 * lc.parallel_episodes, select_episodes=1,
-                                                select_confirm=1, select_margin=0.5, gamma_c=0.072))
+                                                select_confirm=1, select_margin=0.82, gamma_c=0.2))
     res = cppo.train(sel, tmp_path / "conf", "cppo", progress=False)
     outcomes = []
     for s in range(lc.seeds):

@@ -157,6 +157,30 @@ def test_constraint_statistic_is_taken_over_monte_carlo_cost_returns():
     assert abs(got["lambda", 0.0] - ret.mean()) > 1e-3
 
 
+def test_an_update_reads_the_hyperparameters_from_hyper_alone():
+    """Learners that differ only in the Hyper fields share their compiled programs, which is right only if
+    the update never reads those fields from the config: with one Hyper, an update under a config whose
+    Hyper fields are all off their defaults is bit-identical to one under the config with them reset."""
+    pcfg = rl.PolicyConfig(state_dim=1, num_joints=1, num_bins=4, hidden=(16, 16), branch_hidden=16)
+    seg = _probe_segment(pcfg, cppo.init_policy(jax.random.key(2), pcfg, rl.MinMax(jnp.zeros(1), jnp.ones(1)), 0.5),
+                         jax.random.key(3), e=4, l=32)
+    for algorithm in ("cppo", "lagrangian"):
+        lcfg = LearnConfig(gamma=0.9, algorithm=algorithm, cvar_steps=2, horizon_bins=4, hidden=16, minibatch=64,
+                           minibatches=2, update_epochs=2, gamma_c=0.07, cvar_step_size=0.01, lr_actor=1e-3,
+                           lr_reward_critic=2e-3, lr_cost_critic=5e-4, entropy_coef=0.02, lagrange_lr=0.1,
+                           cvar_smoothing=0.5, horizon_entropy_coef=0.03, target_kl=0.02, horizon_lr_scale=0.5,
+                           constraint_margin=0.1, cost_lr_scale=2.0)
+        program = cppo._program_learn(lcfg)
+        assert all(getattr(program, f) != getattr(lcfg, f) for f in cppo.HYPER_FIELDS)
+        hyper = cppo.Hyper.of(lcfg)
+        st = _probe_state(lcfg, pcfg, jax.random.key(4))
+        a = cppo.update_step(lcfg, pcfg, hyper, st, seg)
+        b = cppo.update_step(program, pcfg, hyper, st, seg)
+        raw = lambda x: jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x  # noqa: E731
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+            np.testing.assert_array_equal(np.asarray(raw(x)), np.asarray(raw(y)))
+
+
 @pytest.mark.parametrize("algorithm", ["cppo", "lagrangian"])
 def test_reward_steps_leave_the_horizon_branch_alone(algorithm):
     """The reward does not depend on the horizons, so with ``reward_ratio_sends_only`` a reward step (the
@@ -485,13 +509,15 @@ def tiny():
 
 
 def test_learners_differing_only_in_the_drivers_fields_share_their_programs(tiny):
-    """How long, how many seeds, how evaluated and selected: the compiled programs never read these, so a
-    learner that differs in them alone is equal (and reuses the compiled round); a network field is not."""
+    """How long, how many seeds, how evaluated and selected, and the Hyper fields (array arguments): the
+    compiled programs never read these from the config, so a learner that differs in them alone is equal
+    (and reuses the compiled round); a network field is not."""
     cfg, learner, _ = tiny
     lc = cfg.learn
     other = cfg.replace(learn=dataclasses.replace(lc, episodes=3 * lc.parallel_episodes, seeds=5, eval_episodes=7,
                                                   select_episodes=2, select_every=3, select_margin=0.4,
-                                                  select_confirm=3, devices=1))
+                                                  select_confirm=3, devices=1, gamma_c=2 * lc.gamma_c,
+                                                  lr_actor=2 * lc.lr_actor, target_kl=0.01))
     la, lb = cppo.make_learner(other)[0], cppo.make_learner(cfg)[0]
     assert la == learner == lb and hash(la) == hash(learner)
     assert cppo._round_program(la) is cppo._round_program(learner)

@@ -310,13 +310,21 @@ class RoundCarry(NamedTuple):
     episodes: P.Carry
 
 
-# learn fields only the driver reads (how long, how many runs, how evaluated): learners that differ in
-# these alone compare equal, so that they share their compiled programs
+# the learn fields that reach the compiled programs only as :class:`Hyper` array leaves
+_LEARN_DEFAULTS = LearnConfig()
+HYPER_FIELDS = ("gamma_c", "cvar_step_size", "lr_actor", "lr_reward_critic", "lr_cost_critic", "entropy_coef",
+                "lagrange_lr", "cvar_smoothing", "horizon_entropy_coef", "target_kl", "horizon_lr_scale",
+                "constraint_margin", "cost_lr_scale")
+
+
+# learn fields only the driver reads (how long, how many runs, how evaluated) and those passed as Hyper
+# leaves: learners that differ in these alone compare equal, so that they share their compiled programs
 def _program_learn(lcfg: LearnConfig) -> LearnConfig:
-    """``lcfg`` with the fields only the driver reads set to fixed values."""
+    """``lcfg`` with the fields only the driver reads, and the :data:`HYPER_FIELDS`, set to fixed values."""
+    fixed = {f: getattr(_LEARN_DEFAULTS, f) for f in HYPER_FIELDS}
     return dataclasses.replace(lcfg, episodes=lcfg.parallel_episodes, seeds=1, eval_episodes=0, select_episodes=0,
                                select_every=1, select_margin=0.0, select_confidence=0.0, select_confirm=0,
-                               devices=0)
+                               devices=0, **fixed)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

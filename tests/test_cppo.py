@@ -164,9 +164,10 @@ def test_an_update_reads_the_hyperparameters_from_hyper_alone():
     pcfg = rl.PolicyConfig(state_dim=1, num_joints=1, num_bins=4, hidden=(16, 16), branch_hidden=16)
     seg = _probe_segment(pcfg, cppo.init_policy(jax.random.key(2), pcfg, rl.MinMax(jnp.zeros(1), jnp.ones(1)), 0.5),
                          jax.random.key(3), e=4, l=32)
+    step = jax.jit(cppo.update_step, static_argnums=(0, 1))
     for algorithm in ("cppo", "lagrangian"):
-        lcfg = LearnConfig(gamma=0.9, algorithm=algorithm, cvar_steps=2, horizon_bins=4, hidden=16, minibatch=64,
-                           minibatches=2, update_epochs=2, gamma_c=0.07, cvar_step_size=0.01, lr_actor=1e-3,
+        lcfg = LearnConfig(gamma=0.9, algorithm=algorithm, cvar_steps=2, horizon_bins=4, hidden=16, minibatch=128,
+                           minibatches=1, update_epochs=2, gamma_c=0.07, cvar_step_size=0.01, lr_actor=1e-3,
                            lr_reward_critic=2e-3, lr_cost_critic=5e-4, entropy_coef=0.02, lagrange_lr=0.1,
                            cvar_smoothing=0.5, horizon_entropy_coef=0.03, target_kl=0.02, horizon_lr_scale=0.5,
                            constraint_margin=0.1, cost_lr_scale=2.0)
@@ -174,8 +175,8 @@ def test_an_update_reads_the_hyperparameters_from_hyper_alone():
         assert all(getattr(program, f) != getattr(lcfg, f) for f in cppo.HYPER_FIELDS)
         hyper = cppo.Hyper.of(lcfg)
         st = _probe_state(lcfg, pcfg, jax.random.key(4))
-        a = cppo.update_step(lcfg, pcfg, hyper, st, seg)
-        b = cppo.update_step(program, pcfg, hyper, st, seg)
+        a = step(lcfg, pcfg, hyper, st, seg)
+        b = step(program, pcfg, hyper, st, seg)
         raw = lambda x: jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x  # noqa: E731
         for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
             np.testing.assert_array_equal(np.asarray(raw(x)), np.asarray(raw(y)))
@@ -543,8 +544,9 @@ def test_recomputed_states_are_those_the_policy_acted_on(tiny):
     keys = jax.random.split(jax.random.key(5), 2)
     carry = jax.vmap(lambda qe: P.init_carry(learner.pipe, ep, qe[0]))(q)
     start = jnp.asarray(learner.segment, jnp.int32)
+    step = jax.jit(lambda c, s: cppo.collect(learner, st.policy, ep, keys, q, c, s))  # one compile, two segments
     for j in range(2):  # two segments, so the scheduler state carries across a segment boundary
-        carry, seg, out = jax.jit(lambda c, s: cppo.collect(learner, st.policy, ep, keys, q, c, s))(carry, start * j)
+        carry, seg, out = step(carry, start * j)
     t = j * learner.segment + np.arange(learner.segment)
     pol_keys = jax.vmap(lambda k: jax.vmap(lambda tt: network.noise(k, tt, 5).key)(jnp.asarray(t)))(keys)
     send_l, hor_l = rl.policy_apply(st.policy.net, learner.pcfg, seg.states)

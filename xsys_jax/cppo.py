@@ -334,7 +334,7 @@ class Learner:
     Attributes: cfg; pipe (:class:`pipeline.Pipeline`, the policy as its scheduler); pcfg
     (:class:`rl.PolicyConfig`); segment (slots per segment); backend (kinematics). Two learners are equal
     when they differ at most in the driver's fields (``episodes``, ``seeds``, evaluation, selection,
-    devices), which the compiled programs never read."""
+    devices) and the :data:`HYPER_FIELDS`, which the compiled programs never read from the config."""
 
     cfg: Config
     pipe: P.Pipeline

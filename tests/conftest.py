@@ -5,8 +5,8 @@ import os
 os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # The suite's programs are small and compiled once each, so LLVM's time dominates: optimisation level 1
-# halves it (a tiny C-PPO training: 92 s of compilation -> 45 s) and leaves the programs' results and
-# their run time at these sizes as they are. Level 0 is not used: MJX's kinematics then runs for minutes.
+# halves it (a tiny C-PPO training: 92 s of compilation -> 45 s); every test passes as at the default level
+# and the whole suite takes about a third less time. Level 0 is not used: MJX's kinematics then runs for minutes.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=1").strip()
 

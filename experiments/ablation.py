@@ -205,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from xsys_jax import cppo
+    from xsys_jax.learn import cppo
 
     unknown = [v for v in args.variants if v not in cppo.VARIANTS]
     if unknown:

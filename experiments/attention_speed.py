@@ -3,8 +3,8 @@
     python experiments/attention_speed.py                      # writes results/bench/attention-cpu.json
     python experiments/attention_speed.py --token-slots 10 5 --repeats 20 --batch 64
 
-Times the jitted forward pass :func:`xsys_jax.informer.apply` (window ``[B, 2000, 5]`` -> forecast
-``[B, 500, 5]``) of the default :class:`~xsys_jax.informer.InformerConfig` with ``attention="full"``
+Times the jitted forward pass :func:`xsys_jax.predictor.informer.apply` (window ``[B, 2000, 5]`` -> forecast
+``[B, 500, 5]``) of the default :class:`~xsys_jax.predictor.informer.InformerConfig` with ``attention="full"``
 and ``attention="probsparse"`` (M measured on ``c ceil(ln L)`` sampled keys, the paper's method; and,
 for short sequences, on all keys, the exact variant), each the median of ``--repeats`` calls after one
 compiling warm-up call, with ``block_until_ready``. Same params, same input for every variant (the
@@ -35,7 +35,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from xsys_jax import informer as inf  # noqa: E402
+from xsys_jax.predictor import informer as inf  # noqa: E402
 from xsys_jax import nn  # noqa: E402
 
 

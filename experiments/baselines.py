@@ -33,10 +33,12 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from xsys_jax import kinematics as K  # noqa: E402
-from xsys_jax import logs, pipeline as P, rl, scheduling as S  # noqa: E402
+from xsys_jax.system import kinematics as K  # noqa: E402
+from xsys_jax import logs  # noqa: E402
+from xsys_jax.system import pipeline as P, scheduling as S  # noqa: E402
+from xsys_jax.learn import rl  # noqa: E402
 from xsys_jax.fileio import write_text_atomic  # noqa: E402
-from xsys_jax.cppo import cost_returns  # noqa: E402
+from xsys_jax.learn.cppo import cost_returns  # noqa: E402
 from xsys_jax.config import ConfigError, apply_overrides, Config, to_dict  # noqa: E402
 from xsys_jax.progress import Progress  # noqa: E402
 from xsys_jax.trajectories import sources  # noqa: E402

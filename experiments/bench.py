@@ -7,7 +7,7 @@
 
 Pipeline: simulated slots per second (batch x episode slots / median seconds) of whole jitted, vmapped
 episodes, for the baseline framework and for linear prediction with predictive deadband, against the
-plain NumPy reference loop (xsys_jax.reference) run in the same process.
+plain NumPy reference loop (xsys_jax.system.reference) run in the same process.
 
 Kinematics: configurations per second of FK (pose) and FK + Jacobian for the MJX and brax backends at
 several batch sizes, each the median of ``--repeats`` timed calls after a compiling warm-up, with
@@ -35,8 +35,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from xsys_jax import kinematics as K  # noqa: E402
-from xsys_jax import model as M  # noqa: E402
+from xsys_jax.system import kinematics as K  # noqa: E402
+from xsys_jax.system import model as M  # noqa: E402
 
 
 def device_name() -> str:
@@ -109,7 +109,7 @@ def bench_kinematics(batches, repeats: int, backends) -> list[dict]:
 def bench_pipeline(batches, repeats: int, num_slots: int, unrolls, ref_slots: int, branchless=None) -> list[dict]:
     """Slots per second of whole episodes (vmapped over the batch) for two configurations, beside the
     NumPy reference loop on the same system."""
-    from xsys_jax import pipeline as P, reference, scheduling as S
+    from xsys_jax.system import pipeline as P, reference, scheduling as S
     from xsys_jax.config import SystemConfig
     from xsys_jax.trajectories import synthetic
 
@@ -160,9 +160,9 @@ def bench_pipeline(batches, repeats: int, num_slots: int, unrolls, ref_slots: in
 def bench_predictor_pipeline(batches, repeats: int, num_slots: int, every_list, checkpoint=None) -> list[dict]:
     """Slots per second of the pipeline with the attention predictor (the shipped checkpoint) run every
     ``predict_every`` slots, beside the linear predictor on the same system and schedule."""
-    from xsys_jax import pipeline as P, scheduling as S
+    from xsys_jax.system import pipeline as P, scheduling as S
     from xsys_jax.config import SystemConfig
-    from xsys_jax.train_predictor import load_predictor
+    from xsys_jax.predictor.load import load_predictor
     from xsys_jax.trajectories import synthetic
 
     predictor, pparams = load_predictor(checkpoint)

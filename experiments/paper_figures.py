@@ -24,7 +24,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from xsys_jax import cppo, evaluation, kinematics, logs, pipeline as P, plotting, scheduling as S  # noqa: E402
+from xsys_jax.learn import cppo  # noqa: E402
+from xsys_jax.system import trace, kinematics, pipeline as P, scheduling as S  # noqa: E402
+from xsys_jax import logs, plotting  # noqa: E402
 from xsys_jax.config import ConfigError, apply_overrides, to_dict  # noqa: E402
 
 
@@ -43,8 +45,8 @@ def run(policy_path: Path, out: Path, seconds: float | None, overrides, seed: in
     path = out / "episodes.mcap"
     with logs.RunWriter(path, config=to_dict(cfg), metadata={"policy": str(policy_path)}) as log:
         for name, pipe, ep in episodes:
-            summary, trace = evaluation.run_traced(pipe, ep, jax.random.key(seed + 1), q, kin)
-            evaluation.log_episode(log, name, pipe, summary, trace, np.asarray(q), kin)
+            summary, trace = trace.run_traced(pipe, ep, jax.random.key(seed + 1), q, kin)
+            trace.log_episode(log, name, pipe, summary, trace, np.asarray(q), kin)
     return figures(path, out, cfg.learn.gamma, cfg.learn.gamma_c)
 
 
@@ -52,7 +54,7 @@ def figures(path: Path, out: Path, gamma: float, gamma_c: float) -> dict:
     """All four figures from the episodes' MCAP file."""
     r = logs.read_run(path)
     evals = {m["name"]: m for m in r.messages["/eval"]}
-    traces = {name: evaluation.trace_table(r, name) for name in evals}
+    traces = {name: trace.trace_table(r, name) for name in evals}
     budget = gamma_c / (1.0 - gamma)
     q_c = {name: np.asarray(cppo.cost_returns(tr["e"][None, :].astype(np.float32), gamma, 1,
                                               int(5 / (1 - gamma)) if len(tr["e"]) > 20 / (1 - gamma) else 0))

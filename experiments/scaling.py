@@ -30,7 +30,7 @@ from xsys_jax.fileio import write_text_atomic  # noqa: E402
 
 def time_training(cfg: Config, variant: str, seeds: int, devices: int) -> dict:
     """Wall-clock of one training job split over ``devices`` devices, read from its MCAP logs."""
-    from xsys_jax import cppo
+    from xsys_jax.learn import cppo
 
     cfg = cfg.replace(learn=dict(devices=devices, eval_episodes=0))
     with tempfile.TemporaryDirectory() as tmp:

@@ -1,7 +1,7 @@
 """A hyperparameter grid of C-PPO (``make sweep``): ``python experiments/sweep.py experiments/sweep.toml``.
 
 The grid file (TOML) names a variant, a number of seeds, ``[vmapped]`` lists of the continuous
-hyperparameters in :class:`xsys_jax.cppo.Hyper` (``gamma_c``, ``beta``, ``lr_actor``,
+hyperparameters in :class:`xsys_jax.learn.cppo.Hyper` (``gamma_c``, ``beta``, ``lr_actor``,
 ``lr_reward_critic``, ``lr_cost_critic``, ``entropy_coef``, ``lagrange_lr``, ``cvar_smoothing``,
 ``horizon_entropy_coef``, ``target_kl``, ``horizon_lr_scale``, ``constraint_margin``, ``cost_lr_scale``), ``[looped]`` lists of learner
 fields that change the program (``horizon_bins``, ``hidden``, ...) and ``[config] overrides``. Every
@@ -87,7 +87,7 @@ def run_grid(grid: dict, out: Path, command: str, fresh: bool = False, part: tup
              time_limit_s: float | None = None) -> list[Path]:
     import jax.numpy as jnp
 
-    from xsys_jax import cppo
+    from xsys_jax.learn import cppo
 
     variant = grid.get("variant", "cppo")
     seeds = int(grid.get("seeds", 1))

@@ -1,4 +1,4 @@
-"""The C-PPO learner (xsys_jax.cppo): the state the policy sees, the recomputed transitions against the
+"""The C-PPO learner (xsys_jax.learn.cppo): the state the policy sees, the recomputed transitions against the
 rollout, the long-term cost against a Python loop, the constrained learner on a probe problem, the
 variants as configs, determinism and the checkpoint round trip."""
 
@@ -12,7 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from xsys_jax import cppo, kinematics, logs, network, rl
+from xsys_jax.learn import cppo, rl
+from xsys_jax.system import kinematics, network
+from xsys_jax import logs
 from xsys_jax.config import Config, ConfigError, LearnConfig, load_config
 
 TINY = ["system.episode_ms=2500", "learn.segment_ms=500", "learn.parallel_episodes=2", "learn.episodes=4",
@@ -538,7 +540,7 @@ def test_recomputed_states_are_those_the_policy_acted_on(tiny):
     q = cppo._trajectories(cfg, jax.random.key(3), 2)
     bounds = cppo.fit_bounds(learner, q)
     st = cppo.init_state(learner, jax.random.key(4), bounds)
-    from xsys_jax import pipeline as P
+    from xsys_jax.system import pipeline as P
 
     ep = P.EpisodeParams(P.system_params(cfg.system), st.policy, pred)
     keys = jax.random.split(jax.random.key(5), 2)
@@ -571,7 +573,7 @@ def test_joint_credit_segment_splits_reward_and_cost_by_joint(tiny):
     learner, pred = cppo.make_learner(cfg)
     q = cppo._trajectories(cfg, jax.random.key(3), 2)
     st = cppo.init_state(learner, jax.random.key(4), cppo.fit_bounds(learner, q))
-    from xsys_jax import pipeline as P
+    from xsys_jax.system import pipeline as P
 
     ep = P.EpisodeParams(P.system_params(cfg.system), st.policy, pred)
     carry = jax.vmap(lambda qe: P.init_carry(learner.pipe, ep, qe[0]))(q)

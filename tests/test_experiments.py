@@ -6,7 +6,8 @@ import jax
 import numpy as np
 import pytest
 
-from xsys_jax import kinematics as K, logs
+from xsys_jax.system import kinematics as K
+from xsys_jax import logs
 from xsys_jax.config import Config
 from xsys_jax.trajectories import sources
 

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from xsys_jax import evaluation, logs, plotting
+from xsys_jax.system import trace
+from xsys_jax import logs, plotting
 
 from conftest import ROOT, load_experiment as load
 
@@ -151,7 +152,7 @@ def test_paper_style_figures_from_a_logged_trace(tmp_path):
             w.write("/trace/ep", dict(slot=t, e=float(rng.uniform(0, 0.02)), send=(rng.random(5) < 0.05).astype(int).tolist(),
                                       horizon=[10, 20, 10, 30, 10], q=np.sin(t / 100 + np.arange(5)).tolist(),
                                       theta=[0.0] * 5, real_pos=[0.0, 0.0, 0.5], disp_pos=[0.0, 0.0, 0.5]))
-    tr = evaluation.trace_table(logs.read_run(tmp_path / "t.mcap"), "ep")
+    tr = trace.trace_table(logs.read_run(tmp_path / "t.mcap"), "ep")
     assert tr["send"].shape == (n, 5) and tr["q"].shape == (n, 5)
     assert plotting.shaded_joints_figure(tr, tmp_path / "fig8.png", window=50).stat().st_size > 20_000
     png = plotting.ccdf_figure({"ep": tr["e"]}, tmp_path / "fig11.png", xlabel="e(t)", threshold=0.01)
@@ -171,7 +172,7 @@ def test_convergence_episode_is_where_the_rate_settles(tmp_path):
 
 def test_sweep_slices_partition_the_runs(tmp_path, monkeypatch):
     sw = load("sweep")
-    from xsys_jax import cppo
+    from xsys_jax.learn import cppo
 
     calls = []
     monkeypatch.setattr(cppo, "train", lambda cfg, out, variant, **kw: calls.append(kw))

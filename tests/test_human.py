@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from xsys_jax import model as panda
+from xsys_jax.system import model as panda
 from xsys_jax.trajectories import human
 from xsys_jax.trajectories.types import limit_violations
 

@@ -1,4 +1,4 @@
-"""The Informer-style predictor (xsys_jax.informer): shapes, causality, the hold baseline at zero init,
+"""The Informer-style predictor (xsys_jax.predictor.informer): shapes, causality, the hold baseline at zero init,
 decimation / upsampling worked out by hand, ProbSparse against full attention, learning on a tiny
 sinusoid problem, checkpoints and determinism. Tiny configs only (w_p=40, h=20, 5 slots per token)."""
 
@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from xsys_jax import informer as inf
+from xsys_jax.predictor import informer as inf
 from xsys_jax import nn
 from xsys_jax import optim
 
@@ -382,7 +382,7 @@ def test_load_errors_name_the_file(tmp_path):
 
 def test_linear_baseline_at_init_is_linear_extrapolation():
     """With baseline="linear" the zero-initialised model is exactly the pipeline's linear extrapolation."""
-    from xsys_jax import prediction
+    from xsys_jax.system import prediction
 
     cfg = inf.InformerConfig(w_p=40, h=20, num_joints=3, token_slots=5, d_model=16, num_heads=2, d_ff=32,
                                   encoder_layers=1, label_tokens=2, baseline="linear")
@@ -433,7 +433,7 @@ def test_horizon_weights_weight_each_output_slot():
 def test_mixture_experts_are_the_classical_forecasts_and_the_untrained_blend_is_mostly_linear():
     """baseline="mixture": experts() equals prediction.window_hold / window_linear / window_const_accel;
     the untrained head's weights are softmax([0, 2, 0]) = (0.107, 0.787, 0.107) at every slot."""
-    from xsys_jax import prediction
+    from xsys_jax.system import prediction
 
     cfg = inf.InformerConfig(w_p=60, h=20, num_joints=2, token_slots=5, d_model=16, num_heads=2, d_ff=32,
                              encoder_layers=1, label_tokens=2, baseline="mixture", mixture_span=10,

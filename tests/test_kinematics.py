@@ -10,8 +10,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from xsys_jax import kinematics as K
-from xsys_jax import model as M
+from xsys_jax.system import kinematics as K
+from xsys_jax.system import model as M
 
 TOL = 1e-5
 N_CONFIGS = 200

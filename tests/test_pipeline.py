@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from xsys_jax import kinematics as K
-from xsys_jax import kpi, network, pipeline as P, reconstruction as R, scheduling as S, twin
+from xsys_jax.system import kinematics as K
+from xsys_jax.system import kpi, network, pipeline as P, reconstruction as R, scheduling as S, twin
 from xsys_jax.config import SystemConfig
 from xsys_jax.trajectories import synthetic
 
@@ -335,7 +335,7 @@ def test_block_scan_over_prediction_slots_equals_the_per_slot_scan(arm, branchle
 def test_window_forecasts_by_hand():
     """Window [t1 - W, t1 - 1]; tau_hat(t1 + n) lies n + 1 slots past its end. A quadratic
     x(s) = 0.5 + 0.01 s + 0.001 s^2 is continued exactly by constant acceleration, a line by linear."""
-    from xsys_jax import prediction
+    from xsys_jax.system import prediction
 
     s = jnp.arange(-50, 0, dtype=jnp.float32)  # window slots relative to t1: -50 .. -1
     quad = (0.5 + 0.01 * s + 0.001 * s * s)[:, None]

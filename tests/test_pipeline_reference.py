@@ -1,4 +1,4 @@
-"""The scanned JAX pipeline against the plain NumPy reference (xsys_jax.reference), slot by slot, on the
+"""The scanned JAX pipeline against the plain NumPy reference (xsys_jax.system.reference), slot by slot, on the
 same random draws, for several configs.
 
 Tolerances (float32 JAX vs float64 NumPy): integer traces (sends, horizons, received counts, packets)
@@ -11,8 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from xsys_jax import kinematics as K
-from xsys_jax import network, pipeline as P, reconstruction as R, reference, scheduling as S
+from xsys_jax.system import kinematics as K
+from xsys_jax.system import network, pipeline as P, reconstruction as R, reference, scheduling as S
 from xsys_jax.config import SystemConfig
 from xsys_jax.trajectories import synthetic
 
@@ -140,7 +140,7 @@ def test_window_predictor_in_the_pipeline_equals_the_linear_predictor(arm):
     """A window-reading predictor that continues the window's last slope must reproduce the pipeline's
     linear predictor (the reconstruction past the newest sample is that very line): the whole window
     path (History ring, anchor, reconstruction, ArrayForecast) against the two-sample path."""
-    from xsys_jax import prediction
+    from xsys_jax.system import prediction
 
     cfg = SystemConfig(**BASE, loss_prob=0.1)
     ep = P.EpisodeParams(P.system_params(cfg), S.deadband_params(0.003, 12))

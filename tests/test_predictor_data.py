@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from xsys_jax import network, predictor_data as D, reference, scheduling as S
+from xsys_jax.system import network, reference, scheduling as S
+from xsys_jax.predictor import data as D
 from xsys_jax.config import SystemConfig
 from xsys_jax.trajectories import synthetic
 

@@ -4,7 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from xsys_jax import kinematics as K, model as M, predictor_eval as E
+from xsys_jax.system import kinematics as K, model as M
+from xsys_jax.predictor import evaluate as E
 
 
 def test_errors_by_horizon_by_hand():

@@ -5,9 +5,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsys_jax import informer, kinematics as K, network, pipeline as P, reference, scheduling as S
+from xsys_jax.predictor import informer
+from xsys_jax.system import kinematics as K, network, pipeline as P, reference, scheduling as S
 from xsys_jax.config import SystemConfig
-from xsys_jax.train_predictor import load_predictor
+from xsys_jax.predictor.load import load_predictor
 from xsys_jax.trajectories import synthetic
 
 CFG = SystemConfig(episode_ms=600.0, w_l_ms=100.0, w_p_ms=100.0, h_ms=50.0, predict_every=50)

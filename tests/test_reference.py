@@ -1,7 +1,7 @@
-"""Hand-worked checks of the NumPy reference pipeline (xsys_jax.reference) against docs/pipeline.md.
+"""Hand-worked checks of the NumPy reference pipeline (xsys_jax.system.reference) against docs/pipeline.md.
 
 The reference is what the JAX pipeline is compared with, so these tests check the reference itself
-against values worked out by hand from the spec (no comparison with xsys_jax.pipeline here).
+against values worked out by hand from the spec (no comparison with xsys_jax.system.pipeline here).
 """
 
 import math
@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from xsys_jax import reference as R
+from xsys_jax.system import reference as R
 from xsys_jax.config import SystemConfig
-from xsys_jax.model import NOMINAL_POSE, dh_forward
+from xsys_jax.system.model import NOMINAL_POSE, dh_forward
 
 Q0 = NOMINAL_POSE.copy()
 

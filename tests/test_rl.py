@@ -1,4 +1,4 @@
-"""The C-PPO building blocks (xsys_jax.rl) against plain Python / NumPy references, hand-worked values
+"""The C-PPO building blocks (xsys_jax.learn.rl) against plain Python / NumPy references, hand-worked values
 and the invariants the training loop relies on (the CRPO switch, jit and vmap)."""
 
 import functools
@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from xsys_jax import nn, rl
+from xsys_jax import nn
+from xsys_jax.learn import rl
 
 _RNG = np.random.default_rng(0)
 

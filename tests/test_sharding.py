@@ -19,7 +19,8 @@ from conftest import ROOT
 CHILD = r"""
 import json, sys
 import jax, numpy as np
-from xsys_jax import cppo, logs, sharding
+from xsys_jax.learn import cppo
+from xsys_jax import logs, sharding
 from xsys_jax.config import load_config
 from tests.test_cppo import TINY
 

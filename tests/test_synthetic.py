@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from xsys_jax import model as M
+from xsys_jax.system import model as M
 from xsys_jax.config import SyntheticConfig
 from xsys_jax.trajectories import synthetic as S
 

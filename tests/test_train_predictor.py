@@ -3,9 +3,11 @@
 import numpy as np
 import pytest
 
-from xsys_jax import informer, logs
+from xsys_jax.predictor import informer
+from xsys_jax import logs
 from xsys_jax.config import Config
-from xsys_jax.train_predictor import SCALES, load_predictor, train
+from xsys_jax.predictor.load import load_predictor
+from xsys_jax.predictor.train import SCALES, train
 
 
 @pytest.mark.slow
@@ -39,8 +41,8 @@ def test_horizon_weights_against_numpy(power):
     import jax
     import jax.numpy as jnp
 
-    from xsys_jax import predictor_data as D
-    from xsys_jax.train_predictor import horizon_weights
+    from xsys_jax.predictor import data as D
+    from xsys_jax.predictor.train import horizon_weights
 
     cfg = informer.InformerConfig(w_p=40, h=20, num_joints=2, token_slots=5, d_model=16, num_heads=2, d_ff=32,
                                   encoder_layers=1, label_tokens=2)

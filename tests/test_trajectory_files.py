@@ -5,7 +5,7 @@ import pickle
 import numpy as np
 import pytest
 
-from xsys_jax import model as panda
+from xsys_jax.system import model as panda
 from xsys_jax.trajectories.files import (
     JOINT_STATE_MSGDEF,
     JOINT_STATE_SCHEMA,

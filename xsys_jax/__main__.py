@@ -93,7 +93,8 @@ def cmd_demo(args, cfg) -> int:
     import jax
     import numpy as np
 
-    from xsys_jax import kinematics, plotting
+    from xsys_jax.system import kinematics
+    from xsys_jax import plotting
     from xsys_jax.progress import Progress
     from xsys_jax.trajectories import files, human, sources
 
@@ -161,7 +162,7 @@ def _demo_training(cfg, out: Path) -> dict:
     training-curve figure, drawn from the MCAP files."""
     import numpy as np
 
-    from xsys_jax import cppo
+    from xsys_jax.learn import cppo
     from xsys_jax.config import apply_overrides
 
     small = apply_overrides(cfg, DEMO_TRAINING)
@@ -181,7 +182,8 @@ def _demo_episodes(cfg, q, backend, out: Path):
     import jax
     import jax.numpy as jnp
 
-    from xsys_jax import evaluation, kinematics, logs, pipeline as P, plotting, scheduling as S
+    from xsys_jax.system import trace, kinematics, pipeline as P, scheduling as S
+    from xsys_jax import logs, plotting
     from xsys_jax.config import to_dict
     from xsys_jax.progress import Progress
 
@@ -196,12 +198,12 @@ def _demo_episodes(cfg, q, backend, out: Path):
         for name, pred, sched, sp in runs:
             pipe = P.Pipeline.build(cfg.system, pred, sched, backend=backend)
             ep = P.EpisodeParams(P.system_params(cfg.system), sp)
-            summary, trace = evaluation.run_traced(pipe, ep, jax.random.key(cfg.seed + 7), q, kin)
-            evaluation.log_episode(log, name, pipe, summary, trace, q, kin)
+            summary, trace = trace.run_traced(pipe, ep, jax.random.key(cfg.seed + 7), q, kin)
+            trace.log_episode(log, name, pipe, summary, trace, q, kin)
             bar.update(1, run=name)
     run = logs.read_run(path)
     evals = {m["name"]: m for m in run.messages["/eval"]}
-    traces = {name: evaluation.trace_table(run, name) for name, *_ in runs}
+    traces = {name: trace.trace_table(run, name) for name, *_ in runs}
     fig = plotting.episodes_figure(traces, evals, out / "episodes.png")
     return fig, path, list(evals.values())
 
@@ -251,15 +253,15 @@ def main(argv=None) -> int:
         if args.command == "generate":
             return cmd_generate(args, cfg)
         if args.command == "train":
-            from xsys_jax import cppo
+            from xsys_jax.learn import cppo
 
             return cppo.main_train(args, cfg)
         if args.command == "evaluate":
-            from xsys_jax import cppo
+            from xsys_jax.learn import cppo
 
             return cppo.main_evaluate(args, cfg)
         if args.command == "train-predictor":
-            from xsys_jax import train_predictor
+            from xsys_jax.predictor import train as train_predictor
 
             return train_predictor.main(args, cfg)
     except (ConfigError, TrajectoryFileError, FileNotFoundError) as err:

@@ -21,7 +21,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from xsys_jax import model as panda
+from xsys_jax.system import model as panda
 from xsys_jax.trajectories.types import RATE_HZ, Trajectory, resample_linear
 
 __all__ = [
@@ -401,7 +401,7 @@ def load_csv(path, units: str = "rad", joints: Sequence[str] | None = None) -> T
 
     Columns: a time column ``time`` or ``t`` (s) or ``time_ms`` (ms), and joint columns ``joint1..7``
     (or ``panda_joint1..7``, ``q1..7``, any case, any order) for at least joints 1..N without gaps;
-    joints N+1..7 are filled with :data:`xsys_jax.model.NOMINAL_POSE`. Other columns are ignored.
+    joints N+1..7 are filled with :data:`xsys_jax.system.model.NOMINAL_POSE`. Other columns are ignored.
     Blank lines and lines starting with ``#`` are skipped.
 
     Args:
@@ -463,7 +463,7 @@ def load_npy(path, units: str = "rad", columns: Sequence[str] | None = None) -> 
     """A ``.npy`` array ``[N, 1 + J]`` (time in s, then joints 1..J, J in 1..7) or a ``.npz`` with
     arrays ``time [N]`` (s) and ``q [N, J]``, resampled to 1 kHz.
 
-    Joints J+1..7 are filled with :data:`xsys_jax.model.NOMINAL_POSE`.
+    Joints J+1..7 are filled with :data:`xsys_jax.system.model.NOMINAL_POSE`.
 
     Args:
       path: the file.
@@ -540,7 +540,7 @@ def load_mcap(path, topic: str = "/joint_states", units: str = "rad") -> Traject
     Times are the messages' ``header.stamp`` (s + ns); if every stamp is zero, their log times.
     Joints are matched by name (``panda_joint1..7`` or ``joint1..7``, any order, other joints such as
     the fingers ignored). The Panda joints of the first message (1..J, none skipped) must be in every
-    message; joints J+1..7 are filled with :data:`xsys_jax.model.NOMINAL_POSE`. Messages are taken in
+    message; joints J+1..7 are filled with :data:`xsys_jax.system.model.NOMINAL_POSE`. Messages are taken in
     the order they are stored in the file.
 
     Args:

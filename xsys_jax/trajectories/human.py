@@ -72,7 +72,7 @@ from os import PathLike
 import jax.numpy as jnp
 import numpy as np
 
-from xsys_jax import model as panda
+from xsys_jax.system import model as panda
 from xsys_jax.trajectories.types import RATE_HZ, Trajectory, resample_cubic
 
 __all__ = [
@@ -186,7 +186,7 @@ def retarget(angles_deg: np.ndarray) -> np.ndarray:
     """Human angles ``[..., 5]`` (deg, :data:`ADL_COLUMNS` order) -> Panda joint angles ``[..., 7]`` (rad).
 
     ``q_i = nominal_i + sign_i * scale_i * (deg2rad(angle_i) - deg2rad(ref_i))`` for joints 1..5
-    (module docstring); joints 6 and 7 at :data:`~xsys_jax.model.NOMINAL_POSE`. Float64.
+    (module docstring); joints 6 and 7 at :data:`~xsys_jax.system.model.NOMINAL_POSE`. Float64.
     """
     a = np.asarray(angles_deg, dtype=np.float64)
     if a.shape[-1] != len(ADL_COLUMNS):

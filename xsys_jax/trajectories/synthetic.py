@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsys_jax import model as panda
+from xsys_jax.system import model as panda
 from xsys_jax.config import SyntheticConfig
 from xsys_jax.trajectories.types import RATE_HZ, Trajectory
 

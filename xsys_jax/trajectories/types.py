@@ -7,7 +7,7 @@ import dataclasses
 import jax
 import numpy as np
 
-from xsys_jax import model as panda
+from xsys_jax.system import model as panda
 
 __all__ = ["RATE_HZ", "Trajectory", "resample_linear", "resample_cubic", "limit_violations"]
 

@@ -6,7 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsys_jax import kinematics, logs, pipeline as P
+from xsys_jax.system import kinematics, pipeline as P
+from xsys_jax import logs
 
 __all__ = ["run_traced", "log_episode", "trace_table"]
 
@@ -33,7 +34,7 @@ def log_episode(log: logs.RunWriter, name: str, pipe: P.Pipeline, summary: P.Sum
     ))
     pos, quat = np.asarray(kin.pos), np.asarray(kin.quat)
     q = np.asarray(q)
-    from xsys_jax.twin import refresh_mask
+    from xsys_jax.system.twin import refresh_mask
 
     refresh = refresh_mask(pipe.cfg, pipe.num_slots)
     n_j = pipe.num_joints

@@ -1,19 +1,19 @@
 """C-PPO (paper section III, Algorithm 1; DESIGN.md section 4): the learned scheduler and its training.
 
-The policy is one more :class:`xsys_jax.scheduling.Scheduler`: at every decision slot it reads the state
+The policy is one more :class:`xsys_jax.system.scheduling.Scheduler`: at every decision slot it reads the state
 ``s_t = {tau(t), J(tau(t))}`` of the scheduled joints (min-max normalised to (0, 1) with bounds fitted on
 training trajectories and stored with the policy; optional extra features behind flags), samples each
-joint's send bit and horizon bin from :func:`xsys_jax.rl.policy_apply` and hands the pipeline an
-:class:`~xsys_jax.scheduling.Action`.
+joint's send bit and horizon bin from :func:`xsys_jax.learn.rl.policy_apply` and hands the pipeline an
+:class:`~xsys_jax.system.scheduling.Action`.
 
 Training, per seed (everything below is one pure function, jitted once and ``vmap``ped over seeds):
 
 * a **round** draws ``parallel_episodes`` fresh trajectories of the real arm and rolls them out through
   the pipeline in ``episode_ms / segment_ms`` segments; after each segment comes one **update**;
 * an update recomputes the states the policy saw, the critics' values and the behaviour policy's
-  log-probabilities, GAE of reward and cost (one :func:`xsys_jax.rl.gae` for both), the cost returns
+  log-probabilities, GAE of reward and cost (one :func:`xsys_jax.learn.rl.gae` for both), the cost returns
   ``Q_c`` and their CVaR by Rockafellar-Uryasev (``K`` subgradient steps on ``v`` from its previous
-  value, :func:`xsys_jax.rl.cvar_update`), then ``update_epochs`` passes of minibatches of PPO: the CRPO
+  value, :func:`xsys_jax.learn.rl.cvar_update`), then ``update_epochs`` passes of minibatches of PPO: the CRPO
   switch (reward objective while the constrained statistic is within ``Gamma_c / (1 - gamma)``, else
   the cost objective), or PPO-Lagrangian, or unconstrained PPO;
 * the Python loop around the jitted round logs one ``/train`` message per update to each seed's MCAP and
@@ -43,7 +43,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsys_jax import kinematics, kpi, logs, optim, pipeline as P, rl, scheduling, sharding, twin
+from xsys_jax.system import kinematics, kpi, pipeline as P, scheduling, twin
+from xsys_jax import logs, optim, sharding
+from xsys_jax.learn import rl
 from xsys_jax.fileio import open_npz, write_npz_atomic
 from xsys_jax.config import Config, ConfigError, LearnConfig, SystemConfig, to_dict
 from xsys_jax.trajectories import sources
@@ -206,7 +208,7 @@ def _advance(st: SchedState, send: jax.Array, t: jax.Array, q: jax.Array, horizo
 
 @functools.lru_cache(maxsize=None)
 def policy_scheduler(lcfg: LearnConfig, scfg: SystemConfig, greedy: bool = False) -> scheduling.Scheduler:
-    """The policy as a :class:`~xsys_jax.scheduling.Scheduler` (params: :class:`PolicyParams`). With
+    """The policy as a :class:`~xsys_jax.system.scheduling.Scheduler` (params: :class:`PolicyParams`). With
     ``greedy`` it sends where ``p > 0.5`` and takes the most likely horizon bin instead of sampling.
     Cached, so that equal configs give the same (hashable) pipeline and the compiled program is reused."""
     pcfg = policy_config(lcfg, scfg)
@@ -368,7 +370,7 @@ class Learner:
 
 def _predictor(lcfg: LearnConfig):
     if lcfg.predictor == "attention":
-        from xsys_jax.train_predictor import load_predictor
+        from xsys_jax.predictor.load import load_predictor
 
         return load_predictor()
     return lcfg.predictor, ()
@@ -1185,7 +1187,7 @@ def main_train(args, cfg: Config) -> int:
 
 
 def main_evaluate(args, cfg_cli: Config) -> int:
-    from xsys_jax import evaluation
+    from xsys_jax.system import trace
     from xsys_jax.config import apply_overrides
 
     policy, cfg = load_policy(args.policy)
@@ -1199,8 +1201,8 @@ def main_evaluate(args, cfg_cli: Config) -> int:
     with logs.RunWriter(out / "evaluate.mcap", config=to_dict(cfg), metadata={"policy": str(args.policy)}) as log:
         for k in range(args.episodes):
             kin = kinematics.along_trajectory(q[k], backend=learner.backend, with_jacobian=cfg.learn.use_jacobian)
-            summary, trace = evaluation.run_traced(learner.pipe, eparams, jax.random.key(k), q[k], kin)
-            evaluation.log_episode(log, f"episode{k}", learner.pipe, summary, trace, np.asarray(q[k]), kin)
+            summary, trace = trace.run_traced(learner.pipe, eparams, jax.random.key(k), q[k], kin)
+            trace.log_episode(log, f"episode{k}", learner.pipe, summary, trace, np.asarray(q[k]), kin)
             rows.append((float(summary.packet_rate_hz), float(summary.mean_error), float(summary.cvar)))
             print(f"  episode {k}: {rows[-1][0]:.1f} packets/s, mean error {rows[-1][1]:.4f}, CVaR {rows[-1][2]:.4f}")
     print(f"wrote {out / 'evaluate.mcap'}")

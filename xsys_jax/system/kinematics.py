@@ -9,7 +9,7 @@ Two JAX backends read the same MJCF (``xsys_jax/assets/panda.xml``):
   Fast on the CPU.
 
 ``backend=None`` picks MJX when JAX's default backend is a GPU and brax otherwise. Both are tested
-against MuJoCo's C ``mj_kinematics`` / ``mj_jacSite`` and the paper's D-H chain (:mod:`xsys_jax.model`).
+against MuJoCo's C ``mj_kinematics`` / ``mj_jacSite`` and the paper's D-H chain (:mod:`xsys_jax.system.model`).
 
 Conventions: positions in metres in the world (base) frame; unit quaternions in MuJoCo's order
 (w, x, y, z) with w >= 0; Jacobians ``[..., 6, 7]``, linear rows over angular rows, world frame.
@@ -24,7 +24,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from xsys_jax import model as panda
+from xsys_jax.system import model as panda
 
 __all__ = [
     "BACKENDS",

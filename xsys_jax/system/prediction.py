@@ -17,7 +17,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from xsys_jax.reconstruction import Received, extrapolate
+from xsys_jax.system.reconstruction import Received, extrapolate
 
 __all__ = ["Predictor", "LineForecast", "ArrayForecast", "hold", "linear", "from_window", "window_hold",
            "window_linear", "window_const_accel", "get"]

@@ -4,8 +4,8 @@ This module is written for reading, not for speed: one Python loop over the slot
 throughout, lists where the JAX implementation keeps fixed-size rings, and every step of the spec in
 its own clearly labelled block, in the spec's order (1 delivery, 2 prediction, 3 decision, 4 network,
 5 control, 6 rendering, 7 KPI, 8 twin). It is an independent implementation of the same document as
-``xsys_jax.pipeline`` (it shares nothing with it but the config and the D-H forward kinematics of
-``xsys_jax.model``), so that comparing the two finds bugs in either.
+``xsys_jax.system.pipeline`` (it shares nothing with it but the config and the D-H forward kinematics of
+``xsys_jax.system.model``), so that comparing the two finds bugs in either.
 
 Public functions:
 
@@ -44,8 +44,8 @@ from fractions import Fraction
 
 import numpy as np
 
-from .config import SystemConfig
-from .model import NUM_JOINTS, dh_forward
+from xsys_jax.config import SystemConfig
+from xsys_jax.system.model import NUM_JOINTS, dh_forward
 
 __all__ = [
     "PREDICTORS",

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsys_jax import kinematics, model as panda, prediction
+from xsys_jax.system import kinematics, model as panda, prediction
 
 __all__ = ["CLASSICAL", "HORIZONS_MS", "forecast_all", "errors_by_horizon"]
 

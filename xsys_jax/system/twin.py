@@ -116,7 +116,7 @@ import functools as _functools  # noqa: E402
 def _rigid_model_cached(slot_s: float):
     from mujoco import mjx
 
-    from xsys_jax import model as panda
+    from xsys_jax.system import model as panda
 
     mj = panda.mj_model().__copy__()
     mj.actuator_gainprm[:] = 0.0  # the twin is driven by joint torques only

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsys_jax import network, reconstruction as R, scheduling as S
+from xsys_jax.system import network, reconstruction as R, scheduling as S
 from xsys_jax.config import SystemConfig
 
 __all__ = ["Windows", "sample_slots", "collect", "SCHEDULES", "build_dataset"]

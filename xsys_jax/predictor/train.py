@@ -23,15 +23,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsys_jax import informer, logs, nn, optim, predictor_data as D, predictor_eval as E, prediction
+from xsys_jax.predictor import data as D, evaluate as E, informer
+from xsys_jax import logs, nn, optim
+from xsys_jax.system import prediction
 from xsys_jax.config import Config, to_dict
 from xsys_jax.progress import Progress
 from xsys_jax.trajectories import human, synthetic
 
-__all__ = ["TrainSettings", "SCALES", "make_data", "train", "evaluate", "attention_predictor", "load_predictor",
-           "DEFAULT_CHECKPOINT"]
+__all__ = ["TrainSettings", "SCALES", "make_data", "train", "evaluate"]
 
-DEFAULT_CHECKPOINT = "data/predictor.npz"  # inside the package
 
 
 @dataclasses.dataclass(frozen=True)
@@ -305,27 +305,6 @@ def _figure(run: logs.Run, path: Path) -> None:
         ax.axis("off")
     fig.savefig(path, dpi=100)
     plt.close(fig)
-
-
-# --- the predictor in the pipeline -------------------------------------------------------------------
-
-
-def load_predictor(path: str | Path | None = None):
-    """``(Predictor, params)`` from a checkpoint (default: the one shipped in the package): plug the first
-    into ``Pipeline.build(..., predictor=)`` and the second into ``EpisodeParams(predictor=)``."""
-    from importlib import resources
-
-    path = Path(path) if path else Path(str(resources.files("xsys_jax").joinpath(DEFAULT_CHECKPOINT)))
-    params, mcfg, norm, meta = informer.load(path)
-    return attention_predictor(mcfg), (params, norm)
-
-
-def attention_predictor(mcfg: informer.InformerConfig) -> prediction.Predictor:
-    def fn(p, window):
-        params, norm = p
-        return informer.apply(params, mcfg, norm, window)
-
-    return prediction.from_window("attention", fn, mcfg.h)
 
 
 def main(args, cfg: Config) -> int:

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsys_jax import kinematics, kpi, network, prediction, reconstruction, scheduling, twin
+from xsys_jax.system import kinematics, kpi, network, prediction, reconstruction, scheduling, twin
 from xsys_jax.config import SystemConfig
 
 __all__ = [

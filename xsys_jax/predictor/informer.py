@@ -25,7 +25,7 @@ Pipeline of :func:`apply` for one window (any leading batch shape ``[...]`` is c
    continuous with the window; then de-normalise.
 
 Time convention: output slot ``k`` (0-based) lies ``k + 1`` slots after the window's last slot, as
-:func:`xsys_jax.prediction.window_linear` counts it.
+:func:`xsys_jax.system.prediction.window_linear` counts it.
 
 With ``residual_to_last`` the final dense is zero-initialised, so an untrained model *is* the hold
 predictor (the forecast is ``x[-1]`` exactly), and training starts from the obvious baseline.
@@ -551,7 +551,7 @@ def decoder_input(cfg: InformerConfig, tokens: jax.Array, expert_tokens: jax.Arr
 
 def experts(cfg: InformerConfig, x: jax.Array) -> jax.Array:
     """The classical forecasts of :data:`EXPERTS` for windows ``x [..., W_p, I]`` (rad) -> ``[..., H, I, K]``
-    (rad); the same formulas as :func:`xsys_jax.prediction.window_hold`, ``window_linear`` and
+    (rad); the same formulas as :func:`xsys_jax.system.prediction.window_hold`, ``window_linear`` and
     ``window_const_accel`` (output slot ``k`` lies ``n = k + 2`` slots past the window's last slot)."""
     span = cfg.mixture_span
     n = _lead(jnp.arange(2, cfg.h + 2, dtype=x.dtype)[:, None], x.ndim)  # [..., H, 1]
@@ -739,7 +739,7 @@ def make_epoch(cfg: InformerConfig, norm: Normaliser, optimiser: optim.GradientT
 
 # ----------------------------------------------------------------------------------------- checkpoints
 
-_FORMAT = "xsys_jax.informer/1"
+_FORMAT = "xsys_jax.predictor.informer/1"
 _REQUIRED = ("format", "config", "param_paths", "norm_mean", "norm_std", "meta")
 
 

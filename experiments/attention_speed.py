@@ -1,4 +1,4 @@
-"""ProbSparse or full attention: which is faster at this project's lengths (DESIGN.md section 7)?
+"""ProbSparse or full attention: which is faster at this project's lengths (docs/design.md section 7)?
 
     python experiments/attention_speed.py                      # writes results/bench/attention-cpu.json
     python experiments/attention_speed.py --token-slots 10 5 --repeats 20 --batch 64

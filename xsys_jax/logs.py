@@ -1,4 +1,4 @@
-"""MCAP run logs (DESIGN.md section 8): JSON messages with JSON schemas, readable by the ``mcap`` CLI and
+"""MCAP run logs (docs/design.md section 8): JSON messages with JSON schemas, readable by the ``mcap`` CLI and
 Foxglove, written incrementally so that a run killed midway leaves a readable file.
 
 Writing::

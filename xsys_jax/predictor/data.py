@@ -1,4 +1,4 @@
-"""Training data for the predictor (DESIGN.md section 7): (reconstructed window -> true future) pairs made
+"""Training data for the predictor (docs/design.md section 7): (reconstructed window -> true future) pairs made
 by this project's own scheduling, channel and reconstruction.
 
 For an episode ``q [T, 7]`` and a scheduler, :func:`collect` runs the sender, the network and the

@@ -1,5 +1,5 @@
 """Offline evaluation of forecasters on (window -> future) pairs: MSE and mean end-effector position error
-against the horizon (DESIGN.md section 7).
+against the horizon (docs/design.md section 7).
 
 A forecaster is ``fn(window [W_p, I]) -> [H, I]`` (rad); :data:`CLASSICAL` holds the obvious ones
 (hold, linear extrapolation, constant acceleration). The end-effector error puts the forecast joints

@@ -1,4 +1,4 @@
-"""The predictor of DESIGN.md section 7: an Informer-style forecaster (Zhou et al. 2021, "Informer:
+"""The predictor of docs/design.md section 7: an Informer-style forecaster (Zhou et al. 2021, "Informer:
 Beyond Efficient Transformer for Long Sequence Time-Series Forecasting") that maps the server's
 reconstructed past window ``x [W_p, I]`` (rad) to the next ``H`` slots ``[H, I]`` (rad) of every joint
 in one pass.

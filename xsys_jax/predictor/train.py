@@ -1,4 +1,4 @@
-"""Train and evaluate the attention predictor (DESIGN.md section 7): ``python -m xsys_jax train-predictor``.
+"""Train and evaluate the attention predictor (docs/design.md section 7): ``python -m xsys_jax train-predictor``.
 
 1. Data: windows reconstructed by this project's own scheduling, channel and reconstruction
    (:mod:`predictor_data`) under a spread of packet rates, on synthetic teleoperation trajectories and on

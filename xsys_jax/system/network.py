@@ -1,4 +1,4 @@
-"""The network between the arm and the server (DESIGN.md section 3.3): per-packet random delay, optional
+"""The network between the arm and the server (docs/design.md section 3.3): per-packet random delay, optional
 loss, out-of-order arrival, as a fixed-capacity ring of in-flight packets per joint.
 
 A joint sends at most one packet per slot, written at ring entry ``t % C``; its delay is clipped to

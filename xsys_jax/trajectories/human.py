@@ -1,4 +1,4 @@
-"""Real human arm motion retargeted onto the Panda (DESIGN.md section 6).
+"""Real human arm motion retargeted onto the Panda (docs/design.md section 6).
 
 The recordings (``xsys_jax/data/human_arm_adl.npz``, packed by ``experiments/pack_human_data.py``; see
 ``xsys_jax/data/SOURCE.md``) are upper-limb joint angles of 16 participants (ADL001..ADL016) doing

@@ -1,4 +1,4 @@
-"""Synthetic human teleoperation of the Panda (DESIGN.md section 6), pure JAX, seeded and vmappable.
+"""Synthetic human teleoperation of the Panda (docs/design.md section 6), pure JAX, seeded and vmappable.
 
 A person moving a teleoperated arm makes a sequence of point-to-point movements between postures,
 with pauses between some of them. Each movement is a minimum-jerk profile (Flash & Hogan, 1985)

@@ -18,7 +18,7 @@
      flange     0            0.107      0
 
   Joint ranges (rad) and velocity limits (rad/s) are Franka's published Panda limits; the velocity,
-  acceleration and jerk limits are stored as custom numerics, read by xsys_jax.model.
+  acceleration and jerk limits are stored as custom numerics, read by xsys_jax.system.model.
   Geoms are simple capsules and spheres for drawing only (no collisions); their masses only make
   the model compile with sensible inertias.
 -->

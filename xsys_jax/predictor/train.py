@@ -1,7 +1,7 @@
 """Train and evaluate the attention predictor (docs/design.md section 7): ``python -m xsys_jax train-predictor``.
 
 1. Data: windows reconstructed by this project's own scheduling, channel and reconstruction
-   (:mod:`predictor_data`) under a spread of packet rates, on synthetic teleoperation trajectories and on
+   (:mod:`xsys_jax.predictor.data`) under a spread of packet rates, on synthetic teleoperation trajectories and on
    the real human-arm recordings; held out by trajectory (synthetic: other keys) and by participant.
 2. Training: jitted epochs (``lax.scan`` over minibatches) of Adam with gradient clipping on the
    normalised MSE (eq. 3); a progress bar; one ``/train`` message per epoch in the run's MCAP.

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,10 +14,16 @@ from xsys_jax import logs
 __all__ = ["run_traced", "log_episode", "trace_table"]
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _traced_episode(pipe: P.Pipeline, eparams: P.EpisodeParams, key, q, kin: kinematics.ArmKinematics):
+    return P.episode(pipe, eparams, key, q, kin, trace=True)
+
+
 def run_traced(pipe: P.Pipeline, eparams: P.EpisodeParams, key, q, kin: kinematics.ArmKinematics):
-    """One episode with its full per-slot trace (host NumPy arrays)."""
-    fn = jax.jit(lambda k: P.episode(pipe, eparams, k, q, kin, trace=True))
-    summary, trace = jax.device_get(fn(key))
+    """One episode with its full per-slot trace (host NumPy arrays). One program is compiled per pipeline
+    (static, compared by value) and shape of the arguments; further episodes of the same shapes (other
+    keys, trajectories, parameters) reuse it."""
+    summary, trace = jax.device_get(_traced_episode(pipe, eparams, key, q, kin))
     return summary, trace
 
 

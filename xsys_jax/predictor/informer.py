@@ -77,7 +77,7 @@ import numpy as np
 
 from xsys_jax import nn
 from xsys_jax import optim
-from xsys_jax.fileio import open_npz, write_npz_atomic
+from xsys_jax.fileio import open_npz, tree_arrays, tree_from_arrays, write_npz_atomic
 
 __all__ = [
     "InformerConfig",
@@ -739,7 +739,7 @@ def make_epoch(cfg: InformerConfig, norm: Normaliser, optimiser: optim.GradientT
 
 # ----------------------------------------------------------------------------------------- checkpoints
 
-_FORMAT = "xsys_jax.predictor.informer/1"
+_FORMAT = "xsys_jax.informer/1"  # the format name, unchanged since the first checkpoint
 _REQUIRED = ("format", "config", "param_paths", "norm_mean", "norm_std", "meta")
 
 
@@ -754,13 +754,11 @@ def save(path: str | os.PathLike, params: Params, cfg: InformerConfig, norm: Nor
         meta_json = json.dumps({} if meta is None else meta, sort_keys=True)
     except TypeError as e:
         raise TypeError(f"save({path}): meta must be JSON-serialisable: {e}") from None
-    flat, _ = jax.tree_util.tree_flatten_with_path(params)
-    arrays = {f"param_{i:04d}": np.asarray(leaf) for i, (_, leaf) in enumerate(flat)}
+    arrays = tree_arrays(params, "param")
     arrays.update(
         format=np.array(_FORMAT),
         config=np.array(json.dumps({k: v.item() if isinstance(v, np.generic) else v
                                     for k, v in dataclasses.asdict(cfg).items()}, sort_keys=True)),
-        param_paths=np.array(json.dumps([jax.tree_util.keystr(kp) for kp, _ in flat])),
         norm_mean=np.asarray(norm.mean, np.float32),
         norm_std=np.asarray(norm.std, np.float32),
         meta=np.array(meta_json),
@@ -786,30 +784,14 @@ def load(path: str | os.PathLike) -> tuple[Params, InformerConfig, Normaliser, d
             cfg = InformerConfig(**json.loads(str(data["config"])))
         except (TypeError, ValueError) as e:
             raise CheckpointError(f"{path}: bad config: {e}") from None
-        paths = json.loads(str(data["param_paths"]))
-        stored = {}
-        for i, p in enumerate(paths):
-            name = f"param_{i:04d}"
-            if name not in data.files:
-                raise CheckpointError(f"{path} lacks key {name!r} (the leaf {p})")
-            stored[p] = data[name]
         norm = Normaliser(mean=jnp.asarray(data["norm_mean"]), std=jnp.asarray(data["norm_std"]))
         meta = json.loads(str(data["meta"]))
+        stored = {k: data[k] for k in data.files if k.startswith("param_")}
 
     template = jax.eval_shape(lambda k: init(k, cfg), jax.random.PRNGKey(0))
-    flat, treedef = jax.tree_util.tree_flatten_with_path(template)
-    want = [jax.tree_util.keystr(kp) for kp, _ in flat]
-    prior_key = "['mixture_prior']"
-    if prior_key in want and prior_key not in stored:  # a checkpoint from before the fitted prior: zeros
-        stored[prior_key] = np.zeros(flat[want.index(prior_key)][1].shape, np.float32)
-    if sorted(want) != sorted(stored):
-        extra, lacking = sorted(set(stored) - set(want)), sorted(set(want) - set(stored))
-        raise CheckpointError(f"{path}: params do not match the config (unexpected {extra}, missing {lacking})")
-    leaves = []
-    for p, (_, spec) in zip(want, flat):
-        arr = stored[p]
-        if arr.shape != spec.shape or arr.dtype != spec.dtype:
-            raise CheckpointError(f"{path}: leaf {p} is {arr.dtype}{list(arr.shape)}, "
-                                  f"the config wants {spec.dtype}{list(spec.shape)}")
-        leaves.append(jnp.asarray(arr))
-    return jax.tree_util.tree_unflatten(treedef, leaves), cfg, norm, meta
+    # a checkpoint from before the fitted mixture prior: zeros
+    prior = jax.tree_util.tree_flatten_with_path(template)[0]
+    fill = {jax.tree_util.keystr(k): np.zeros(v.shape, v.dtype) for k, v in prior
+            if jax.tree_util.keystr(k) == "['mixture_prior']"}
+    params = tree_from_arrays(stored, template, "param", str(path), CheckpointError, fill)
+    return params, cfg, norm, meta

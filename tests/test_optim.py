@@ -282,3 +282,40 @@ def test_warmup_cosine_schedule_against_the_formula():
     np.testing.assert_allclose(float(sched(jnp.asarray(60))), 0.5 * (peak + endf * peak), rtol=1e-5)
     with pytest.raises(ValueError, match="warmup_steps"):
         optim.warmup_cosine_schedule(1.0, 10, 10)
+
+
+def test_per_key_runs_each_subtree_with_a_state_of_its_own():
+    """Three steps of per_key({"b": sgd}, adam) on {"a", "b"} equal Adam alone on "a" and SGD alone on "b"."""
+    params = {"a": jnp.array([1.0, -2.0]), "b": {"w": jnp.array([0.5])}}
+    grads = [{"a": jnp.array([0.3 * k, -1.0]), "b": {"w": jnp.array([2.0 + k])}} for k in range(3)]
+    t = optim.per_key({"b": optim.scale(-0.1)}, optim.adam(0.01))
+    state = t.init(params)
+    adam, s_a = optim.adam(0.01), optim.adam(0.01).init(params["a"])
+    for g in grads:
+        u, state = t.update(g, state, params)
+        u_a, s_a = adam.update(g["a"], s_a, params["a"])
+        np.testing.assert_array_equal(np.asarray(u["a"]), np.asarray(u_a))
+        np.testing.assert_allclose(np.asarray(u["b"]["w"]), -0.1 * np.asarray(g["b"]["w"]), rtol=1e-7)
+    assert int(state["a"].count) == 3
+
+
+def test_skip_if_leaves_the_params_and_the_state_as_they_are():
+    """A skipped step: zero updates and the inner state unchanged, also where the flag is traced; an
+    unskipped one is the inner step exactly."""
+    params = {"w": jnp.array([1.0, 2.0])}
+    g = {"w": jnp.array([0.5, -0.5])}
+    inner = optim.adam(0.1)
+    s0 = inner.init(params)
+    s1 = inner.update(g, s0, params)[1]
+
+    @jax.jit
+    def step(skip, state):
+        return optim.skip_if(inner, skip).update(g, state, params)
+
+    u, s = step(jnp.asarray(True), s1)
+    np.testing.assert_array_equal(np.asarray(u["w"]), np.zeros(2))
+    assert int(s.count) == 1 and np.array_equal(np.asarray(s.mu["w"]), np.asarray(s1.mu["w"]))
+    u, s = step(jnp.asarray(False), s1)
+    want_u, want_s = inner.update(g, s1, params)
+    np.testing.assert_allclose(np.asarray(u["w"]), np.asarray(want_u["w"]), rtol=1e-6)
+    assert int(s.count) == 2 == int(want_s.count)

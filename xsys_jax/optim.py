@@ -46,6 +46,8 @@ __all__ = [
     "adam",
     "adam_with_clipping",
     "warmup_cosine_schedule",
+    "per_key",
+    "skip_if",
 ]
 
 Params = Any  # a pytree of arrays
@@ -280,3 +282,34 @@ def warmup_cosine_schedule(peak: float, total_steps: int, warmup_steps: int = 0,
         return jnp.where(c < warmup_steps, warm, decay)
 
     return schedule
+
+
+def per_key(transforms: dict[str, GradientTransformation], default: GradientTransformation) -> GradientTransformation:
+    """For params that are a dict: ``transforms[key]`` on the subtree ``params[key]``, ``default`` on every
+    other key, each with a state of its own (optax's ``multi_transform`` with the top-level keys as labels)."""
+
+    def pick(key):
+        return transforms.get(key, default)
+
+    def init(params):
+        return {k: pick(k).init(v) for k, v in params.items()}
+
+    def update(grads, state, params=None):
+        out = {k: pick(k).update(g, state[k], None if params is None else params[k]) for k, g in grads.items()}
+        return {k: u for k, (u, _) in out.items()}, {k: s_ for k, (_, s_) in out.items()}
+
+    return GradientTransformation(init, update)
+
+
+def skip_if(inner: GradientTransformation, skip: bool | jax.Array) -> GradientTransformation:
+    """``inner``, except that where ``skip`` (a bool ``[]``, may be traced) the updates are zero and the state
+    stays as it is: a step left out without leaving the compiled loop (early stopping, or a part of the
+    network that one objective must not move)."""
+
+    def update(grads, state, params=None):
+        updates, new_state = inner.update(grads, state, params)
+        updates = jax.tree_util.tree_map(lambda u: jnp.where(skip, jnp.zeros_like(u), u), updates)
+        new_state = jax.tree_util.tree_map(lambda new, old: jnp.where(skip, old, new), new_state, state)
+        return updates, new_state
+
+    return GradientTransformation(inner.init, update)

@@ -5,13 +5,13 @@ its subsystem: :mod:`network` (delay queue), :mod:`reconstruction` (eq. 1), :mod
 :mod:`scheduling`, :mod:`twin` (eq. 4 control, eq. 5 rendering) and :mod:`kpi` (eq. 6).
 
 Static vs dynamic: :class:`Pipeline` (frozen, hashable) fixes everything that shapes arrays (the system
-config, the predictor and scheduler, the kinematics backend, the queue capacity, the episode length);
-:class:`EpisodeParams` holds the array leaves that may be swept with ``vmap`` without recompiling
-(delay law, loss, PD gains, error weights, the scheduler's and predictor's parameters).
+config, the predictor, scheduler and twin plug-ins, the kinematics backend, the queue capacity, the
+episode length); :class:`EpisodeParams` holds the array leaves that may be swept with ``vmap`` without
+recompiling (delay law, loss, PD gains, error weights, the scheduler's and predictor's parameters).
 
 Entry points, all pure and un-jitted (jit and vmap them at the top)::
 
-    pipe = Pipeline.build(cfg.system, predictor="linear", scheduler="deadband", num_slots=T)
+    pipe = Pipeline.build(cfg.system, predictor="linear", scheduler="deadband", num_slots=T)  # twin: from cfg
     summary, trace = episode(pipe, eparams, key, q, kin)               # one episode
     jax.jit(jax.vmap(lambda k, q, kin: episode(pipe, eparams, k, q, kin)))(keys, qs, kins)
     carry, out = rollout(pipe, eparams, key, q0, carry, segment)       # RL: a segment of slots
@@ -91,6 +91,7 @@ class Pipeline:
       cfg: the system config.
       predictor: a :class:`prediction.Predictor`.
       scheduler: a :class:`scheduling.Scheduler`.
+      twin: a :class:`twin.Twin`, the twin model (by default the config's ``twin_model``).
       backend: kinematics backend of the twin's rendering ("mjx" or "brax").
       capacity: in-flight ring entries per joint (slots).
       num_slots: the episode length T (slots).
@@ -107,6 +108,7 @@ class Pipeline:
     cfg: SystemConfig
     predictor: prediction.Predictor
     scheduler: scheduling.Scheduler
+    twin: twin.Twin
     backend: str
     capacity: int
     num_slots: int
@@ -118,16 +120,19 @@ class Pipeline:
     def build(cfg: SystemConfig, predictor: str | prediction.Predictor = "hold",
               scheduler: str | scheduling.Scheduler = "every_slot", num_slots: int | None = None,
               backend: str | None = None, unroll: int = 1, branchless: bool | None = None,
-              block_scan: bool = True) -> "Pipeline":
+              block_scan: bool = True, twin: str | twin.Twin | None = None) -> "Pipeline":
+        """Predictor, scheduler and twin by name or as plug-ins; ``twin=None``: the config's ``twin_model``."""
         pred = prediction.get(predictor) if isinstance(predictor, str) else predictor
         sched = scheduling.get(scheduler, cfg.num_joints) if isinstance(scheduler, str) else scheduler
+        model = _twin_model(cfg.twin_model if twin is None else twin)
         be = kinematics.default_backend() if backend in (None, "auto") else backend
         n = cfg.episode_slots if num_slots is None else int(num_slots)
         if n <= cfg.w_l:
             raise ValueError(f"an episode of {n} slots must be longer than the reconstruction window W_l = {cfg.w_l}")
         if branchless is None:
             branchless = jax.default_backend() in ("gpu", "cuda", "rocm")
-        return Pipeline(cfg, pred, sched, be, network.capacity(cfg), n, unroll, bool(branchless), bool(block_scan))
+        return Pipeline(cfg, pred, sched, model, be, network.capacity(cfg), n, unroll, bool(branchless),
+                        bool(block_scan))
 
     @property
     def num_joints(self) -> int:
@@ -138,6 +143,10 @@ class Pipeline:
         return self.cfg.slot_ms / 1000.0
 
 
+def _twin_model(choice: str | twin.Twin) -> twin.Twin:
+    return twin.get(choice) if isinstance(choice, str) else choice
+
+
 class Carry(NamedTuple):
     """The state of one episode between slots (docs/pipeline.md "State").
 
@@ -146,7 +155,8 @@ class Carry(NamedTuple):
       received: :class:`reconstruction.Received`, the two newest samples per joint.
       history: :class:`reconstruction.History` for window predictors, else ``()``.
       forecast: the predictor's newest forecast; t1 its slot (int32).
-      twin: :class:`twin.Twin`; target ``[I]`` the control's held target theta*.
+      twin: the twin model's state (its ``theta [I]``: the scheduled joints); target ``[I]`` the control's
+        held target theta*.
       display: :class:`twin.Display`.
       horizon: ``[I]`` int32, z in force.
       sched: the scheduler's state.
@@ -158,7 +168,7 @@ class Carry(NamedTuple):
     history: Any
     forecast: Any
     t1: jax.Array
-    twin: twin.Twin
+    twin: Any
     target: jax.Array
     display: twin.Display
     horizon: jax.Array
@@ -227,7 +237,7 @@ def init_carry(pipe: Pipeline, eparams: EpisodeParams, q0: jax.Array) -> Carry:
         history=hist,
         forecast=pipe.predictor.init_forecast(q0[:n_j]),
         t1=jnp.zeros((), jnp.int32),
-        twin=twin.rigid_init(q0, n_j) if pipe.cfg.twin_model == "mjx" else twin.init(q0[:n_j]),
+        twin=pipe.twin.init(q0, n_j),
         target=q0[:n_j],
         display=twin.init_display(pose0.pos, pose0.quat, pipe.cfg.render_latency_frames),
         horizon=jnp.ones((n_j,), jnp.int32),
@@ -303,9 +313,7 @@ def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, 
 
     def control():
         vel = pipe.predictor.velocity_at(forecast, t_target, pipe.slot_s)
-        if cfg.twin_model == "mjx":
-            return twin.rigid_control(carry.twin, value, vel, inp.q, sp.kp, sp.kd, pipe.slot_s), value
-        return twin.control(carry.twin, value, vel, sp.kp, sp.kd), value
+        return pipe.twin.control(carry.twin, value, vel, inp.q, sp.kp, sp.kd, pipe.slot_s), value
 
     tw, target = _maybe(pipe, cfg.n_c == 1, _every(t, cfg.n_c), control, lambda: (carry.twin, carry.target))
 
@@ -325,7 +333,7 @@ def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, 
     out = SlotOutput(e, r, send, horizon, tw.theta, target, value, display.pos, display.quat, received.count)
     new = Carry(
         queue=queue, received=received, history=history, forecast=forecast, t1=t1,
-        twin=(twin.rigid_advance(tw, pipe.slot_s) if cfg.twin_model == "mjx" else twin.advance(tw, pipe.slot_s)),
+        twin=pipe.twin.advance(tw, pipe.slot_s),
         target=target, display=display, horizon=horizon, sched=sched,
         packets=carry.packets + send.astype(jnp.int32),
         clipped=carry.clipped + jnp.sum(clipped & send & ~lost).astype(jnp.int32),

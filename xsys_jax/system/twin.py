@@ -6,14 +6,30 @@ the joint-space double integrator advances exactly under it, ``theta += omega dt
 ``omega += u dt``. Over a control period ``T_c`` with a fixed target this is ``x_{k+1} = A x_k`` on
 ``x = (theta - theta*, omega)`` (:func:`closed_loop`).
 
+The twin model is a plug-in, as the predictor and the scheduler are: a :class:`Twin` is a name and three
+pure functions over its own state, which may be any pytree with a field ``theta [I]`` (the scheduled
+joints' angles, rad: what the pipeline renders and traces):
+
+* ``init(q0 [7], num_joints) -> state``: at rest at the initial pose;
+* ``control(state, target [I], target_velocity [I], q [7], kp, kd, slot_s) -> state``: a control slot
+  sets the held input from the target (rad), its velocity (rad/s), the real arm's angles ``q`` (for the
+  unscheduled joints), the gains and the slot length (s);
+* ``advance(state, slot_s) -> state``: one slot of motion under the held input.
+
+:func:`double_integrator` (config ``system.twin_model = "double_integrator"``, the paper's and
+docs/pipeline.md's twin) and :func:`rigid_body` (``"mjx"``) are the two; :func:`get` maps the config's
+name to one. Their functions are module-level, so two calls of one factory give equal plug-ins (a
+:class:`~xsys_jax.system.pipeline.Pipeline`, a static argument of compiled programs, is compared by them).
+
 Rendering (step 6). Refresh ``k`` is at slot ``ceil(k * 1000 / (render_hz * slot_ms))``, computed with
 exact fractions (1000 / 60 is not an integer); a captured frame is displayed ``L`` refreshes later.
 """
 
 from __future__ import annotations
 
+import functools
 from fractions import Fraction
-from typing import NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -21,10 +37,24 @@ import numpy as np
 
 from xsys_jax.config import SystemConfig
 
-__all__ = ["Twin", "Display", "init", "control", "advance", "closed_loop", "refresh_mask", "init_display", "capture"]
+__all__ = ["Twin", "IntegratorState", "RigidState", "Display", "double_integrator", "rigid_body", "get", "init",
+           "control", "advance", "rigid_init", "rigid_control", "rigid_advance", "closed_loop", "refresh_mask",
+           "init_display", "capture"]
 
 
 class Twin(NamedTuple):
+    """A twin model (see the module docstring for the three functions' signatures)."""
+
+    name: str
+    init: Callable[[jax.Array, int], Any]
+    control: Callable[..., Any]
+    advance: Callable[[Any, float], Any]
+
+
+# --- the joint-space double integrator (config system.twin_model = "double_integrator") --------------
+
+
+class IntegratorState(NamedTuple):
     """Attributes: theta ``[I]`` (rad), omega ``[I]`` (rad/s), u ``[I]`` held acceleration (rad/s^2)."""
 
     theta: jax.Array
@@ -32,17 +62,30 @@ class Twin(NamedTuple):
     u: jax.Array
 
 
-def init(theta0: jax.Array) -> Twin:
+def init(theta0: jax.Array) -> IntegratorState:
     z = jnp.zeros_like(theta0)
-    return Twin(theta0, z, z)
+    return IntegratorState(theta0, z, z)
 
 
-def control(tw: Twin, target: jax.Array, target_velocity: jax.Array, kp, kd) -> Twin:
+def control(tw: IntegratorState, target: jax.Array, target_velocity: jax.Array, kp, kd) -> IntegratorState:
     return tw._replace(u=kp * (target - tw.theta) + kd * (target_velocity - tw.omega))
 
 
-def advance(tw: Twin, dt: float) -> Twin:
+def advance(tw: IntegratorState, dt: float) -> IntegratorState:
     return tw._replace(theta=tw.theta + tw.omega * dt + 0.5 * tw.u * dt * dt, omega=tw.omega + tw.u * dt)
+
+
+def _integrator_init(q0: jax.Array, num_joints: int) -> IntegratorState:
+    return init(q0[:num_joints])
+
+
+def _integrator_control(tw: IntegratorState, target, target_velocity, q, kp, kd, slot_s: float) -> IntegratorState:
+    return control(tw, target, target_velocity, kp, kd)
+
+
+def double_integrator() -> Twin:
+    """Per-joint PD on a joint-space double integrator (docs/pipeline.md steps 5 and 8)."""
+    return Twin("double_integrator", _integrator_init, _integrator_control, advance)
 
 
 def closed_loop(kp: float, kd: float, period_s: float) -> np.ndarray:
@@ -87,10 +130,10 @@ def capture(disp: Display, pos: jax.Array, quat: jax.Array) -> Display:
     return Display(fp, fq, fp[0], fq[0])
 
 
-# --- the optional rigid-body twin (config system.twin_model = "mjx") ---------------------------------
+# --- the rigid-body twin (config system.twin_model = "mjx") ------------------------------------------
 
 
-class RigidTwin(NamedTuple):
+class RigidState(NamedTuple):
     """The Panda's full rigid-body dynamics stepped with MJX, driven by computed-torque PD.
 
     Attributes:
@@ -109,10 +152,7 @@ def _rigid_model(slot_s: float):
     return _rigid_model_cached(round(float(slot_s), 9))
 
 
-import functools as _functools  # noqa: E402
-
-
-@_functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=None)
 def _rigid_model_cached(slot_s: float):
     from mujoco import mjx
 
@@ -128,14 +168,14 @@ def _rigid_model_cached(slot_s: float):
     return mx, d0
 
 
-def rigid_init(q0: jax.Array, num_joints: int) -> RigidTwin:
+def rigid_init(q0: jax.Array, num_joints: int) -> RigidState:
     z = jnp.zeros((7,), jnp.float32)
     q0 = q0.astype(jnp.float32)
-    return RigidTwin(q0, z, z, q0[:num_joints])
+    return RigidState(q0, z, z, q0[:num_joints])
 
 
-def rigid_control(tw: RigidTwin, target: jax.Array, target_velocity: jax.Array, q_real: jax.Array, kp, kd,
-                  slot_s: float) -> RigidTwin:
+def rigid_control(tw: RigidState, target: jax.Array, target_velocity: jax.Array, q_real: jax.Array, kp, kd,
+                  slot_s: float) -> RigidState:
     """Computed torque: ``tau = M(q) a + c(q, qd) - passive(qd)`` with the PD acceleration
     ``a = kp (q* - q) + kd (qd* - qd)``; the scheduled joints track the forecast, the others the real arm
     (copied without delay). With an exact model this makes each joint the double integrator of
@@ -154,10 +194,26 @@ def rigid_control(tw: RigidTwin, target: jax.Array, target_velocity: jax.Array, 
     return tw._replace(torque=torque)
 
 
-def rigid_advance(tw: RigidTwin, slot_s: float) -> RigidTwin:
+def rigid_advance(tw: RigidState, slot_s: float) -> RigidState:
     from mujoco import mjx
 
     mx, d0 = _rigid_model(slot_s)
     with jax.numpy_rank_promotion("allow"):
         d = mjx.step(mx, d0.replace(qpos=tw.qpos, qvel=tw.qvel, qfrc_applied=tw.torque))
-    return RigidTwin(d.qpos, d.qvel, tw.torque, d.qpos[: tw.theta.shape[0]])
+    return RigidState(d.qpos, d.qvel, tw.torque, d.qpos[: tw.theta.shape[0]])
+
+
+def rigid_body() -> Twin:
+    """The Panda's rigid-body dynamics stepped with MJX under computed-torque PD (:func:`rigid_control`);
+    slow on a CPU."""
+    return Twin("mjx", rigid_init, rigid_control, rigid_advance)
+
+
+_TWINS = {"double_integrator": double_integrator, "mjx": rigid_body}
+
+
+def get(name: str) -> Twin:
+    """The twin of config ``system.twin_model``."""
+    if name not in _TWINS:
+        raise ValueError(f"unknown twin model {name!r}; known: {', '.join(_TWINS)}")
+    return _TWINS[name]()

@@ -103,13 +103,18 @@ def convergence_episode(run, tol: float = 0.1, last: int = 3) -> float:
 
 
 def _from_training(run) -> dict:
-    last = run.messages["/train/episodes"][-1]
-    train = run.messages.get("/train", [])
-    tail = train[-50:]
+    """End values of a run stopped before its evaluation: its last round (``/train/episodes``) and that
+    round's updates (the ``/train`` messages after the round before it), with the constrained statistic the
+    learner acted on (the CVaR of Q_c, or its mean for the mean-constraint variants)."""
+    rounds = run.messages["/train/episodes"]
+    last = rounds[-1]
+    start = rounds[-2]["episode"] if len(rounds) > 1 else 0.0
+    updates = [m for m in run.messages.get("/train", []) if start < m["episode"] <= last["episode"]]
     return dict(train_wall_s=last["wall_s"], packet_rate_hz=last["packet_rate_hz"], mean_error=last["mean_error"],
-                error_cvar=last["error_cvar"], constraint_statistic=last["cvar"], constraint_budget=last["cvar_threshold"],
-                constraint_ok=last["cvar"] <= last["cvar_threshold"],
-                p_cost_return_within_budget=float(np.mean([m["constraint_ok"] for m in tail])) if tail else float("nan"),
+                error_cvar=last["error_cvar"], constraint_statistic=last["statistic"], constraint_budget=last["budget"],
+                constraint_ok=last["statistic"] <= last["budget"],
+                p_cost_return_within_budget=(float(np.mean([m["within_budget"] for m in updates])) if updates
+                                             else float("nan")),
                 episode=last["episode"])
 
 
@@ -129,8 +134,8 @@ def table(groups: dict, path: Path, note: str) -> None:
                      f"{e['constraint_ok']}/{e['seeds']} | {fmt(e['p_within'], '.3f')} | "
                      f"{fmt(e['convergence_episode'], '.0f')} | {e['train_wall_s']:.0f} |")
     lines += ["", "* evaluation: the fraction of the evaluation episodes' long-term costs Q_c(t) within the budget "
-              "(the paper's Fig. 9 statistic); training: the fraction of the last round's updates whose estimate "
-              "was within the learner's target.",
+              "(the paper's Fig. 9 statistic); training: the fraction of the last round's updates whose constraint "
+              "statistic was within the budget.",
               "** the first episode from which the training packet rate stays within 10 % of its final value (the mean "
               "of the last three rounds)."]
     write_text_atomic(path, "\n".join(lines) + "\n")
@@ -205,11 +210,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from xsys_jax.learn import cppo
+    from xsys_jax.learn import train
+    from xsys_jax.learn.variants import VARIANTS as KNOWN
 
-    unknown = [v for v in args.variants if v not in cppo.VARIANTS]
+    unknown = [v for v in args.variants if v not in KNOWN]
     if unknown:
-        print(f"error: unknown variants {unknown}; known: {', '.join(cppo.VARIANTS)}", file=sys.stderr)
+        print(f"error: unknown variants {unknown}; known: {', '.join(KNOWN)}", file=sys.stderr)
         return 2
     try:
         cfg = ablation_config(args)
@@ -231,7 +237,7 @@ def main(argv=None) -> int:
             print(f"error: variants {failed} failed; see {out}/<variant>.log", file=sys.stderr)
     else:
         for v in todo:
-            res = cppo.train(cfg, out, v, seeds=args.seeds, command=command, time_limit_s=args.time_limit)
+            res = train.train(cfg, out, v, seeds=args.seeds, command=command, time_limit_s=args.time_limit)
             write_text_atomic(out / f"{v}_summary.json", json.dumps(res, indent=2) + "\n")
     if args.no_report:
         return 0

@@ -25,18 +25,20 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from xsys_jax.learn import cppo  # noqa: E402
+from xsys_jax.learn.policy import load_policy  # noqa: E402
+from xsys_jax.learn.selection import trajectories  # noqa: E402
 from xsys_jax.system import trace, kinematics, pipeline as P, scheduling as S  # noqa: E402
 from xsys_jax import logs, plotting  # noqa: E402
 from xsys_jax.config import ConfigError, apply_overrides, to_dict  # noqa: E402
 
 
 def run(policy_path: Path, out: Path, seconds: float | None, overrides, seed: int = 7) -> dict:
-    policy, cfg = cppo.load_policy(policy_path)
+    policy, cfg = load_policy(policy_path)
     if seconds is not None:
         overrides = [f"system.episode_ms={seconds * 1000.0}"] + list(overrides)
     cfg = apply_overrides(cfg, overrides)
     learner, pred_params = cppo.make_learner(cfg)
-    q = cppo._trajectories(cfg, jax.random.key(seed), 1)[0]
+    q = trajectories(cfg, jax.random.key(seed), 1)[0]
     kin = kinematics.along_trajectory(q, backend=learner.backend, with_jacobian=cfg.learn.use_jacobian)
     base = P.Pipeline.build(cfg.system, "hold", "every_slot", backend=learner.backend)
     episodes = [("cross_system", learner.pipe, P.EpisodeParams(P.system_params(cfg.system), policy, pred_params)),
@@ -45,8 +47,8 @@ def run(policy_path: Path, out: Path, seconds: float | None, overrides, seed: in
     path = out / "episodes.mcap"
     with logs.RunWriter(path, config=to_dict(cfg), metadata={"policy": str(policy_path)}) as log:
         for name, pipe, ep in episodes:
-            summary, trace = trace.run_traced(pipe, ep, jax.random.key(seed + 1), q, kin)
-            trace.log_episode(log, name, pipe, summary, trace, np.asarray(q), kin)
+            summary, slots = trace.run_traced(pipe, ep, jax.random.key(seed + 1), q, kin)
+            trace.log_episode(log, name, pipe, summary, slots, np.asarray(q), kin)
     return figures(path, out, cfg.learn.gamma, cfg.learn.gamma_c)
 
 

@@ -30,11 +30,11 @@ from xsys_jax.fileio import write_text_atomic  # noqa: E402
 
 def time_training(cfg: Config, variant: str, seeds: int, devices: int) -> dict:
     """Wall-clock of one training job split over ``devices`` devices, read from its MCAP logs."""
-    from xsys_jax.learn import cppo
+    from xsys_jax.learn import train
 
     cfg = cfg.replace(learn=dict(devices=devices, eval_episodes=0))
     with tempfile.TemporaryDirectory() as tmp:
-        res = cppo.train(cfg, tmp, variant, seeds=seeds, progress=False)
+        res = train.train(cfg, tmp, variant, seeds=seeds, progress=False)
         run = logs.read_run(Path(tmp) / variant / "seed0.mcap")
     walls = np.asarray(run.table("/train/episodes")["wall_s"], float)
     rounds = np.diff(walls) if walls.size > 1 else walls

@@ -1,9 +1,8 @@
 """A hyperparameter grid of C-PPO (``make sweep``): ``python experiments/sweep.py experiments/sweep.toml``.
 
-The grid file (TOML) names a variant, a number of seeds, ``[vmapped]`` lists of the continuous
-hyperparameters in :class:`xsys_jax.learn.cppo.Hyper` (``gamma_c``, ``beta``, ``lr_actor``,
-``lr_reward_critic``, ``lr_cost_critic``, ``entropy_coef``, ``lagrange_lr``, ``cvar_smoothing``,
-``horizon_entropy_coef``, ``target_kl``, ``horizon_lr_scale``, ``constraint_margin``, ``cost_lr_scale``), ``[looped]`` lists of learner
+The grid file (TOML) names a variant, a number of seeds, ``[vmapped]`` lists of the learner fields
+marked ``sweep`` in :class:`xsys_jax.config.LearnConfig` (the leaves of :data:`xsys_jax.learn.cppo.Hyper`:
+``gamma_c``, ``lr_actor``, ``target_kl``, ...), ``[looped]`` lists of learner
 fields that change the program (``horizon_bins``, ``hidden``, ...) and ``[config] overrides``. Every
 combination of the vmapped values times every seed is one run of a single compiled program; each looped
 value is its own program; the runs of that program are split over all visible devices. A grid larger than
@@ -31,11 +30,7 @@ from xsys_jax import logs  # noqa: E402
 from xsys_jax.fileio import write_text_atomic  # noqa: E402
 from xsys_jax.config import Config, ConfigError, LearnConfig, apply_overrides  # noqa: E402
 
-HYPER = {"gamma_c": "gamma_c", "beta": "cvar_step_size", "lr_actor": "lr_actor", "lr_reward_critic": "lr_reward_critic",
-         "lr_cost_critic": "lr_cost_critic", "entropy_coef": "entropy_coef", "lagrange_lr": "lagrange_lr",
-         "cvar_smoothing": "cvar_smoothing", "horizon_entropy_coef": "horizon_entropy_coef",
-         "target_kl": "target_kl", "horizon_lr_scale": "horizon_lr_scale",
-         "constraint_margin": "constraint_margin", "cost_lr_scale": "cost_lr_scale"}
+HYPER = LearnConfig.names("sweep")  # the [vmapped] keys: the learner fields that are Hyper leaves
 
 
 class GridError(ValueError):
@@ -56,8 +51,10 @@ def read_grid(path: Path) -> dict:
             raise GridError(f"{path}: [vmapped] {k} is not a vmappable hyperparameter; known: {', '.join(HYPER)}")
         if not isinstance(v, list) or not v or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
             raise GridError(f"{path}: [vmapped] {k} must be a non-empty list of numbers")
-    fields = {f for f in LearnConfig.__dataclass_fields__}
+    fields = set(LearnConfig.names("program")) | set(LearnConfig.names("run"))
     for k, v in grid.get("looped", {}).items():
+        if k in HYPER:
+            raise GridError(f"{path}: [looped] {k} is a vmappable hyperparameter: put it under [vmapped]")
         if k not in fields:
             raise GridError(f"{path}: [looped] {k} is not a learn field")
         if not isinstance(v, list) or not v:
@@ -87,7 +84,8 @@ def run_grid(grid: dict, out: Path, command: str, fresh: bool = False, part: tup
              time_limit_s: float | None = None) -> list[Path]:
     import jax.numpy as jnp
 
-    from xsys_jax.learn import cppo
+    from xsys_jax.learn import cppo, train
+    from xsys_jax.learn.variants import variant_config
 
     variant = grid.get("variant", "cppo")
     seeds = int(grid.get("seeds", 1))
@@ -109,12 +107,12 @@ def run_grid(grid: dict, out: Path, command: str, fresh: bool = False, part: tup
         if not fresh and all(_finished(run_dir / f"{n}.mcap") for n in names):
             print(f"{lp_dir.name}: {len(names)} runs finished, skipped")
             continue
-        hyper0 = cppo.Hyper.of(cppo.variant_config(cfg, variant).learn)._asdict()
+        hyper0 = cppo.hyper_of(variant_config(cfg, variant).learn)._asdict()
         hyper = cppo.Hyper(**{k: jnp.asarray([p.get(k, float(hyper0[k])) for p, _ in runs], jnp.float32)
                               for k in hyper0})
         where = f" (slice {part[0]}/{part[1]})" if part[1] > 1 else ""
         print(f"{lp_dir.name}: {len(names)} runs of {len(points)} grid points x {seeds} seeds{where} in one program")
-        cppo.train(cfg, lp_dir, variant, command=command, hyper=hyper, run_names=names,
+        train.train(cfg, lp_dir, variant, command=command, hyper=hyper, run_names=names,
                    run_seeds=[s for _, s in runs], time_limit_s=time_limit_s)
     return dirs
 
@@ -124,16 +122,15 @@ def _finished(path: Path) -> bool:
 
 
 def switch_stats(run, tail: float = 0.5) -> dict:
-    """What the learner did over the last ``tail`` of its updates (the ``/train`` topic): the share of updates
-    whose statistic was within its target (for C-PPO, the reward steps of the CRPO switch) and the mean
-    approximate KL of the policy from its behaviour policy on those updates and on the others (the cost
-    steps)."""
+    """What the learner did over the last ``tail`` of its updates (the ``/train`` topic): the share of
+    reward steps (C-PPO: updates whose statistic was within the learner's target; the others are cost
+    steps) and the mean approximate KL of the policy from its behaviour policy on each kind."""
     tr = run.messages.get("/train", [])
     tr = tr[int(len(tr) * (1.0 - tail)):]
-    ok = np.array([bool(m.get("constraint_ok")) for m in tr], bool)
+    reward = np.array([float(m.get("reward_step", np.nan)) >= 0.5 for m in tr], bool)
     kl = np.array([float(m.get("approx_kl", np.nan)) for m in tr])
     mean = lambda a: float(np.mean(a)) if a.size else float("nan")  # noqa: E731
-    return dict(reward_share=mean(ok.astype(float)), kl_reward=mean(kl[ok]), kl_cost=mean(kl[~ok]))
+    return dict(reward_share=mean(reward.astype(float)), kl_reward=mean(kl[reward]), kl_cost=mean(kl[~reward]))
 
 
 def _finite_mean(values) -> float:
@@ -175,15 +172,15 @@ def summarise(out: Path) -> list[dict]:
 
 def write_outputs(rows: list[dict], out: Path, note: str) -> None:
     lines = [note, "", "| loop | grid point | seeds | packet rate (1/s) | mean error | CVaR of Q_c (budget) | held | "
-             "updates within target * | approx. KL within / over target * |",
+             "reward steps * | approx. KL reward / cost steps * |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['loop']} | {r['point']} | {r['seeds']} | {r['packet_rate_hz']:.1f} | {r['mean_error']:.4f} | "
                      f"{r['cvar']:.3f} ({r['budget']:.3f}) | {r['held']}/{r['seeds']} | {r['reward_share']:.2f} | "
                      f"{r['kl_reward']:.2g} / {r['kl_cost']:.2g} |")
-    lines += ["", "* over the second half of the updates, mean over seeds: the share of updates whose constraint "
-              "statistic was within the learner's target (C-PPO's reward steps; the rest are cost steps), and the "
-              "policy's mean approximate KL from its behaviour policy on each kind."]
+    lines += ["", "* over the second half of the updates, mean over seeds: the share of C-PPO's reward steps (the "
+              "updates whose constraint statistic was within the learner's target; the rest are cost steps), and "
+              "the policy's mean approximate KL from its behaviour policy on each kind."]
     chosen = [r for r in rows if "last_held" in r]
     if chosen:  # learn.select_episodes: the output is a validated snapshot; the last iterates on the same episodes
         lines += ["", "With a validated output policy (learn.select_episodes), the rows above are the chosen snapshots; "

@@ -50,14 +50,12 @@ def test_impossible_learn_and_trajectory_values():
         Config().replace(learn=dict(gamma=1.0))
     with pytest.raises(ConfigError, match=r"learn\.cvar_level"):
         LearnConfig(cvar_level=1.5)
-    with pytest.raises(ConfigError, match=r"learn\.cvar_gradient"):
-        LearnConfig(cvar_gradient="worst")
-    with pytest.raises(ConfigError, match=r"learn\.cvar_smoothing"):
-        LearnConfig(cvar_smoothing=1.0)
-    with pytest.raises(ConfigError, match=r"learn\.horizon_entropy_coef"):
-        LearnConfig(horizon_entropy_coef=-1e-3)
-    with pytest.raises(ConfigError, match=r"learn\.horizon_lr_scale"):
-        LearnConfig(horizon_lr_scale=-1.0)
+    with pytest.raises(ConfigError, match=r"learn\.constraint = 'worst'"):
+        LearnConfig(constraint="worst")
+    with pytest.raises(ConfigError, match=r"learn\.constraint_margin"):
+        LearnConfig(constraint_margin=1.0)
+    with pytest.raises(ConfigError, match=r"learn\.entropy_coef"):
+        LearnConfig(entropy_coef=-1e-3)
     with pytest.raises(ConfigError, match=r"learn\.target_kl"):
         LearnConfig(target_kl=-0.01)
     with pytest.raises(ConfigError, match=r"trajectory\.path"):

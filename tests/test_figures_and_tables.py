@@ -30,11 +30,14 @@ def test_ccdf_and_local_rate_hand_worked():
 def _fake_training_run(path, seed, n=5, budget=2.0, summary=True, last=False):
     with logs.RunWriter(path, config={"seed": seed}, metadata={"device": "test-device"}) as w:
         for k in range(n):
+            statistic = 3.0 - 0.2 * k
             w.write("/train/episodes", dict(episode=(k + 1) * 4, packet_rate_hz=100.0 - 10 * k + seed,
-                                            mean_error=0.01 + 0.001 * seed, error_cvar=0.05, cvar=3.0 - 0.2 * k,
-                                            cvar_threshold=budget, constraint_ok=False, mean_horizon=[10.0] * 5,
-                                            wall_s=1.0 + k))
-            w.write("/train", dict(episode=(k + 1) * 4, constraint_ok=k % 2 == 0, approx_kl=0.01 if k % 2 == 0 else 0.001))
+                                            mean_error=0.01 + 0.001 * seed, error_cvar=0.05, cvar=statistic + 1.0,
+                                            statistic=statistic, budget=budget, within_budget=False,
+                                            mean_horizon=[10.0] * 5, wall_s=1.0 + k))
+            for j in range(2):  # two updates per round, the first within the budget in even rounds
+                w.write("/train", dict(episode=k * 4 + 2 * (j + 1), within_budget=k % 2 == 0 and j == 0,
+                                       reward_step=float(k % 2 == 0), approx_kl=0.01 if k % 2 == 0 else 0.001))
         if summary:
             w.write("/summary", dict(train_wall_s=5.0, device="test-device", episodes=4 * n, packet_rate_hz=50.0 + seed,
                                      mean_error=0.01 + 0.002 * seed, error_cvar=0.04, constraint_statistic=1.9 + 0.1 * seed,
@@ -71,6 +74,10 @@ def test_ablation_end_values_confidence_intervals_and_resume(tmp_path, capsys):
         _fake_training_run(tmp_path / "wjm" / f"seed{s}.mcap", s, summary=False)
     e2 = ab.end_values(logs.read_runs(tmp_path / "wjm", "seed*.mcap"))
     assert e2["source"] == "training" and e2["packet_rate_hz"][0] == pytest.approx(60.5)
+    # its statistic is the one the learner acted on (not the CVaR, for a mean constraint), and P(within) is
+    # over the last round's two updates only (round 4: the first within the budget, the second not)
+    assert e2["constraint_statistic"][0] == pytest.approx(3.0 - 0.2 * 4)
+    assert e2["p_within"][0] == pytest.approx(0.5)
     # rerun: finished variants are skipped, the report is rebuilt from the logs
     assert ab.main(["--out", str(tmp_path), "--variants", "cppo", "wjm", "--no-train"]) == 0
     out = capsys.readouterr().out
@@ -127,19 +134,20 @@ def test_sweep_grid_validation_and_summary(tmp_path):
         sw.read_grid(tmp_path / "missing.toml")
     grid = sw.read_grid(ROOT / "experiments" / "sweep.toml")
     assert grid["vmapped"]["gamma_c"] and grid["seeds"] >= 1
-    assert sw.point_name({"gamma_c": 0.02, "beta": 0.002}) == "gamma_c0.02_beta0.002"
+    assert sw.point_name({"gamma_c": 0.02, "cvar_step_size": 0.002}) == "gamma_c0.02_cvar_step_size0.002"
     for point in ("gamma_c0.01", "gamma_c0.02"):
         for s in range(2):
             _fake_training_run(tmp_path / "default" / "cppo" / f"{point}_seed{s}.mcap", s)
     rows = sw.summarise(tmp_path)
     assert [r["point"] for r in rows] == ["gamma_c0.01", "gamma_c0.02"]
     assert rows[0]["seeds"] == 2 and rows[0]["packet_rate_hz"] == pytest.approx(50.5)
-    # the switch over the second half (updates 2, 3, 4 of 0..4): reward steps at 2 and 4 (KL 0.01), a cost step at 3
-    assert rows[0]["reward_share"] == pytest.approx(2 / 3)
+    # the switch over the second half (updates 5..9: rounds 2, 3, 3, 4, 4): reward steps in rounds 2 and 4 (KL
+    # 0.01), cost steps in round 3; read from reward_step, not from within_budget (which gives 1/5)
+    assert rows[0]["reward_share"] == pytest.approx(3 / 5)
     assert rows[0]["kl_reward"] == pytest.approx(0.01) and rows[0]["kl_cost"] == pytest.approx(0.001)
     sw.write_outputs(rows, tmp_path, "note")
     md = (tmp_path / "sweep.md").read_text()
-    assert "| default | gamma_c0.01 | 2 | 50.5 |" in md and "| 2/2 | 0.67 | 0.01 / 0.001 |" in md
+    assert "| default | gamma_c0.01 | 2 | 50.5 |" in md and "| 2/2 | 0.60 | 0.01 / 0.001 |" in md
     assert (tmp_path / "sweep.png").stat().st_size > 10_000
 
 
@@ -172,10 +180,10 @@ def test_convergence_episode_is_where_the_rate_settles(tmp_path):
 
 def test_sweep_slices_partition_the_runs(tmp_path, monkeypatch):
     sw = load("sweep")
-    from xsys_jax.learn import cppo
+    from xsys_jax.learn import train
 
     calls = []
-    monkeypatch.setattr(cppo, "train", lambda cfg, out, variant, **kw: calls.append(kw))
+    monkeypatch.setattr(train, "train", lambda cfg, out, variant, **kw: calls.append(kw))
     grid = {"variant": "cppo", "seeds": 2, "vmapped": {"gamma_c": [0.01, 0.02, 0.03]}}
     for k in range(3):
         sw.run_grid(grid, tmp_path, "cmd", part=(k, 3))
@@ -191,12 +199,13 @@ def test_sweep_slices_partition_the_runs(tmp_path, monkeypatch):
 
 
 def test_every_shipped_grid_and_config_file_is_valid():
-    """The grid files under experiments/ and results/ and the config presets load, and each grid's overrides
-    and looped values make a valid config (a typo there would otherwise surface only when a run starts)."""
+    """The grid files and config presets under experiments/ load, and each grid's overrides and looped values
+    make a valid config (a typo there would otherwise surface only when a run starts). The files under
+    results/ record the runs made with the code of their day and are not checked against today's."""
     from xsys_jax.config import Config, apply_overrides, load_config
 
     sw = load("sweep")
-    files = sorted((ROOT / "experiments").glob("*.toml")) + sorted((ROOT / "results").glob("*/*.toml"))
+    files = sorted((ROOT / "experiments").glob("*.toml"))
     grids = 0
     for path in files:
         text = path.read_text()
@@ -209,6 +218,6 @@ def test_every_shipped_grid_and_config_file_is_valid():
             grids += 1
         else:
             load_config(path)
-    assert grids >= 10
+    assert grids >= 3
     held = load_config(ROOT / "experiments" / "cppo-held.toml").learn
     assert (held.cvar_pool, held.target_kl, held.select_episodes, held.select_confirm) == (25, 0.001, 8, 8)

@@ -276,18 +276,6 @@ def test_normalise():
     np.testing.assert_allclose(rl.normalise(jnp.ones(5)), np.zeros(5), atol=1e-6)  # finite when std = 0
 
 
-def test_tail_advantages_standardise_the_tail_and_zero_the_rest():
-    adv = _RNG.normal(loc=1.0, scale=3.0, size=200).astype(np.float32)
-    tail = (_RNG.random(200) < 0.1).astype(np.float32)
-    got = np.asarray(rl.tail_advantages(jnp.asarray(adv), jnp.asarray(tail)), np.float64)
-    sel = adv[tail == 1].astype(np.float64)
-    want = np.zeros(200)
-    want[tail == 1] = (sel - sel.mean()) / sel.std()
-    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
-    # no tail transition in the minibatch: no cost gradient at all, and nothing undefined
-    np.testing.assert_array_equal(rl.tail_advantages(jnp.asarray(adv), jnp.zeros(200)), np.zeros(200))
-
-
 def test_send_parts_of_log_prob_and_entropy_against_numpy():
     logits = _RNG.normal(scale=3.0, size=(6, 5)).astype(np.float32)
     send = _RNG.random((6, 5)) < 0.3

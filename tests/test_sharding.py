@@ -19,7 +19,7 @@ from conftest import ROOT
 CHILD = r"""
 import json, sys
 import jax, numpy as np
-from xsys_jax.learn import cppo
+from xsys_jax.learn import train
 from xsys_jax import logs, sharding
 from xsys_jax.config import load_config
 from tests.test_cppo import TINY
@@ -27,7 +27,7 @@ from tests.test_cppo import TINY
 out = {"devices": len(jax.devices())}
 for name, devices in (("one", 1), ("all", 0)):
     cfg = load_config(None, TINY + ["learn.seeds=4", "learn.episodes=2", "learn.eval_episodes=0", f"learn.devices={devices}"])
-    res = cppo.train(cfg, sys.argv[1] + "/" + name, "cppo", progress=False)
+    res = train.train(cfg, sys.argv[1] + "/" + name, "cppo", progress=False)
     runs = logs.read_runs(sys.argv[1] + "/" + name + "/cppo", "seed*.mcap")
     out[name] = {k: {f: r.table("/train")[f].tolist() for f in ("packet_rate_hz", "mean_error", "cvar", "loss_policy")}
                  for k, r in sorted(runs.items())}

@@ -162,12 +162,12 @@ def _demo_training(cfg, out: Path) -> dict:
     training-curve figure, drawn from the MCAP files."""
     import numpy as np
 
-    from xsys_jax.learn import cppo
     from xsys_jax.config import apply_overrides
+    from xsys_jax.learn import train
 
     small = apply_overrides(cfg, DEMO_TRAINING)
-    res = cppo.train(small, out / "train", "cppo", command="python -m xsys_jax demo")
-    fig = cppo.report(out / "train", "cppo")
+    res = train.train(small, out / "train", "cppo", command="python -m xsys_jax demo")
+    fig = train.report(out / "train", "cppo")
     ev = [r for r in res["eval"] if r]
     print(f"  C-PPO (CPU-sized: {small.learn.seeds} seeds x {small.learn.episodes} episodes of "
           f"{small.system.episode_ms / 1000:g} s): {np.mean([r['packet_rate_hz'] for r in ev]):.1f} packets/s, "
@@ -198,8 +198,8 @@ def _demo_episodes(cfg, q, backend, out: Path):
         for name, pred, sched, sp in runs:
             pipe = P.Pipeline.build(cfg.system, pred, sched, backend=backend)
             ep = P.EpisodeParams(P.system_params(cfg.system), sp)
-            summary, trace = trace.run_traced(pipe, ep, jax.random.key(cfg.seed + 7), q, kin)
-            trace.log_episode(log, name, pipe, summary, trace, q, kin)
+            summary, slots = trace.run_traced(pipe, ep, jax.random.key(cfg.seed + 7), q, kin)
+            trace.log_episode(log, name, pipe, summary, slots, q, kin)
             bar.update(1, run=name)
     run = logs.read_run(path)
     evals = {m["name"]: m for m in run.messages["/eval"]}
@@ -253,13 +253,13 @@ def main(argv=None) -> int:
         if args.command == "generate":
             return cmd_generate(args, cfg)
         if args.command == "train":
-            from xsys_jax.learn import cppo
+            from xsys_jax.learn import train
 
-            return cppo.main_train(args, cfg)
+            return train.main_train(args, cfg)
         if args.command == "evaluate":
-            from xsys_jax.learn import cppo
+            from xsys_jax.learn import train
 
-            return cppo.main_evaluate(args, cfg)
+            return train.main_evaluate(args, cfg)
         if args.command == "train-predictor":
             from xsys_jax.predictor import train as train_predictor
 

@@ -27,6 +27,7 @@ __all__ = [
     "ConfigError",
     "SystemConfig",
     "LearnConfig",
+    "LearnProgram",
     "SyntheticConfig",
     "TrajectoryConfig",
     "Config",
@@ -227,303 +228,146 @@ class SystemConfig(_Validated):
         return self.num_joints * 1000.0 / self.slot_ms
 
 
+def _part(part: str, meaning: str):
+    """A field declarer of one part of :class:`LearnConfig`: ``declare(default, doc)``."""
+
+    def declare(default: Any, doc: str) -> Any:
+        return dataclasses.field(default=default, metadata={"part": part, "doc": doc})
+
+    declare.__doc__ = f"A learner field that {meaning}."
+    return declare
+
+
+program = _part("program", "changes the compiled program (a shape or a branch)")
+sweep = _part("sweep", "reaches the compiled program only as an array leaf of ``Hyper``: sweepable")
+run = _part("run", "only the host driver reads (how long, how many runs, how validated)")
+
+
 @dataclasses.dataclass(frozen=True)
 class LearnConfig(_Validated):
-    """C-PPO (DESIGN.md section 4; paper Table II, learning setup).
+    """C-PPO (docs/design.md section 4; paper Table II, learning setup), one ``[learn]`` section.
 
-    Attributes:
-      gamma: discount factor.
-      lr_actor, lr_reward_critic, lr_cost_critic: Adam learning rates.
-      minibatch: PPO minibatch size (transitions).
-      clip_eps: PPO clip ratio epsilon.
-      cvar_steps: K, (sub)gradient steps on the CVaR threshold v per policy update.
-      cvar_step_size: beta, the step size of v.
-      cvar_level: confidence level 1 - alpha of the CVaR (0.95 = mean of the worst 5 %).
-      gamma_c: Gamma_c, the per-slot error budget; the constraint is CVaR <= Gamma_c / (1 - gamma).
-      cvar_returns: the cost-return samples the constraint statistic is taken over: "monte_carlo" (the
-        discounted sum of each transition's costs to the segment's end, V_c bootstrapped only there: the
-        Q_c(t) the evaluation measures) or "lambda" (the cost critic's GAE lambda-returns, whose tail is
-        shrunk towards V_c's mean: on an H100 their CVaR read 1.9 while the evaluation measured 3.4).
-      cvar_skip_end: with Monte Carlo returns, those of each segment's last ``cvar_skip_end / (1 - gamma)``
-        decisions (at most half the segment), which lean on V_c's bootstrap, are left out of the samples.
-      cvar_gradient: what the cost side of the update descends when the constraint is the CVaR: "tail"
-        (the cost advantages of the transitions whose cost return is at or above the threshold v, the
-        others weighted 0: the CVaR's policy gradient, which is the mean cost's gradient over the tail
-        alone) or "mean" (every transition's cost advantage: the mean cost's gradient, which lowers the
-        CVaR only as far as the tail moves with the mean). Measured on the CPU (2 seeds x 96 episodes of
-        10 s, results/cppo-cpu-checks/): "tail" ends at 4,500 packets/s, horizons near 200 ms and a mean
-        error of 0.05, "mean" at 68 packets/s and 0.0097.
-      constraint_margin: the learner steers the statistic under ``(1 - margin) Gamma_c / (1 - gamma)``, a
-        little inside the budget, because its per-update estimate is noisy and CRPO oscillates about the
-        line it is given; the budget itself (reported, and checked at evaluation) is unchanged.
-      cvar_pool: the constraint statistic is taken over the cost-return samples of the last ``cvar_pool``
-        updates together (1: each update's own, the paper). One update's 5 % tail holds few independent
-        events, so its estimate is noisy and, being the mean of the worst few, biased low; CRPO acts on
-        its sign, so the learner settles where the *median* estimate meets the target while the true CVaR
-        is near the *mean* estimate, well above it (CPU, margin 0.45: the estimates' mean 2.4 with 57 % of
-        them under the target of 1.1; the evaluated CVaR 2.9). The first update fills the whole pool.
-      cvar_smoothing: rho, the weight of the past in an exponential moving average of the constraint
-        statistic over updates (``s_k = rho s_(k-1) + (1 - rho) x_k``, the first update's ``x_1`` alone);
-        the CRPO switch and the Lagrange multiplier act on ``s_k``. 0: each update's own estimate (the
-        paper). A segment's cost returns overlap, so one update holds few independent tail samples: on an
-        H100 (80 episodes x 400 ms per update) the estimate swung between 0.8 and 4.4 from one update to the
-        next while the policy barely moved, and CRPO took reward steps on the low draws. Measured on an H100
-        (results/sweep-paper/: 5 seeds x 800 episodes of 50 s, 16 evaluation episodes each): rho = 0.9
-        held the budget in 3 of 5 seeds (CVaR 1.93 on average, 63.5 packets/s), rho = 0 in none (2.50,
-        37.6 packets/s). But the average lags: the switch then cycles (cost steps for ~10 updates, then
-        a few large reward steps), and on the probe problem of tests/test_cppo.py rho = 0.9 needs about
-        450 updates where rho = 0 needs 50, and its final policy (700 updates) was over the budget. So
-        the default stays the paper's 0.
-      algorithm: "cppo" (the CRPO switch of Algorithm 1), "lagrangian" (PPO-Lagrangian, a multiplier on
-        the constrained statistic) or "ppo" (unconstrained: reward only).
-      constraint: the statistic of the cost returns held under the budget: "cvar" (the paper) or "mean"
-        (the WCVaR ablation).
-      two_branch: the paper's two-branch policy (False: one fully connected network, the W2B ablation).
-      use_jacobian: the Jacobian in the state (False: joint angles only, the WJM ablation).
-      feature_since_last, feature_deviation: extra state features (not in the paper; on by default, off
-        in the ``cppo_paper_state`` variant): slots since each joint's last packet (over H) and each
-        joint's deviation from its last sent value. The paper's state cannot tell when the server is wrong.
-      feature_extrapolation: a third extra feature: each joint's deviation from the line through its last
-        two sent samples (what a linearly extrapolating server shows; the predictive deadband's test).
-      deviation_scale_rad: the deviation features' scale (rad): they map [-scale, scale] onto [0, 1].
-      horizon_bins: the horizon branch's categories, evenly spaced horizons round((b + 1) H / bins) slots.
-      hidden: width of the policy's and critics' hidden layers.
-      gae_lambda: GAE's lambda, for reward and cost alike.
-      update_epochs: passes over each update's batch.
-      target_kl: early stopping of the policy's passes (Stable-Baselines3's rule): once a minibatch's
-        approximate KL from the behaviour policy exceeds 1.5 target_kl, the policy is left as it is for
-        the rest of the update (the critics go on). 0: off, the paper. On an H100 a reward step moved the
-        policy about 20x as far as a cost step (approx. KL 0.015 against 0.0007); a cap makes them
-        comparable. Not yet measured at paper scale.
-      horizon_lr_scale: the horizon branch's Adam step as a fraction of the rest of the policy's (1: the
-        paper; 0: the horizons stay at their initial ones, though the shared trunk still moves). Adam's
-        step does not shrink with the gradient, so the cost steps' mostly-noise gradient walks the
-        horizons at full speed; on an H100 about one seed in ten jumped from 10 to over 100 ms within
-        125 updates. The W2B network has no separate horizon branch: it ignores this.
-      cost_lr_scale: CRPO's cost steps take a policy step this many times its reward steps' (1: the paper).
-        The cost advantages are mostly noise, so at equal learning rates a cost step moves the policy
-        about a tenth as far as a reward step (approx. KL 0.0003 against 0.003, CPU) and a run of reward
-        steps can cut the packet rate further than the cost steps bring it back.
-      entropy_coef: weight of the policy's entropy bonus (with ``reward_ratio_sends_only``, of the sends'
-        entropy alone; the horizons' is weighted by ``horizon_entropy_coef``).
-      horizon_entropy_coef: with ``reward_ratio_sends_only``, the weight of the horizons' entropy bonus
-        (in CRPO's cost steps; PPO-Lagrangian scales it by lambda / (1 + lambda)). It pulls the horizon
-        branch towards uniform, whose mean horizon is 250 ms; in the cost steps it is the only steady
-        force on that branch, since the cost advantages are mostly noise.
-      max_grad_norm: gradient clipping (global norm) of every network.
-      init_send_prob: the untrained policy's send probability per joint and slot; 0.01 is 50 packets/s
-        for 5 joints, the paper's starting point (its 8 packets/s are "83.3 % less than at the start").
-      init_horizon_ms, init_horizon_logit: the untrained horizon branch favours the bin nearest
-        ``init_horizon_ms`` by this logit (6: probability 0.89 of 50 bins); 0 ms = uniform. A uniform
-        start spreads z over 1..500 ms, where most choices are far off the useful 5..30 ms and the first
-        hundreds of episodes go into finding them.
-      horizon_with_packet: a joint's horizon z changes only when it sends: z travels with the packet (the
-        paper: "the prediction horizon needs to be transmitted to the server"), and the server applies it
-        from the slot it is sent. False: z is redrawn for every joint every decision, as if the server
-        could read it without a packet. Then one slot's z drives the twin for a single control step, and
-        its effect on the cost is far below the noise of the returns: measured, the correlation between
-        a slot's horizon and its cost advantage was 0.01, and C-PPO's horizons drifted.
-      reward_ratio_sends_only: the reward side of the update takes its PPO ratio over the sends' probability
-        alone, leaving the horizons out. The reward (the load saved) and the state do not depend on z, so
-        the reward advantage carries no information about it: with the whole action's ratio, every reward
-        step moves the horizon branch at random. Measured on an H100 with it off: the mean horizon drifted
-        from 10 to 26-35 ms in some seeds, the error rose, and the cost steps answered with bursts of
-        several hundred packets/s. The cost side always uses the whole action (z changes the error), and
-        the horizons' entropy bonus is weighted like the cost term (CRPO: only in cost steps; Lagrangian:
-        by lam / (1 + lam)), since the entropy alone would pull them towards uniform (a 250 ms mean).
-      joint_credit: credit each joint's decisions with its own reward and cost instead of the whole
-        action's. The reward splits exactly, ``r = sum_i (1 - x_i) / I``; the cost ``e(t)`` is apportioned
-        to the joints by their first-order share of the pose error, ``w_i = |q_i - theta_i| (omega_pos
-        ||J_p[:, i]|| + omega_rot ||J_r[:, i]|| / 2)`` (``theta`` the twin, ``J`` the arm's Jacobian), so
-        that the shares sum to ``e(t)``. Both critics then predict one value per joint, GAE runs per joint,
-        and the PPO objectives take one ratio per joint (each joint's send and horizon) with that joint's
-        advantages. The constraint statistic is still the CVaR of the whole cost's returns. Off: the
-        paper's single advantage for the whole action, where a joint's send is credited with the other
-        joints' errors and sends.
-      minibatches: minibatches of ``minibatch`` transitions per epoch, drawn without replacement from the
-        update's batch (0 = every transition once per epoch). Consecutive slots are nearly identical
-        states, so a sample of a long segment carries most of its information at a fraction of the cost.
-      lagrange_lr: step size of the Lagrange multiplier (algorithm="lagrangian").
-      predictor: the server's predictor during training and evaluation: "linear", "hold" or
-        "attention" (the shipped checkpoint).
-      parallel_episodes: episodes rolled out side by side per seed (the batch of one update is
-        parallel_episodes x segment_ms / slot_ms transitions).
-      segment_ms: slots (ms) rolled out between two updates. The defaults (80 x 400 ms) give the paper's
-        32,000 transitions per update and 1,250 updates in 800 episodes in 10 rounds; 32 x 1000 ms, the
-        same batch in 25 rounds, took 1.6x as long per episode on an H100 (C-PPO, 10 seeds: 4.5 against
-        7.0 episodes/s, compilation included; two H100s on two days; results/ablation-h100-wide/), since a
-        wider batch costs the GPU little more per slot.
-      episodes: episodes of experience per seed (the training length); a multiple of parallel_episodes.
-      seeds: independent training runs, vmapped in one program.
-      select_episodes: CRPO's output rule (Xu et al. 2021 return an iterate drawn from those that met the
-        constraint, not the last one). With a positive count, after every ``select_every`` rounds each
-        seed's current policy is validated on this many fresh episodes (its CVaR of Q_c as the final
-        evaluation takes it), and the run's output is the validated policy of lowest packet rate whose
-        statistic was within ``(1 - select_margin)`` of the budget; the last iterate is still evaluated
-        and reported beside it (``last_*`` in the summary). A seed with no such snapshot outputs its last
-        iterate. 0: the last iterate (the paper's Algorithm 1). CRPO's switch oscillates about its target
-        and its per-update statistic is noisy, so the last iterate lands on either side of the budget.
-        Measured on the CPU (8 seeds x 192 episodes of 10 s, results/cppo-cpu-checks/): 4-6 of 8 seeds
-        held against 1-4 for the last iterates of the same runs, but in one run 5 against 7: the cheapest
-        qualifying snapshot is partly a lucky draw of its validation episodes.
-      select_every: rounds between two validations (the last round is always validated).
-      select_margin: a snapshot qualifies when its validation statistic's upper bound (below) is at most
-        ``(1 - margin)`` times the budget.
-      select_confidence: the upper bound is the statistic plus the spread of its bootstrap over the
-        validation episodes up to this quantile (``q_conf - median`` of 200 resamples of whole episodes);
-        0: the statistic itself. The cheapest snapshot whose few validation episodes happened to be mild
-        is otherwise the one picked: on the CPU one policy's CVaR of Q_c over 4 episodes of 10 s had a
-        standard deviation of 0.33 at a mean of 1.6 (10 draws), and picked by the point estimate with a
-        margin of 0.1, the chosen snapshots measured 1.1-1.8 on validation and 1.6-3.4 on fresh episodes.
-      select_confirm: the guard against that luck: with a positive count every qualifying snapshot is
-        kept, and after training each seed's, cheapest first, is validated again on this many fresh,
-        independent episodes until one's upper bound is again within the limit (a ``/confirm`` message
-        per try); a seed none of whose snapshots confirms outputs its last iterate. 0: no second validation.
-        On the CPU (the pool of 10 and target_kl 0.001; 4 x 8 seeds x 192 episodes of 10 s) the confirmed
-        outputs held 31/32 seeds and the last iterates 17/32; in the 24 where it was measured, validation
-        alone held 16.
-      eval_episodes: evaluation episodes of the final policy per seed (cheap on a GPU, where they run side
-        by side; each seed's CVaR of Q_c rests on these episodes' overlapping cost returns, and a single
-        50 s episode's error CVaR varied by a factor of up to 2 between episodes of one policy on an H100).
-      devices: how many of the visible devices the runs (seeds, sweep points) are split over (0: all;
-        the largest count that divides the number of runs is used). Results do not depend on it.
+    Every field is one of three parts, named where it is declared: ``program`` fields change the compiled
+    program (:meth:`program` gives them as a :class:`LearnProgram`, the hashable key of a compiled
+    learner); ``sweep`` fields reach the program only as the array leaves of
+    :class:`xsys_jax.learn.cppo.Hyper`, so that runs differing in them share one program and can be
+    ``vmap``ped; ``run`` fields are read by the host driver alone. Each field's meaning is its ``doc``.
     """
 
     _section = "learn"
 
-    gamma: float = 0.99
-    lr_actor: float = 3e-4
-    lr_reward_critic: float = 3e-4
-    lr_cost_critic: float = 3e-4
-    minibatch: int = 256
-    clip_eps: float = 0.2
-    cvar_steps: int = 500
-    cvar_step_size: float = 2e-3
-    cvar_level: float = 0.95
-    gamma_c: float = 0.02
-    cvar_returns: str = "monte_carlo"
-    cvar_skip_end: float = 2.0
-    cvar_gradient: str = "mean"
-    constraint_margin: float = 0.15
-    cvar_smoothing: float = 0.0
-    cvar_pool: int = 1
-    algorithm: str = "cppo"
-    constraint: str = "cvar"
-    two_branch: bool = True
-    use_jacobian: bool = True
-    feature_since_last: bool = True
-    feature_deviation: bool = True
-    feature_extrapolation: bool = True
-    deviation_scale_rad: float = 0.01
-    horizon_bins: int = 50
-    hidden: int = 64
-    gae_lambda: float = 0.95
-    update_epochs: int = 2
-    entropy_coef: float = 1e-3
-    horizon_entropy_coef: float = 1e-3
-    target_kl: float = 0.0
-    horizon_lr_scale: float = 1.0
-    cost_lr_scale: float = 1.0
-    max_grad_norm: float = 0.5
-    init_send_prob: float = 0.01
-    init_horizon_ms: float = 10.0
-    init_horizon_logit: float = 6.0
-    minibatches: int = 16
-    horizon_with_packet: bool = True
-    reward_ratio_sends_only: bool = True
-    joint_credit: bool = False
-    lagrange_lr: float = 0.05
-    predictor: str = "attention"
-    parallel_episodes: int = 80
-    segment_ms: float = 400.0
-    episodes: int = 800
-    seeds: int = 10
-    eval_episodes: int = 16
-    select_episodes: int = 0
-    select_every: int = 1
-    select_margin: float = 0.0
-    select_confidence: float = 0.9
-    select_confirm: int = 0
-    devices: int = 0
+    # the algorithm and its ablations
+    algorithm: str = program("cppo", '"cppo" (the CRPO switch of Algorithm 1), "lagrangian" (PPO-Lagrangian) or '
+                                     '"ppo" (unconstrained, reward only)')
+    constraint: str = program("cvar", 'the statistic of the cost returns held under the budget: "cvar" (the paper) '
+                                      'or "mean" (the WCVaR ablation)')
+    two_branch: bool = program(True, "the paper's two-branch policy; False: one fully connected network (W2B)")
+    use_jacobian: bool = program(True, "the Jacobian in the state; False: joint angles only (WJM)")
+    send_state: bool = program(True, "add each joint's send state to the paper's: slots since its last packet "
+                                     "and its deviation from the last sent value and from their extrapolation")
+    deviation_scale_rad: float = program(0.01, "the deviation features map [-scale, scale] rad onto [0, 1]")
+    predictor: str = program("attention", 'the server\'s predictor: "linear", "hold" or "attention" (the shipped '
+                                          'checkpoint)')
+    # the networks
+    horizon_bins: int = program(50, "the horizon branch's categories, horizons round((b + 1) H / bins) slots")
+    hidden: int = program(64, "width of the policy's and the critics' two hidden layers")
+    init_send_prob: float = program(0.01, "the untrained policy's send probability per joint and slot")
+    init_horizon_ms: float = program(10.0, "the untrained horizon branch favours the bin nearest this (0: uniform)")
+    init_horizon_logit: float = program(6.0, "by this logit (6: probability 0.89 of 50 bins)")
+    # PPO
+    gamma: float = program(0.99, "the discount factor")
+    gae_lambda: float = program(0.95, "GAE's lambda, for reward and cost alike")
+    clip_eps: float = program(0.2, "PPO's clip ratio epsilon")
+    max_grad_norm: float = program(0.5, "global-norm gradient clipping of every network")
+    update_epochs: int = program(2, "passes over each update's batch")
+    minibatch: int = program(256, "transitions per minibatch")
+    minibatches: int = program(16, "minibatches per pass, drawn without replacement (0: the whole batch)")
+    parallel_episodes: int = program(80, "episodes rolled out side by side per run")
+    segment_ms: float = program(400.0, "slots (ms) rolled out between two updates")
+    lr_actor: float = sweep(3e-4, "Adam step size of the policy")
+    lr_reward_critic: float = sweep(3e-4, "Adam step size of the reward critic")
+    lr_cost_critic: float = sweep(3e-4, "Adam step size of the cost critic")
+    entropy_coef: float = sweep(1e-3, "weight of the entropy bonus (the horizons' is weighted as the cost term)")
+    target_kl: float = sweep(0.0, "an update's policy passes stop once a minibatch's approximate KL from the "
+                                  "behaviour policy passes 1.5 target_kl (0: never)")
+    # the constraint
+    gamma_c: float = sweep(0.02, "Gamma_c, the per-slot error budget: the statistic is held under "
+                                 "Gamma_c / (1 - gamma)")
+    constraint_margin: float = sweep(0.15, "the learner steers the statistic under (1 - margin) x the budget")
+    cvar_level: float = program(0.95, "the CVaR's confidence level 1 - alpha (0.95: the mean of the worst 5 %)")
+    cvar_steps: int = program(500, "K, subgradient steps on the CVaR threshold v per update")
+    cvar_step_size: float = sweep(2e-3, "beta, the step size of v")
+    cvar_skip_end: float = program(2.0, "the Monte Carlo cost returns of a segment's last cvar_skip_end / (1 - "
+                                        "gamma) decisions (at most half), mostly bootstrap, are left out")
+    cvar_pool: int = program(1, "the statistic is taken over the cost returns of the last cvar_pool updates "
+                                "together (1: each update's own, the paper)")
+    lagrange_lr: float = sweep(0.05, "step size of the Lagrange multiplier (algorithm = lagrangian)")
+    # the run
+    episodes: int = run(800, "episodes of experience per run; a multiple of parallel_episodes")
+    seeds: int = run(10, "independent training runs, vmapped in one program")
+    eval_episodes: int = run(16, "fresh episodes on which each run's output is evaluated")
+    select_episodes: int = run(0, "the output rule: after every round each run's policy is validated on this "
+                                  "many fresh episodes (0: the output is the last iterate)")
+    select_confidence: float = run(0.9, "a snapshot qualifies when its statistic plus its bootstrap spread to "
+                                        "this quantile is within the budget (0: the statistic alone)")
+    select_confirm: int = run(0, "the qualifying snapshots, cheapest first, are validated again on this many "
+                                 "independent episodes; the first that passes is the output (0: no second test)")
+    devices: int = run(0, "visible devices the runs are split over (0: all)")
 
     def _validate(self) -> None:
-        if self.cvar_returns not in ("monte_carlo", "lambda"):
-            self._fail("cvar_returns", 'must be "monte_carlo" or "lambda"')
-        if self.cvar_gradient not in ("tail", "mean"):
-            self._fail("cvar_gradient", 'must be "tail" or "mean"')
-        if self.cvar_skip_end < 0.0:
-            self._fail("cvar_skip_end", "must be 0 or more")
-        if not 0.0 <= self.constraint_margin < 1.0:
-            self._fail("constraint_margin", "must be in [0, 1)")
-        if self.cost_lr_scale <= 0.0:
-            self._fail("cost_lr_scale", "must be positive")
-        if self.cvar_pool < 1:
-            self._fail("cvar_pool", "must be at least 1 (updates whose cost returns are pooled)")
-        if not 0.0 <= self.cvar_smoothing < 1.0:
-            self._fail("cvar_smoothing", "must be in [0, 1)")
-        if self.algorithm not in ("cppo", "lagrangian", "ppo"):
-            self._fail("algorithm", 'must be "cppo", "lagrangian" or "ppo"')
-        if self.constraint not in ("cvar", "mean"):
-            self._fail("constraint", 'must be "cvar" or "mean"')
-        if self.predictor not in ("linear", "hold", "attention"):
-            self._fail("predictor", 'must be "linear", "hold" or "attention"')
-        if self.init_horizon_ms < 0:
-            self._fail("init_horizon_ms", "must be 0 (uniform) or positive")
-        if self.minibatches < 0:
-            self._fail("minibatches", "must be 0 (all) or positive")
-        for name in ("horizon_bins", "hidden", "update_epochs", "parallel_episodes", "episodes", "seeds"):
+        choices = {"algorithm": ("cppo", "lagrangian", "ppo"), "constraint": ("cvar", "mean"),
+                   "predictor": ("linear", "hold", "attention")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                self._fail(name, "must be " + " or ".join(f'"{a}"' for a in allowed))
+        for name in ("horizon_bins", "hidden", "update_epochs", "minibatch", "parallel_episodes", "episodes",
+                     "seeds", "cvar_pool"):
             if getattr(self, name) < 1:
                 self._fail(name, "must be at least 1")
-        if self.eval_episodes < 0:
-            self._fail("eval_episodes", "must be 0 or more")
-        if self.select_episodes < 0:
-            self._fail("select_episodes", "must be 0 (the last iterate) or more")
-        if self.select_every < 1:
-            self._fail("select_every", "must be at least 1 (rounds between validations)")
-        if not 0.0 <= self.select_margin < 1.0:
-            self._fail("select_margin", "must be in [0, 1)")
-        if not 0.0 <= self.select_confidence < 1.0:
-            self._fail("select_confidence", "must be in [0, 1) (0: the point estimate)")
-        if self.select_confirm < 0:
-            self._fail("select_confirm", "must be 0 (no second validation) or more")
-        if self.select_confirm and not self.select_episodes:
-            self._fail("select_confirm", "confirms validated snapshots: needs select_episodes > 0")
-        if self.devices < 0:
-            self._fail("devices", "must be 0 (all visible) or more")
-        if self.episodes % self.parallel_episodes:
-            self._fail("episodes", f"must be a multiple of parallel_episodes = {self.parallel_episodes}")
-        if self.segment_ms <= 0:
-            self._fail("segment_ms", "must be positive")
-        if not 0.0 <= self.gae_lambda <= 1.0:
-            self._fail("gae_lambda", "must be in [0, 1]")
-        if not 0.0 < self.init_send_prob < 1.0:
-            self._fail("init_send_prob", "must be in (0, 1)")
-        for name in ("entropy_coef", "horizon_entropy_coef", "target_kl", "horizon_lr_scale", "lagrange_lr"):
+        for name in ("minibatches", "cvar_steps", "eval_episodes", "select_episodes", "select_confirm", "devices",
+                     "entropy_coef", "target_kl", "lagrange_lr", "cvar_skip_end", "init_horizon_ms"):
             if getattr(self, name) < 0:
                 self._fail(name, "must be 0 or more")
-        for name in ("max_grad_norm", "deviation_scale_rad"):
+        for name in ("lr_actor", "lr_reward_critic", "lr_cost_critic", "cvar_step_size", "max_grad_norm",
+                     "deviation_scale_rad", "segment_ms", "gamma_c"):
             if getattr(self, name) <= 0:
                 self._fail(name, "must be positive")
-        if not 0.0 < self.gamma < 1.0:
-            self._fail("gamma", "the discount must be in (0, 1)")
-        for name in ("lr_actor", "lr_reward_critic", "lr_cost_critic", "cvar_step_size"):
-            if getattr(self, name) <= 0:
-                self._fail(name, "must be positive")
-        if self.minibatch < 1:
-            self._fail("minibatch", "must be at least 1")
-        if not 0.0 < self.clip_eps < 1.0:
-            self._fail("clip_eps", "must be in (0, 1)")
-        if self.cvar_steps < 0:
-            self._fail("cvar_steps", "must be 0 or more")
-        if not 0.0 < self.cvar_level < 1.0:
-            self._fail("cvar_level", "must be in (0, 1)")
-        if self.gamma_c <= 0:
-            self._fail("gamma_c", "the error budget must be positive")
+        for name in ("gamma", "clip_eps", "cvar_level", "init_send_prob"):
+            if not 0.0 < getattr(self, name) < 1.0:
+                self._fail(name, "must be in (0, 1)")
+        for name in ("constraint_margin", "select_confidence"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                self._fail(name, "must be in [0, 1)")
+        if not 0.0 <= self.gae_lambda <= 1.0:
+            self._fail("gae_lambda", "must be in [0, 1]")
+        if self.select_confirm and not self.select_episodes:
+            self._fail("select_confirm", "confirms validated snapshots: needs select_episodes > 0")
+        if self.episodes % self.parallel_episodes:
+            self._fail("episodes", f"must be a multiple of parallel_episodes = {self.parallel_episodes}")
+
+    @classmethod
+    def names(cls, part: str) -> tuple[str, ...]:
+        """The fields of one part ("program", "sweep" or "run"), in declaration order."""
+        return tuple(f.name for f in dataclasses.fields(cls) if f.metadata.get("part") == part)
+
+    def program(self) -> "LearnProgram":
+        """The fields that change the compiled program: equal for learners that share one."""
+        return LearnProgram(**{name: getattr(self, name) for name in LearnProgram.__dataclass_fields__})
 
     @property
     def cvar_tail(self) -> float:
         """alpha, the tail fraction (0.05 for the 95 % CVaR)."""
         return 1.0 - self.cvar_level
+
+
+LearnProgram = dataclasses.make_dataclass(
+    "LearnProgram",
+    [(f.name, f.type, dataclasses.field(default=f.default, metadata=f.metadata))
+     for f in dataclasses.fields(LearnConfig) if f.metadata["part"] == "program"],
+    frozen=True, namespace={"cvar_tail": LearnConfig.cvar_tail, "__module__": __name__},
+)
+LearnProgram.__doc__ = """The ``program`` part of a :class:`LearnConfig` (frozen, hashable): what a compiled learner
+is built from. It has no ``sweep`` or ``run`` field, so compiled code cannot read one by mistake."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -146,11 +146,11 @@ def training_curves(groups: Mapping[str, Mapping[str, "object"]], path: str | Pa
     Args:
       groups: name -> {run name -> :class:`xsys_jax.logs.Run`} (one run per seed), each with
         ``/train/episodes`` messages (``episode``, ``packet_rate_hz``, ``mean_error``, ``cvar``,
-        ``cvar_threshold``).
+        ``budget``).
     """
     plt = _pyplot()
     fields = [("packet_rate_hz", "packet rate (packets/s)"), ("mean_error", "mean modelling error"),
-              ("cvar", "CVaR$_{0.95}$ of the cost returns")]
+              ("statistic", "constraint statistic of the cost returns")]
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), constrained_layout=True)
     threshold = None
     for name, runs in groups.items():
@@ -162,7 +162,7 @@ def training_curves(groups: Mapping[str, Mapping[str, "object"]], path: str | Pa
                 ax.fill_between(x, y.min(axis=0), y.max(axis=0), color=line.get_color(), alpha=0.2)
             ax.set_xlabel("episodes of experience")
             ax.set_ylabel(label)
-        _, thr = seed_curves(runs, "cvar_threshold")
+        _, thr = seed_curves(runs, "budget")
         threshold = float(thr[0, -1])
     if threshold is not None:
         axes[2].axhline(threshold, color="k", ls="--", lw=1, label="constraint $\\Gamma_c/(1-\\gamma)$")

@@ -70,8 +70,8 @@ __all__ = [
     "value_loss",
     "sample_action",
     "action_log_prob",
-    "joint_log_probs",
-    "send_log_probs",
+    "send_log_prob",
+    "send_entropy",
     "action_entropy",
     "bin_to_horizon",
     "horizon_to_bin",
@@ -228,21 +228,6 @@ def normalise(adv: jax.Array, eps: float = 1e-8) -> jax.Array:
     return (adv - jnp.mean(adv)) / (jnp.std(adv) + eps)
 
 
-def tail_advantages(adv: jax.Array, tail: jax.Array, eps: float = 1e-8) -> jax.Array:
-    """Cost advantages ``adv [N]`` for the CVaR's policy gradient: those of the tail transitions (``tail [N]``,
-    1 where the transition's cost return is at or above the threshold v) standardised over the tail, and 0
-    elsewhere; all 0 when the minibatch holds no tail transition.
-
-    The tail's own mean is subtracted. Tail states are worse than V_c predicts for every action (that is
-    how they got into the tail), so unshifted advantages push away from whichever action was taken
-    there, mostly "do not send" (measured on the CPU: the packet rate went from 50 to 3,000 /s)."""
-    adv, tail = jnp.asarray(adv), jnp.asarray(tail)
-    n = jnp.maximum(jnp.sum(tail), 1.0)
-    mean = jnp.sum(tail * adv) / n
-    std = jnp.sqrt(jnp.sum(tail * (adv - mean) ** 2) / n)
-    return tail * (adv - mean) / (std + eps)
-
-
 def _ratio(logp_new: jax.Array, logp_old: jax.Array) -> jax.Array:
     return jnp.exp(logp_new - logp_old)
 
@@ -271,9 +256,6 @@ def ratio_metrics(
         "approx_kl": jnp.mean((ratio - 1.0) - log_ratio),
         "clip_frac": jnp.mean((jnp.abs(ratio - 1.0) > clip_eps).astype(ratio.dtype)),
     }
-
-
-_ratio_metrics = ratio_metrics  # the earlier private name, kept for callers that use it
 
 
 def crpo_policy_loss(
@@ -411,25 +393,15 @@ def action_log_prob(
     ``horizon_when_sent`` a joint's horizon is drawn only when it sends (it travels with the packet), so
     its term counts only there: ``sum_i [log Bernoulli(send_i) + send_i log Categorical(bin_i)]``.
     """
-    return jnp.sum(joint_log_probs(send_logits, horizon_logits, send, bins, horizon_when_sent), axis=-1)
-
-
-def joint_log_probs(
-    send_logits: jax.Array, horizon_logits: jax.Array, send: jax.Array, bins: jax.Array,
-    horizon_when_sent: bool = False,
-) -> jax.Array:
-    """The terms of :func:`action_log_prob` per joint, ``[..., I]``: ``log Bernoulli(send_i) +
-    log Categorical(bin_i)`` (the second times ``send_i`` with ``horizon_when_sent``). The joints'
-    factors are independent given the state, so each term is joint ``i``'s own policy."""
     log_p_bins = jax.nn.log_softmax(horizon_logits, axis=-1)
     index = jnp.asarray(bins, jnp.int32)[..., None]
     log_p_bin = jnp.take_along_axis(log_p_bins, index, axis=-1)[..., 0]
     if horizon_when_sent:
         log_p_bin = jnp.where(jnp.asarray(send, bool), log_p_bin, 0.0)
-    return send_log_probs(send_logits, send) + log_p_bin
+    return jnp.sum(_send_log_probs(send_logits, send) + log_p_bin, axis=-1)
 
 
-def send_log_probs(send_logits: jax.Array, send: jax.Array) -> jax.Array:
+def _send_log_probs(send_logits: jax.Array, send: jax.Array) -> jax.Array:
     """``log Bernoulli(send_i)`` per joint, ``[..., I]``."""
     return jnp.where(jnp.asarray(send, bool), jax.nn.log_sigmoid(send_logits), jax.nn.log_sigmoid(-send_logits))
 
@@ -437,7 +409,7 @@ def send_log_probs(send_logits: jax.Array, send: jax.Array) -> jax.Array:
 def send_log_prob(send_logits: jax.Array, send: jax.Array) -> jax.Array:
     """``sum_i log Bernoulli(send_i)``, ``[...]``: the scheduling branch's part of :func:`action_log_prob`
     (``send_logits [..., I]``, ``send [..., I]`` bool), without the horizons' terms."""
-    return jnp.sum(send_log_probs(send_logits, send), axis=-1)
+    return jnp.sum(_send_log_probs(send_logits, send), axis=-1)
 
 
 def send_entropy(send_logits: jax.Array) -> jax.Array:

@@ -9,7 +9,7 @@ and compares flange positions with those of the true future.
 
 from __future__ import annotations
 
-from typing import Callable, Mapping
+from typing import Callable
 
 import jax
 import jax.numpy as jnp

@@ -1,0 +1,151 @@
+"""The output rule (xsys_jax.learn.selection): the bootstrap bound against a loop, fresh episodes drawn
+from streams of their own, and the validated and confirmed outputs against their logs."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from xsys_jax import logs
+from xsys_jax.config import LearnConfig, load_config
+from xsys_jax.learn import cppo, train
+from xsys_jax.learn.cppo import Stream
+from xsys_jax.learn.policy import fit_bounds, load_policy
+from xsys_jax.learn.selection import Runs, statistic_spread, trajectories
+from xsys_jax.system import pipeline as P
+
+from test_cppo import TINY
+
+
+def test_statistic_spread_is_a_bootstrap_over_whole_episodes():
+    """The selection's upper bound: quantile - median of the statistic over resamples of whole episodes,
+    against a plain loop; zero where the episodes cannot differ; linear in the returns' scale."""
+    prog = LearnConfig().program()
+    rng = np.random.default_rng(0)
+    q = rng.gamma(2.0, 1.0, (6, 40)) * rng.uniform(0.5, 2.0, (6, 1))  # episodes of different severity
+    got = statistic_spread(prog, q, 0.9, np.random.default_rng(5), resamples=50, per_episode=40)
+    pick = np.random.default_rng(5).integers(0, 6, (50, 6))
+    boot = []
+    for row in pick:
+        x = np.sort(np.concatenate([q[i] for i in row]))[::-1]
+        boot.append(x[: int(np.ceil(0.05 * x.size))].mean())
+    assert got == pytest.approx(np.quantile(boot, 0.9) - np.median(boot), rel=1e-12)
+    assert got > 0.0
+    assert statistic_spread(prog, 2.0 * q, 0.9, np.random.default_rng(5), 50, 40) == pytest.approx(2.0 * got)
+    same = np.broadcast_to(q[:1], q.shape)
+    assert statistic_spread(prog, same, 0.9, np.random.default_rng(5), 50, 40) == 0.0
+    assert statistic_spread(prog, q, 0.0, np.random.default_rng(5)) == 0.0
+    assert statistic_spread(prog, q[:1], 0.9, np.random.default_rng(5)) == 0.0
+    # the mean constraint (WCVaR) bootstraps the mean; thinning keeps every k-th return of each episode
+    mean = statistic_spread(LearnConfig(constraint="mean").program(), q, 0.9, np.random.default_rng(5), 50, 20)
+    b = [np.mean(q[row][:, ::2]) for row in pick]
+    assert mean == pytest.approx(max(0.0, np.quantile(b, 0.9) - np.median(b)), rel=1e-12)
+
+
+def test_stream_keys_are_distinct_and_fresh_episodes_ignore_the_training_key():
+    """Validation, confirmation and evaluation draw their episodes and noise from streams of their own: the
+    result does not depend on the training state's key (which the next training round splits), and two
+    streams, or two rounds of one, give different episodes."""
+    cfg = load_config(None, TINY)
+    learner, pred = cppo.make_learner(cfg)
+    seed_keys = jax.random.split(jax.random.key(0), 2)
+    keys = {(s, i): np.asarray(jax.random.key_data(cppo.stream_keys(seed_keys, s, i)))
+            for s in Stream for i in (0, 1)}
+    flat = [k.tobytes() for ks in keys.values() for k in ks]
+    assert len(set(flat)) == len(flat)  # every stream, index and seed its own key
+    bounds = fit_bounds(learner.program, cfg.system, learner.backend, trajectories(cfg, jax.random.key(1), 2))
+    states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(cppo.stream_keys(seed_keys, Stream.INIT))
+    hyper = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (2,)), cppo.hyper_of(cfg.learn))
+    runs = Runs(learner, cfg, P.EpisodeParams(P.system_params(cfg.system), (), pred), hyper, seed_keys,
+                np.full(2, 2.0))
+    m, q_c = runs.fresh(states, Stream.VALIDATE, 0, 1)
+    other_key = states._replace(key=jax.random.split(jax.random.key(9), 2))
+    m2, q_c2 = runs.fresh(other_key, Stream.VALIDATE, 0, 1)
+    np.testing.assert_array_equal(q_c, q_c2)
+    np.testing.assert_array_equal(m.packet_rate_hz, m2.packet_rate_hz)
+    _, q_c3 = runs.fresh(states, Stream.VALIDATE, 1, 1)
+    assert not np.array_equal(q_c, q_c3)
+
+
+def _policy_leaves(path):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(load_policy(path)[0])]
+
+
+@pytest.mark.slow
+def test_validated_output_is_the_cheapest_snapshot_within_the_budget(tmp_path):
+    """learn.select_episodes: after every round each seed's policy is validated on fresh episodes; the output
+    is the snapshot of lowest validation packet rate among those within the budget: the very policy a run
+    stopped at that round ends with. Without a qualifying snapshot the output is the last iterate."""
+    cfg = load_config(None, TINY)
+    lc = cfg.learn
+    sel = cfg.replace(learn=dataclasses.replace(lc, episodes=4 * lc.parallel_episodes, select_episodes=1, gamma_c=0.1))
+    res = train.train(sel, tmp_path / "sel", "cppo", progress=False)
+    budget = 0.1 / (1 - lc.gamma)
+    assert sorted(e["selected_episode"] > 0 for e in res["eval"]) == [True] * lc.seeds  # a loose budget: all qualify
+    for s in range(lc.seeds):
+        run = logs.read_run(tmp_path / f"sel/cppo/seed{s}.mcap")
+        v = run.table("/select")
+        np.testing.assert_array_equal(v["episode"], lc.parallel_episodes * np.arange(1, 5))
+        np.testing.assert_allclose(v["limit"], budget, rtol=1e-6)
+        np.testing.assert_array_equal(v["upper_bound"], v["statistic"])  # one validation episode: no spread
+        ok = v["upper_bound"] <= v["limit"]
+        best, chosen, picked = np.inf, [], -1  # the running choice, by hand
+        for k in range(4):
+            better = bool(ok[k] and v["packet_rate_hz"][k] < best)
+            chosen.append(better)
+            if better:
+                best, picked = v["packet_rate_hz"][k], int(v["episode"][k])
+        np.testing.assert_array_equal(v["chosen"], chosen)
+        summ = run.messages["/summary"][-1]
+        assert summ["selected_episode"] == picked == res["eval"][s]["selected_episode"]
+        for k in ("packet_rate_hz", "constraint_statistic", "constraint_ok"):
+            assert f"last_{k}" in summ
+        sel_pol = _policy_leaves(tmp_path / f"sel/cppo/seed{s}_policy.npz")
+        # the chosen snapshot is what training stopped after `picked` episodes ends with
+        short = cfg.replace(learn=dataclasses.replace(lc, episodes=picked, gamma_c=0.1))
+        train.train(short, tmp_path / f"short{s}", "cppo", progress=False)
+        ref = _policy_leaves(tmp_path / f"short{s}/cppo/seed{s}_policy.npz")
+        for a, b in zip(sel_pol, ref):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    # an impossible budget leaves every seed its last iterate
+    none = sel.replace(learn=dataclasses.replace(sel.learn, gamma_c=1e-6))
+    res = train.train(none, tmp_path / "none", "cppo", progress=False)
+    for s in range(lc.seeds):
+        assert res["eval"][s]["selected_episode"] == -1
+        for a, b in zip(_policy_leaves(tmp_path / f"none/cppo/seed{s}_policy.npz"),
+                        _policy_leaves(tmp_path / f"none/cppo/seed{s}_last_policy.npz")):
+            np.testing.assert_array_equal(a, b)
+        assert res["eval"][s]["packet_rate_hz"] == res["eval"][s]["last_packet_rate_hz"]
+
+
+@pytest.mark.slow
+def test_confirmed_output_is_the_cheapest_snapshot_passing_a_second_validation(tmp_path):
+    """learn.select_confirm: every snapshot within the limit on validation is a candidate; after training
+    the candidates are run again on fresh episodes, each seed's cheapest first, and the output is the first
+    that passes again (the last iterate where none does). Checked against the /select and /confirm logs."""
+    cfg = load_config(None, TINY)
+    lc = cfg.learn
+    sel = cfg.replace(learn=dataclasses.replace(lc, episodes=4 * lc.parallel_episodes, select_episodes=1,
+                                                select_confirm=1, gamma_c=0.05))
+    res = train.train(sel, tmp_path / "conf", "cppo", progress=False)
+    for s in range(lc.seeds):
+        run = logs.read_run(tmp_path / f"conf/cppo/seed{s}.mcap")
+        v = run.table("/select")
+        np.testing.assert_array_equal(v["chosen"], v["upper_bound"] <= v["limit"])  # every qualifier kept
+        cand = sorted(zip(v["packet_rate_hz"][v["chosen"]], v["episode"][v["chosen"]]))
+        conf = run.messages.get("/confirm", [])
+        # the tries: the candidates in order of validation packet rate, up to the first that passed
+        n_try = next((k + 1 for k, c in enumerate(conf) if c["passed"]), len(cand))
+        assert len(conf) == n_try
+        for c, (rate, ep) in zip(conf, cand):
+            assert c["episode"] == ep and c["validation_packet_rate_hz"] == pytest.approx(rate, rel=1e-12)
+            assert c["passed"] == (c["upper_bound"] <= c["limit"])
+        picked = conf[-1]["episode"] if conf and conf[-1]["passed"] else -1
+        assert res["eval"][s]["selected_episode"] == picked == run.messages["/summary"][-1]["selected_episode"]
+        sel_pol = _policy_leaves(tmp_path / f"conf/cppo/seed{s}_policy.npz")
+        last_pol = _policy_leaves(tmp_path / f"conf/cppo/seed{s}_last_policy.npz")
+        same = all(np.array_equal(a, b) for a, b in zip(sel_pol, last_pol))
+        assert same == (picked < 0 or picked == 4 * lc.parallel_episodes)

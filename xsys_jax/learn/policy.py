@@ -1,0 +1,229 @@
+"""The learned policy as a scheduler (paper section III-B; docs/design.md section 4).
+
+The policy is one more :class:`xsys_jax.system.scheduling.Scheduler`: at every decision slot it reads
+the state of the scheduled joints, samples each joint's send bit and horizon bin from
+:func:`xsys_jax.learn.rl.policy_apply` and hands the pipeline an :class:`~xsys_jax.system.scheduling.Action`.
+
+The state is the paper's ``s_t = {tau(t), J(tau(t))}`` (the angles of joints 1..I and the Jacobian's
+columns of those joints), min-max normalised to (0, 1) with bounds fitted on training trajectories and
+stored with the policy; with ``send_state`` each joint's send state follows: the slots since its last
+packet over H, its deviation from the last sent value and from the line through its last two sent
+values (what a linearly extrapolating server shows), each mapped onto (0, 1).
+
+A joint's horizon z travels with its packet: a joint that does not send keeps the z it last sent.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from xsys_jax.config import Config, LearnProgram, SystemConfig, to_dict
+from xsys_jax.fileio import open_npz, tree_arrays, tree_from_arrays, write_npz_atomic
+from xsys_jax.learn import rl
+from xsys_jax.system import kinematics, scheduling
+
+__all__ = [
+    "PolicyParams",
+    "SchedState",
+    "PolicyError",
+    "state_dim",
+    "policy_config",
+    "raw_state",
+    "state_features",
+    "sent_extrapolation",
+    "advance",
+    "policy_scheduler",
+    "init_policy",
+    "initial_horizon_bin",
+    "fit_bounds",
+    "save_policy",
+    "load_policy",
+]
+
+
+class PolicyParams(NamedTuple):
+    """The scheduler's parameters. Attributes: net (:func:`rl.policy_init` pytree); bounds
+    (:class:`rl.MinMax` of the base state, ``[I]`` angles then ``[6 I]`` Jacobian entries if used)."""
+
+    net: Any
+    bounds: rl.MinMax
+
+
+class SchedState(NamedTuple):
+    """The policy scheduler's state per episode. Attributes: last_slot ``[I]`` int32, the slot of each
+    joint's last packet (-1: none yet); last_value ``[I]`` (rad), its value (the initial pose if none);
+    horizon ``[I]`` int32, the horizon z sent with each joint's last packet (slots); prev_slot, prev_value
+    ``[I]``: the packet before the last (-1 / the initial pose if none)."""
+
+    last_slot: jax.Array
+    last_value: jax.Array
+    horizon: jax.Array
+    prev_slot: jax.Array
+    prev_value: jax.Array
+
+
+class PolicyError(ValueError):
+    """A file that is not a policy checkpoint, or one that does not fit its own config."""
+
+
+def base_dim(num_joints: int, use_jacobian: bool) -> int:
+    return num_joints * (7 if use_jacobian else 1)
+
+
+def state_dim(prog: LearnProgram, num_joints: int) -> int:
+    return base_dim(num_joints, prog.use_jacobian) + (3 * num_joints if prog.send_state else 0)
+
+
+def policy_config(prog: LearnProgram, scfg: SystemConfig) -> rl.PolicyConfig:
+    h = prog.hidden
+    return rl.PolicyConfig(state_dim=state_dim(prog, scfg.num_joints), num_joints=scfg.num_joints,
+                           num_bins=prog.horizon_bins, hidden=(h, h), branch_hidden=h, two_branch=prog.two_branch)
+
+
+def raw_state(q: jax.Array, jac: Any, num_joints: int, use_jacobian: bool) -> jax.Array:
+    """The un-normalised base state ``[..., D_base]``: ``q [..., 7]`` -> joints 1..I, then the Jacobian's
+    columns of those joints ``jac [..., 6, 7]`` (row-major ``6 x I``)."""
+    parts = [q[..., :num_joints]]
+    if use_jacobian:
+        parts.append(jac[..., :, :num_joints].reshape(jac.shape[:-2] + (6 * num_joints,)))
+    return jnp.concatenate(parts, axis=-1).astype(jnp.float32)
+
+
+def state_features(prog: LearnProgram, h: int, bounds: rl.MinMax, q: jax.Array, jac: Any, t: jax.Array,
+                   st: SchedState) -> jax.Array:
+    """The policy's input ``[..., D]`` in (0, 1): the min-max normalised base state, then (``send_state``)
+    the slots since each joint's last packet over ``H`` (1 when none, clipped), and each joint's deviation
+    from its last sent value and from :func:`sent_extrapolation`, ``0.5 + 0.5 clip(dev / scale, -1, 1)``."""
+    n_j = st.last_slot.shape[-1]
+    parts = [rl.minmax_apply(bounds, raw_state(q, jac, n_j, prog.use_jacobian))]
+    if prog.send_state:
+        age = (t[..., None] - st.last_slot).astype(jnp.float32) / float(h)
+        parts.append(jnp.where(st.last_slot < 0, 1.0, jnp.clip(age, 0.0, 1.0)))
+        for reference in (st.last_value, sent_extrapolation(st, t)):
+            dev = (q[..., :n_j] - reference) / prog.deviation_scale_rad
+            parts.append(0.5 + 0.5 * jnp.clip(dev, -1.0, 1.0))
+    return jnp.concatenate(parts, axis=-1)
+
+
+def sent_extrapolation(st: SchedState, t: jax.Array) -> jax.Array:
+    """``[..., I]``: the line through each joint's last two sent samples at slot ``t`` (the last sample
+    if only one, the initial pose if none), what a server extrapolating linearly would show."""
+    has2 = st.prev_slot >= 0
+    gap = jnp.maximum(st.last_slot - st.prev_slot, 1).astype(jnp.float32)
+    slope = jnp.where(has2, (st.last_value - st.prev_value) / gap, 0.0)
+    age = (t[..., None] - jnp.maximum(st.last_slot, 0)).astype(jnp.float32)
+    return st.last_value + slope * age
+
+
+def advance(st: SchedState, send: jax.Array, t: jax.Array, q: jax.Array, horizon: jax.Array) -> SchedState:
+    """The state after a decision: ``horizon [I]`` is the one in force after it (new where sent)."""
+    n_j = st.last_slot.shape[-1]
+    tt = jnp.broadcast_to(t.astype(jnp.int32)[..., None], send.shape)
+    return SchedState(jnp.where(send, tt, st.last_slot), jnp.where(send, q[..., :n_j].astype(jnp.float32), st.last_value),
+                      horizon.astype(jnp.int32), jnp.where(send, st.last_slot, st.prev_slot),
+                      jnp.where(send, st.last_value, st.prev_value))
+
+
+@functools.lru_cache(maxsize=None)
+def policy_scheduler(prog: LearnProgram, scfg: SystemConfig, greedy: bool = False) -> scheduling.Scheduler:
+    """The policy as a :class:`~xsys_jax.system.scheduling.Scheduler` (params: :class:`PolicyParams`).
+    With ``greedy`` it sends where ``p > 0.5`` and takes the most likely horizon bin instead of sampling.
+    Cached, so that equal configs give the same (hashable) pipeline and the compiled program is reused."""
+    pcfg = policy_config(prog, scfg)
+    n_j, h = scfg.num_joints, scfg.h
+    b0 = initial_horizon_bin(prog, scfg)
+    z0 = 1 if b0 is None else int(rl.bin_to_horizon(jnp.asarray(b0), pcfg.num_bins, h))
+
+    def init(params: PolicyParams, q0):
+        none = jnp.full((n_j,), -1, jnp.int32)
+        q0 = q0[:n_j].astype(jnp.float32)
+        return SchedState(none, q0, jnp.full((n_j,), z0, jnp.int32), none, q0)
+
+    def act(params: PolicyParams, st: SchedState, obs: scheduling.Observation, key):
+        s = state_features(prog, h, params.bounds, obs.q, obs.jac, obs.t, st)
+        send_logits, horizon_logits = rl.policy_apply(params.net, pcfg, s)
+        if greedy:
+            send, b = send_logits > 0, jnp.argmax(horizon_logits, axis=-1).astype(jnp.int32)
+        else:
+            send, b = rl.sample_action(key, send_logits, horizon_logits)
+        z = jnp.where(send, rl.bin_to_horizon(b, pcfg.num_bins, h), st.horizon)
+        return scheduling.Action(send, z), advance(st, send, obs.t, obs.q, z)
+
+    return scheduling.Scheduler("cppo_greedy" if greedy else "cppo", init, act)
+
+
+def init_policy(key: jax.Array, pcfg: rl.PolicyConfig, bounds: rl.MinMax, send_prob: float,
+                horizon_bin: int | None = None, horizon_logit: float = 0.0) -> PolicyParams:
+    """Fresh policy params. The output kernels are near zero, so the biases set the untrained policy:
+    it sends with probability ``send_prob`` and favours ``horizon_bin`` (None: uniform) by ``horizon_logit``."""
+    net = rl.policy_init(key, pcfg)
+    n_j, n_b = pcfg.num_joints, pcfg.num_bins
+    send_b = jnp.full((n_j,), math.log(send_prob / (1.0 - send_prob)), jnp.float32)
+    hor_b = jnp.zeros((n_j, n_b), jnp.float32)
+    if horizon_bin is not None:
+        hor_b = hor_b.at[:, horizon_bin].set(horizon_logit)
+    if pcfg.two_branch:
+        net["send"][-1]["b"] = send_b
+        net["horizon"][-1]["b"] = hor_b.reshape(-1)
+    else:
+        net["mlp"][-1]["b"] = jnp.concatenate([send_b, hor_b.reshape(-1)])
+    return PolicyParams(net, bounds)
+
+
+def initial_horizon_bin(prog: LearnProgram, scfg: SystemConfig) -> int | None:
+    """The horizon bin nearest ``init_horizon_ms`` (None for a uniform start)."""
+    if prog.init_horizon_ms <= 0:
+        return None
+    z = scfg.slots(prog.init_horizon_ms)
+    grid = np.asarray(rl.bin_to_horizon(jnp.arange(prog.horizon_bins), prog.horizon_bins, scfg.h))
+    return int(np.argmin(np.abs(grid - z)))
+
+
+def fit_bounds(prog: LearnProgram, scfg: SystemConfig, backend: str, q: jax.Array) -> rl.MinMax:
+    """Min-max bounds of the base state over trajectories ``q [..., T, 7]`` (every 10th slot)."""
+    sub = q[..., ::10, :]
+    kin = kinematics.along_trajectory(sub, backend=backend, with_jacobian=prog.use_jacobian)
+    return rl.minmax_fit(raw_state(sub, kin.jac, scfg.num_joints, prog.use_jacobian))
+
+
+_FORMAT = "xsys_jax.policy/2"
+
+
+def _template(cfg: Config) -> PolicyParams:
+    prog, n_j = cfg.learn.program(), cfg.system.num_joints
+    d = base_dim(n_j, prog.use_jacobian)
+    return jax.eval_shape(lambda k: PolicyParams(rl.policy_init(k, policy_config(prog, cfg.system)),
+                                                 rl.MinMax(jnp.zeros(d), jnp.ones(d))), jax.random.key(0))
+
+
+def save_policy(path: str | Path, policy: PolicyParams, cfg: Config, meta: dict | None = None) -> Path:
+    """One ``.npz``: the policy's leaves with their key paths, the full config and ``meta`` as JSON;
+    written to a temporary file and renamed."""
+    arrays = tree_arrays(policy, "leaf")
+    arrays["format"] = np.array(_FORMAT)
+    arrays["config"] = np.array(json.dumps(to_dict(cfg), sort_keys=True))
+    arrays["meta"] = np.array(json.dumps(meta or {}, sort_keys=True))
+    return write_npz_atomic(Path(path), arrays)
+
+
+def load_policy(path: str | Path) -> tuple[PolicyParams, Config]:
+    """Read a :func:`save_policy` file back: ``(PolicyParams, Config)``. Raises FileNotFoundError or
+    :class:`PolicyError` naming the file."""
+    path = Path(path)
+    with open_npz(path, "policy checkpoint", PolicyError) as data:
+        if "format" not in data.files or str(data["format"]) != _FORMAT:
+            raise PolicyError(f"{path} is not a policy checkpoint of this version (format {_FORMAT})")
+        arrays = {k: data[k] for k in data.files}
+    try:
+        cfg = Config().replace(**json.loads(str(arrays["config"])))
+    except (ValueError, TypeError) as e:
+        raise PolicyError(f"{path}: its config is not one this version reads ({e})") from None
+    return tree_from_arrays(arrays, _template(cfg), "leaf", str(path), PolicyError), cfg

@@ -1,0 +1,205 @@
+"""CRPO's output rule (docs/design.md section 4): which of a run's policies is its output.
+
+Xu et al. (2021) return an iterate drawn from those that met the constraint, not the last one. With
+``learn.select_episodes > 0``, after every round each run's policy is validated on that many fresh
+episodes, and a snapshot qualifies when its statistic plus its bootstrap spread (to
+``select_confidence``) is within the budget. The output is the qualifying snapshot of lowest packet rate;
+with ``select_confirm > 0`` every qualifying snapshot is kept and, after training, they are validated
+again, cheapest first, on independent episodes until one passes (the guard against the cheapest of many
+noisy validations being a lucky draw). A run with no such snapshot outputs its last iterate.
+
+:class:`Runs` runs a program's policies on fresh episodes: validation, confirmation and the final
+evaluation each draw their episodes and their noise from a :class:`~xsys_jax.learn.cppo.Stream` of their own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from xsys_jax.config import Config, LearnProgram
+from xsys_jax.learn import rl
+from xsys_jax.learn.cppo import Learner, Stream, TrainState, eval_round, stream_keys
+from xsys_jax.system import pipeline as P
+from xsys_jax.trajectories import sources
+
+__all__ = ["Runs", "statistic_spread", "Selection", "host"]
+
+
+def host(tree):
+    """A pytree of device arrays as NumPy arrays on the host."""
+    return jax.tree_util.tree_map(np.asarray, jax.device_get(tree))
+
+
+def trajectories(cfg: Config, key: jax.Array, batch: int) -> jax.Array:
+    """``batch`` episodes of the config's trajectory source, ``[batch, T, 7]`` float32."""
+    return sources.episodes(cfg, key, batch).q.astype(jnp.float32)
+
+
+@functools.lru_cache(maxsize=16)
+def trajectory_program(cfg: Config, n: int):
+    """``keys [S] -> [S, n, T, 7]``: ``n`` episodes per run, compiled once per count and config."""
+    return jax.jit(jax.vmap(lambda k: trajectories(cfg, k, n)))
+
+
+@functools.lru_cache(maxsize=16)
+def _eval_program(learner: Learner):
+    return jax.jit(jax.vmap(functools.partial(eval_round, learner), in_axes=(0, None, 0, 0, 0)))
+
+
+@dataclasses.dataclass
+class Runs:
+    """The runs of one training program as the host sees them. Attributes: learner; cfg (the trajectory
+    source); eparams; hyper (:data:`~xsys_jax.learn.cppo.Hyper` with a leading run axis ``[S]``);
+    seed_keys ``[S]``; budgets ``[S]`` (each run's ``Gamma_c / (1 - gamma)``)."""
+
+    learner: Learner
+    cfg: Config
+    eparams: P.EpisodeParams
+    hyper: Any
+    seed_keys: jax.Array
+    budgets: np.ndarray
+
+    def fresh(self, states: TrainState, stream: Stream, index: int, n: int):
+        """``n`` fresh episodes per run from ``stream`` (folded with ``index``), run by ``states``'
+        policies without learning: the metrics and every decision's cost return ``[S, ...]``, on the host."""
+        keys = stream_keys(self.seed_keys, stream, index)
+        key_q, key_noise = jax.vmap(jax.random.split, out_axes=1)(keys)
+        q = trajectory_program(_trajectory_cfg(self.cfg), n)(key_q)
+        return host(_eval_program(self.learner)(self.hyper, self.eparams, states, q, key_noise))
+
+    def result(self, metrics, q_c: np.ndarray, s: int, budget: float | None = None) -> dict:
+        """Run ``s``'s result over its episodes: packet rate, mean error, CVaR of e(t), the constraint
+        statistic of the cost returns against the budget (default: the run's own)."""
+        budget = float(self.budgets[s] if budget is None else budget)
+        stat = constraint_statistic(self.learner.program, q_c[s])
+        return dict(packet_rate_hz=float(np.mean(metrics.packet_rate_hz[s])),
+                    mean_error=float(np.mean(metrics.mean_error[s])),
+                    error_cvar=float(np.mean(metrics.error_cvar[s])), constraint_statistic=stat,
+                    constraint_budget=budget, constraint_ok=bool(stat <= budget),
+                    p_cost_return_within_budget=float(np.mean(q_c[s] <= budget)))
+
+
+def _trajectory_cfg(cfg: Config) -> Config:
+    """The parts of a config the episodes depend on (so that configs differing elsewhere share a program)."""
+    return Config(system=cfg.system, trajectory=cfg.trajectory)
+
+
+def constraint_statistic(prog: LearnProgram, q_c: np.ndarray) -> float:
+    """The constrained statistic of cost returns ``q_c``: their CVaR or their mean."""
+    if prog.constraint == "cvar":
+        return float(rl.cvar_sorted(jnp.asarray(q_c), prog.cvar_tail))
+    return float(np.mean(q_c))
+
+
+def statistic_spread(prog: LearnProgram, q_c: np.ndarray, confidence: float, rng: np.random.Generator,
+                     resamples: int = 200, per_episode: int = 1000) -> float:
+    """How far the constraint statistic of cost returns ``q_c [episodes, K]`` may be above its estimate:
+    ``quantile_confidence - median`` of its bootstrap over whole episodes (0 for ``confidence`` 0 or a
+    single episode). Consecutive returns overlap, so each episode is thinned to ``per_episode`` of them."""
+    n = q_c.shape[0]
+    if confidence <= 0.0 or n < 2:
+        return 0.0
+    x = q_c[:, :: max(1, q_c.shape[1] // per_episode)]
+    picks = x[rng.integers(0, n, (resamples, n))].reshape(resamples, -1)  # [B, n K']
+    if prog.constraint == "cvar":
+        k = max(1, int(math.ceil(prog.cvar_tail * picks.shape[1] * (1.0 - 1e-6))))  # as rl.cvar_sorted
+        boot = -np.mean(np.partition(-picks, k - 1, axis=1)[:, :k], axis=1)
+    else:
+        boot = np.mean(picks, axis=1)
+    return float(max(0.0, np.quantile(boot, confidence) - np.median(boot)))
+
+
+def _where_runs(mask, new, old):
+    """Per run (the leading axis of every leaf): ``new`` where ``mask``, else ``old``."""
+    keep = jnp.asarray(mask)
+    return jax.tree_util.tree_map(lambda n, o: jnp.where(keep.reshape((-1,) + (1,) * (n.ndim - 1)), n, o), new, old)
+
+
+class Selection:
+    """The output rule over a training program's runs: each run's best validated policy so far, or with
+    ``select_confirm`` every qualifying snapshot, for :meth:`confirm`."""
+
+    def __init__(self, runs: Runs, policy, e_n: int):
+        self.runs, self.e_n = runs, e_n
+        lcfg = runs.cfg.learn
+        self.episodes, self.confidence, self.confirm_episodes = (lcfg.select_episodes, lcfg.select_confidence,
+                                                                 lcfg.select_confirm)
+        self.limits = np.asarray(runs.budgets, float)
+        self.policy = policy
+        self.rate = np.full(len(self.limits), np.inf)
+        self.episode = np.full(len(self.limits), -1, int)
+        self.snapshots: list[tuple[int, object, np.ndarray, np.ndarray]] = []  # (episode, policy, qualified, rate)
+
+    def _bounds(self, states: TrainState, stream: Stream, index: int, n: int):
+        """Per run: the result over ``n`` fresh episodes of ``stream`` and the statistic's upper bound."""
+        m, q_c = self.runs.fresh(states, stream, index, n)
+        res = [self.runs.result(m, q_c, s) for s in range(len(self.limits))]
+        stat = np.array([x["constraint_statistic"] for x in res])
+        spread = np.array([statistic_spread(self.runs.learner.program, q_c[s].reshape(n, -1), self.confidence,
+                                            np.random.default_rng([int(stream), index, s])) for s in range(len(res))])
+        return res, stat, stat + spread
+
+    def validate(self, r: int, states: TrainState, writers) -> None:
+        """Validate the policies after round ``r`` (``(r + 1) e_n`` episodes of experience); keep the better
+        (with ``select_confirm``: keep every qualifying snapshot)."""
+        res, stat, bound = self._bounds(states, Stream.VALIDATE, r, self.episodes)
+        rate = np.array([x["packet_rate_hz"] for x in res])
+        ok = bound <= self.limits
+        better = ok if self.confirm_episodes else ok & (rate < self.rate)
+        episode = (r + 1) * self.e_n
+        for s, w in enumerate(writers):
+            w.write("/select", dict(episode=episode, packet_rate_hz=res[s]["packet_rate_hz"],
+                                    mean_error=res[s]["mean_error"], statistic=float(stat[s]),
+                                    upper_bound=float(bound[s]), limit=float(self.limits[s]), chosen=bool(better[s])))
+        if self.confirm_episodes:
+            if ok.any():
+                self.snapshots.append((episode, states.policy, ok, rate))
+            return
+        if better.any():
+            self.policy = _where_runs(better, states.policy, self.policy)
+            self.rate = np.where(better, rate, self.rate)
+            self.episode = np.where(better, episode, self.episode)
+
+    def confirm(self, states: TrainState, writers) -> None:
+        """Each run's qualifying snapshots, cheapest (on validation) first, are run on fresh, independent
+        episodes until one's upper bound is again within the limit; ``/confirm`` logs every try. A run none
+        of whose snapshots confirms keeps its last iterate."""
+        if not self.confirm_episodes or not self.snapshots:
+            return
+        n_s = len(self.limits)
+        runs = np.arange(n_s)
+        rates = np.stack([np.where(q, r, np.inf) for _, _, q, r in self.snapshots])  # [N, S]
+        order = np.argsort(rates, axis=0, kind="stable")  # each run's candidates, cheapest first
+        tries = np.zeros(n_s, int)
+        stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[p for _, p, _, _ in self.snapshots])
+        for j in range(len(self.snapshots)):
+            idx = order[np.minimum(tries, len(self.snapshots) - 1), runs]
+            pending = (self.episode < 0) & np.isfinite(rates[idx, runs])
+            if not pending.any():
+                break
+            pol = jax.tree_util.tree_map(lambda a: a[jnp.asarray(idx), jnp.arange(n_s)], stacked)
+            res, stat, bound = self._bounds(states._replace(policy=pol), Stream.CONFIRM, j, self.confirm_episodes)
+            passed = pending & (bound <= self.limits)
+            for s in np.flatnonzero(pending):
+                writers[s].write("/confirm", dict(episode=int(self.snapshots[idx[s]][0]),
+                                                  validation_packet_rate_hz=float(rates[idx[s], s]),
+                                                  packet_rate_hz=res[s]["packet_rate_hz"],
+                                                  mean_error=res[s]["mean_error"], statistic=float(stat[s]),
+                                                  upper_bound=float(bound[s]), limit=float(self.limits[s]),
+                                                  passed=bool(passed[s])))
+            if passed.any():
+                self.policy = _where_runs(passed, pol, self.policy)
+                self.rate = np.where(passed, rates[idx, runs], self.rate)
+                self.episode = np.where(passed, [self.snapshots[i][0] for i in idx], self.episode)
+            tries = tries + pending
+
+    def output(self, states: TrainState) -> TrainState:
+        """The states with each run's chosen policy (its last iterate where no snapshot qualified)."""
+        return states._replace(policy=_where_runs(self.episode >= 0, self.policy, states.policy))

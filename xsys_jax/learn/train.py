@@ -1,0 +1,261 @@
+"""The host driver of C-PPO (docs/design.md section 4): runs vmapped in one compiled program, their MCAP
+logs, the output rule, the final evaluation, and the ``train`` / ``evaluate`` commands.
+
+Each round the driver draws the runs' trajectories, runs the compiled round
+(:func:`xsys_jax.learn.cppo.run_round`, ``vmap``ped over runs), writes one ``/train`` message per update
+and one ``/train/episodes`` per round to each run's MCAP, and draws the progress bar.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from xsys_jax import logs, sharding
+from xsys_jax.config import Config, apply_overrides, to_dict
+from xsys_jax.learn import cppo
+from xsys_jax.learn.cppo import Hyper, Learner, Stream, hyper_of, make_learner, stream_keys
+from xsys_jax.learn.policy import PolicyError, fit_bounds, load_policy, save_policy
+from xsys_jax.learn.selection import Runs, Selection, host, trajectories, trajectory_program
+from xsys_jax.learn.variants import variant_config
+from xsys_jax.system import kinematics, pipeline as P
+
+__all__ = ["train", "evaluate", "report", "main_train", "main_evaluate"]
+
+
+@functools.lru_cache(maxsize=16)
+def _round_program(learner: Learner):
+    """The compiled round, vmapped over runs (``hyper``, ``state``, ``q`` batched; cached per learner)."""
+    return jax.jit(jax.vmap(functools.partial(cppo.run_round, learner), in_axes=(0, None, 0, 0)))
+
+
+def _train_message(r: int, j: int, learner: Learner, e_n: int, m, u, s: int, budget: float) -> dict:
+    return dict(episode=(r + (j + 1) / learner.num_segments) * e_n, update=r * learner.num_segments + j + 1,
+                packet_rate_hz=float(m.segment_packet_rate_hz[s, j]), mean_error=float(m.segment_mean_error[s, j]),
+                cvar=float(u.cvar[j]), budget=budget, statistic=float(u.statistic[j]),
+                within_budget=bool(u.within_budget[j] > 0.5), reward_step=float(u.reward_step[j]),
+                v=float(u.v[j]), lam=float(u.lam[j]), mean_cost_return=float(u.mean_cost_return[j]),
+                loss_policy=float(u.loss_policy[j]), loss_reward_critic=float(u.loss_reward_critic[j]),
+                loss_cost_critic=float(u.loss_cost_critic[j]), entropy=float(u.entropy[j]),
+                approx_kl=float(u.approx_kl[j]), clip_frac=float(u.clip_frac[j]))
+
+
+def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None = None, progress: bool = True,
+          command: str = "", hyper: Hyper | None = None, run_names: list[str] | None = None,
+          run_seeds: list[int] | None = None, time_limit_s: float | None = None) -> dict:
+    """Train runs of ``variant`` in one program, vmapped over runs, and evaluate each; one MCAP per run,
+    ``OUT/<variant>/<run name>.mcap`` (default names ``seed<k>``), and the output policies beside them.
+
+    By default the runs are ``seeds`` seeds (``learn.seeds``) with the config's hyperparameters. A sweep
+    passes ``hyper`` with a leading run axis ``[n]`` (one :data:`~xsys_jax.learn.cppo.Hyper` per run),
+    ``run_names`` and ``run_seeds`` (the seed index of each run: equal seeds share their random numbers
+    across points). With ``time_limit_s``, training stops after the first round that ends past that many
+    seconds; the policies are then saved and evaluated as at the end (the summary's ``episodes`` says how
+    far it got). Returns a summary."""
+    from xsys_jax.progress import Progress
+
+    cfg = variant_config(cfg, variant)
+    lcfg = cfg.learn
+    out = Path(out) / variant
+    learner, pred_params = make_learner(cfg)
+    e_n = lcfg.parallel_episodes
+    rounds = lcfg.episodes // e_n
+    if hyper is not None and jnp.ndim(hyper.gamma_c) == 1:
+        n_runs = int(hyper.gamma_c.shape[0])
+        hyper_s = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), hyper)
+    else:
+        n_runs = lcfg.seeds if seeds is None else int(seeds)
+        one = hyper_of(lcfg) if hyper is None else hyper
+        hyper_s = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n_runs,) + jnp.shape(a)), one)
+    if n_runs < 1:
+        raise ValueError(f"train: needs at least one run, got {n_runs}")
+    names = run_names or [f"seed{s}" for s in range(n_runs)]
+    seeds_of = list(run_seeds) if run_seeds is not None else list(range(n_runs))
+    if len(names) != n_runs or len(seeds_of) != n_runs:
+        raise ValueError(f"train: {n_runs} runs need as many run names and seeds (got {len(names)}, {len(seeds_of)})")
+    eparams = P.EpisodeParams(P.system_params(cfg.system), (), pred_params)
+
+    key_bounds, key_seeds = jax.random.split(jax.random.key(cfg.seed))
+    bounds = fit_bounds(learner.program, cfg.system, learner.backend, trajectories(cfg, key_bounds, min(8, e_n)))
+    seed_keys = jax.random.split(key_seeds, max(seeds_of) + 1)[jnp.asarray(seeds_of)]
+    states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(stream_keys(seed_keys, Stream.INIT))
+
+    mesh = sharding.run_mesh(n_runs, lcfg.devices)
+    if mesh.devices.size > 1:  # the runs split over the devices; jit partitions the vmapped program
+        states, hyper_s, seed_keys = sharding.shard_runs((states, hyper_s, seed_keys), mesh)
+        eparams = sharding.replicate(eparams, mesh)
+    round_fn = _round_program(learner)
+    traj_fn = trajectory_program(cfg, e_n)
+
+    budgets = np.asarray(hyper_s.gamma_c, float) / (1.0 - lcfg.gamma)
+    runs = Runs(learner, cfg, eparams, hyper_s, seed_keys, budgets)
+    hyper_host = host(hyper_s)._asdict()
+    device = jax.devices()[0].device_kind
+    writers = [logs.RunWriter(out / f"{names[s]}.mcap",
+                              config=dict(to_dict(cfg), hyper={k: float(v[s]) for k, v in hyper_host.items()}),
+                              metadata={"command": command, "variant": variant, "seed": str(seeds_of[s]),
+                                        "device": device, "platform": jax.default_backend(),
+                                        "devices": sharding.describe(mesh)})
+               for s in range(n_runs)]
+    t0 = time.perf_counter()
+    episodes_done = 0
+    bar = Progress(lcfg.episodes, f"train {variant}", unit="ep") if progress else None
+    select = Selection(runs, states.policy, e_n) if lcfg.select_episodes else None
+    try:
+        for r in range(rounds):
+            q = traj_fn(stream_keys(seed_keys, Stream.TRAIN, r))
+            states, m = round_fn(hyper_s, eparams, states, q)
+            m = host(m)
+            for s, w in enumerate(writers):
+                u = jax.tree_util.tree_map(lambda a: a[s], m.update)
+                for j in range(learner.num_segments):
+                    w.write("/train", _train_message(r, j, learner, e_n, m, u, s, float(budgets[s])))
+                statistic = float(np.mean(u.statistic))
+                w.write("/train/episodes", dict(
+                    episode=(r + 1) * e_n, packet_rate_hz=float(np.mean(m.packet_rate_hz[s])),
+                    mean_error=float(np.mean(m.mean_error[s])), error_cvar=float(np.mean(m.error_cvar[s])),
+                    cvar=float(np.mean(u.cvar)), statistic=statistic, budget=float(budgets[s]),
+                    within_budget=bool(statistic <= budgets[s]), mean_horizon=m.mean_horizon[s].tolist(),
+                    wall_s=time.perf_counter() - t0, device=device))
+                w.flush()
+            if bar is not None:
+                bar.update(e_n, pkt_s=float(np.mean(m.packet_rate_hz)), err=float(np.mean(m.mean_error)),
+                           stat=float(np.mean(m.update.statistic)), budget=float(budgets[0]))
+            episodes_done = (r + 1) * e_n
+            stop = time_limit_s is not None and r + 1 < rounds and time.perf_counter() - t0 > time_limit_s
+            if select is not None:
+                select.validate(r, states, writers)
+                for w in writers:
+                    w.flush()
+            if stop:
+                if bar is not None:
+                    bar.close()
+                    bar = None
+                print(f"train {variant}: time limit of {time_limit_s:g} s reached after {episodes_done} of "
+                      f"{rounds * e_n} episodes; saving and evaluating the policies as they are", file=sys.stderr)
+                break
+        if bar is not None:
+            bar.close()
+        train_s = time.perf_counter() - t0
+        last = states
+        if select is not None:  # the output is each run's chosen snapshot; the last iterate is kept beside it
+            if progress and lcfg.select_confirm and select.snapshots:
+                print(f"confirming the validated snapshots on {lcfg.select_confirm} fresh episodes per try, "
+                      "each run's cheapest first", file=sys.stderr)
+            select.confirm(last, writers)
+            states = select.output(last)
+        for s in range(n_runs):  # the policies first: an evaluation cut short leaves them
+            meta = {"command": command, "variant": variant, "seed": seeds_of[s], "run": names[s]}
+            if select is not None:
+                save_policy(out / f"{names[s]}_last_policy.npz", jax.tree_util.tree_map(lambda a: a[s], last.policy),
+                            cfg, meta)
+                meta["selected_episode"] = int(select.episode[s])
+            save_policy(out / f"{names[s]}_policy.npz", jax.tree_util.tree_map(lambda a: a[s], states.policy), cfg, meta)
+        if progress:
+            print(f"evaluating the output policies on {lcfg.eval_episodes} fresh episodes per run", file=sys.stderr)
+        results = evaluate(runs, states, writers)
+        if select is not None and lcfg.eval_episodes:  # the last iterates on the same episodes
+            m, q_c = runs.fresh(last, Stream.EVALUATE, 0, lcfg.eval_episodes)
+            for s in range(n_runs):
+                results[s].update({f"last_{k}": v for k, v in runs.result(m, q_c, s).items() if k != "constraint_budget"})
+                results[s]["selected_episode"] = int(select.episode[s])
+        for s, w in enumerate(writers):
+            w.write("/summary", dict(train_wall_s=train_s, device=device, episodes=episodes_done, **results[s]))
+    finally:
+        for w in writers:
+            w.close()
+    return dict(variant=variant, seeds=n_runs, episodes=episodes_done, episodes_asked=rounds * e_n,
+                train_wall_s=train_s, eval=results, out=str(out), device=device)
+
+
+def evaluate(runs: Runs, states: cppo.TrainState, writers) -> list[dict]:
+    """``eval_episodes`` fresh episodes per run with the output (sampled) policies: ``/eval`` messages and a
+    per-run result (packet rate, mean error, CVaR of e(t), the constraint statistic against its budget)."""
+    n_ev = runs.cfg.learn.eval_episodes
+    if n_ev == 0:
+        return [dict() for _ in writers]
+    m, q_c = runs.fresh(states, Stream.EVALUATE, 0, n_ev)
+    results = []
+    for s, w in enumerate(writers):
+        for k in range(n_ev):
+            w.write("/eval", dict(episode=k, packet_rate_hz=float(m.packet_rate_hz[s, k]),
+                                  mean_error=float(m.mean_error[s, k]), error_cvar=float(m.error_cvar[s, k]),
+                                  mean_horizon=m.mean_horizon[s].tolist()))
+        results.append(runs.result(m, q_c, s))
+        w.write("/eval/cost_returns", dict(q_c=np.quantile(q_c[s], np.linspace(0, 1, 201)).tolist(),
+                                           budget=float(runs.budgets[s])))
+    return results
+
+
+# ----------------------------------------------------------------------------------------------- CLI
+
+
+def report(out: Path, variant: str) -> Path:
+    """The training-curve figure of a variant's runs, read back from their MCAP files."""
+    from xsys_jax import plotting
+
+    runs = logs.read_runs(out / variant, "seed*.mcap")
+    return plotting.training_curves({variant: runs}, out / f"{variant}_training.png",
+                                    title=f"{variant}: mean and min-max over {len(runs)} seeds")
+
+
+def main_train(args, cfg: Config) -> int:
+    out = Path(args.out)
+    command = "python -m xsys_jax " + " ".join(sys.argv[1:])
+    n_runs = cfg.learn.seeds if args.seeds is None else args.seeds
+    if n_runs < 1:
+        print(f"error: --seeds must be at least 1, got {n_runs}", file=sys.stderr)
+        return 2
+    print(f"xsys_jax train: variant {args.variant}, {n_runs} seeds x {cfg.learn.episodes} episodes "
+          f"of {cfg.system.episode_ms / 1000:g} s, predictor {cfg.learn.predictor}, JAX on {jax.default_backend()}")
+    res = train(cfg, out, args.variant, seeds=n_runs, command=command, time_limit_s=args.time_limit)
+    try:
+        fig = report(out, args.variant)
+    except ImportError as e:  # a machine without matplotlib: the MCAP logs are there to plot later
+        fig = f"(no figure: {e})"
+    (out / f"{args.variant}_summary.json").write_text(json.dumps(res, indent=2) + "\n")
+    ok = sum(r.get("constraint_ok", False) for r in res["eval"])
+    rates = [r["packet_rate_hz"] for r in res["eval"] if r]
+    errs = [r["mean_error"] for r in res["eval"] if r]
+    if rates:
+        print(f"  evaluation: {np.mean(rates):.1f} packets/s (seeds {min(rates):.1f}..{max(rates):.1f}), mean error "
+              f"{np.mean(errs):.4f}, constraint held in {ok}/{len(rates)} seeds; training {res['train_wall_s']:.0f} s")
+    if rates and "last_packet_rate_hz" in res["eval"][0]:  # the output is a validated snapshot
+        n_sel = sum(r["selected_episode"] >= 0 for r in res["eval"])
+        ok_last = sum(r["last_constraint_ok"] for r in res["eval"])
+        print(f"  (validated snapshots in {n_sel}/{len(rates)} seeds; the last iterates: "
+              f"{np.mean([r['last_packet_rate_hz'] for r in res['eval']]):.1f} packets/s, held in {ok_last}/{len(rates)})")
+    print(f"wrote {out / args.variant}/seed*.mcap\nwrote {fig}\nwrote {out / (args.variant + '_summary.json')}")
+    return 0
+
+
+def main_evaluate(args, cfg_cli: Config) -> int:
+    from xsys_jax.system import trace
+
+    try:
+        policy, cfg = load_policy(args.policy)
+    except PolicyError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    cfg = apply_overrides(cfg, args.overrides)
+    learner, pred_params = make_learner(cfg)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    eparams = P.EpisodeParams(P.system_params(cfg.system), policy, pred_params)
+    q = trajectories(cfg, jax.random.key(cfg.seed + 12345), args.episodes)
+    with logs.RunWriter(out / "evaluate.mcap", config=to_dict(cfg), metadata={"policy": str(args.policy)}) as log:
+        for k in range(args.episodes):
+            kin = kinematics.along_trajectory(q[k], backend=learner.backend, with_jacobian=cfg.learn.use_jacobian)
+            summary, slots = trace.run_traced(learner.pipe, eparams, jax.random.key(k), q[k], kin)
+            trace.log_episode(log, f"episode{k}", learner.pipe, summary, slots, np.asarray(q[k]), kin)
+            print(f"  episode {k}: {float(summary.packet_rate_hz):.1f} packets/s, mean error "
+                  f"{float(summary.mean_error):.4f}, CVaR of e(t) {float(summary.cvar):.4f}")
+    print(f"wrote {out / 'evaluate.mcap'}")
+    return 0

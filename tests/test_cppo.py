@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from xsys_jax import logs
-from xsys_jax.config import Config, ConfigError, LearnConfig, LearnProgram, SystemConfig, load_config
-from xsys_jax.learn import cppo, policy as pol, rl, train
+from xsys_jax.config import Config, ConfigError, LearnConfig, LearnProgram, load_config
+from xsys_jax.learn import cppo, policy as pol, probe, rl, train
 from xsys_jax.learn.selection import trajectories
 from xsys_jax.learn.variants import variant_config
 from xsys_jax.system import network
@@ -125,43 +125,7 @@ def test_cost_returns_against_a_python_loop():
     np.testing.assert_allclose(got, want[:, :15], rtol=1e-5)
 
 
-# --- the probe problem ---------------------------------------------------------------------------------
-# One joint; each step a state s in {0, 1} ("important") is drawn at random. Not sending costs s; sending
-# costs nothing and loses the step's reward r = 1 - x. Unconstrained, the best policy never sends (reward
-# 1, cost 0.5 per step); the budget (gamma = 0.9, CVaR of Q_c <= 1) needs p(send | s = 1) >= 0.97 or so, so the
-# best feasible policy sends when s = 1 only (reward near 0.5). It starts feasible but wasteful (p = 0.99).
-
-
-def _probe_segment(pcfg, policy, key, e=32, l=64):
-    key_s, key_a = jax.random.split(key)
-    s = jax.random.bernoulli(key_s, 0.5, (e, l + 1, 1)).astype(jnp.float32)
-    send_l, hor_l = rl.policy_apply(policy.net, pcfg, s[:, :l])
-    send, bins = rl.sample_action(key_a, send_l, hor_l)
-    reward = 1.0 - send[..., 0].astype(jnp.float32)
-    cost = (1.0 - send[..., 0].astype(jnp.float32)) * s[:, :l, 0]
-    return cppo.Segment(s[:, :l], send, bins, reward, cost, s[:, l])
-
-
-def _probe_learner(lcfg: LearnConfig, l: int) -> cppo.Learner:
-    """A learner of the 1-d probe state, with no pipeline: :func:`cppo.update` needs none."""
-    pcfg = rl.PolicyConfig(state_dim=1, num_joints=1, num_bins=lcfg.horizon_bins, hidden=(16, 16), branch_hidden=16)
-    return cppo.Learner(SystemConfig(), lcfg.program(), "brax", None, pcfg, l)
-
-
-def _probe_state(learner, key, send_prob=0.5, small_head=False):
-    """A fresh learner's state on the probe; ``small_head`` starts the critics near zero (as ``init_state``)."""
-    prog = learner.program
-    bounds = rl.MinMax(jnp.zeros(1), jnp.ones(1))
-    head = cppo._small_head if small_head else (lambda c: c)
-    policy = pol.init_policy(jax.random.key(2), learner.pcfg, bounds, send_prob)
-    critics = [head(rl.value_init(k, 1, (16, 16))) for k in jax.random.split(key, 2)]
-    opt = cppo._optimiser(1.0, 1.0)
-    pool = None
-    if prog.cvar_pool > 1:
-        pool = jnp.zeros((prog.cvar_pool, 32 * (learner.decisions - learner.skipped)), jnp.float32)
-    zero = jnp.zeros((), jnp.float32)
-    return cppo.TrainState(policy, *critics, cppo._policy_optimiser(1.0, 1.0, True).init(policy.net),
-                           opt.init(critics[0]), opt.init(critics[1]), zero, zero, key, jnp.zeros((), jnp.int32), pool)
+# --- the probe problem (xsys_jax.learn.probe) -----------------------------------------------------------
 
 
 _STEP = jax.jit(cppo.update, static_argnums=0)
@@ -170,9 +134,9 @@ _STEP = jax.jit(cppo.update, static_argnums=0)
 def _probe(l=32, **kw):
     lcfg = LearnConfig(gamma=0.9, cvar_steps=2, horizon_bins=4, hidden=16, minibatch=64, minibatches=2,
                        update_epochs=1, **kw)
-    learner = _probe_learner(lcfg, l)
-    st = _probe_state(learner, jax.random.key(4))
-    seg = _probe_segment(learner.pcfg, st.policy, jax.random.key(3), e=4, l=l)
+    learner = probe.learner(lcfg, l)
+    st = probe.initial_state(learner, jax.random.key(4), send_prob=0.5, small_head=False, episodes=4)
+    seg = probe.segment(learner.pcfg, st.policy, jax.random.key(3), e=4, l=l)
     return lcfg, learner, seg, st
 
 
@@ -266,10 +230,10 @@ def test_constraint_statistic_pools_the_last_updates_cost_returns():
     zero_head = lambda c: {"mlp": c["mlp"][:-1] + [jax.tree_util.tree_map(jnp.zeros_like, c["mlp"][-1])]}  # noqa: E731
     e = seg.reward.shape[0]
     hyper = cppo.hyper_of(lcfg)._replace(lr_cost_critic=jnp.zeros((), jnp.float32))
-    st = st._replace(critic_c=zero_head(st.critic_c), pool=jnp.zeros((3, e * (32 - learner.skipped)), jnp.float32))
+    st = st._replace(critic_c=zero_head(st.critic_c))
     refs = []
     for k in range(4):
-        seg_k = _probe_segment(learner.pcfg, st.policy, jax.random.key(10 + k), e=e, l=32)
+        seg_k = probe.segment(learner.pcfg, st.policy, jax.random.key(10 + k), e=e, l=32)
         ref = cppo.cost_returns(seg_k.cost, lcfg.gamma, 1, drop_tail=learner.skipped)  # [E * L'] episode-major
         refs.append(np.asarray(ref).reshape(e, -1).T.reshape(-1))                     # the update's time-major order
         st, m = _STEP(learner, hyper, st, seg_k)
@@ -287,7 +251,7 @@ def test_target_kl_stops_the_policy_after_the_first_minibatch_that_passes_it():
     sees KL > 1.5 target and stops, so the policy equals one minibatch's step (minibatches = 1, same
     permutation). The critics go on: they match the run without the cap. target_kl = 0 takes every step."""
     lcfg, learner, seg, st = _probe(gamma_c=10.0, entropy_coef=0.01)
-    one_learner = _probe_learner(dataclasses.replace(lcfg, minibatches=1), 32)
+    one_learner = probe.learner(dataclasses.replace(lcfg, minibatches=1), 32)
     base = cppo.hyper_of(lcfg)
     capped, _ = _STEP(learner, base._replace(target_kl=jnp.asarray(1e-12, jnp.float32)), st, seg)
     one, _ = _STEP(one_learner, base, st, seg)
@@ -298,30 +262,16 @@ def test_target_kl_stops_the_policy_after_the_first_minibatch_that_passes_it():
     assert _max_diff(capped.critic_r, free.critic_r) == 0.0 and _max_diff(capped.critic_c, free.critic_c) == 0.0
 
 
-def test_constrained_learner_on_a_probe_problem(updates=300):
+def test_constrained_learner_on_a_probe_problem():
     """The start sends almost always and sits near the budget; the optimum (send at s = 1 only) is well
     inside it and reached in about 50 updates."""
-    lcfg = LearnConfig(gamma=0.9, gamma_c=0.1, cvar_steps=100, cvar_step_size=0.01, constraint_margin=0.1,
-                       lr_actor=3e-3, lr_reward_critic=3e-3, lr_cost_critic=3e-3, update_epochs=2, entropy_coef=0.0,
-                       horizon_bins=2, hidden=16, max_grad_norm=1.0)
-    learner = _probe_learner(lcfg, 64)
-    hyper = cppo.hyper_of(lcfg)
-    st = _probe_state(learner, jax.random.key(0), send_prob=0.99, small_head=True)
-
-    @jax.jit
-    def step(st, k):
-        return cppo.update(learner, hyper, st, _probe_segment(learner.pcfg, st.policy, k))[0], None
-
-    def measure(policy, k):
-        seg = _probe_segment(learner.pcfg, policy, k, e=256, l=200)
-        q_c = cppo.cost_returns(seg.cost, lcfg.gamma, 1, drop_tail=50)
-        return float(jnp.mean(seg.reward)), float(rl.cvar_sorted(q_c, lcfg.cvar_tail))
-
-    budget = lcfg.gamma_c / (1 - lcfg.gamma)
-    r0, cvar0 = measure(st.policy, jax.random.key(99))
+    learner = probe.learner()
+    st = probe.initial_state(learner, jax.random.key(0))
+    r0, cvar0 = probe.measure(learner, st.policy, jax.random.key(99))
+    budget = probe.PROBE.gamma_c / (1 - probe.PROBE.gamma)
     assert cvar0 <= budget and r0 < 0.05  # feasible, wasteful start
-    st, _ = jax.lax.scan(step, st, jax.random.split(jax.random.key(1), updates))
-    r1, cvar1 = measure(st.policy, jax.random.key(100))
+    st, _ = jax.jit(probe.train, static_argnums=(0, 4))(learner, cppo.hyper_of(probe.PROBE), st, jax.random.key(1), 300)
+    r1, cvar1 = probe.measure(learner, st.policy, jax.random.key(100))
     assert cvar1 <= budget, (r1, cvar1, budget)
     assert r1 > r0 + 0.3, (r0, r1)  # the optimum is 0.5
     # the policy learned *where* to send: almost always at s = 1, rarely at s = 0

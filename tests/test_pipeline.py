@@ -299,7 +299,8 @@ def _in_three_segments(pipe, ep, key, arm, kin, aligned=False):
     carry = P.init_carry(pipe, ep, arm[0])
     errors = []
     for start, length in ((0, 400), (400, 700), (1100, 400)):
-        carry, out = seg(carry, P.slot_inputs(pipe, arm, kin, start, length))
+        window = jax.tree_util.tree_map(lambda a: a[start : start + length], (arm, kin))
+        carry, out = seg(carry, P.slot_inputs(pipe, *window, start))
         errors.append(np.asarray(out.e))
     return carry, np.concatenate(errors)
 

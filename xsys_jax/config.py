@@ -1,4 +1,4 @@
-"""The one typed, frozen configuration of the whole system (DESIGN.md section 2).
+"""The one typed, frozen configuration of the whole system (docs/design.md section 2).
 
 Every default of the paper's Table II lives here, in units named in each field. An experiment names only
 what it changes, either in Python::
@@ -101,7 +101,7 @@ def _check_types(obj: Any) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class SystemConfig(_Validated):
-    """The cross-system pipeline (DESIGN.md sections 2 and 3). Times in milliseconds.
+    """The cross-system pipeline (docs/design.md sections 2 and 3). Times in milliseconds.
 
     Attributes:
       slot_ms: t_s, the slot length (ms). Every other time must be a whole number of slots.
@@ -372,7 +372,7 @@ is built from. It has no ``sweep`` or ``run`` field, so compiled code cannot rea
 
 @dataclasses.dataclass(frozen=True)
 class SyntheticConfig(_Validated):
-    """The synthetic human-teleoperation generator (DESIGN.md section 6).
+    """The synthetic human-teleoperation generator (docs/design.md section 6).
 
     Attributes:
       move_min_s, move_max_s: range of a point-to-point movement's duration (s), before the
@@ -436,7 +436,7 @@ class SyntheticConfig(_Validated):
 
 @dataclasses.dataclass(frozen=True)
 class TrajectoryConfig(_Validated):
-    """Where the real arm's trajectory comes from (DESIGN.md section 6).
+    """Where the real arm's trajectory comes from (docs/design.md section 6).
 
     Attributes:
       source: "synthetic" (the embedded default), "human" (the shipped ADL recordings) or "file".

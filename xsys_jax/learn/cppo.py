@@ -39,7 +39,7 @@ from xsys_jax.config import Config, ConfigError, LearnConfig, LearnProgram, Syst
 from xsys_jax.learn import rl
 from xsys_jax.learn.policy import PolicyParams, advance, initial_horizon_bin, init_policy, policy_config, \
     policy_scheduler, state_features
-from xsys_jax.system import kinematics, kpi, pipeline as P, twin
+from xsys_jax.system import kinematics, kpi, pipeline as P
 
 __all__ = [
     "Hyper",
@@ -276,12 +276,9 @@ def _segment_inputs(learner: Learner, q: jax.Array, start: jax.Array) -> tuple[P
     """Slot inputs of one segment of one episode ``q [T, 7]`` from slot ``start`` (traced), and the state
     inputs of the slot after it (``q [7]``, ``jac [6, 7]`` or ``()``; the last slot for the last segment)."""
     pipe, n = learner.pipe, learner.segment
-    idx = jnp.minimum(start + jnp.arange(n + 1), pipe.num_slots - 1)
-    qs = q[idx]
+    qs = q[jnp.minimum(start + jnp.arange(n + 1), pipe.num_slots - 1)]
     kin = kinematics.along_trajectory(qs, backend=learner.backend, with_jacobian=learner.program.use_jacobian)
-    mask = jnp.asarray(twin.refresh_mask(pipe.cfg, pipe.num_slots))
-    jac = kin.jac[:n] if kin.jac is not None else ()
-    inputs = P.SlotInput(start + jnp.arange(n, dtype=jnp.int32), mask[idx[:n]], qs[:n], kin.pos[:n], kin.quat[:n], jac)
+    inputs = P.slot_inputs(pipe, qs[:n], jax.tree_util.tree_map(lambda a: a[:n], kin), start)
     return inputs, qs[n], (kin.jac[n] if kin.jac is not None else ())
 
 

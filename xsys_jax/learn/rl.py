@@ -1,4 +1,4 @@
-"""The building blocks of the C-PPO learner (paper section III, Algorithm 1; DESIGN.md section 4).
+"""The building blocks of the C-PPO learner (paper section III, Algorithm 1; docs/design.md section 4).
 
 Everything here is a pure, un-jitted function of arrays; the training loop jits and ``vmap``s it (over
 seeds and over hyperparameters that do not fix shapes). There is no Python control flow on array
@@ -6,7 +6,7 @@ values: the switches are ``jnp.where``, the loops ``lax.scan`` / ``lax.fori_loop
 as ``[T, B]`` (time, batch), ``[N]`` (a flat minibatch), ``[...]`` (any leading shape), ``I`` (the
 scheduled joints) and ``NB`` (the horizon bins).
 
-Pieces, in the order of the algorithm. Equations are cited as DESIGN.md numbers them (CVaR eq. 12, the
+Pieces, in the order of the algorithm. Equations are cited as docs/design.md numbers them (CVaR eq. 12, the
 CRPO switch eq. 15) and, to be unambiguous, by their label in the paper's LaTeX source:
 
 * **Advantages** -- :func:`gae`, generalised advantage estimation (Schulman et al. 2016) of the

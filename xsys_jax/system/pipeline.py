@@ -1,4 +1,4 @@
-"""The cross-system pipeline (DESIGN.md section 3), one episode as one ``lax.scan`` over slots.
+"""The cross-system pipeline (docs/design.md section 3), one episode as one ``lax.scan`` over slots.
 
 The exact slot-by-slot definition is ``docs/pipeline.md``; each step is a call into the module named after
 its subsystem: :mod:`network` (delay queue), :mod:`reconstruction` (eq. 1), :mod:`prediction` (eq. 2),
@@ -24,7 +24,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from xsys_jax.system import kinematics, kpi, network, prediction, reconstruction, scheduling, twin
 from xsys_jax.config import SystemConfig
@@ -342,15 +341,13 @@ def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, 
     return new, out
 
 
-def slot_inputs(pipe: Pipeline, q: jax.Array, kin: kinematics.ArmKinematics, start: int = 0,
-                length: int | None = None) -> SlotInput:
-    """The scanned inputs of slots ``start .. start + length - 1`` (the refresh schedule is a constant)."""
-    length = pipe.num_slots - start if length is None else length
-    mask = twin.refresh_mask(pipe.cfg, pipe.num_slots)[start : start + length]
-    sl = slice(start, start + length)
-    jac = kin.jac[sl] if kin.jac is not None else ()
-    return SlotInput(jnp.arange(start, start + length, dtype=jnp.int32), jnp.asarray(mask), q[sl], kin.pos[sl],
-                     kin.quat[sl], jac)
+def slot_inputs(pipe: Pipeline, q: jax.Array, kin: kinematics.ArmKinematics, start: int | jax.Array = 0) -> SlotInput:
+    """The scanned inputs of the slots of ``q [L, 7]`` and the real arm's kinematics along it, the first of
+    them slot ``start`` of the episode (an int, or traced: a segment's place is not known when tracing);
+    the refresh schedule is a constant of the pipeline."""
+    t = start + jnp.arange(q.shape[0], dtype=jnp.int32)
+    mask = jnp.asarray(twin.refresh_mask(pipe.cfg, pipe.num_slots))[jnp.minimum(t, pipe.num_slots - 1)]
+    return SlotInput(t, mask, q, kin.pos, kin.quat, kin.jac if kin.jac is not None else ())
 
 
 def scan_slots(pipe: Pipeline, body, carry, inputs: SlotInput, aligned: bool):

@@ -1,4 +1,4 @@
-"""Evaluation episodes with their per-slot traces, logged to MCAP (DESIGN.md section 8)."""
+"""Evaluation episodes with their per-slot traces, logged to MCAP (docs/design.md section 8)."""
 
 from __future__ import annotations
 

@@ -31,10 +31,10 @@ demo: $(STAMP)
 	$(PY) -m xsys_jax demo --out $(OUT)/demo
 
 test: $(STAMP)
-	@$(PY) -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo 'no tests collected'; exit 0; fi; exit $$rc
+	@$(PY) -m pytest -q -n 2 --dist loadfile; rc=$$?; if [ $$rc -eq 5 ]; then echo 'no tests collected'; exit 0; fi; exit $$rc
 
 test-all: $(STAMP)
-	$(PY) -m pytest -q -m ''
+	$(PY) -m pytest -q -m '' -n 2 --dist loadfile
 
 bench: $(STAMP)
 	$(PY) experiments/bench.py --out $(OUT)/bench

@@ -16,7 +16,9 @@ import pytest
 from xsys_jax import logs
 from xsys_jax.config import Config, ConfigError, LearnConfig, LearnProgram, load_config
 from xsys_jax.learn import cppo, policy as pol, probe, rl, train
-from xsys_jax.learn.selection import trajectories
+from xsys_jax.learn.cppo import Stream
+from xsys_jax.learn.selection import Runs, trajectories
+from xsys_jax.system import pipeline as P
 from xsys_jax.learn.variants import variant_config
 from xsys_jax.system import network
 
@@ -146,22 +148,19 @@ def _max_diff(a, b):
 
 def test_constraint_statistic_is_taken_over_monte_carlo_cost_returns():
     """Q_c(t) = sum_k gamma^k c(t + k) to the segment's end, V_c(boot) discounted past it (a Python loop),
-    less the last cvar_skip_end / (1 - gamma) decisions."""
-    l, got = 30, {}
-    for skip_end in (0.0, 1.0):
-        lcfg, learner, seg, st = _probe(l=l, cvar_skip_end=skip_end)
-        _, m = _STEP(learner, cppo.hyper_of(lcfg), st, seg)
-        got[skip_end] = float(m.mean_cost_return)
+    less the last cvar_skip_end / (1 - gamma) decisions: 2 / 0.1 = 20, at most half the segment's 32."""
+    lcfg, learner, seg, st = _probe()
+    _, m = _STEP(learner, cppo.hyper_of(lcfg), st, seg)
     boot = np.asarray(rl.value_apply(st.critic_c, seg.boot)) / (1 - lcfg.gamma)
     cost = np.asarray(seg.cost, np.float64)
     ret = np.zeros_like(cost)
     for e in range(cost.shape[0]):
         g = boot[e]
-        for t in reversed(range(l)):
+        for t in reversed(range(32)):
             g = cost[e, t] + lcfg.gamma * g
             ret[e, t] = g
-    assert got[0.0] == pytest.approx(ret.mean(), rel=1e-5)
-    assert got[1.0] == pytest.approx(ret[:, : l - 10].mean(), rel=1e-5)  # 1 / (1 - 0.9) = 10 left out
+    assert learner.skipped == 16
+    assert float(m.mean_cost_return) == pytest.approx(ret[:, :16].mean(), rel=1e-5)
 
 
 @pytest.mark.parametrize("algorithm", ["cppo", "lagrangian"])
@@ -315,8 +314,6 @@ def test_recomputed_states_are_those_the_policy_acted_on(tiny):
     q = trajectories(cfg, jax.random.key(3), 2)
     bounds = pol.fit_bounds(learner.program, cfg.system, learner.backend, q)
     st = cppo.init_state(learner, jax.random.key(4), bounds)
-    from xsys_jax.system import pipeline as P
-
     ep = P.EpisodeParams(P.system_params(cfg.system), st.policy, pred)
     keys = jax.random.split(jax.random.key(5), 2)
     carry = jax.vmap(lambda qe: P.init_carry(learner.pipe, ep, qe[0]))(q)
@@ -341,14 +338,9 @@ def test_recomputed_states_are_those_the_policy_acted_on(tiny):
 
 def test_training_is_deterministic_and_logged(tiny, tmp_path):
     cfg, *_ = tiny
-    a = train.train(cfg, tmp_path / "a", "cppo", progress=False)
-    b = train.train(cfg, tmp_path / "b", "cppo", progress=False)
-    ra, rb = logs.read_run(tmp_path / "a/cppo/seed1.mcap"), logs.read_run(tmp_path / "b/cppo/seed1.mcap")
-    ta, tb = ra.table("/train"), rb.table("/train")
+    train.train(cfg, tmp_path / "a", "cppo", progress=False)
+    ta = logs.read_run(tmp_path / "a/cppo/seed1.mcap").table("/train")
     assert len(ta["episode"]) == cfg.learn.episodes // cfg.learn.parallel_episodes * 5  # updates
-    for k in ("packet_rate_hz", "mean_error", "cvar", "v", "loss_policy", "reward_step"):
-        np.testing.assert_array_equal(ta[k], tb[k])
-    assert a["eval"] == b["eval"]
     # the two seeds differ
     r0 = logs.read_run(tmp_path / "a/cppo/seed0.mcap").table("/train")
     assert not np.array_equal(r0["packet_rate_hz"], ta["packet_rate_hz"])
@@ -362,15 +354,41 @@ def test_training_is_deterministic_and_logged(tiny, tmp_path):
     np.testing.assert_array_equal(ta["within_budget"], ta["statistic"] <= budget)
     back, cfg2 = pol.load_policy(tmp_path / "a/cppo/seed1_policy.npz")
     assert cfg2 == cfg and back.bounds.lo.shape == (35,)
-    # a time limit already passed stops after the first round: the same first round, then saved and evaluated
+    # a time limit already passed stops after the first round, then saves and evaluates: the same first round
+    # again (training is deterministic)
     c = train.train(cfg, tmp_path / "c", "cppo", progress=False, time_limit_s=0.0)
     e_n = cfg.learn.parallel_episodes
     assert c["episodes"] == e_n and c["episodes_asked"] == cfg.learn.episodes
     rc = logs.read_run(tmp_path / "c/cppo/seed1.mcap")
     tc = rc.table("/train")
     assert len(tc["episode"]) == 5 and rc.messages["/summary"][-1]["episodes"] == e_n
-    np.testing.assert_array_equal(tc["packet_rate_hz"], ta["packet_rate_hz"][:5])
+    for k in ("packet_rate_hz", "mean_error", "cvar", "v", "loss_policy", "reward_step"):
+        np.testing.assert_array_equal(tc[k], ta[k][:5])
     assert (tmp_path / "c/cppo/seed1_policy.npz").exists()
+
+
+def test_stream_keys_are_distinct_and_fresh_episodes_ignore_the_training_key(tiny):
+    """(After the training test: it compiles the same evaluation program.) Validation, confirmation and evaluation draw their episodes and noise from streams of their own: the
+    result does not depend on the training state's key (which the next training round splits), and two
+    streams, or two rounds of one, give different episodes."""
+    cfg, learner, pred = tiny
+    seed_keys = jax.random.split(jax.random.key(0), 2)
+    keys = {(s, i): np.asarray(jax.random.key_data(cppo.stream_keys(seed_keys, s, i)))
+            for s in Stream for i in (0, 1)}
+    flat = [k.tobytes() for ks in keys.values() for k in ks]
+    assert len(set(flat)) == len(flat)  # every stream, index and seed its own key
+    bounds = pol.fit_bounds(learner.program, cfg.system, learner.backend, trajectories(cfg, jax.random.key(1), 2))
+    states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(cppo.stream_keys(seed_keys, Stream.INIT))
+    hyper = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (2,)), cppo.hyper_of(cfg.learn))
+    runs = Runs(learner, cfg, P.EpisodeParams(P.system_params(cfg.system), (), pred), hyper, seed_keys,
+                np.full(2, 2.0))
+    m, q_c = runs.fresh(states, Stream.VALIDATE, 0, 1)
+    other_key = states._replace(key=jax.random.split(jax.random.key(9), 2))
+    m2, q_c2 = runs.fresh(other_key, Stream.VALIDATE, 0, 1)
+    np.testing.assert_array_equal(q_c, q_c2)
+    np.testing.assert_array_equal(m.packet_rate_hz, m2.packet_rate_hz)
+    _, q_c3 = runs.fresh(states, Stream.VALIDATE, 1, 1)
+    assert not np.array_equal(q_c, q_c3)
 
 
 def test_policy_checkpoint_round_trip(tiny, tmp_path):

@@ -1,5 +1,5 @@
-"""The output rule (xsys_jax.learn.selection): the bootstrap bound against a loop, fresh episodes drawn
-from streams of their own, and the validated and confirmed outputs against their logs."""
+"""The output rule (xsys_jax.learn.selection): the bootstrap bound against a loop, and the validated and
+confirmed outputs against their logs. (Fresh episodes from streams of their own: tests/test_cppo.py.)"""
 
 from __future__ import annotations
 
@@ -11,11 +11,9 @@ import pytest
 
 from xsys_jax import logs
 from xsys_jax.config import LearnConfig, load_config
-from xsys_jax.learn import cppo, train
-from xsys_jax.learn.cppo import Stream
-from xsys_jax.learn.policy import fit_bounds, load_policy
-from xsys_jax.learn.selection import Runs, statistic_spread, trajectories
-from xsys_jax.system import pipeline as P
+from xsys_jax.learn import train
+from xsys_jax.learn.policy import load_policy
+from xsys_jax.learn.selection import statistic_spread
 
 from test_cppo import TINY
 
@@ -43,31 +41,6 @@ def test_statistic_spread_is_a_bootstrap_over_whole_episodes():
     mean = statistic_spread(LearnConfig(constraint="mean").program(), q, 0.9, np.random.default_rng(5), 50, 20)
     b = [np.mean(q[row][:, ::2]) for row in pick]
     assert mean == pytest.approx(max(0.0, np.quantile(b, 0.9) - np.median(b)), rel=1e-12)
-
-
-def test_stream_keys_are_distinct_and_fresh_episodes_ignore_the_training_key():
-    """Validation, confirmation and evaluation draw their episodes and noise from streams of their own: the
-    result does not depend on the training state's key (which the next training round splits), and two
-    streams, or two rounds of one, give different episodes."""
-    cfg = load_config(None, TINY)
-    learner, pred = cppo.make_learner(cfg)
-    seed_keys = jax.random.split(jax.random.key(0), 2)
-    keys = {(s, i): np.asarray(jax.random.key_data(cppo.stream_keys(seed_keys, s, i)))
-            for s in Stream for i in (0, 1)}
-    flat = [k.tobytes() for ks in keys.values() for k in ks]
-    assert len(set(flat)) == len(flat)  # every stream, index and seed its own key
-    bounds = fit_bounds(learner.program, cfg.system, learner.backend, trajectories(cfg, jax.random.key(1), 2))
-    states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(cppo.stream_keys(seed_keys, Stream.INIT))
-    hyper = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (2,)), cppo.hyper_of(cfg.learn))
-    runs = Runs(learner, cfg, P.EpisodeParams(P.system_params(cfg.system), (), pred), hyper, seed_keys,
-                np.full(2, 2.0))
-    m, q_c = runs.fresh(states, Stream.VALIDATE, 0, 1)
-    other_key = states._replace(key=jax.random.split(jax.random.key(9), 2))
-    m2, q_c2 = runs.fresh(other_key, Stream.VALIDATE, 0, 1)
-    np.testing.assert_array_equal(q_c, q_c2)
-    np.testing.assert_array_equal(m.packet_rate_hz, m2.packet_rate_hz)
-    _, q_c3 = runs.fresh(states, Stream.VALIDATE, 1, 1)
-    assert not np.array_equal(q_c, q_c3)
 
 
 def _policy_leaves(path):

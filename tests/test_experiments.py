@@ -1,6 +1,5 @@
 """The baseline sweep: its MCAP logs, the best-horizon aggregation, the table and the figure."""
 
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -11,7 +10,7 @@ from xsys_jax import logs
 from xsys_jax.config import Config
 from xsys_jax.trajectories import sources
 
-from conftest import ROOT, load_experiment as load
+from conftest import load_experiment as load
 
 
 

@@ -3,7 +3,6 @@ on tiny logs written and read back, and the ablation / sweep reports (end values
 resume, grid validation) on fake runs."""
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest

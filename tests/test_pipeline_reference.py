@@ -87,7 +87,6 @@ def test_window_reconstruction_matches_reference():
     w_l, n_j, slots = 60, 3, 400
     hist, rec = R.init_history(n_j, w_l), R.init_received(n_j)
     init = jnp.array([0.3, -0.2, 0.1])
-    sent = {j: [] for j in range(n_j)}
     in_flight = []  # (arrival, joint, stamp, value)
     received = {j: [] for j in range(n_j)}
     record = jax.jit(R.record)

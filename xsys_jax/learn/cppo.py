@@ -302,12 +302,12 @@ def collect(learner: Learner, policy: PolicyParams, eparams: P.EpisodeParams, ke
         aligned = learner.segment % scfg.predict_every == 0  # segments start at multiples of their length
         c, out = P.rollout(learner.pipe, eparams, key, qe[0], c, inputs, aligned)
         # the scheduler states before each decision, recomputed from the sends
-        t, qd, send, z = inputs.t[::d], inputs.q[::d], out.send[::d], out.horizon[::d]
-        st_end, sts = jax.lax.scan(lambda st, x: (advance(st, *x), st), sched0, (send, t, qd, z))
+        t, q_dec, send, z = inputs.t[::d], inputs.q[::d], out.send[::d], out.horizon[::d]
+        sched_end, scheds = jax.lax.scan(lambda st, x: (advance(st, *x), st), sched0, (send, t, q_dec, z))
         jac = inputs.jac[::d] if prog.use_jacobian else None
-        states = state_features(prog, h, policy.bounds, qd, jac, t, sts)
+        states = state_features(prog, h, policy.bounds, q_dec, jac, t, scheds)
         boot = state_features(prog, h, policy.bounds, q_next, jac_next if prog.use_jacobian else None,
-                              start + learner.segment, st_end)
+                              start + learner.segment, sched_end)
         bins = rl.horizon_to_bin(z, learner.pcfg.num_bins, h)
         return c, (states, send, bins, boot), out
 
@@ -375,15 +375,15 @@ def _constraint(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment,
 def _batch(learner: Learner, state: TrainState, seg: Segment, values_r, values_c, boot_r, boot_c) -> Batch:
     prog = learner.program
     scale = 1.0 / (1.0 - prog.gamma)
-    tm = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [E, L, ...] <-> [L, E, ...]
-    adv_r, ret_r = rl.gae(tm(seg.reward), tm(values_r), boot_r, prog.gamma, prog.gae_lambda)  # [L, E]
-    adv_c, ret_c = rl.gae(tm(seg.cost), tm(values_c), boot_c, prog.gamma, prog.gae_lambda)
-    flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731  [E, L, ...] -> [N, ...]
+    swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  episode-major [E, L, ...] <-> time-major [L, E, ...]
+    adv_r, ret_r = rl.gae(swap(seg.reward), swap(values_r), boot_r, prog.gamma, prog.gae_lambda)  # [L, E]
+    adv_c, ret_c = rl.gae(swap(seg.cost), swap(values_c), boot_c, prog.gamma, prog.gae_lambda)
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731  episode-major [E, L, ...] -> [N, ...]
     states, send, bins = flat(seg.states), flat(seg.send), flat(seg.bins)
     send_logits, horizon_logits = rl.policy_apply(state.policy.net, learner.pcfg, states)
-    return Batch(states, send, bins, flat(tm(adv_r)), flat(tm(adv_c)),
+    return Batch(states, send, bins, flat(swap(adv_r)), flat(swap(adv_c)),
                  rl.action_log_prob(send_logits, horizon_logits, send, bins, True), rl.send_log_prob(send_logits, send),
-                 flat(tm(ret_r)) / scale, flat(tm(ret_c)) / scale)
+                 flat(swap(ret_r)) / scale, flat(swap(ret_c)) / scale)
 
 
 def update(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment) -> tuple[TrainState, UpdateMetrics]:

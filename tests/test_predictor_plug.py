@@ -19,9 +19,13 @@ def test_checkpoint_plugs_into_the_pipeline(tmp_path):
                                    encoder_layers=1, decoder_layers=1, label_tokens=4)
     params = informer.init(jax.random.key(0), mcfg)
     # make the model non-trivial: perturb every leaf (the zero-initialised head would make it hold)
-    leaves, tree = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(jax.random.key(1), len(leaves))
-    params = jax.tree_util.tree_unflatten(tree, [l + 0.05 * jax.random.normal(k, l.shape) for l, k in zip(leaves, keys)])
+    @jax.jit  # one program, not one per leaf shape
+    def perturb(params):
+        leaves, tree = jax.tree_util.tree_flatten(params)
+        keys = jax.random.split(jax.random.key(1), len(leaves))
+        return jax.tree_util.tree_unflatten(tree, [l + 0.05 * jax.random.normal(k, l.shape) for l, k in zip(leaves, keys)])
+
+    params = perturb(params)
     norm = informer.Normaliser(jnp.zeros(5), jnp.full((5,), 0.3))
     informer.save(tmp_path / "m.npz", params, mcfg, norm, {"made_by": "test"})
     predictor, pparams = load_predictor(tmp_path / "m.npz")
@@ -33,10 +37,11 @@ def test_checkpoint_plugs_into_the_pipeline(tmp_path):
     ep = P.EpisodeParams(P.system_params(CFG), S.fixed_params(20, 3), pparams)
     key = jax.random.key(3)
     _, tr = jax.jit(lambda: P.episode(pipe, ep, key, q, kin, trace=True))()
-    d = jax.vmap(lambda t: network.noise(key, t, 5))(jnp.arange(600))
+    d = jax.jit(jax.vmap(lambda t: network.noise(key, t, 5)))(jnp.arange(600))
+    apply = jax.jit(lambda p, n, w: informer.apply(p, mcfg, n, w))  # one compile for the three windows
     zeta, u = np.asarray(d.zeta, np.float64), np.asarray(d.u, np.float64)
     for t1 in (200, 350, 500):  # prediction slots (predict_every = 50); the target reads tau_hat(t1 + 20)
         window = reference.reference_window(CFG, np.asarray(q, np.float64), zeta, u, "hold", "periodic", t1, period=3)
-        want = informer.apply(params, mcfg, norm, jnp.asarray(window, jnp.float32))[19]
+        want = apply(params, norm, jnp.asarray(window, jnp.float32))[19]
         np.testing.assert_allclose(np.asarray(tr.forecast[t1]), np.asarray(want), atol=2e-4)
         np.testing.assert_allclose(np.asarray(tr.forecast[t1 + 49]), np.asarray(want), atol=2e-4)  # held

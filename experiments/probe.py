@@ -24,6 +24,12 @@ from xsys_jax.config import Config, ConfigError, apply_overrides  # noqa: E402
 from xsys_jax.fileio import write_text_atomic  # noqa: E402
 
 
+def jax_device() -> str:
+    import jax
+
+    return f"{jax.devices()[0].device_kind} ({jax.default_backend()})"
+
+
 def run_point(lcfg, seeds: int, updates: int) -> list[dict]:
     import jax
 
@@ -70,7 +76,7 @@ def main(argv=None) -> int:
         print("error: --seeds and --updates must be at least 1", file=sys.stderr)
         return 2
     lines = [f"Made by `python experiments/probe.py {' '.join(argv if argv is not None else sys.argv[1:])}` on "
-             f"{date.today().isoformat()}: the probe learner (`xsys_jax.learn.probe.PROBE`), {args.updates} updates "
+             f"{date.today().isoformat()} on {jax_device()}: the probe learner (`xsys_jax.learn.probe.PROBE`), {args.updates} updates "
              f"per seed; CVaR of Q_c against the budget 1.0; the optimum's reward is about 0.5.", "",
              "| point | seed | reward | CVaR of Q_c | reward steps (share) | approx. KL, reward / cost steps |",
              "|---|---|---|---|---|---|"]

@@ -252,7 +252,7 @@ def test_predictive_deadband_by_hand():
     assert sent == [5, 10]
 
 
-@pytest.mark.slow  # MJX compiles slowly on a CPU (20 s); the plug-in choice is tested in tests/test_twin_plug.py
+@pytest.mark.slow  # MJX compiles slowly on a CPU; the plug-in choice is tested in tests/test_twin_plug.py
 def test_rigid_body_twin_tracks_like_the_double_integrator():
     """The MJX twin under computed-torque PD: a 0.1 rad step on joint 1 follows the double integrator
     within 2 % of the step, converges to it, and gravity is compensated (the wrist does not sag)."""

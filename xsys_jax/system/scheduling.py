@@ -8,13 +8,15 @@ more scheduler with the same interface.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 __all__ = ["Action", "Observation", "Scheduler", "FixedParams", "DeadbandParams", "every_slot", "periodic",
-           "deadband", "deadband_linear", "random_sampling", "get"]
+           "deadband", "deadband_linear", "TriggerParams", "trigger_params", "pose_weights", "task_trigger",
+           "RandomParams", "random_params", "random_sampling", "get"]
 
 
 class Action(NamedTuple):
@@ -105,27 +107,73 @@ class _Sent(NamedTuple):
     v2: jax.Array
 
 
+def _sent_init(params, q0, num_joints: int) -> _Sent:
+    minus = jnp.full((num_joints,), -1, jnp.int32)
+    return _Sent(minus, q0[:num_joints], minus, q0[:num_joints])
+
+
+def _sent_guess(st: _Sent, t: jax.Array) -> jax.Array:
+    """The line through each joint's two newest sent samples at slot ``t`` (the newest if only one)."""
+    has2 = st.s2 >= 0
+    slope = jnp.where(has2, (st.v1 - st.v2) / jnp.maximum(st.s1 - st.s2, 1).astype(st.v1.dtype), 0.0)
+    return st.v1 + slope * (t - jnp.maximum(st.s1, 0)).astype(st.v1.dtype)
+
+
+def _sent_advance(st: _Sent, send: jax.Array, t: jax.Array, q: jax.Array) -> _Sent:
+    t = jnp.broadcast_to(t.astype(jnp.int32), send.shape)
+    return _Sent(jnp.where(send, t, st.s1), jnp.where(send, q, st.v1),
+                 jnp.where(send, st.s1, st.s2), jnp.where(send, st.v1, st.v2))
+
+
 def deadband_linear(num_joints: int) -> Scheduler:
     """Predictive send-on-delta: the arm runs the server's linear extrapolation through the two newest
-    samples it has sent, and sends joint i when ``|q_i(t) - extrapolation_i(t)| >= threshold``. Unlike
-    the plain deadband it also sends when a joint stops, which the server's extrapolation would overshoot."""
-
-    def init(params, q0):
-        minus = jnp.full((num_joints,), -1, jnp.int32)
-        return _Sent(minus, q0[:num_joints], minus, q0[:num_joints])
+    samples it has sent, and sends joint i when ``|q_i(t) - extrapolation_i(t)| >= threshold`` (a scalar,
+    or ``[I]``: one deadband per joint). Unlike the plain deadband it also sends when a joint stops, which
+    the server's extrapolation would overshoot."""
 
     def act(params, st: _Sent, obs: Observation, key):
         q = obs.q[:num_joints]
-        has2 = st.s2 >= 0
-        slope = jnp.where(has2, (st.v1 - st.v2) / jnp.maximum(st.s1 - st.s2, 1).astype(q.dtype), 0.0)
-        guess = st.v1 + slope * (obs.t - jnp.maximum(st.s1, 0)).astype(q.dtype)
-        send = jnp.abs(q - guess) >= params.threshold
-        t = jnp.broadcast_to(obs.t.astype(jnp.int32), (num_joints,))
-        new = _Sent(jnp.where(send, t, st.s1), jnp.where(send, q, st.v1),
-                    jnp.where(send, st.s1, st.s2), jnp.where(send, st.v1, st.v2))
-        return Action(send, _horizon(params, num_joints)), new
+        send = jnp.abs(q - _sent_guess(st, obs.t)) >= params.threshold
+        return Action(send, _horizon(params, num_joints)), _sent_advance(st, send, obs.t, q)
 
-    return Scheduler("deadband_linear", init, act)
+    return Scheduler("deadband_linear", functools.partial(_sent_init, num_joints=num_joints), act)
+
+
+class TriggerParams(NamedTuple):
+    """Attributes: horizon (slots); threshold (units of e(t)); omega_pos, omega_rot: the KPI's weights."""
+
+    horizon: jax.Array
+    threshold: jax.Array
+    omega_pos: jax.Array
+    omega_rot: jax.Array
+
+
+def trigger_params(threshold: float, horizon: int = 1, omega_pos: float = 0.5, omega_rot: float = 0.5) -> TriggerParams:
+    return TriggerParams(jnp.asarray(horizon, jnp.int32), *(jnp.asarray(x, jnp.float32)
+                                                            for x in (threshold, omega_pos, omega_rot)))
+
+
+def pose_weights(jac: jax.Array, num_joints: int, omega_pos, omega_rot) -> jax.Array:
+    """``[..., I]``: how much e(t) grows per radian of each joint's error at the pose whose geometric
+    Jacobian is ``jac [..., 6, 7]`` (rows: linear, then angular velocity), to first order:
+    ``omega_pos ||J_v[:, i]|| + omega_rot ||J_w[:, i]|| / 2`` (a rotation by a small angle a moves the unit
+    quaternion by a / 2)."""
+    j = jac[..., :, :num_joints]
+    return omega_pos * jnp.linalg.norm(j[..., :3, :], axis=-2) + 0.5 * omega_rot * jnp.linalg.norm(j[..., 3:, :], axis=-2)
+
+
+def task_trigger(num_joints: int) -> Scheduler:
+    """The task-oriented trigger: the predictive deadband on each joint's first-order contribution to the
+    pose error, ``pose_weights(J(q))_i |q_i(t) - extrapolation_i(t)| >= threshold``: a joint whose error
+    barely moves the end-effector waits longer. Needs the Jacobian in the observation."""
+
+    def act(params, st: _Sent, obs: Observation, key):
+        q = obs.q[:num_joints]
+        w = pose_weights(obs.jac, num_joints, params.omega_pos, params.omega_rot)
+        send = w * jnp.abs(q - _sent_guess(st, obs.t)) >= params.threshold
+        return Action(send, _horizon(params, num_joints)), _sent_advance(st, send, obs.t, q)
+
+    return Scheduler("task_trigger", functools.partial(_sent_init, num_joints=num_joints), act)
 
 
 class RandomParams(NamedTuple):
@@ -151,7 +199,7 @@ def random_sampling(num_joints: int) -> Scheduler:
 
 def get(name: str, num_joints: int) -> Scheduler:
     table = {"every_slot": every_slot, "periodic": periodic, "deadband": deadband, "deadband_linear": deadband_linear,
-             "random": random_sampling}
+             "task_trigger": task_trigger, "random": random_sampling}
     if name not in table:
         raise ValueError(f"unknown scheduler {name!r}; known: {', '.join(table)}")
     return table[name](num_joints)

@@ -1,0 +1,117 @@
+"""The front (xsys_jax.front) and the triggers it is made of: the pose weights against a finite difference
+of the KPI, the task trigger against the predictive deadband it reduces to, the learned trigger head at
+its start against the task trigger, a family's statistic against the pipeline and the learner's own
+evaluation statistic, and the interpolation of a curve."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from xsys_jax import front
+from xsys_jax.config import load_config
+from xsys_jax.learn import cppo, policy as pol, rl
+from xsys_jax.learn.selection import trajectories
+from xsys_jax.system import kinematics, kpi, pipeline as P, scheduling as S
+from xsys_jax.system.model import NOMINAL_POSE
+
+SHORT = ["system.episode_ms=2500", "learn.segment_ms=500", "learn.predictor=linear", "learn.horizon_bins=10",
+         "learn.hidden=16"]
+
+
+def test_rate_at_interpolates_the_hull_in_log_log():
+    # (statistic, rate): (1, 100) and (4, 25) -> at 2, 100 * 2 ** (log(1/4) / log 4) = 50
+    assert front.rate_at([100.0, 25.0], [1.0, 4.0], 2.0) == pytest.approx(50.0)
+    # a point beaten in both rate and statistic (3, 60) is off the hull; (2, 40) is on it
+    assert front.rate_at([100.0, 60.0, 40.0, 25.0], [1.0, 3.0, 2.0, 4.0], 3.0) == pytest.approx(40.0 * (25 / 40) ** (np.log(1.5) / np.log(2)))
+    assert np.isnan(front.rate_at([100.0, 25.0], [1.0, 4.0], 0.5))  # outside the swept range
+    assert np.isnan(front.rate_at([100.0, 25.0], [1.0, 4.0], 5.0))
+    pts = {name: front.Points(name, np.arange(2.0), np.array([10]), np.array([[[r1], [r2]]]), np.zeros((1, 2, 1)),
+                              np.zeros((1, 2, 1)), np.array([[[1.0], [4.0]]]))
+           for name, r1, r2 in (("predictive_deadband", 100.0, 25.0), ("task_trigger", 80.0, 20.0), ("random", 10.0, 1.0))}
+    assert front.front_rate(pts, 0, 2.0) == (pytest.approx(40.0), "task_trigger")  # random is not in FRONT
+
+
+def test_pose_weights_are_the_first_order_growth_of_the_pose_error():
+    q = jnp.asarray(NOMINAL_POSE + np.array([0.3, -0.2, 0.4, 0.3, -0.5, 0.2, 0.1]), jnp.float32)
+    pose, jac = kinematics.ee_pose_and_jacobian(q, "brax")
+    w = np.asarray(S.pose_weights(jac, 5, 0.5, 0.5))
+    eps = 1e-3
+    for i in range(5):
+        moved = kinematics.ee_pose(q.at[i].add(eps), "brax")
+        e = float(kpi.pose_error(pose.pos, pose.quat, moved.pos, moved.quat, 0.5, 0.5))
+        assert e / eps == pytest.approx(w[i], rel=2e-2)
+
+
+def test_task_trigger_with_equal_weights_is_the_predictive_deadband():
+    """With every column of the Jacobian giving the same weight w, thresholding w |d| at c is the
+    predictive deadband at c / w, send for send."""
+    rng = np.random.default_rng(0)
+    q = np.cumsum(rng.normal(0, 2e-3, (400, 7)), axis=0).astype(np.float32)
+    jac = np.zeros((6, 7), np.float32)
+    jac[0, :] = 0.6
+    jac[3, :] = 0.8  # w = 0.5 * 0.6 + 0.5 * 0.8 / 2 = 0.5
+    trig, dead = S.task_trigger(5), S.deadband_linear(5)
+    tp, dp = S.trigger_params(5e-3, 10), S.deadband_params(1e-2, 10)
+
+    def run(sched, params):
+        def step(st, x):
+            t, qt = x
+            a, st = sched.act(params, st, S.Observation(t, qt, jnp.asarray(jac)), jax.random.key(0))
+            return st, a.send
+        return np.asarray(jax.lax.scan(step, sched.init(params, jnp.asarray(q[0])), (jnp.arange(400), jnp.asarray(q)))[1])
+
+    a, b = run(trig, tp), run(dead, dp)
+    assert 20 < a.sum() < 1000 and np.array_equal(a, b)
+
+
+@pytest.fixture(scope="module")
+def short():
+    cfg = load_config(None, SHORT)
+    q = trajectories(cfg, jax.random.key(1), 2)
+    return cfg, q
+
+
+def test_the_untrained_trigger_head_run_greedily_is_the_task_trigger(short):
+    """With the send branch's output at zero the trigger head's greedy policy sends exactly where the
+    task trigger at ``init_threshold`` does (the share floor of 1e-7 aside)."""
+    cfg, q = short
+    learner = cppo.make_learner(cfg, greedy=True)[0]
+    st = cppo.init_state(learner, jax.random.key(0), pol.fit_bounds(learner.program, cfg.system, "brax", q))
+    net = st.policy.net
+    net["send"][-1] = dict(net["send"][-1], w=jnp.zeros_like(net["send"][-1]["w"]))
+    policy = st.policy._replace(net=net)
+    kin = kinematics.along_trajectory(q[0], backend="brax")
+    sysp = P.system_params(cfg.system)
+    z = int(rl.bin_to_horizon(jnp.asarray(pol.initial_horizon_bin(learner.program, cfg.system)), 10, cfg.system.h))
+    trig = P.Pipeline.build(cfg.system, "linear", "task_trigger", backend="brax")
+    tp = S.trigger_params(cfg.learn.init_threshold, z, cfg.system.omega_pos, cfg.system.omega_rot)
+    _, a = P.episode(learner.pipe, P.EpisodeParams(sysp, policy, ()), jax.random.key(2), q[0], kin, trace=True)
+    _, b = P.episode(trig, P.EpisodeParams(sysp, tp, ()), jax.random.key(2), q[0], kin, trace=True)
+    assert 5 < int(np.asarray(b.send).sum()) and np.array_equal(np.asarray(a.send), np.asarray(b.send))
+
+
+def test_a_family_statistic_is_the_pooled_cvar_of_the_pipelines_cost_returns(short):
+    cfg, q = short
+    qs, keys = q[None], jax.random.split(jax.random.key(3), 2)[None]
+    pts = front.sweep(cfg, "predictive_deadband", qs, keys, backend="brax", chunk=5)  # 12 values: chunks 5, 5, 2+3 padded
+    assert pts.statistic.shape == (1, len(front.FAMILIES["predictive_deadband"].values), 3)
+    i, j = 7, 1
+    pipe = P.Pipeline.build(cfg.system, "linear", "deadband_linear", backend="brax")
+    sp = S.deadband_params(float(pts.values[i]), int(pts.horizons[j]))
+    errors, rates = [], []
+    for e in range(2):
+        kin = kinematics.along_trajectory(q[e], backend="brax", with_jacobian=False)
+        summary, tr = P.episode(pipe, P.EpisodeParams(P.system_params(cfg.system), sp, ()), keys[0, e], q[e], kin, trace=True)
+        errors.append(np.asarray(tr.e))
+        rates.append(float(summary.packet_rate_hz))
+    q_c = np.asarray(cppo.cost_returns(jnp.asarray(np.stack(errors)), cfg.learn.gamma, 1, front.eval_drop(cfg, 2500)))
+    k = int(np.ceil(0.05 * q_c.size))
+    assert pts.statistic[0, i, j] == pytest.approx(np.sort(q_c)[-k:].mean(), rel=1e-4)
+    assert pts.packet_rate_hz[0, i, j] == pytest.approx(np.mean(rates), rel=1e-5)
+    rate, stat, z = front.curve(pts, 0)
+    assert np.all(stat <= pts.statistic[0].min(axis=1) + 1e-9) and set(z) <= set(pts.horizons)

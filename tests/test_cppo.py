@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from xsys_jax import logs
-from xsys_jax.config import Config, ConfigError, LearnConfig, LearnProgram, load_config
+from xsys_jax.config import Config, ConfigError, LearnConfig, LearnProgram, SystemConfig, load_config
 from xsys_jax.learn import cppo, policy as pol, probe, rl, train
 from xsys_jax.learn.cppo import Stream
 from xsys_jax.learn.selection import Runs, trajectories
@@ -55,7 +55,9 @@ def test_variants_are_configs_of_one_learner():
     wdk = variant_config(cfg, "wdk").learn
     assert (wdk.two_branch, wdk.use_jacobian, wdk.constraint) == (False, False, "mean")
     assert variant_config(cfg, "ppo_lagrangian").learn.algorithm == "lagrangian"
-    assert variant_config(cfg, "cppo_paper_state").learn.send_state is False
+    paper = variant_config(cfg, "cppo_paper").learn
+    assert (paper.send_state, paper.send_head) == (False, "logit")
+    assert variant_config(cfg, "cppo_logit").learn.send_head == "logit"
     with pytest.raises(ConfigError, match="unknown variant"):
         variant_config(cfg, "nope")
 
@@ -72,7 +74,8 @@ def test_impossible_learner_configs_are_refused():
                               ("learn.select_episodes=-1", "learn.select_episodes = -1"),
                               ("learn.select_confirm=2", "needs select_episodes"),
                               ("learn.select_confirm=-1", "learn.select_confirm = -1"),
-                              ("learn.joint_credit=true", "no such config field")):
+                              ("learn.joint_credit=true", "no such config field"),
+                              ("learn.send_state=false", "needs send_state")):
         with pytest.raises(ConfigError, match=message):
             load_config(None, [override])
 
@@ -93,23 +96,25 @@ def test_state_features_against_numpy():
     prev_value = np.array([0.0, 0.5, -0.4, 0.5, 0.9], np.float32)
     st = pol.SchedState(jnp.asarray(last_slot), jnp.asarray(last_value), jnp.ones(5, jnp.int32),
                         jnp.asarray(prev_slot), jnp.asarray(prev_value))
-    got = np.asarray(pol.state_features(prog, 50, rl.MinMax(jnp.asarray(lo), jnp.asarray(hi)), jnp.asarray(q),
-                                        jnp.asarray(jac), jnp.asarray(100, jnp.int32), st))
+    got = np.asarray(pol.state_features(prog, SystemConfig(), rl.MinMax(jnp.asarray(lo), jnp.asarray(hi)),
+                                        jnp.asarray(q), jnp.asarray(jac), jnp.asarray(100, jnp.int32), st))
     raw = np.concatenate([q[:5], jac[:, :5].reshape(-1)])
     base = np.clip((raw - lo) / (hi - lo), 0, 1)
-    age = np.array([1.0, 1.0, 10 / 50, 0.0, 1.0])  # never sent -> 1; 97 slots -> clipped at 1
-    dev = 0.5 + 0.5 * np.clip((q[:5] - last_value) / 0.1, -1, 1)
+    age = np.array([1.0, 97 / 500, 10 / 500, 0.0, 100 / 500])  # never sent -> 1; else slots over H = 500
     # the line through the last two sent samples, at t = 100 (hand-worked per joint)
     line = np.array([0.0,                       # none sent: the initial value held
                      0.5,                       # one sent: held
                      -0.5 + (-0.1 / 10) * 10,   # slope -0.01 per slot, 10 slots on
                      0.2,                       # sent at t itself
                      0.9])
-    ext = 0.5 + 0.5 * np.clip((q[:5] - line) / 0.1, -1, 1)
-    np.testing.assert_allclose(got, np.concatenate([base, age, dev, ext]), atol=1e-6)
+    d = np.abs(q[:5] - line)
+    dev = np.log10((d + 1e-6) / 0.1)
+    w = 0.5 * np.linalg.norm(jac[:3, :5], axis=0) + 0.25 * np.linalg.norm(jac[3:, :5], axis=0)  # omega 0.5 each
+    share = np.log10((w * d + 1e-7) / prog.init_threshold)
+    np.testing.assert_allclose(got, np.concatenate([base, age, dev, share]), atol=1e-5)
     assert pol.state_dim(prog, 5) == got.shape[0] == 50
     assert pol.state_dim(LearnConfig(use_jacobian=False).program(), 5) == 5 + 3 * 5
-    assert pol.state_dim(LearnConfig(use_jacobian=False, send_state=False).program(), 5) == 5
+    assert pol.state_dim(LearnConfig(use_jacobian=False, send_state=False, send_head="logit").program(), 5) == 5
 
 
 def test_cost_returns_against_a_python_loop():
@@ -401,8 +406,9 @@ def test_policy_checkpoint_round_trip(tiny, tmp_path):
     for x, y in zip(jax.tree_util.tree_leaves(p), jax.tree_util.tree_leaves(back)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     d = pol.state_dim(cfg.learn.program(), cfg.system.num_joints)
-    p_send = jax.nn.sigmoid(rl.policy_apply(back.net, learner.pcfg, jnp.full((d,), 0.5))[0])
-    np.testing.assert_allclose(np.asarray(p_send), 0.3, atol=0.02)  # the initial send probability
+    s = jnp.full((d,), 0.5)
+    np.testing.assert_array_equal(np.asarray(rl.policy_apply(back.net, learner.pcfg, s)[0]),
+                                  np.asarray(rl.policy_apply(p.net, learner.pcfg, s)[0]))
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     with pytest.raises(pol.PolicyError, match="bad.npz"):
         pol.load_policy(tmp_path / "bad.npz")
@@ -418,9 +424,17 @@ def test_initial_policy_sends_rarely_and_favours_the_configured_horizon(tiny):
     grid = np.asarray(rl.bin_to_horizon(jnp.arange(prog.horizon_bins), prog.horizon_bins, cfg.system.h))
     assert grid[b] == min(grid, key=lambda z: abs(z - prog.init_horizon_ms))  # 50 slots: the first bin
     st = cppo.init_state(learner, jax.random.key(0), rl.MinMax(jnp.zeros(35), jnp.ones(35)))
-    d = pol.state_dim(prog, cfg.system.num_joints)
-    s_l, h_l = rl.policy_apply(st.policy.net, learner.pcfg, jax.random.uniform(jax.random.key(1), (64, d)))
-    np.testing.assert_allclose(np.asarray(jax.nn.sigmoid(s_l)), prog.init_send_prob, rtol=0.05)
+    d, n_j = pol.state_dim(prog, cfg.system.num_joints), cfg.system.num_joints
+    states = jax.random.uniform(jax.random.key(1), (64, d), minval=-1.0, maxval=1.0)
+    s_l, h_l = rl.policy_apply(st.policy.net, learner.pcfg, states)
+    # the trigger head starts at its threshold: logit kappa u, u the state's last block (|theta| < 0.05 decades)
+    assert learner.pcfg.trigger_index == d - n_j
+    np.testing.assert_allclose(np.asarray(s_l), prog.trigger_sharpness * np.asarray(states[:, -n_j:]),
+                               atol=0.05 * prog.trigger_sharpness)
+    logit_head = cppo.make_learner(cfg.replace(learn=dataclasses.replace(cfg.learn, send_head="logit")))[0]
+    st_l = cppo.init_state(logit_head, jax.random.key(0), rl.MinMax(jnp.zeros(35), jnp.ones(35)))
+    s_p = rl.policy_apply(st_l.policy.net, logit_head.pcfg, states)[0]
+    np.testing.assert_allclose(np.asarray(jax.nn.sigmoid(s_p)), prog.init_send_prob, rtol=0.05)
     n_b = prog.horizon_bins
     want = math.exp(prog.init_horizon_logit) / (math.exp(prog.init_horizon_logit) + n_b - 1)
     np.testing.assert_allclose(np.asarray(jax.nn.softmax(h_l)[..., b]), want, atol=0.02)

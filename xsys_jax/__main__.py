@@ -55,7 +55,7 @@ def _parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("train", help="train the C-PPO scheduler")
     common(tr, "results/train")
-    tr.add_argument("--variant", default="cppo", help="cppo (default), w2b, wjm, wcvar, wdk, ppo_lagrangian, ppo or cppo_paper_state")
+    tr.add_argument("--variant", default="cppo", help="cppo (default), w2b, wjm, wcvar, wdk, ppo_lagrangian, ppo, cppo_logit or cppo_paper")
     tr.add_argument("--seeds", type=int, default=None, help="override learn.seeds")
     tr.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                     help="stop training after the round that passes this wall-clock time, then save and evaluate")

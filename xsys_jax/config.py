@@ -263,17 +263,25 @@ class LearnConfig(_Validated):
                                       'or "mean" (the WCVaR ablation)')
     two_branch: bool = program(True, "the paper's two-branch policy; False: one fully connected network (W2B)")
     use_jacobian: bool = program(True, "the Jacobian in the state; False: joint angles only (WJM)")
-    send_state: bool = program(True, "add each joint's send state to the paper's: slots since its last packet "
-                                     "and its deviation from the last sent value and from their extrapolation")
-    deviation_scale_rad: float = program(0.01, "the deviation features map [-scale, scale] rad onto [0, 1]")
+    send_state: bool = program(True, "add each joint's send state to the paper's: slots since its last packet, "
+                                     "its deviation from the server's linear extrapolation and that deviation's "
+                                     "first-order share of the pose error, both on log scales")
+    send_head: str = program("trigger", '"trigger": joint i sends with probability sigmoid(kappa (u_i - '
+                                        'theta_i(s))), u_i the log10 of its share of the pose error over '
+                                        'init_threshold and theta_i(s) the send branch (needs send_state); '
+                                        '"logit": the send branch is the logit itself (the paper)')
+    trigger_sharpness: float = program(30.0, "kappa, per decade of the pose-error share")
+    init_threshold: float = program(5e-3, "the untrained trigger's threshold on a joint's share of the pose "
+                                          "error (units of e(t))")
+    deviation_scale_rad: float = program(0.01, "the deviation feature is log10(|deviation| / scale)")
     predictor: str = program("attention", 'the server\'s predictor: "linear", "hold" or "attention" (the shipped '
                                           'checkpoint)')
     # the networks
     horizon_bins: int = program(50, "the horizon branch's categories, horizons round((b + 1) H / bins) slots")
     hidden: int = program(64, "width of the policy's and the critics' two hidden layers")
-    init_send_prob: float = program(0.01, "the untrained policy's send probability per joint and slot")
+    init_send_prob: float = program(0.01, "the untrained logit head's send probability per joint and slot")
     init_horizon_ms: float = program(10.0, "the untrained horizon branch favours the bin nearest this (0: uniform)")
-    init_horizon_logit: float = program(6.0, "by this logit (6: probability 0.89 of 50 bins)")
+    init_horizon_logit: float = program(10.0, "by this logit (10: probability 0.998 of 50 bins)")
     # PPO
     gamma: float = program(0.99, "the discount factor")
     gae_lambda: float = program(0.95, "GAE's lambda, for reward and cost alike")
@@ -316,7 +324,8 @@ class LearnConfig(_Validated):
 
     def _validate(self) -> None:
         choices = {"algorithm": ("cppo", "lagrangian", "ppo"), "constraint": ("cvar", "mean"),
-                   "predictor": ("linear", "hold", "attention")}
+                   "predictor": ("linear", "hold", "attention"),
+                   "send_head": ("trigger", "logit")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 self._fail(name, "must be " + " or ".join(f'"{a}"' for a in allowed))
@@ -329,7 +338,7 @@ class LearnConfig(_Validated):
             if getattr(self, name) < 0:
                 self._fail(name, "must be 0 or more")
         for name in ("lr_actor", "lr_reward_critic", "lr_cost_critic", "cvar_step_size", "max_grad_norm",
-                     "deviation_scale_rad", "segment_ms", "gamma_c"):
+                     "deviation_scale_rad", "segment_ms", "gamma_c", "trigger_sharpness", "init_threshold"):
             if getattr(self, name) <= 0:
                 self._fail(name, "must be positive")
         for name in ("gamma", "clip_eps", "cvar_level", "init_send_prob"):
@@ -340,6 +349,8 @@ class LearnConfig(_Validated):
                 self._fail(name, "must be in [0, 1)")
         if not 0.0 <= self.gae_lambda <= 1.0:
             self._fail("gae_lambda", "must be in [0, 1]")
+        if self.send_head == "trigger" and not self.send_state:
+            self._fail("send_head", '"trigger" reads the send state: needs send_state = true (or send_head = "logit")')
         if self.select_confirm and not self.select_episodes:
             self._fail("select_confirm", "confirms validated snapshots: needs select_episodes > 0")
         if self.episodes % self.parallel_episodes:

@@ -213,8 +213,9 @@ def _predictor(name: str):
     return name, ()
 
 
-def make_learner(cfg: Config) -> tuple[Learner, Any]:
-    """``(Learner, predictor params)`` for a config."""
+def make_learner(cfg: Config, greedy: bool = False) -> tuple[Learner, Any]:
+    """``(Learner, predictor params)`` for a config; with ``greedy`` its pipeline runs the policy greedily
+    (for evaluation: see :func:`xsys_jax.learn.policy.policy_scheduler`)."""
     cfg.check_learner()
     scfg, prog = cfg.system, cfg.learn.program()
     seg = scfg.slots(prog.segment_ms)
@@ -223,7 +224,8 @@ def make_learner(cfg: Config) -> tuple[Learner, Any]:
                           f"(system.decide_every={scfg.decide_every})")
     predictor, pred_params = _predictor(prog.predictor)
     backend = kinematics.default_backend() if cfg.kinematics_backend == "auto" else cfg.kinematics_backend
-    pipe = P.Pipeline.build(scfg, predictor=predictor, scheduler=policy_scheduler(prog, scfg), backend=backend)
+    pipe = P.Pipeline.build(scfg, predictor=predictor, scheduler=policy_scheduler(prog, scfg, greedy),
+                           backend=backend)
     return Learner(scfg, prog, backend, pipe, policy_config(prog, scfg), seg), pred_params
 
 
@@ -305,8 +307,8 @@ def collect(learner: Learner, policy: PolicyParams, eparams: P.EpisodeParams, ke
         t, q_dec, send, z = inputs.t[::d], inputs.q[::d], out.send[::d], out.horizon[::d]
         sched_end, scheds = jax.lax.scan(lambda st, x: (advance(st, *x), st), sched0, (send, t, q_dec, z))
         jac = inputs.jac[::d] if prog.use_jacobian else None
-        states = state_features(prog, h, policy.bounds, q_dec, jac, t, scheds)
-        boot = state_features(prog, h, policy.bounds, q_next, jac_next if prog.use_jacobian else None,
+        states = state_features(prog, scfg, policy.bounds, q_dec, jac, t, scheds)
+        boot = state_features(prog, scfg, policy.bounds, q_next, jac_next if prog.use_jacobian else None,
                               start + learner.segment, sched_end)
         bins = rl.horizon_to_bin(z, learner.pcfg.num_bins, h)
         return c, (states, send, bins, boot), out

@@ -7,8 +7,15 @@ the state of the scheduled joints, samples each joint's send bit and horizon bin
 The state is the paper's ``s_t = {tau(t), J(tau(t))}`` (the angles of joints 1..I and the Jacobian's
 columns of those joints), min-max normalised to (0, 1) with bounds fitted on training trajectories and
 stored with the policy; with ``send_state`` each joint's send state follows: the slots since its last
-packet over H, its deviation from the last sent value and from the line through its last two sent
-values (what a linearly extrapolating server shows), each mapped onto (0, 1).
+packet over H; its deviation d_i from the line through its last two sent values (what a linearly
+extrapolating server shows), as ``log10(|d_i| / deviation_scale_rad)``; and that deviation's first-order
+share of the pose error, ``u_i = log10(w_i(q) |d_i| / init_threshold)`` with ``w_i`` the
+:func:`~xsys_jax.system.scheduling.pose_weights` of the Jacobian (at the nominal pose without it).
+
+With ``send_head = "trigger"`` joint i sends with probability ``sigmoid(kappa (u_i - theta_i(s)))``: the
+send branch outputs a state-dependent threshold theta_i(s), in decades of the pose-error share, and a
+zero output is the task trigger at ``init_threshold``; ``"logit"`` is the paper's head, whose output is the
+logit.
 
 A joint's horizon z travels with its packet: a joint that does not send keeps the z it last sent.
 """
@@ -29,6 +36,7 @@ from xsys_jax.config import Config, LearnProgram, SystemConfig, to_dict
 from xsys_jax.fileio import open_npz, tree_arrays, tree_from_arrays, write_npz_atomic
 from xsys_jax.learn import rl
 from xsys_jax.system import kinematics, scheduling
+from xsys_jax.system.model import NOMINAL_POSE
 
 __all__ = [
     "PolicyParams",
@@ -37,6 +45,7 @@ __all__ = [
     "state_dim",
     "policy_config",
     "raw_state",
+    "pose_weights",
     "state_features",
     "sent_extrapolation",
     "advance",
@@ -83,9 +92,26 @@ def state_dim(prog: LearnProgram, num_joints: int) -> int:
 
 
 def policy_config(prog: LearnProgram, scfg: SystemConfig) -> rl.PolicyConfig:
-    h = prog.hidden
-    return rl.PolicyConfig(state_dim=state_dim(prog, scfg.num_joints), num_joints=scfg.num_joints,
-                           num_bins=prog.horizon_bins, hidden=(h, h), branch_hidden=h, two_branch=prog.two_branch)
+    h, d = prog.hidden, state_dim(prog, scfg.num_joints)
+    trigger = d - scfg.num_joints if prog.send_head == "trigger" else -1  # u is the state's last block
+    return rl.PolicyConfig(state_dim=d, num_joints=scfg.num_joints, num_bins=prog.horizon_bins, hidden=(h, h),
+                           branch_hidden=h, two_branch=prog.two_branch, trigger_index=trigger,
+                           sharpness=prog.trigger_sharpness)
+
+
+@functools.lru_cache(maxsize=None)
+def _nominal_weights(num_joints: int, omega_pos: float, omega_rot: float) -> np.ndarray:
+    with jax.ensure_compile_time_eval():
+        jac = kinematics.jacobian(jnp.asarray(NOMINAL_POSE, jnp.float32))
+        return np.asarray(scheduling.pose_weights(jac, num_joints, omega_pos, omega_rot))
+
+
+def pose_weights(prog: LearnProgram, scfg: SystemConfig, jac: Any) -> jax.Array:
+    """``[..., I]`` (or ``[I]``): the pose error per radian of each joint's deviation, from the Jacobian
+    ``jac [..., 6, 7]`` (``use_jacobian``) or at the nominal pose."""
+    if prog.use_jacobian:
+        return scheduling.pose_weights(jac, scfg.num_joints, scfg.omega_pos, scfg.omega_rot)
+    return jnp.asarray(_nominal_weights(scfg.num_joints, scfg.omega_pos, scfg.omega_rot))
 
 
 def raw_state(q: jax.Array, jac: Any, num_joints: int, use_jacobian: bool) -> jax.Array:
@@ -97,19 +123,25 @@ def raw_state(q: jax.Array, jac: Any, num_joints: int, use_jacobian: bool) -> ja
     return jnp.concatenate(parts, axis=-1).astype(jnp.float32)
 
 
-def state_features(prog: LearnProgram, h: int, bounds: rl.MinMax, q: jax.Array, jac: Any, t: jax.Array,
-                   st: SchedState) -> jax.Array:
-    """The policy's input ``[..., D]`` in (0, 1): the min-max normalised base state, then (``send_state``)
-    the slots since each joint's last packet over ``H`` (1 when none, clipped), and each joint's deviation
-    from its last sent value and from :func:`sent_extrapolation`, ``0.5 + 0.5 clip(dev / scale, -1, 1)``."""
+_DEVIATION_FLOOR = 1e-6  # rad: below the encoders' resolution
+_SHARE_FLOOR = 1e-7  # units of e(t)
+
+
+def state_features(prog: LearnProgram, scfg: SystemConfig, bounds: rl.MinMax, q: jax.Array, jac: Any,
+                   t: jax.Array, st: SchedState) -> jax.Array:
+    """The policy's input ``[..., D]``: the min-max normalised base state (in (0, 1)), then (``send_state``)
+    the slots since each joint's last packet over ``H`` (1 when none, clipped), ``log10(|d| /
+    deviation_scale_rad)`` and ``u = log10(w |d| / init_threshold)``, ``d`` each joint's deviation from
+    :func:`sent_extrapolation` and ``w`` its :func:`pose_weights` (``u`` last: the trigger head reads it)."""
     n_j = st.last_slot.shape[-1]
     parts = [rl.minmax_apply(bounds, raw_state(q, jac, n_j, prog.use_jacobian))]
     if prog.send_state:
-        age = (t[..., None] - st.last_slot).astype(jnp.float32) / float(h)
+        age = (t[..., None] - st.last_slot).astype(jnp.float32) / float(scfg.h)
         parts.append(jnp.where(st.last_slot < 0, 1.0, jnp.clip(age, 0.0, 1.0)))
-        for reference in (st.last_value, sent_extrapolation(st, t)):
-            dev = (q[..., :n_j] - reference) / prog.deviation_scale_rad
-            parts.append(0.5 + 0.5 * jnp.clip(dev, -1.0, 1.0))
+        dev = jnp.abs(q[..., :n_j] - sent_extrapolation(st, t))
+        parts.append(jnp.log10((dev + _DEVIATION_FLOOR) / prog.deviation_scale_rad))
+        share = pose_weights(prog, scfg, jac) * dev
+        parts.append(jnp.log10((share + _SHARE_FLOOR) / prog.init_threshold))
     return jnp.concatenate(parts, axis=-1)
 
 
@@ -148,7 +180,7 @@ def policy_scheduler(prog: LearnProgram, scfg: SystemConfig, greedy: bool = Fals
         return SchedState(none, q0, jnp.full((n_j,), z0, jnp.int32), none, q0)
 
     def act(params: PolicyParams, st: SchedState, obs: scheduling.Observation, key):
-        s = state_features(prog, h, params.bounds, obs.q, obs.jac, obs.t, st)
+        s = state_features(prog, scfg, params.bounds, obs.q, obs.jac, obs.t, st)
         send_logits, horizon_logits = rl.policy_apply(params.net, pcfg, s)
         if greedy:
             send, b = send_logits > 0, jnp.argmax(horizon_logits, axis=-1).astype(jnp.int32)
@@ -162,11 +194,13 @@ def policy_scheduler(prog: LearnProgram, scfg: SystemConfig, greedy: bool = Fals
 
 def init_policy(key: jax.Array, pcfg: rl.PolicyConfig, bounds: rl.MinMax, send_prob: float,
                 horizon_bin: int | None = None, horizon_logit: float = 0.0) -> PolicyParams:
-    """Fresh policy params. The output kernels are near zero, so the biases set the untrained policy:
-    it sends with probability ``send_prob`` and favours ``horizon_bin`` (None: uniform) by ``horizon_logit``."""
+    """Fresh policy params. The output kernels are near zero, so the biases set the untrained policy: the
+    logit head sends with probability ``send_prob`` (the trigger head's thresholds start at zero, its
+    ``init_threshold``); the horizon branch favours ``horizon_bin`` (None: uniform) by ``horizon_logit``."""
     net = rl.policy_init(key, pcfg)
     n_j, n_b = pcfg.num_joints, pcfg.num_bins
-    send_b = jnp.full((n_j,), math.log(send_prob / (1.0 - send_prob)), jnp.float32)
+    send_b = jnp.full((n_j,), 0.0 if pcfg.trigger_index >= 0 else math.log(send_prob / (1.0 - send_prob)),
+                      jnp.float32)
     hor_b = jnp.zeros((n_j, n_b), jnp.float32)
     if horizon_bin is not None:
         hor_b = hor_b.at[:, horizon_bin].set(horizon_logit)

@@ -21,7 +21,8 @@ __all__ = ["PROBE", "learner", "initial_state", "segment", "train", "measure"]
 
 PROBE = LearnConfig(gamma=0.9, gamma_c=0.1, cvar_steps=100, cvar_step_size=0.01, constraint_margin=0.1,
                     lr_actor=3e-3, lr_reward_critic=3e-3, lr_cost_critic=3e-3, update_epochs=2, entropy_coef=0.0,
-                    horizon_bins=2, hidden=16, max_grad_norm=1.0, init_send_prob=0.99)
+                    horizon_bins=2, hidden=16, max_grad_norm=1.0, init_send_prob=0.99,
+                    send_head="logit")
 """The learner the probe is solved with (the budget, step sizes and a wasteful start)."""
 
 

@@ -468,6 +468,10 @@ class PolicyConfig:
       hidden: widths of the shared feature layers (the paper's two layers).
       branch_hidden: width of each branch's hidden layer (and of W2B's extra layer).
       two_branch: True for the two-branch network of Fig. 3; False for the fully connected W2B ablation.
+      trigger_index: -1 for the paper's send head (the send outputs are the logits); else the send
+        logits are ``sharpness (state[..., k : k + I] - out)`` with ``k = trigger_index``: a soft
+        threshold ``out`` (the send outputs, state-dependent) on those ``I`` state features.
+      sharpness: the soft threshold's slope.
     """
 
     state_dim: int
@@ -476,6 +480,8 @@ class PolicyConfig:
     hidden: tuple[int, ...] = (64, 64)
     branch_hidden: int = 64
     two_branch: bool = True
+    trigger_index: int = -1
+    sharpness: float = 1.0
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", tuple(int(w) for w in self.hidden))
@@ -484,6 +490,9 @@ class PolicyConfig:
                 raise ValueError(f"PolicyConfig.{name} must be at least 1, got {getattr(self, name)}")
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"PolicyConfig.hidden needs at least one positive width, got {self.hidden}")
+        if self.trigger_index >= 0 and self.trigger_index + self.num_joints > self.state_dim:
+            raise ValueError(f"PolicyConfig.trigger_index={self.trigger_index}: the trigger features need "
+                             f"{self.num_joints} entries of the state ({self.state_dim})")
 
     @property
     def num_logits(self) -> int:
@@ -525,7 +534,8 @@ def policy_apply(
     params: NetParams, cfg: PolicyConfig, state: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
     """``state [..., state_dim]`` -> ``(send_logits [..., I], horizon_logits [..., I, NB])``; tanh after
-    every hidden layer, linear output layers."""
+    every hidden layer, linear output layers; with ``cfg.trigger_index >= 0`` the send outputs are
+    thresholds on the trigger features (see :class:`PolicyConfig`)."""
     lead = state.shape[:-1]
     if cfg.two_branch:
         features = nn.mlp_apply(params["trunk"], state, final_activation=jnp.tanh)
@@ -535,6 +545,9 @@ def policy_apply(
         logits = nn.mlp_apply(params["mlp"], state)
         send_logits = logits[..., : cfg.num_joints]
         horizon_flat = logits[..., cfg.num_joints :]
+    if cfg.trigger_index >= 0:
+        u = state[..., cfg.trigger_index : cfg.trigger_index + cfg.num_joints]
+        send_logits = cfg.sharpness * (u - send_logits)
     return send_logits, horizon_flat.reshape(lead + (cfg.num_joints, cfg.num_bins))
 
 

@@ -29,7 +29,7 @@ from xsys_jax.learn.cppo import Learner, Stream, TrainState, eval_round, stream_
 from xsys_jax.system import pipeline as P
 from xsys_jax.trajectories import sources
 
-__all__ = ["Runs", "statistic_spread", "Selection", "host"]
+__all__ = ["Runs", "episode_keys", "statistic_spread", "Selection", "host"]
 
 
 def host(tree):
@@ -69,10 +69,15 @@ class Runs:
     def fresh(self, states: TrainState, stream: Stream, index: int, n: int):
         """``n`` fresh episodes per run from ``stream`` (folded with ``index``), run by ``states``'
         policies without learning: the metrics and every decision's cost return ``[S, ...]``, on the host."""
+        q, key_noise = self.episodes(stream, index, n)
+        return host(_eval_program(self.learner)(self.hyper, self.eparams, states, q, key_noise))
+
+    def episodes(self, stream: Stream, index: int, n: int) -> tuple[jax.Array, jax.Array]:
+        """The episodes :meth:`fresh` runs: trajectories ``[S, n, T, 7]`` and each run's noise key ``[S]``
+        (:func:`episode_keys` gives the per-episode keys)."""
         keys = stream_keys(self.seed_keys, stream, index)
         key_q, key_noise = jax.vmap(jax.random.split, out_axes=1)(keys)
-        q = trajectory_program(_trajectory_cfg(self.cfg), n)(key_q)
-        return host(_eval_program(self.learner)(self.hyper, self.eparams, states, q, key_noise))
+        return trajectory_program(_trajectory_cfg(self.cfg), n)(key_q), key_noise
 
     def result(self, metrics, q_c: np.ndarray, s: int, budget: float | None = None) -> dict:
         """Run ``s``'s result over its episodes: packet rate, mean error, CVaR of e(t), the constraint
@@ -84,6 +89,12 @@ class Runs:
                     error_cvar=float(np.mean(metrics.error_cvar[s])), constraint_statistic=stat,
                     constraint_budget=budget, constraint_ok=bool(stat <= budget),
                     p_cost_return_within_budget=float(np.mean(q_c[s] <= budget)))
+
+
+def episode_keys(noise_keys: jax.Array, n: int) -> jax.Array:
+    """``[S]`` run noise keys -> ``[S, n]``: the key of each episode's network noise, as
+    :func:`xsys_jax.learn.cppo.eval_round` splits them."""
+    return jax.vmap(lambda k: jax.random.split(k, n))(noise_keys)
 
 
 def _trajectory_cfg(cfg: Config) -> Config:

@@ -8,6 +8,7 @@ and one ``/train/episodes`` per round to each run's MCAP, and draws the progress
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import sys
@@ -27,7 +28,13 @@ from xsys_jax.learn.selection import Runs, Selection, host, trajectories, trajec
 from xsys_jax.learn.variants import variant_config
 from xsys_jax.system import kinematics, pipeline as P
 
-__all__ = ["train", "evaluate", "report", "main_train", "main_evaluate"]
+__all__ = ["run_keys", "train", "evaluate", "report", "main_train", "main_evaluate"]
+
+
+def run_keys(cfg: Config, seeds: list[int]) -> jax.Array:
+    """The seed keys ``[S]`` of runs of seed indices ``seeds`` (every stream of a run derives from its key)."""
+    key_seeds = jax.random.split(jax.random.key(cfg.seed))[1]
+    return jax.random.split(key_seeds, max(seeds) + 1)[jnp.asarray(seeds)]
 
 
 @functools.lru_cache(maxsize=16)
@@ -82,9 +89,9 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
         raise ValueError(f"train: {n_runs} runs need as many run names and seeds (got {len(names)}, {len(seeds_of)})")
     eparams = P.EpisodeParams(P.system_params(cfg.system), (), pred_params)
 
-    key_bounds, key_seeds = jax.random.split(jax.random.key(cfg.seed))
+    key_bounds = jax.random.split(jax.random.key(cfg.seed))[0]
     bounds = fit_bounds(learner.program, cfg.system, learner.backend, trajectories(cfg, key_bounds, min(8, e_n)))
-    seed_keys = jax.random.split(key_seeds, max(seeds_of) + 1)[jnp.asarray(seeds_of)]
+    seed_keys = run_keys(cfg, seeds_of)
     states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(stream_keys(seed_keys, Stream.INIT))
 
     mesh = sharding.run_mesh(n_runs, lcfg.devices)
@@ -161,6 +168,12 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
         if progress:
             print(f"evaluating the output policies on {lcfg.eval_episodes} fresh episodes per run", file=sys.stderr)
         results = evaluate(runs, states, writers)
+        if lcfg.eval_episodes:  # the same policies run greedily, on the same episodes
+            greedy = dataclasses.replace(runs, learner=make_learner(cfg, greedy=True)[0])
+            m, q_c = greedy.fresh(states, Stream.EVALUATE, 0, lcfg.eval_episodes)
+            for s in range(n_runs):
+                results[s].update({f"greedy_{k}": v for k, v in greedy.result(m, q_c, s).items()
+                                   if k != "constraint_budget"})
         if select is not None and lcfg.eval_episodes:  # the last iterates on the same episodes
             m, q_c = runs.fresh(last, Stream.EVALUATE, 0, lcfg.eval_episodes)
             for s in range(n_runs):

@@ -1,0 +1,282 @@
+"""The learned scheduler against the simplest things that could do as well, on the same episodes.
+
+    python experiments/scheduler.py                          # CPU protocol: 4 seeds x 64 episodes of 10 s
+    python experiments/scheduler.py --scale paper            # GPU: 10 seeds x 800 episodes of 50 s, 16 to evaluate
+    python experiments/scheduler.py --scale paper --policies results/scheduler trajectory.source=human
+
+Trains each variant (``python -m xsys_jax train``, one program vmapped over seeds) on ``--config`` (default:
+the held preset), or with ``--policies DIR`` loads the output policies a previous run left in
+``DIR/<variant>/seed<k>_policy.npz``. Each seed's output is evaluated sampled and greedy on its
+``learn.eval_episodes`` fresh episodes; every non-learning family of :mod:`xsys_jax.front` runs on those
+same episodes, with the same network noise. Per seed the summary gives the policy's packet rate and
+CVaR of Q_c, the state-blind random sender's rate at that CVaR and the front's (the best hand-made
+trigger's). Writes ``OUT/front.mcap`` (every family point per seed), ``OUT/summary.json``,
+``OUT/scheduler.md`` and ``OUT/scheduler.png``; the table and the figure are made from the MCAP files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from xsys_jax import front, logs  # noqa: E402
+from xsys_jax.config import ConfigError, load_config, to_dict  # noqa: E402
+from xsys_jax.fileio import write_text_atomic  # noqa: E402
+from xsys_jax.learn import cppo  # noqa: E402
+from xsys_jax.learn.cppo import Stream, hyper_of, make_learner  # noqa: E402
+from xsys_jax.learn.policy import PolicyError, load_policy  # noqa: E402
+from xsys_jax.learn.selection import Runs, episode_keys  # noqa: E402
+from xsys_jax.learn.train import run_keys, train  # noqa: E402
+from xsys_jax.learn.variants import variant_config  # noqa: E402
+from xsys_jax.progress import Progress  # noqa: E402
+from xsys_jax.system import pipeline as P  # noqa: E402
+from ablation import t95  # noqa: E402
+
+SCALES = {
+    "cpu": ["system.episode_ms=10000", "learn.segment_ms=1000", "learn.parallel_episodes=8", "learn.episodes=64",
+            "learn.seeds=4", "learn.eval_episodes=8", "learn.cvar_pool=10", "learn.predictor=linear"],
+    "paper": ["learn.predictor=linear"],
+}
+HELD = Path(__file__).resolve().parent / "cppo-held.toml"
+
+
+def mean_ci(values) -> tuple[float, float]:
+    """Mean and the half-width of its 95 % confidence interval (Student t), over the finite values."""
+    v = np.asarray([x for x in values if np.isfinite(x)], float)
+    if v.size < 2:
+        return (float(v.mean()) if v.size else float("nan")), float("nan")
+    return float(v.mean()), float(t95(v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
+
+
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *a: np.stack(a), *trees)
+
+
+def output_states(cfg, learner, folder: Path, seeds: int):
+    """A batch ``[S]`` of training states whose policies are those saved in ``folder/seed<k>_policy.npz``."""
+    policies = []
+    for s in range(seeds):
+        policy, pcfg = load_policy(folder / f"seed{s}_policy.npz")
+        if pcfg.learn.program() != cfg.learn.program() or pcfg.system.num_joints != cfg.system.num_joints:
+            raise PolicyError(f"{folder / f'seed{s}_policy.npz'}: trained with another learner than this config's")
+        policies.append(policy)
+    bounds = jax.tree_util.tree_map(lambda a: a[0], _stack([p.bounds for p in policies]))
+    states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(jax.random.split(jax.random.key(0), seeds))
+    return states._replace(policy=_stack(policies))
+
+
+def evaluate_outputs(cfg, variant: str, folder: Path, seeds: int) -> tuple[list[dict], Runs]:
+    """Each seed's saved output on its evaluation episodes, sampled and greedy (``greedy_*`` keys)."""
+    learner, pred = make_learner(cfg)
+    eparams = P.EpisodeParams(P.system_params(cfg.system), (), pred)
+    hyper = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (seeds,)), hyper_of(cfg.learn))
+    budgets = np.asarray(hyper.gamma_c, float) / (1.0 - cfg.learn.gamma)
+    runs = Runs(learner, cfg, eparams, hyper, run_keys(cfg, list(range(seeds))), budgets)
+    states = output_states(cfg, learner, folder, seeds)
+    n = cfg.learn.eval_episodes
+    m, q_c = runs.fresh(states, Stream.EVALUATE, 0, n)
+    rows = [runs.result(m, q_c, s) for s in range(seeds)]
+    greedy = Runs(make_learner(cfg, greedy=True)[0], cfg, eparams, hyper, runs.seed_keys, budgets)
+    m, q_c = greedy.fresh(states, Stream.EVALUATE, 0, n)
+    for s in range(seeds):
+        rows[s].update({f"greedy_{k}": v for k, v in greedy.result(m, q_c, s).items() if k != "constraint_budget"})
+    return rows, runs
+
+
+def run_front(cfg, runs: Runs, out: Path, families: list[str]) -> dict[str, front.Points]:
+    """Every family on each seed's evaluation episodes; ``OUT/front.mcap`` (one /point per seed, value and z)."""
+    n = cfg.learn.eval_episodes
+    q, noise = runs.episodes(Stream.EVALUATE, 0, n)
+    keys = episode_keys(noise, n)
+    points = {}
+    fams = front.families(cfg.system.num_joints)
+    total = sum(len(fams[f].values) for f in families)
+    path = out / "front.mcap"
+    tmp = path.with_name(path.name + ".partial")
+    t0 = time.perf_counter()
+    with Progress(total, "front", unit="point") as bar, logs.RunWriter(tmp, config=to_dict(cfg)) as log:
+        for name in families:
+            done = [0]
+
+            def tick(k, name=name):
+                bar.update(k - done[0], family=name)
+                done[0] = k
+
+            pts = points[name] = front.sweep(cfg, name, q, keys, chunk=None if jax.default_backend() != "cpu" else 16,
+                                             on_chunk=tick)
+            for s in range(pts.statistic.shape[0]):
+                for i, v in enumerate(pts.values):
+                    for j, z in enumerate(pts.horizons):
+                        log.write("/point", dict(family=name, seed=s, value=np.atleast_1d(v).tolist(), horizon=int(z),
+                                                 param=fams[name].param, packet_rate_hz=float(pts.packet_rate_hz[s, i, j]),
+                                                 mean_error=float(pts.mean_error[s, i, j]),
+                                                 error_cvar=float(pts.error_cvar[s, i, j]),
+                                                 cvar_qc=float(pts.statistic[s, i, j])))
+            log.flush()
+        log.write("/timing", dict(seconds=time.perf_counter() - t0))
+    tmp.replace(path)
+    return points
+
+
+def read_front(path: Path) -> dict[str, front.Points]:
+    """:func:`run_front`'s points back from ``front.mcap``."""
+    t = logs.read_run(path).table("/point")
+    points = {}
+    for name in dict.fromkeys(t["family"].tolist()):
+        m = t["family"] == name
+        seeds = sorted(set(t["seed"][m].tolist()))
+        zs = sorted(set(t["horizon"][m].tolist()))
+        vals = list(dict.fromkeys(tuple(v) for v in t["value"][m]))
+        arr = {k: np.full((len(seeds), len(vals), len(zs)), np.nan) for k in ("packet_rate_hz", "mean_error",
+                                                                                "error_cvar", "cvar_qc")}
+        for idx in np.flatnonzero(m):
+            s, i, j = seeds.index(t["seed"][idx]), vals.index(tuple(t["value"][idx])), zs.index(t["horizon"][idx])
+            for k in arr:
+                arr[k][s, i, j] = t[k][idx]
+        points[name] = front.Points(name, np.asarray(vals).squeeze(), np.asarray(zs), arr["packet_rate_hz"],
+                                    arr["mean_error"], arr["error_cvar"], arr["cvar_qc"])
+    return points
+
+
+def compare(rows: list[dict], points: dict[str, front.Points]) -> list[dict]:
+    """Per seed: the output (sampled and greedy) beside random and the front at its own CVaR of Q_c."""
+    seeds = []
+    for s, r in enumerate(rows):
+        one = {"seed": s}
+        for mode, pre in (("sampled", ""), ("greedy", "greedy_")):
+            c = r[pre + "constraint_statistic"]
+            fr, who = front.front_rate(points, s, c)
+            one[mode] = dict(packet_rate_hz=r[pre + "packet_rate_hz"], mean_error=r[pre + "mean_error"], cvar_qc=c,
+                             held=bool(r[pre + "constraint_ok"]),
+                             random_rate_at_same_cvar_hz=front.rate_at(*front.curve(points["random"], s)[:2], c),
+                             front_rate_at_same_cvar_hz=fr, front_family=who)
+        seeds.append(dict(one, **one["sampled"]))
+    return seeds
+
+
+def report(seeds: list[dict], points: dict[str, front.Points], budget: float, out: Path, note: str) -> None:
+    lines = [note, "",
+             "| output | seeds held | packet rate (1/s) | CVaR of Q_c | random at the same CVaR (1/s) | front at the same "
+             "CVaR (1/s) | random / policy | policy / front |", "|---|---|---|---|---|---|---|---|"]
+    for mode in ("sampled", "greedy"):
+        rs = [s[mode] for s in seeds]
+        rate, cv = mean_ci([r["packet_rate_hz"] for r in rs]), mean_ci([r["cvar_qc"] for r in rs])
+        rnd, fr = mean_ci([r["random_rate_at_same_cvar_hz"] for r in rs]), mean_ci([r["front_rate_at_same_cvar_hz"] for r in rs])
+        ratio_r = mean_ci([r["random_rate_at_same_cvar_hz"] / r["packet_rate_hz"] for r in rs])
+        ratio_f = mean_ci([r["packet_rate_hz"] / r["front_rate_at_same_cvar_hz"] for r in rs])
+        f = lambda m: f"{m[0]:.2f} +- {m[1]:.2f}"  # noqa: E731
+        lines.append(f"| {mode} | {sum(r['held'] for r in rs)}/{len(rs)} | {f(rate)} | {f(cv)} | {f(rnd)} | {f(fr)} | "
+                     f"{f(ratio_r)} | {f(ratio_f)} |")
+    lines += ["", "At the budget (CVaR of Q_c = %.2f), the rate each family needs (mean over seeds' episode sets):" % budget,
+              "", "| family | packet rate at the budget (1/s) |", "|---|---|"]
+    for name, pts in points.items():
+        v = [front.rate_at(*front.curve(pts, s)[:2], budget) for s in range(pts.statistic.shape[0])]
+        lines.append(f"| {name} | {mean_ci(v)[0]:.2f} +- {mean_ci(v)[1]:.2f} |")
+    lines += ["", "Per seed (sampled output): packet rate, CVaR of Q_c, random and front at that CVaR (1/s), the front's family:",
+              "", "| seed | rate | CVaR of Q_c | held | random | front | family | greedy rate | greedy CVaR |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for s in seeds:
+        g = s["greedy"]
+        lines.append(f"| {s['seed']} | {s['packet_rate_hz']:.2f} | {s['cvar_qc']:.3f} | {s['held']} | "
+                     f"{s['random_rate_at_same_cvar_hz']:.1f} | {s['front_rate_at_same_cvar_hz']:.2f} | {s['front_family']} | "
+                     f"{g['packet_rate_hz']:.2f} | {g['cvar_qc']:.3f} |")
+    write_text_atomic(out / "scheduler.md", "\n".join(lines) + "\n")
+
+
+def figure(seeds: list[dict], points: dict[str, front.Points], budget: float, path: Path) -> None:
+    from xsys_jax.plotting import _pyplot
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8.5, 6), constrained_layout=True)
+    for k, (name, pts) in enumerate(points.items()):
+        for s in range(pts.statistic.shape[0]):
+            r, st, _ = front.curve(pts, s)
+            order = np.argsort(st)
+            ax.plot(st[order], r[order], color=f"C{k}", lw=1, alpha=0.6, marker=".", label=name if s == 0 else None)
+    for mode, marker in (("sampled", "X"), ("greedy", "P")):
+        ax.plot([s[mode]["cvar_qc"] for s in seeds], [s[mode]["packet_rate_hz"] for s in seeds], ls="none",
+                marker=marker, ms=10, mec="k", color="C9" if mode == "sampled" else "C8",
+                label=f"learned output, {mode} ({len(seeds)} seeds)")
+    ax.axvline(budget, color="k", ls="--", lw=1, label="budget")
+    ax.set(xscale="log", yscale="log", xlabel="CVaR$_{0.95}$ of Q$_c$ on the evaluation episodes",
+           ylabel="packet rate (packets/s, all joints)", title="the learned scheduler against the non-learning ones")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("overrides", nargs="*", metavar="key=value")
+    parser.add_argument("--scale", choices=list(SCALES), default="cpu")
+    parser.add_argument("--config", default=str(HELD), help="a TOML config (default: experiments/cppo-held.toml)")
+    parser.add_argument("--variant", default="cppo")
+    parser.add_argument("--out", default="results/scheduler")
+    parser.add_argument("--policies", default=None, metavar="DIR",
+                        help="evaluate the output policies in DIR/<variant>/ instead of training")
+    parser.add_argument("--families", nargs="+", default=list(front.FAMILIES), choices=list(front.FAMILIES))
+    args = parser.parse_args(argv)
+    if "random" not in args.families or not set(front.FRONT) & set(args.families):
+        print("error: --families needs random and at least one of " + ", ".join(front.FRONT), file=sys.stderr)
+        return 2
+    try:
+        base = load_config(args.config, SCALES[args.scale] + list(args.overrides))
+        cfg = variant_config(base, args.variant)
+        if cfg.learn.eval_episodes < 1:
+            raise ConfigError("learn.eval_episodes: the comparison needs at least one evaluation episode per seed")
+    except (ConfigError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    command = "python experiments/scheduler.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    seeds = cfg.learn.seeds
+    print(f"scheduler: {args.variant}, {seeds} seeds, {cfg.learn.eval_episodes} evaluation episodes of "
+          f"{cfg.system.episode_ms / 1000:g} s each, JAX on {jax.default_backend()}", flush=True)
+    folder = Path(args.policies) / args.variant if args.policies else out / args.variant
+    if args.policies is None:
+        res = train(base, out, args.variant, command=command)
+        train_s = res["train_wall_s"]
+    else:
+        train_s = float("nan")
+    try:
+        rows, runs = evaluate_outputs(cfg, args.variant, folder, seeds)
+    except (PolicyError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    run_front(cfg, runs, out, args.families)
+    points = read_front(out / "front.mcap")
+    budget = float(runs.budgets[0])
+    seeds_out = compare(rows, points)
+    device = jax.devices()[0].device_kind
+    summary = dict(device=device, platform=jax.default_backend(), command=command, date=time.strftime("%Y-%m-%d"),
+                   variant=args.variant, budget=budget, train_wall_s=train_s, trajectory_source=cfg.trajectory.source,
+                   eval_episodes=cfg.learn.eval_episodes, episode_s=cfg.system.episode_ms / 1000, seeds=seeds_out)
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    note = (f"{args.variant} on `{args.config}` ({args.scale} scale; trajectories {cfg.trajectory.source}): {seeds} seeds, "
+            f"each output evaluated on {cfg.learn.eval_episodes} fresh episodes of {cfg.system.episode_ms / 1000:g} s, "
+            f"the non-learning families on the same episodes; mean +- 95 % CI over seeds. Made by `{command}`, "
+            f"JAX on {jax.default_backend()} ({device}), {summary['date']}.")
+    report(seeds_out, points, budget, out, note)
+    figure(seeds_out, points, budget, out / "scheduler.png")
+    for line in (out / "scheduler.md").read_text().splitlines()[2:6]:
+        print(line)
+    print(f"wrote {out / 'summary.json'}\nwrote {out / 'scheduler.md'}\nwrote {out / 'scheduler.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

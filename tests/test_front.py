@@ -115,3 +115,22 @@ def test_a_family_statistic_is_the_pooled_cvar_of_the_pipelines_cost_returns(sho
     assert pts.packet_rate_hz[0, i, j] == pytest.approx(np.mean(rates), rel=1e-5)
     rate, stat, z = front.curve(pts, 0)
     assert np.all(stat <= pts.statistic[0].min(axis=1) + 1e-9) and set(z) <= set(pts.horizons)
+
+
+def test_scheduler_compares_each_seed_with_random_and_the_front_at_its_own_cvar(tmp_path):
+    from conftest import load_experiment
+
+    sched = load_experiment("scheduler")
+    one = lambda name, r1, r2: front.Points(name, np.arange(2.0), np.array([10]), np.array([[[r1], [r2]]]),  # noqa: E731
+                                            np.zeros((1, 2, 1)), np.zeros((1, 2, 1)), np.array([[[1.0], [4.0]]]))
+    points = {"random": one("random", 400.0, 100.0), "predictive_deadband": one("predictive_deadband", 40.0, 10.0)}
+    row = dict(packet_rate_hz=10.0, mean_error=0.01, constraint_statistic=2.0, constraint_ok=True,
+               greedy_packet_rate_hz=30.0, greedy_mean_error=0.01, greedy_constraint_statistic=8.0,
+               greedy_constraint_ok=False)
+    (s,) = sched.compare([row], points)
+    assert s["random_rate_at_same_cvar_hz"] == pytest.approx(200.0) and s["front_rate_at_same_cvar_hz"] == pytest.approx(20.0)
+    assert s["front_family"] == "predictive_deadband" and s["held"]
+    assert np.isnan(s["greedy"]["front_rate_at_same_cvar_hz"])  # 8.0 is past the swept range
+    assert sched.main(["--families", "predictive_deadband", "--out", str(tmp_path / "a")]) == 2
+    assert sched.main(["--policies", str(tmp_path / "none"), "--out", str(tmp_path / "b")]) == 2
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

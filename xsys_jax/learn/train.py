@@ -240,6 +240,10 @@ def main_train(args, cfg: Config) -> int:
     if rates:
         print(f"  evaluation: {np.mean(rates):.1f} packets/s (seeds {min(rates):.1f}..{max(rates):.1f}), mean error "
               f"{np.mean(errs):.4f}, constraint held in {ok}/{len(rates)} seeds; training {res['train_wall_s']:.0f} s")
+    if rates and "greedy_packet_rate_hz" in res["eval"][0]:
+        ok_g = sum(r["greedy_constraint_ok"] for r in res["eval"])
+        print(f"  greedily: {np.mean([r['greedy_packet_rate_hz'] for r in res['eval']]):.1f} packets/s, mean error "
+              f"{np.mean([r['greedy_mean_error'] for r in res['eval']]):.4f}, held in {ok_g}/{len(rates)} seeds")
     if rates and "last_packet_rate_hz" in res["eval"][0]:  # the output is a validated snapshot
         n_sel = sum(r["selected_episode"] >= 0 for r in res["eval"])
         ok_last = sum(r["last_constraint_ok"] for r in res["eval"])

@@ -1,21 +1,25 @@
-"""The non-learning baselines: packet rate against mean error and CVaR of error.
+"""The non-learning schedulers: packet rate against mean error, CVaR of error and CVaR of Q_c.
 
     python experiments/baselines.py                          # CPU-sized: 2 episodes of 20 s per point
     python experiments/baselines.py --episodes 16 --seconds 50   # paper scale (GPU)
     python experiments/baselines.py system.delay_std_ms=2        # any system override
 
-Families (scheduler + predictor at the server), each swept over its rate parameter and, for the linear
-predictor, over the horizon z (the best z per point, by mean error, is reported):
+The families are :data:`xsys_jax.front.FAMILIES` (scheduler + predictor at the server, a parameter grid
+and the horizons z tried), each run by :func:`xsys_jax.front.sweep` with every episode its own set, so
+that the spread over episodes can be given:
 
 * the paper's baseline framework: every joint every slot, no prediction (hold);
 * every slot + linear extrapolation;
 * periodic sampling every k slots, with hold or with linear extrapolation;
 * per-joint send-on-delta (deadband delta) with hold, and with linear extrapolation;
-* predictive deadband (the arm mirrors the server's linear extrapolation) with linear extrapolation.
+* the state-blind random sender (each joint with probability p per slot);
+* the predictive deadband (the arm mirrors the server's linear extrapolation), with one delta for all
+  joints or one per joint, and the task trigger (each joint's share of the pose error against a
+  threshold), the families whose best rate at each CVaR of Q_c is the front.
 
-Every family's episodes are one jitted program, vmapped over (parameter, horizon, episode). Each family
-writes one MCAP (``runs/<family>.mcap``: /config, then one /eval message per episode); the table and the
-figure are made from those files only. Finished families are skipped on a rerun.
+Per point the horizon z with the lowest CVaR of Q_c is reported. Each family writes one MCAP
+(``runs/<family>.mcap``: /config, then one /eval message per value, horizon and episode); the table and
+the figure are made from those files only. Finished families are skipped on a rerun.
 """
 
 from __future__ import annotations
@@ -30,105 +34,64 @@ os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from xsys_jax.system import kinematics as K  # noqa: E402
-from xsys_jax import logs  # noqa: E402
-from xsys_jax.system import pipeline as P, scheduling as S  # noqa: E402
-from xsys_jax.learn import rl  # noqa: E402
+from xsys_jax import front, logs  # noqa: E402
 from xsys_jax.fileio import write_text_atomic  # noqa: E402
-from xsys_jax.learn.cppo import cost_returns  # noqa: E402
 from xsys_jax.config import ConfigError, apply_overrides, Config, to_dict  # noqa: E402
 from xsys_jax.progress import Progress  # noqa: E402
 from xsys_jax.trajectories import sources  # noqa: E402
 
-HORIZONS = [1, 5, 10, 15, 20, 30]
-FAMILIES = {
-    # name: (scheduler, predictor, parameter name, values)
-    "baseline_framework": ("every_slot", "hold", "k", [1]),
-    "every_slot_linear": ("every_slot", "linear", "k", [1]),
-    "periodic_hold": ("periodic", "hold", "k", [2, 5, 10, 20, 50, 100, 200]),
-    "periodic_linear": ("periodic", "linear", "k", [2, 5, 10, 20, 50, 100, 200]),
-    "deadband_hold": ("deadband", "hold", "delta", [2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2]),
-    "deadband_linear": ("deadband", "linear", "delta", [2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2]),
-    "predictive_deadband": ("deadband_linear", "linear", "delta", [2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2]),
-}
+FAMILIES = front.FAMILIES
 
 
-def run_family(name: str, cfg: Config, traj_q, kin, out: Path) -> Path:
-    scheduler, predictor, pname, values = FAMILIES[name]
-    horizons = HORIZONS if predictor == "linear" else [1]
-    pipe = P.Pipeline.build(cfg.system, predictor, scheduler)
-    sysp = P.system_params(cfg.system)
+def run_family(name: str, cfg: Config, traj_q, out: Path, keys=None) -> Path:
+    """Family ``name`` on episodes ``traj_q [E, T, 7]`` (network noise from ``keys [E]``, by default split
+    from the config's seed) -> ``out/runs/<name>.mcap``."""
+    fam = front.families(cfg.system.num_joints)[name]
     num_ep = traj_q.shape[0]
-    tail = int(5.0 / (1.0 - cfg.learn.gamma))
-    drop = tail if pipe.num_slots // cfg.system.decide_every > 4 * tail else 0
-
-    def one(value, z, key, q, pos, quat):
-        if pname == "delta":
-            sp = S.DeadbandParams(z, value.astype(jnp.float32))
-        else:
-            sp = S.FixedParams(z, value.astype(jnp.int32))
-        summary, trace = P.episode(pipe, P.EpisodeParams(sysp, sp), key, q, K.ArmKinematics(pos, quat, None), trace=True)
-        q_c = cost_returns(trace.e[None], cfg.learn.gamma, cfg.system.decide_every, drop)  # only e is kept
-        return summary, rl.cvar_sorted(q_c, cfg.learn.cvar_tail), jnp.mean(q_c)
-
-    over_eps = jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0))
-    over_z = jax.vmap(over_eps, in_axes=(None, 0, None, None, None, None))
-    program = jax.jit(jax.vmap(over_z, in_axes=(0, None, None, None, None, None)))
-    keys = jax.random.split(jax.random.key(cfg.seed + 1), num_ep)
-    vals = jnp.asarray(values, jnp.float32)
-    zs = jnp.asarray(horizons, jnp.int32)
+    keys = jax.random.split(jax.random.key(cfg.seed + 1), num_ep) if keys is None else keys
     t0 = time.perf_counter()
-    summary, qc_cvar, qc_mean = jax.device_get(program(vals, zs, keys, traj_q, kin.pos, kin.quat))
+    pts = front.sweep(cfg, name, traj_q[:, None], keys[:, None])  # every episode its own set
     seconds = time.perf_counter() - t0
     path = out / "runs" / f"{name}.mcap"
     tmp = path.with_name(path.name + ".partial")
-    with logs.RunWriter(tmp, config=to_dict(cfg), metadata=dict(family=name, scheduler=scheduler,
-                                                                  predictor=predictor)) as log:
-        for i, v in enumerate(values):
-            for j, z in enumerate(horizons):
+    with logs.RunWriter(tmp, config=to_dict(cfg), metadata=dict(family=name, scheduler=fam.scheduler,
+                                                                  predictor=fam.predictor)) as log:
+        for i, v in enumerate(pts.values):
+            for j, z in enumerate(pts.horizons):
                 for e in range(num_ep):
                     log.write("/eval", dict(
-                        family=name, scheduler=scheduler, predictor=predictor, param=pname, value=float(v),
-                        horizon=int(z), episode=e,
-                        packet_rate_hz=float(summary.packet_rate_hz[i, j, e]),
-                        mean_error=float(summary.mean_error[i, j, e]),
-                        cvar=float(summary.cvar[i, j, e]),
-                        cost_return_cvar=float(qc_cvar[i, j, e]), cost_return_mean=float(qc_mean[i, j, e]),
-                        per_joint_rate_hz=(summary.packets_per_joint[i, j, e] / (pipe.num_slots * pipe.slot_s)).tolist(),
-                        clipped_delays=int(summary.clipped_delays[i, j, e]),
-                        overwrites=int(summary.overwrites[i, j, e]),
-                    ))
+                        family=name, scheduler=fam.scheduler, predictor=fam.predictor, param=fam.param,
+                        value=np.atleast_1d(v).tolist(), horizon=int(z), episode=e,
+                        packet_rate_hz=float(pts.packet_rate_hz[e, i, j]), mean_error=float(pts.mean_error[e, i, j]),
+                        cvar=float(pts.error_cvar[e, i, j]), cost_return_cvar=float(pts.statistic[e, i, j]),
+                        per_joint_rate_hz=pts.joint_rate_hz[e, i, j].tolist()))
             log.flush()
-        log.write("/timing", dict(seconds=seconds, slots=int(len(values) * len(horizons) * num_ep * pipe.num_slots)))
+        log.write("/timing", dict(seconds=seconds, slots=int(pts.statistic.size * traj_q.shape[1])))
     tmp.replace(path)
     return path
 
 
 def aggregate(out: Path) -> list[dict]:
-    """Per (family, value): the horizon with the lowest mean error, mean and spread over episodes."""
+    """Per (family, value): the horizon with the lowest mean CVaR of Q_c, means and spreads over episodes."""
     rows = []
     for path in sorted((out / "runs").glob("*.mcap")):
-        run = logs.read_run(path)
-        t = run.table("/eval")
+        t = logs.read_run(path).table("/eval")
         if not len(t.get("family", [])):
             continue
-        for v in sorted(set(t["value"].tolist())):
+        values = [tuple(v) for v in t["value"]]
+        for v in dict.fromkeys(values):
+            at_v = np.array([x == v for x in values])
             best = None
-            for z in sorted(set(t["horizon"].tolist())):
-                m = (t["value"] == v) & (t["horizon"] == z)
-                cand = dict(family=str(t["family"][m][0]), value=v, horizon=int(z), episodes=int(m.sum()),
-                            packet_rate_hz=float(t["packet_rate_hz"][m].mean()),
-                            mean_error=float(t["mean_error"][m].mean()),
-                            mean_error_sd=float(t["mean_error"][m].std()),
-                            cvar=float(t["cvar"][m].mean()), cvar_sd=float(t["cvar"][m].std()),
-                            cost_return_cvar=float(t["cost_return_cvar"][m].mean()) if "cost_return_cvar" in t else float("nan"),
-                            cost_return_cvar_sd=float(t["cost_return_cvar"][m].std()) if "cost_return_cvar" in t else 0.0,
-                            per_joint_rate_hz=np.mean(np.stack(t["per_joint_rate_hz"][m].tolist()), axis=0).round(1).tolist(),
-                            param=str(t["param"][m][0]))
-                if best is None or cand["mean_error"] < best["mean_error"]:
+            for z in sorted(set(t["horizon"][at_v].tolist())):
+                m = at_v & (t["horizon"] == z)
+                cand = dict(family=str(t["family"][m][0]), value=v[0] if len(v) == 1 else list(v), horizon=int(z),
+                            episodes=int(m.sum()), param=str(t["param"][m][0]))
+                for key in ("packet_rate_hz", "mean_error", "cvar", "cost_return_cvar"):
+                    cand[key], cand[key + "_sd"] = float(t[key][m].mean()), float(t[key][m].std())
+                cand["per_joint_rate_hz"] = np.mean(np.stack(t["per_joint_rate_hz"][m].tolist()), axis=0).round(1).tolist()
+                if best is None or cand["cost_return_cvar"] < best["cost_return_cvar"]:
                     best = cand
             rows.append(best)
     return rows
@@ -163,16 +126,19 @@ def figure(rows: list[dict], path: Path, learned: list[dict] = ()) -> None:
     fig, axes = plt.subplots(1, 3, figsize=(19, 5.2), constrained_layout=True)
     styles = {"baseline_framework": ("k", "*"), "every_slot_linear": ("0.4", "P"), "periodic_hold": ("C0", "s"),
               "periodic_linear": ("C1", "s"), "deadband_hold": ("C2", "o"), "deadband_linear": ("C3", "o"),
-              "predictive_deadband": ("C4", "D")}
-    for fam in FAMILIES:
+              "random": ("0.6", "v"), "predictive_deadband": ("C4", "D"), "per_joint_deadband": ("C5", "."),
+              "task_trigger": ("C6", "^")}
+    for fam in styles:
         pts = sorted((r for r in rows if r["family"] == fam), key=lambda r: r["packet_rate_hz"])
         if not pts:
             continue
         color, marker = styles[fam]
         x = [r["packet_rate_hz"] for r in pts]
+        scatter = fam == "per_joint_deadband"  # a search over delta vectors, not one curve
         for ax, key in zip(axes, ("mean_error", "cvar", "cost_return_cvar")):
-            ax.errorbar(x, [r.get(key, np.nan) for r in pts], yerr=[r.get(key + "_sd", 0.0) for r in pts], color=color,
-                        marker=marker, ms=6 if marker != "*" else 14, lw=1.3, capsize=2, label=fam.replace("_", " "))
+            ax.errorbar(x, [r.get(key, np.nan) for r in pts], yerr=None if scatter else [r.get(key + "_sd", 0.0) for r in pts],
+                        color=color, marker=marker, ms=6 if marker != "*" else 14, lw=0 if scatter else 1.3, capsize=2,
+                        alpha=0.5 if scatter else 1.0, label=fam.replace("_", " "))
     for k, pt in enumerate(learned):
         for ax, key in zip(axes, ("mean_error", "cvar", "cost_return_cvar")):
             ax.errorbar([pt["packet_rate_hz"]], [pt[key]], xerr=[pt["packet_rate_hz_sd"]], yerr=[pt[key + "_sd"]],
@@ -197,7 +163,8 @@ def table(rows: list[dict], path: Path, header_note: str) -> None:
              "|---|---|---|---|---|---|---|---|"]
     for fam in FAMILIES:
         for r in sorted((r for r in rows if r["family"] == fam), key=lambda r: -r["packet_rate_hz"]):
-            val = f"{r['param']} = {r['value']:g}"
+            val = f"{r['param']} = " + (f"{r['value']:g}" if np.ndim(r["value"]) == 0 else
+                                        "(" + ", ".join(f"{x:.3g}" for x in r["value"]) + ")")
             lines.append(f"| {fam} | {val} | {r['horizon']} | {r['packet_rate_hz']:.1f} | "
                          f"{r['mean_error']:.5f} +- {r['mean_error_sd']:.5f} | {r['cvar']:.5f} +- {r['cvar_sd']:.5f} | "
                          f"{r.get('cost_return_cvar', float('nan')):.3f} | {r['per_joint_rate_hz']} |")
@@ -221,6 +188,9 @@ def main(argv=None) -> int:
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if args.episodes < 1 or not args.seconds > 0:
+        print("error: --episodes must be at least 1 and --seconds positive", file=sys.stderr)
+        return 2
     out = Path(args.out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     todo = [f for f in args.families if args.fresh or not (out / "runs" / f"{f}.mcap").exists()]
@@ -228,15 +198,14 @@ def main(argv=None) -> int:
           f"{args.seconds:g} s per point, JAX on {jax.default_backend()}")
     if todo:
         traj = sources.episodes(cfg, jax.random.key(cfg.seed), args.episodes)
-        kin = K.along_trajectory(traj.q, with_jacobian=False)
         with Progress(len(todo), "baselines", unit="family") as bar:
             for fam in todo:
-                run_family(fam, cfg, traj.q, kin, out)
+                run_family(fam, cfg, traj.q, out)
                 bar.update(1, family=fam)
     rows = aggregate(out)
     note = (f"Baselines on the default system ({cfg.trajectory.source} trajectories), {args.episodes} episodes of "
             f"{args.seconds:g} s per point; mean +- sd over episodes; for the linear predictor the horizon z "
-            f"with the lowest mean error among {HORIZONS} is shown. CVaR of Q_c: the mean of the worst 5 % of the "
+            f"with the lowest CVaR of Q_c is shown. CVaR of Q_c: the mean of the worst 5 % of the "
             f"long-term cost Q_c(t) = sum_k gamma^k e(t + k) (gamma = {cfg.learn.gamma}) over an episode's slots, the "
             f"statistic C-PPO holds under Gamma_c / (1 - gamma). Made by `python experiments/baselines.py "
             f"{' '.join(argv if argv is not None else sys.argv[1:])}` from the MCAP files in runs/, JAX on "

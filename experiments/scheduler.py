@@ -7,10 +7,10 @@
 Trains each variant (``python -m xsys_jax train``, one program vmapped over seeds) on ``--config`` (default:
 the held preset), or with ``--policies DIR`` loads the output policies a previous run left in
 ``DIR/<variant>/seed<k>_policy.npz``. Each seed's output is evaluated sampled and greedy on its
-``learn.eval_episodes`` fresh episodes; every non-learning family of :mod:`xsys_jax.front` runs on those
-same episodes, with the same network noise. Per seed the summary gives the policy's packet rate and
+``learn.eval_episodes`` fresh episodes; the random sender, periodic sampling and the front's triggers
+(``--families``, any of :mod:`xsys_jax.front`'s) run on those same episodes, with the same network noise. Per seed the summary gives the policy's packet rate and
 CVaR of Q_c, the state-blind random sender's rate at that CVaR and the front's (the best hand-made
-trigger's). Writes ``OUT/front.mcap`` (every family point per seed), ``OUT/summary.json``,
+trigger's), in all and per joint. Writes ``OUT/front.mcap`` (every family point per seed), ``OUT/summary.json``,
 ``OUT/scheduler.md`` and ``OUT/scheduler.png``; the table and the figure are made from the MCAP files.
 """
 
@@ -123,7 +123,8 @@ def run_front(cfg, runs: Runs, out: Path, families: list[str]) -> dict[str, fron
                                                  param=fams[name].param, packet_rate_hz=float(pts.packet_rate_hz[s, i, j]),
                                                  mean_error=float(pts.mean_error[s, i, j]),
                                                  error_cvar=float(pts.error_cvar[s, i, j]),
-                                                 cvar_qc=float(pts.statistic[s, i, j])))
+                                                 cvar_qc=float(pts.statistic[s, i, j]),
+                                                 joint_rate_hz=pts.joint_rate_hz[s, i, j].tolist()))
             log.flush()
         log.write("/timing", dict(seconds=time.perf_counter() - t0))
     tmp.replace(path)
@@ -141,12 +142,14 @@ def read_front(path: Path) -> dict[str, front.Points]:
         vals = list(dict.fromkeys(tuple(v) for v in t["value"][m]))
         arr = {k: np.full((len(seeds), len(vals), len(zs)), np.nan) for k in ("packet_rate_hz", "mean_error",
                                                                                 "error_cvar", "cvar_qc")}
+        joints = np.full((len(seeds), len(vals), len(zs), len(t["joint_rate_hz"][np.flatnonzero(m)[0]])), np.nan)
         for idx in np.flatnonzero(m):
             s, i, j = seeds.index(t["seed"][idx]), vals.index(tuple(t["value"][idx])), zs.index(t["horizon"][idx])
             for k in arr:
                 arr[k][s, i, j] = t[k][idx]
+            joints[s, i, j] = t["joint_rate_hz"][idx]
         points[name] = front.Points(name, np.asarray(vals).squeeze(), np.asarray(zs), arr["packet_rate_hz"],
-                                    arr["mean_error"], arr["error_cvar"], arr["cvar_qc"])
+                                    arr["mean_error"], arr["error_cvar"], arr["cvar_qc"], joints)
     return points
 
 
@@ -161,7 +164,9 @@ def compare(rows: list[dict], points: dict[str, front.Points]) -> list[dict]:
             one[mode] = dict(packet_rate_hz=r[pre + "packet_rate_hz"], mean_error=r[pre + "mean_error"], cvar_qc=c,
                              held=bool(r[pre + "constraint_ok"]),
                              random_rate_at_same_cvar_hz=front.rate_at(*front.curve(points["random"], s)[:2], c),
-                             front_rate_at_same_cvar_hz=fr, front_family=who)
+                             front_rate_at_same_cvar_hz=fr, front_family=who,
+                             joint_rate_hz=list(r.get(pre + "joint_rate_hz", [])),
+                             front_joint_rate_hz=(front.joint_rates_at(points[who], s, c).tolist() if who else []))
         seeds.append(dict(one, **one["sampled"]))
     return seeds
 
@@ -192,6 +197,16 @@ def report(seeds: list[dict], points: dict[str, front.Points], budget: float, ou
         lines.append(f"| {s['seed']} | {s['packet_rate_hz']:.2f} | {s['cvar_qc']:.3f} | {s['held']} | "
                      f"{s['random_rate_at_same_cvar_hz']:.1f} | {s['front_rate_at_same_cvar_hz']:.2f} | {s['front_family']} | "
                      f"{g['packet_rate_hz']:.2f} | {g['cvar_qc']:.3f} |")
+    n_joints = len(seeds[0]["joint_rate_hz"])
+    if n_joints:
+        lines += ["", "Per joint (1/s; mean over seeds): the output's packets against the front family's at the output's "
+                  "own CVaR of Q_c, and their difference:", "",
+                  "| output | | " + " | ".join(f"joint {i}" for i in range(n_joints)) + " |", "|---|---|" + "---|" * n_joints]
+        for mode in ("sampled", "greedy"):
+            own = np.array([s[mode]["joint_rate_hz"] for s in seeds], float)
+            ref = np.array([s[mode]["front_joint_rate_hz"] or [np.nan] * n_joints for s in seeds], float)
+            for label, v in (("output", own), ("front", ref), ("output - front", own - ref)):
+                lines.append(f"| {mode} | {label} | " + " | ".join(f"{x:.2f}" for x in np.nanmean(v, axis=0)) + " |")
     write_text_atomic(out / "scheduler.md", "\n".join(lines) + "\n")
 
 
@@ -203,8 +218,8 @@ def figure(seeds: list[dict], points: dict[str, front.Points], budget: float, pa
     for k, (name, pts) in enumerate(points.items()):
         for s in range(pts.statistic.shape[0]):
             r, st, _ = front.curve(pts, s)
-            order = np.argsort(st)
-            ax.plot(st[order], r[order], color=f"C{k}", lw=1, alpha=0.6, marker=".", label=name if s == 0 else None)
+            h = front.hull(r, st)  # the per-joint search is a cloud of delta vectors: its hull is the curve
+            ax.plot(st[h], r[h], color=f"C{k}", lw=1, alpha=0.6, marker=".", label=name if s == 0 else None)
     for mode, marker in (("sampled", "X"), ("greedy", "P")):
         ax.plot([s[mode]["cvar_qc"] for s in seeds], [s[mode]["packet_rate_hz"] for s in seeds], ls="none",
                 marker=marker, ms=10, mec="k", color="C9" if mode == "sampled" else "C8",
@@ -227,7 +242,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="results/scheduler")
     parser.add_argument("--policies", default=None, metavar="DIR",
                         help="evaluate the output policies in DIR/<variant>/ instead of training")
-    parser.add_argument("--families", nargs="+", default=list(front.FAMILIES), choices=list(front.FAMILIES))
+    parser.add_argument("--families", nargs="+", default=["random", "periodic_linear", *front.FRONT],
+                        choices=list(front.FAMILIES))
     args = parser.parse_args(argv)
     if "random" not in args.families or not set(front.FRONT) & set(args.families):
         print("error: --families needs random and at least one of " + ", ".join(front.FRONT), file=sys.stderr)

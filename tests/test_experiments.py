@@ -5,7 +5,6 @@ import jax
 import numpy as np
 import pytest
 
-from xsys_jax.system import kinematics as K
 from xsys_jax import logs
 from xsys_jax.config import Config
 from xsys_jax.trajectories import sources
@@ -19,30 +18,32 @@ def test_baseline_family_logs_and_aggregates(tmp_path):
     bl = load("baselines")
     cfg = Config().replace(system=dict(episode_ms=800.0, w_l_ms=200.0, w_p_ms=200.0, h_ms=100.0))
     traj = sources.episodes(cfg, jax.random.key(0), 2)
-    kin = K.along_trajectory(traj.q, with_jacobian=False)
-    path = bl.run_family("periodic_linear", cfg, traj.q, kin, tmp_path)
+    path = bl.run_family("periodic_linear", cfg, traj.q, tmp_path)
     run = logs.read_run(path)
     assert run.complete and run.config["system"]["episode_ms"] == 800.0
     ev = run.table("/eval")
-    n_values = len(bl.FAMILIES["periodic_linear"][3])
-    assert len(ev["episode"]) == n_values * len(bl.HORIZONS) * 2
-    # periodic k: exactly 5 joints * 1000 / k packets per second (800 slots, k | 800 for most k)
-    for k in (2, 5, 10, 20, 50, 100, 200):
-        m = ev["value"] == k
+    fam = bl.FAMILIES["periodic_linear"]
+    assert len(ev["episode"]) == len(fam.values) * len(fam.horizons) * 2
+    value = np.array([v[0] for v in ev["value"]])
+    # periodic k: exactly 5 joints * 1000 / k packets per second (800 slots), each joint a fifth of it
+    for k in fam.values:
+        m = value == k
         sent = np.ceil(800 / k) * 5
-        np.testing.assert_allclose(ev["packet_rate_hz"][m], sent / 0.8)
+        np.testing.assert_allclose(ev["packet_rate_hz"][m], sent / 0.8, rtol=1e-6)
+        np.testing.assert_allclose(np.stack(ev["per_joint_rate_hz"][m].tolist()), sent / 0.8 / 5, rtol=1e-6)
     rows = bl.aggregate(tmp_path)
-    assert len(rows) == n_values
-    for r in rows:  # the reported horizon is the one with the lowest mean error for that k
-        m = ev["value"] == r["value"]
-        per_z = {z: ev["mean_error"][m & (ev["horizon"] == z)].mean() for z in bl.HORIZONS}
+    assert len(rows) == len(fam.values)
+    for r in rows:  # the reported horizon is the one with the lowest mean CVaR of Q_c for that k
+        m = value == r["value"]
+        per_z = {z: ev["cost_return_cvar"][m & (ev["horizon"] == z)].mean() for z in fam.horizons}
         assert r["horizon"] == min(per_z, key=per_z.get)
-        assert r["mean_error"] == pytest.approx(per_z[r["horizon"]])
+        assert r["cost_return_cvar"] == pytest.approx(per_z[r["horizon"]])
     bl.table(rows, tmp_path / "t.md", "note")
     text = (tmp_path / "t.md").read_text()
-    assert text.count("| periodic_linear |") == n_values
+    assert text.count("| periodic_linear |") == len(fam.values)
     bl.figure(rows, tmp_path / "f.png")
     assert (tmp_path / "f.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert bl.main(["--episodes", "0", "--out", str(tmp_path / "none")]) == 2 and not (tmp_path / "none").exists()
 
 
 def test_learned_points_average_the_evaluated_seeds(tmp_path):

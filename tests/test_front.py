@@ -31,7 +31,7 @@ def test_rate_at_interpolates_the_hull_in_log_log():
     assert np.isnan(front.rate_at([100.0, 25.0], [1.0, 4.0], 0.5))  # outside the swept range
     assert np.isnan(front.rate_at([100.0, 25.0], [1.0, 4.0], 5.0))
     pts = {name: front.Points(name, np.arange(2.0), np.array([10]), np.array([[[r1], [r2]]]), np.zeros((1, 2, 1)),
-                              np.zeros((1, 2, 1)), np.array([[[1.0], [4.0]]]))
+                              np.zeros((1, 2, 1)), np.array([[[1.0], [4.0]]]), np.zeros((1, 2, 1, 2)))
            for name, r1, r2 in (("predictive_deadband", 100.0, 25.0), ("task_trigger", 80.0, 20.0), ("random", 10.0, 1.0))}
     assert front.front_rate(pts, 0, 2.0) == (pytest.approx(40.0), "task_trigger")  # random is not in FRONT
 
@@ -103,16 +103,18 @@ def test_a_family_statistic_is_the_pooled_cvar_of_the_pipelines_cost_returns(sho
     i, j = 7, 1
     pipe = P.Pipeline.build(cfg.system, "linear", "deadband_linear", backend="brax")
     sp = S.deadband_params(float(pts.values[i]), int(pts.horizons[j]))
-    errors, rates = [], []
+    errors, rates, joints = [], [], []
     for e in range(2):
         kin = kinematics.along_trajectory(q[e], backend="brax", with_jacobian=False)
         summary, tr = P.episode(pipe, P.EpisodeParams(P.system_params(cfg.system), sp, ()), keys[0, e], q[e], kin, trace=True)
         errors.append(np.asarray(tr.e))
         rates.append(float(summary.packet_rate_hz))
+        joints.append(np.asarray(summary.packets_per_joint) / 2.5)
     q_c = np.asarray(cppo.cost_returns(jnp.asarray(np.stack(errors)), cfg.learn.gamma, 1, front.eval_drop(cfg, 2500)))
     k = int(np.ceil(0.05 * q_c.size))
     assert pts.statistic[0, i, j] == pytest.approx(np.sort(q_c)[-k:].mean(), rel=1e-4)
     assert pts.packet_rate_hz[0, i, j] == pytest.approx(np.mean(rates), rel=1e-5)
+    np.testing.assert_allclose(pts.joint_rate_hz[0, i, j], np.mean(joints, axis=0), rtol=1e-5)
     rate, stat, z = front.curve(pts, 0)
     assert np.all(stat <= pts.statistic[0].min(axis=1) + 1e-9) and set(z) <= set(pts.horizons)
 
@@ -122,15 +124,22 @@ def test_scheduler_compares_each_seed_with_random_and_the_front_at_its_own_cvar(
 
     sched = load_experiment("scheduler")
     one = lambda name, r1, r2: front.Points(name, np.arange(2.0), np.array([10]), np.array([[[r1], [r2]]]),  # noqa: E731
-                                            np.zeros((1, 2, 1)), np.zeros((1, 2, 1)), np.array([[[1.0], [4.0]]]))
+                                            np.zeros((1, 2, 1)), np.zeros((1, 2, 1)), np.array([[[1.0], [4.0]]]),
+                                            np.array([[[[r1 / 2, r1 / 2]], [[r2 / 4, 3 * r2 / 4]]]]))
     points = {"random": one("random", 400.0, 100.0), "predictive_deadband": one("predictive_deadband", 40.0, 10.0)}
     row = dict(packet_rate_hz=10.0, mean_error=0.01, constraint_statistic=2.0, constraint_ok=True,
                greedy_packet_rate_hz=30.0, greedy_mean_error=0.01, greedy_constraint_statistic=8.0,
-               greedy_constraint_ok=False)
+               greedy_constraint_ok=False, joint_rate_hz=[4.0, 6.0], greedy_joint_rate_hz=[10.0, 20.0])
     (s,) = sched.compare([row], points)
     assert s["random_rate_at_same_cvar_hz"] == pytest.approx(200.0) and s["front_rate_at_same_cvar_hz"] == pytest.approx(20.0)
     assert s["front_family"] == "predictive_deadband" and s["held"]
     assert np.isnan(s["greedy"]["front_rate_at_same_cvar_hz"])  # 8.0 is past the swept range
+    # per joint, the same log-log weights (halfway from CVaR 1 to 4): joint 0 from 20 to 2.5, joint 1 from 20 to 7.5
+    np.testing.assert_allclose(s["front_joint_rate_hz"], [np.sqrt(20 * 2.5), np.sqrt(20 * 7.5)], rtol=1e-9)
+    assert s["greedy"]["front_joint_rate_hz"] == []
+    sched.report([s], points, 2.0, tmp_path, "note")
+    text = (tmp_path / "scheduler.md").read_text()
+    assert f"| sampled | output - front | {4 - np.sqrt(50):.2f} | {6 - np.sqrt(150):.2f} |" in text
     assert sched.main(["--families", "predictive_deadband", "--out", str(tmp_path / "a")]) == 2
     assert sched.main(["--policies", str(tmp_path / "none"), "--out", str(tmp_path / "b")]) == 2
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

@@ -3,7 +3,10 @@ swept over their rate parameter on given episodes, and the packet rate each need
 constraint statistic (the CVaR of the long-term cost Q_c).
 
 * :data:`FAMILIES` -- each a scheduler, the server's predictor, the horizons z tried and the parameter
-  grid. ``random`` is the state-blind sender (each joint with probability p per slot);
+  grid. ``baseline_framework`` is the paper's (every joint every slot, held at the server); the hold and
+  linear variants of periodic sampling and of send-on-delta (``deadband_*``: a joint is sent when it moved
+  delta since its last packet) follow; ``random`` is the state-blind sender (each joint with probability p
+  per slot);
   ``predictive_deadband`` sends a joint when the server's linear extrapolation is off by delta;
   ``per_joint_deadband`` the same with one delta per joint (a small search: delta times each of
   :func:`joint_weights`); ``task_trigger`` thresholds each joint's first-order share of the pose error
@@ -13,8 +16,8 @@ constraint statistic (the CVaR of the long-term cost Q_c).
   parameter and horizon the packet rate, the mean error and the statistic over the set's pooled cost
   returns, computed as the learner's evaluation computes it.
 * :func:`curve` keeps, per parameter, the horizon of lowest statistic; :func:`rate_at` reads a curve's
-  rate at a statistic (log-log interpolation; NaN outside the swept range), and :func:`front_rate` the
-  lowest over the :data:`FRONT` families.
+  rate at a statistic (log-log interpolation on the curve's :func:`hull`; NaN outside the swept range), :func:`joint_rates_at` each
+  joint's rate there, and :func:`front_rate` the lowest over the :data:`FRONT` families.
 """
 
 from __future__ import annotations
@@ -32,8 +35,8 @@ from xsys_jax.learn import rl
 from xsys_jax.learn.cppo import cost_returns
 from xsys_jax.system import kinematics, pipeline as P, scheduling as S
 
-__all__ = ["Family", "FAMILIES", "FRONT", "joint_weights", "Points", "sweep", "curve", "rate_at", "front_rate",
-           "eval_drop"]
+__all__ = ["Family", "FAMILIES", "FRONT", "joint_weights", "Points", "sweep", "curve", "hull", "rate_at", "front_rate",
+           "joint_rates_at", "eval_drop"]
 
 
 class Family(NamedTuple):
@@ -64,11 +67,18 @@ def joint_weights(num_joints: int) -> list[tuple[float, ...]]:
 
 def _families(num_joints: int) -> dict[str, Family]:
     z = (5, 10, 20)
+    deltas = (2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2)
+    periods = (2, 5, 10, 20, 50, 100, 200, 500)
     per_joint = tuple(tuple(d * w for w in ws) for ws in joint_weights(num_joints) for d in _DELTAS[2:10])
     return {
         "random": Family("random", "linear", "prob", (3e-4, 6e-4, 1e-3, 2e-3, 4e-3, 7e-3, 1e-2, 2e-2, 4e-2, 0.1, 0.3),
                          z),
-        "periodic_linear": Family("periodic", "linear", "k", (2, 5, 10, 20, 50, 100, 200, 500), z),
+        "baseline_framework": Family("every_slot", "hold", "k", (1,), (1,)),
+        "every_slot_linear": Family("every_slot", "linear", "k", (1,), z),
+        "periodic_hold": Family("periodic", "hold", "k", periods, (1,)),
+        "periodic_linear": Family("periodic", "linear", "k", periods, z),
+        "deadband_hold": Family("deadband", "hold", "delta", deltas, (1,)),
+        "deadband_linear": Family("deadband", "linear", "delta", deltas, z),
         "predictive_deadband": Family("deadband_linear", "linear", "delta", _DELTAS, z),
         "per_joint_deadband": Family("deadband_linear", "linear", "delta", per_joint, (10,)),
         "task_trigger": Family("task_trigger", "linear", "threshold",
@@ -90,7 +100,8 @@ def families(num_joints: int) -> dict[str, Family]:
 class Points(NamedTuple):
     """A family swept over sets of episodes; every array ``[S, V, Z]`` (set, parameter, horizon).
     Attributes: family (name); values, horizons (the grids); packet_rate_hz, mean_error, error_cvar (means
-    over the set's episodes); statistic (the constraint statistic of the set's cost returns, pooled)."""
+    over the set's episodes); statistic (the constraint statistic of the set's cost returns, pooled);
+    joint_rate_hz ``[S, V, Z, I]`` (each joint's packet rate)."""
 
     family: str
     values: np.ndarray
@@ -99,6 +110,7 @@ class Points(NamedTuple):
     mean_error: np.ndarray
     error_cvar: np.ndarray
     statistic: np.ndarray
+    joint_rate_hz: np.ndarray
 
 
 def eval_drop(cfg: Config, num_slots: int) -> int:
@@ -137,16 +149,16 @@ def _program(cfg: Config, name: str, backend: str):
 
         carry, e = P.scan_slots(pipe, body, carry, inputs, aligned=True)
         seconds = pipe.num_slots * pipe.slot_s
-        return (jnp.sum(carry.packets).astype(jnp.float32) / seconds, jnp.mean(e),
-                rl.cvar_sorted(e, 1.0 - lcfg.cvar_level), e)
+        per_joint = carry.packets.astype(jnp.float32) / seconds
+        return jnp.sum(per_joint), jnp.mean(e), rl.cvar_sorted(e, 1.0 - lcfg.cvar_level), e, per_joint
 
     drop = eval_drop(cfg, pipe.num_slots)
 
     def one_set(value, z, keys, q):
-        rate, mean_e, cvar_e, e = jax.vmap(episode, in_axes=(None, None, 0, 0))(value, z, keys, q)
+        rate, mean_e, cvar_e, e, per_joint = jax.vmap(episode, in_axes=(None, None, 0, 0))(value, z, keys, q)
         q_c = cost_returns(e, lcfg.gamma, cfg.system.decide_every, drop)
         stat = rl.cvar_sorted(q_c, lcfg.cvar_tail) if lcfg.constraint == "cvar" else jnp.mean(q_c)
-        return jnp.mean(rate), jnp.mean(mean_e), jnp.mean(cvar_e), stat
+        return jnp.mean(rate), jnp.mean(mean_e), jnp.mean(cvar_e), stat, jnp.mean(per_joint, axis=0)
 
     over_z = jax.vmap(one_set, in_axes=(None, 0, None, None))
     over_sets = jax.vmap(over_z, in_axes=(None, None, 0, 0))
@@ -174,8 +186,9 @@ def sweep(cfg: Config, name: str, q: jax.Array, keys: jax.Array, backend: str | 
         outs.append([np.asarray(g)[: len(part)] for g in got])
         if on_chunk is not None:
             on_chunk(lo + len(part))
-    rate, mean_e, cvar_e, stat = (np.swapaxes(np.concatenate([o[k] for o in outs]), 0, 1) for k in range(4))  # [S, V, Z]
-    return Points(name, values.astype(float), np.asarray(fam.horizons), rate, mean_e, cvar_e, stat)
+    rate, mean_e, cvar_e, stat, per_joint = (np.swapaxes(np.concatenate([o[k] for o in outs]), 0, 1)
+                                             for k in range(5))  # [S, V, Z] (and I)
+    return Points(name, values.astype(float), np.asarray(fam.horizons), rate, mean_e, cvar_e, stat, per_joint)
 
 
 def curve(points: Points, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -186,21 +199,54 @@ def curve(points: Points, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return points.packet_rate_hz[s, idx, best], points.statistic[s, idx, best], points.horizons[best]
 
 
-def rate_at(rate: np.ndarray, statistic: np.ndarray, target: float) -> float:
-    """The lowest packet rate at which a curve's statistic is ``target``: on the curve's lower-left hull
-    (the points no other point beats in both rate and statistic), interpolated linearly in log-log between
-    the two points around ``target``; NaN if ``target`` is outside the hull's range."""
+def hull(rate: np.ndarray, statistic: np.ndarray) -> list[int]:
+    """The indices of a curve's lower-left hull (the points no other point beats in both rate and
+    statistic), statistic increasing and rate strictly decreasing."""
     rate, statistic = np.asarray(rate, float), np.asarray(statistic, float)
-    ok = np.isfinite(rate) & np.isfinite(statistic) & (rate > 0) & (statistic > 0)
-    pts = sorted(zip(statistic[ok], rate[ok]))
-    hull = []  # statistic increasing, rate strictly decreasing
-    for st, r in pts:
-        if not hull or r < hull[-1][1]:
-            hull.append((st, r))
-    if not hull or not np.isfinite(target) or target <= 0 or target < hull[0][0] or target > hull[-1][0]:
+    ok = np.flatnonzero(np.isfinite(rate) & np.isfinite(statistic) & (rate > 0) & (statistic > 0))
+    out = []
+    for i in sorted(ok, key=lambda i: (statistic[i], rate[i])):
+        if not out or rate[i] < rate[out[-1]]:
+            out.append(int(i))
+    return out
+
+
+def _hull_weights(rate: np.ndarray, statistic: np.ndarray, target: float) -> tuple[int, int, float] | None:
+    """Where ``target`` falls on a curve's :func:`hull`: the indices of the two hull points around it and
+    the weight of the second in log statistic; None if ``target`` is outside the hull's range."""
+    rate, statistic = np.asarray(rate, float), np.asarray(statistic, float)
+    hull_ = hull(rate, statistic)
+    if not hull_ or not np.isfinite(target) or target <= 0 or not statistic[hull_[0]] <= target <= statistic[hull_[-1]]:
+        return None
+    k = max(1, min(int(np.searchsorted(statistic[hull_], target)), len(hull_) - 1)) if len(hull_) > 1 else 0
+    lo, hi = hull_[max(k - 1, 0)], hull_[k]
+    span = np.log(statistic[hi]) - np.log(statistic[lo])
+    return lo, hi, float((np.log(target) - np.log(statistic[lo])) / span) if span > 0 else 0.0
+
+
+def rate_at(rate: np.ndarray, statistic: np.ndarray, target: float) -> float:
+    """The lowest packet rate at which a curve's statistic is ``target``: on the curve's lower-left hull,
+    interpolated linearly in log-log between the two points around ``target``; NaN if ``target`` is
+    outside the hull's range."""
+    w = _hull_weights(rate, statistic, target)
+    if w is None:
         return float("nan")
-    xs, ys = np.log([h[0] for h in hull]), np.log([h[1] for h in hull])
-    return float(np.exp(np.interp(np.log(target), xs, ys)))
+    lo, hi, a = w
+    rate = np.asarray(rate, float)
+    return float(np.exp((1.0 - a) * np.log(rate[lo]) + a * np.log(rate[hi])))
+
+
+def joint_rates_at(points: Points, s: int, target: float) -> np.ndarray:
+    """Each joint's packet rate ``[I]`` where set ``s``'s curve reaches statistic ``target``, with the
+    weights :func:`rate_at` interpolates the total with (NaN outside the range)."""
+    rate, stat, _ = curve(points, s)
+    w = _hull_weights(rate, stat, target)
+    best = np.argmin(points.statistic[s], axis=1)
+    per_joint = points.joint_rate_hz[s, np.arange(len(best)), best]  # [V, I]
+    if w is None:
+        return np.full(per_joint.shape[-1], np.nan)
+    lo, hi, a = w
+    return np.exp((1.0 - a) * np.log(np.maximum(per_joint[lo], 1e-12)) + a * np.log(np.maximum(per_joint[hi], 1e-12)))
 
 
 def front_rate(points: dict[str, Points], s: int, target: float, names=FRONT) -> tuple[float, str]:

@@ -164,7 +164,8 @@ class UpdateMetrics(NamedTuple):
 class RoundMetrics(NamedTuple):
     """A round's metrics. Attributes: update (:class:`UpdateMetrics`, ``[S]`` per segment); packet_rate_hz,
     mean_error, error_cvar ``[E]`` per episode (error_cvar: CVaR_0.95 of e(t) over the episode's slots);
-    segment_packet_rate_hz, segment_mean_error ``[S]`` (means over episodes); mean_horizon ``[I]``."""
+    segment_packet_rate_hz, segment_mean_error ``[S]`` (means over episodes); mean_horizon ``[I]``;
+    joint_rate_hz ``[E, I]`` (each joint's packets per second)."""
 
     update: UpdateMetrics
     packet_rate_hz: jax.Array
@@ -173,6 +174,7 @@ class RoundMetrics(NamedTuple):
     segment_packet_rate_hz: jax.Array
     segment_mean_error: jax.Array
     mean_horizon: jax.Array
+    joint_rate_hz: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -476,10 +478,11 @@ def _rollout(learner: Learner, hyper: Hyper, eparams: P.EpisodeParams, state: Tr
     (state, episodes), (um, rates, errs, e_all, hor) = jax.lax.scan(body, (state, carry),
                                                                       jnp.arange(learner.num_segments))
     errors = jnp.moveaxis(e_all, 0, 1).reshape(e_n, -1)  # [E, T]
-    packets = jnp.sum(episodes.packets, axis=-1).astype(jnp.float32)
+    per_joint = episodes.packets.astype(jnp.float32)  # [E, I]
     seconds = learner.pipe.num_slots * learner.pipe.slot_s
-    metrics = RoundMetrics(um, packets / seconds, jnp.mean(errors, axis=-1), kpi.cvar(errors, learner.program.cvar_level),
-                           rates, errs, jnp.mean(hor, axis=0))
+    metrics = RoundMetrics(um, jnp.sum(per_joint, axis=-1) / seconds, jnp.mean(errors, axis=-1),
+                           kpi.cvar(errors, learner.program.cvar_level), rates, errs, jnp.mean(hor, axis=0),
+                           per_joint / seconds)
     return state, metrics, errors
 
 

@@ -81,14 +81,15 @@ class Runs:
 
     def result(self, metrics, q_c: np.ndarray, s: int, budget: float | None = None) -> dict:
         """Run ``s``'s result over its episodes: packet rate, mean error, CVaR of e(t), the constraint
-        statistic of the cost returns against the budget (default: the run's own)."""
+        statistic of the cost returns against the budget (default: the run's own), each joint's packet rate."""
         budget = float(self.budgets[s] if budget is None else budget)
         stat = constraint_statistic(self.learner.program, q_c[s])
         return dict(packet_rate_hz=float(np.mean(metrics.packet_rate_hz[s])),
                     mean_error=float(np.mean(metrics.mean_error[s])),
                     error_cvar=float(np.mean(metrics.error_cvar[s])), constraint_statistic=stat,
                     constraint_budget=budget, constraint_ok=bool(stat <= budget),
-                    p_cost_return_within_budget=float(np.mean(q_c[s] <= budget)))
+                    p_cost_return_within_budget=float(np.mean(q_c[s] <= budget)),
+                    joint_rate_hz=np.mean(metrics.joint_rate_hz[s], axis=0).tolist())
 
 
 def episode_keys(noise_keys: jax.Array, n: int) -> jax.Array:

@@ -544,7 +544,7 @@ def test_npy_garbage_and_empty(tmp_path):
     path.write_bytes(b"not numpy at all")
     with pytest.raises(TrajectoryFileError) as info:
         load_npy(path)
-    check_error(info, path, contains=["cannot read as .npy/.npz"])
+    check_error(info, path, contains=["not a NumPy .npy or .npz file"])
     empty = tmp_path / "empty.npy"
     empty.write_bytes(b"")
     with pytest.raises(TrajectoryFileError) as info:
@@ -673,4 +673,4 @@ def test_mcap_garbage_and_truncated(tmp_path):
     cut.write_bytes(good.read_bytes()[:60])
     with pytest.raises(TrajectoryFileError) as info:
         load_mcap(cut)
-    check_error(info, cut, contains=["cannot read as a ROS 2 MCAP file"])
+    check_error(info, cut, contains=["truncated: the file ends after 60 bytes"])

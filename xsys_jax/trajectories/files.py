@@ -21,6 +21,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
+from xsys_jax.errors import UserError
 from xsys_jax.system import model as panda
 from xsys_jax.trajectories.types import RATE_HZ, Trajectory, resample_linear
 
@@ -41,11 +42,16 @@ __all__ = [
 MAX_GAP_S = 1.0  # s; a longer hole between samples would be bridged by interpolation
 LIMIT_TOL = 1e-6  # rad
 UNITS = ("rad", "deg")
-TIME_COLUMNS = {"time": 1.0, "t": 1.0, "time_ms": 1e-3}  # name -> seconds per unit
+TIME_COLUMNS = {  # name -> seconds per unit (None: "timestamp", in s, ms, us or ns, told by its magnitude)
+    "time": 1.0, "t": 1.0, "time_s": 1.0, "seconds": 1.0, "time_ms": 1e-3, "time_us": 1e-6, "time_ns": 1e-9,
+    "timestamp": None, "header.stamp": 1e-9, "field.header.stamp": 1e-9, "%time": 1e-9,
+}
+_TIME_PREFERENCE = ("header.stamp", "field.header.stamp")  # a ROS export's stamp wins over its %time (receipt)
 _JOINT_RE = re.compile(r"^(?:panda_joint|joint|q)([1-7])$")
 _ROS_JOINT_RE = re.compile(r"^(?:panda_)?joint([1-7])$")
 _EXPECTED_COLUMNS = (
-    "a time column (time or t in s, or time_ms) and joint columns joint1..joint7 "
+    "a time column (time, t, time_s or seconds in s; time_ms, time_us or time_ns; timestamp in s, ms, us or "
+    "ns; a ROS export's header.stamp or %time in ns) and joint columns joint1..joint7 "
     "(or panda_joint1..panda_joint7, or q1..q7), at least joints 1..N with none skipped"
 )
 
@@ -107,7 +113,7 @@ uint32 nanosec
 form rosbag2 stores in MCAP schema records."""
 
 
-class TrajectoryFileError(ValueError):
+class TrajectoryFileError(UserError):
     """A trajectory file that cannot be used, and where in it the problem is.
 
     Attributes:
@@ -284,13 +290,33 @@ class _Columns:
     """Where the samples are in a table of named columns.
 
     Attributes:
-      time: index of the time column; time_scale: seconds per unit of it.
+      time: index of the time column; time_scale: seconds per unit of it (None: told by the magnitude,
+        :func:`_timestamp_scale`).
       joints: indices of the columns of Panda joints 1..J, in joint order.
     """
 
     time: int
-    time_scale: float
+    time_scale: float | None
     joints: tuple[int, ...]
+
+
+def _timestamp_scale(t: np.ndarray) -> float:
+    """Seconds per unit of a ``timestamp`` column: epoch-like values name their unit by their size (about
+    1.7e9 s, 1.7e12 ms, 1.7e15 us, 1.7e18 ns); otherwise (e.g. from 0) seconds."""
+    first = float(np.nanmax(np.abs(t[:1]))) if len(t) else 0.0
+    for limit, scale in ((1e17, 1e-9), (1e14, 1e-6), (1e11, 1e-3)):
+        if first >= limit:
+            return scale
+    return 1.0
+
+
+def _seconds(t: np.ndarray, scale: float | None) -> np.ndarray:
+    """A time column in seconds; epoch-like times (over 1e6 s) from their first sample, so that float64
+    keeps their sub-millisecond steps."""
+    scale = _timestamp_scale(t) if scale is None else scale
+    if len(t) and np.isfinite(t[0]) and abs(t[0] * scale) > 1e6:
+        return (t - t[0]) * scale
+    return t * scale
 
 
 def _map_columns(
@@ -312,6 +338,9 @@ def _map_columns(
     found = f"found columns {list(names)}"
 
     time_cols = [k for k, key in enumerate(keys) if key in TIME_COLUMNS]
+    stamped = [k for k in time_cols if keys[k] in _TIME_PREFERENCE]
+    if stamped and len(time_cols) == 2 and "%time" in (keys[k] for k in time_cols):
+        time_cols = stamped
     if not time_cols:
         raise fail(f"missing time column; expected {_EXPECTED_COLUMNS}; {found}", "time")
     if len(time_cols) > 1:
@@ -355,7 +384,7 @@ def _table_from_matrix(
     """Pick the mapped columns of ``values [N, C]`` (float64)."""
     return _Table(
         path=str(path),
-        t=values[:, cols.time] * cols.time_scale,
+        t=_seconds(values[:, cols.time], cols.time_scale),
         q=values[:, list(cols.joints)].reshape(len(values), len(cols.joints)),
         rows=rows,
         row_word=row_word,
@@ -399,7 +428,8 @@ def _parse_float(text: str) -> float:
 def load_csv(path, units: str = "rad", joints: Sequence[str] | None = None) -> Trajectory:
     """A comma-separated file with a header line, resampled to 1 kHz.
 
-    Columns: a time column ``time`` or ``t`` (s) or ``time_ms`` (ms), and joint columns ``joint1..7``
+    Columns: a time column (:data:`TIME_COLUMNS`: ``time``, ``t``, ``time_s`` (s), ``time_ms``, ``time_ns``,
+    ``timestamp`` (unit told by its magnitude), a ROS export's ``header.stamp`` (ns), ...), and joint columns ``joint1..7``
     (or ``panda_joint1..7``, ``q1..7``, any case, any order) for at least joints 1..N without gaps;
     joints N+1..7 are filled with :data:`xsys_jax.system.model.NOMINAL_POSE`. Other columns are ignored.
     Blank lines and lines starting with ``#`` are skipped.
@@ -469,7 +499,7 @@ def load_npy(path, units: str = "rad", columns: Sequence[str] | None = None) -> 
       path: the file.
       units: "rad" or "deg" for the joint angles.
       columns: optional names of the array's columns (for ``.npz``, of ``[time, q...]``), read with the
-        same conventions as a CSV header (``time``/``t``/``time_ms``, ``joint1..7``/``q1..7``; others
+        same conventions as a CSV header (:data:`TIME_COLUMNS`, ``joint1..7``/``q1..7``; others
         ignored). Default ``("time", "joint1", ..., "jointJ")``.
 
     Returns:
@@ -503,10 +533,16 @@ def load_npy(path, units: str = "rad", columns: Sequence[str] | None = None) -> 
 
 def _read_array(path) -> np.ndarray:
     """The file's samples as one float64 matrix ``[N, C]`` (``.npz``: ``[time, q]`` side by side)."""
+    with open(path, "rb") as f:
+        head = f.read(6)
+    if head != b"\x93NUMPY" and head[:4] != b"PK\x03\x04":
+        raise TrajectoryFileError(path, "not a NumPy .npy or .npz file (its first bytes are neither the .npy magic "
+                                        "nor a zip archive's)")
     try:
         loaded = np.load(path, allow_pickle=False)
     except Exception as e:  # noqa: BLE001 - any unreadable content is the file's fault
-        raise TrajectoryFileError(path, f"cannot read as .npy/.npz: {e}") from e
+        reason = "it holds Python objects, which are not read" if "allow_pickle" in str(e) else str(e)
+        raise TrajectoryFileError(path, f"cannot read as .npy/.npz: {reason}") from e
     if isinstance(loaded, np.lib.npyio.NpzFile):
         with loaded:
             missing = [k for k in ("time", "q") if k not in loaded.files]
@@ -576,10 +612,71 @@ def load_mcap(path, topic: str = "/joint_states", units: str = "rad") -> Traject
     return _to_trajectory(tab, units, "mcap")
 
 
+def joint_state_topics(path) -> list[str]:
+    """The topics of an MCAP file that carry ``sensor_msgs/msg/JointState``, in the order of their
+    channels (:class:`TrajectoryFileError` if it cannot be read)."""
+    from mcap.reader import make_reader
+
+    _check_readable(path)
+    with open(path, "rb") as f:
+        if f.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
+            raise TrajectoryFileError(path, "not an MCAP file (the first bytes are not the MCAP magic)")
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+            if summary is not None:
+                return [c.topic for _, c in sorted(summary.channels.items())
+                        if summary.schemas.get(c.schema_id) is not None
+                        and summary.schemas[c.schema_id].name in _JOINT_STATE_SCHEMAS]
+    except Exception:  # noqa: BLE001 - no usable summary (e.g. a file cut short): scan the records below
+        pass
+    from mcap.records import Channel, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas, topics = {}, []
+    try:
+        with open(path, "rb") as f:
+            for record in StreamReader(f, skip_magic=False).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record.name
+                elif isinstance(record, Channel) and schemas.get(record.schema_id) in _JOINT_STATE_SCHEMAS:
+                    topics.append(record.topic)
+    except Exception:  # noqa: BLE001 - a cut-short file: the channels seen before the cut
+        pass
+    return topics
+
+
+def mcap_cut(path) -> tuple[int, int, int] | None:
+    """None if an MCAP file ends with its footer and closing magic; for a file cut short, ``(bytes it
+    has, messages readable before the cut, log time of the last of them in ns)``."""
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        f.seek(max(0, size - len(_MCAP_MAGIC)))
+        if f.read() == _MCAP_MAGIC and size > 2 * len(_MCAP_MAGIC):
+            return None
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    count, last = 0, 0
+    try:
+        with open(path, "rb") as f:
+            for record in StreamReader(f, skip_magic=False).records:
+                if isinstance(record, Message):
+                    count, last = count + 1, record.log_time
+    except Exception:  # noqa: BLE001 - the cut: whatever record it falls in cannot be parsed
+        pass
+    return size, count, last
+
+
 def _read_joint_states(path, topic: str):
     """``(stamp_ns [N] int, log_time_ns [N] int, positions [N, J] float64, joint names [J])``."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
+
+    cut = mcap_cut(path)
+    if cut is not None:
+        raise TrajectoryFileError(path, f"truncated: the file ends after {cut[0]} bytes without the MCAP footer; "
+                                        f"{cut[1]} messages (all topics) could be read before the cut")
 
     stamps, log_times, rows = [], [], []
     names: tuple[str, ...] = ()

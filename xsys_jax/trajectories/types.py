@@ -49,7 +49,7 @@ class Trajectory:
 
 
 def _uniform_grid(t: np.ndarray, rate_hz: float) -> np.ndarray:
-    n = int(np.floor((t[-1] - t[0]) * rate_hz + 1e-9)) + 1
+    n = int(np.floor((t[-1] - t[0]) * rate_hz + 1e-3)) + 1  # 1e-3 of a sample: epoch stamps in float64
     return t[0] + np.arange(n) / rate_hz
 
 

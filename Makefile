@@ -4,19 +4,20 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 OUT ?= results
+RUNS ?= runs
 GRID ?= experiments/sweep.toml
-SWEEP_OUT ?= $(OUT)/sweep
+SWEEP_OUT ?= $(RUNS)/sweep
 
 .PHONY: demo test test-all sweep ablation bench predictor install clean help
 
 help:
-	@echo "make demo      - set up, then run the main job at a CPU-sized scale (results/demo)"
+	@echo "make demo      - set up, then run the main job at a CPU-sized scale (runs/demo, not tracked by git)"
 	@echo "make test      - set up, then run the default test suite"
 	@echo "make test-all  - the test suite including slow tests"
 	@echo "make bench     - kinematics throughput benchmark (results/bench)"
-	@echo "make sweep     - C-PPO hyperparameter grid (experiments/sweep.toml -> results/sweep; on a GPU:"
-	@echo "                 make sweep GRID=experiments/sweep-paper.toml SWEEP_OUT=results/sweep-paper)"
-	@echo "make ablation  - C-PPO, its ablations and peers at a CPU size (results/ablation-cpu)"
+	@echo "make sweep     - C-PPO hyperparameter grid (experiments/sweep.toml -> runs/sweep; on a GPU:"
+	@echo "                 make sweep GRID=experiments/sweep-paper.toml SWEEP_OUT=runs/sweep-paper)"
+	@echo "make ablation  - C-PPO, its ablations and peers at a CPU size (runs/ablation-cpu)"
 	@echo "make predictor - retrain the shipped predictor checkpoint"
 
 $(STAMP): pyproject.toml
@@ -28,7 +29,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m xsys_jax demo --out $(OUT)/demo
+	$(PY) -m xsys_jax demo --out $(RUNS)/demo
 
 test: $(STAMP)
 	@$(PY) -m pytest -q -n 2 --dist loadfile; rc=$$?; if [ $$rc -eq 5 ]; then echo 'no tests collected'; exit 0; fi; exit $$rc
@@ -43,7 +44,7 @@ sweep: $(STAMP)
 	$(PY) experiments/sweep.py $(GRID) --out $(SWEEP_OUT)
 
 ablation: $(STAMP)
-	$(PY) experiments/ablation.py --out $(OUT)/ablation-cpu
+	$(PY) experiments/ablation.py --out $(RUNS)/ablation-cpu
 
 predictor: $(STAMP)
 	$(PY) -m xsys_jax train-predictor --scale cpu --out $(OUT)/predictor --checkpoint xsys_jax/data/predictor.npz

@@ -168,6 +168,8 @@ def run_in_processes(variants: list[str], args, out: Path) -> list[str]:
         base += ["--time-limit", str(args.time_limit)]
     if args.fresh:
         base += ["--fresh"]
+    if args.resume:
+        base += ["--resume"]
     pending, running, failed = list(variants), {}, []
     while pending or running:
         while pending and len(running) < args.jobs:
@@ -197,6 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--variants", nargs="+", default=VARIANTS)
     parser.add_argument("--out", default="results/ablation")
     parser.add_argument("--fresh", action="store_true", help="recompute finished variants")
+    parser.add_argument("--resume", action="store_true",
+                        help="go on with an unfinished variant from its checkpoint (OUT/<variant>/checkpoint.npz)")
     parser.add_argument("--no-train", action="store_true", help="only redraw the figure and the table")
     parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                         help="per variant: stop training after the round that passes this time, then evaluate")
@@ -209,6 +213,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """The command; a user error is one line on stderr and exit code 2 (:func:`xsys_jax.errors.run`)."""
+    from xsys_jax import errors
+
+    return errors.run(_main, argv)
+
+
+def _main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from xsys_jax.learn import train
     from xsys_jax.learn.variants import VARIANTS as KNOWN
@@ -237,7 +248,8 @@ def main(argv=None) -> int:
             print(f"error: variants {failed} failed; see {out}/<variant>.log", file=sys.stderr)
     else:
         for v in todo:
-            res = train.train(cfg, out, v, seeds=args.seeds, command=command, time_limit_s=args.time_limit)
+            res = train.train(cfg, out, v, seeds=args.seeds, command=command, time_limit_s=args.time_limit,
+                              resume=args.resume)
             write_text_atomic(out / f"{v}_summary.json", json.dumps(res, indent=2) + "\n")
     if args.no_report:
         return 0

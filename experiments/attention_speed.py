@@ -71,6 +71,13 @@ def variants(token_slots: int, exact_max_tokens: int):
 
 
 def main(argv=None) -> int:
+    """The command; a user error is one line on stderr and exit code 2 (:func:`xsys_jax.errors.run`)."""
+    from xsys_jax import errors
+
+    return errors.run(_main, argv)
+
+
+def _main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="results/bench", help="output folder (default results/bench)")
     parser.add_argument("--token-slots", type=int, nargs="+", default=[10, 2])

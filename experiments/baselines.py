@@ -172,6 +172,13 @@ def table(rows: list[dict], path: Path, header_note: str) -> None:
 
 
 def main(argv=None) -> int:
+    """The command; a user error is one line on stderr and exit code 2 (:func:`xsys_jax.errors.run`)."""
+    from xsys_jax import errors
+
+    return errors.run(_main, argv)
+
+
+def _main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("overrides", nargs="*", metavar="key=value")
     parser.add_argument("--episodes", type=int, default=2, help="episodes per point (default 2)")
@@ -192,12 +199,12 @@ def main(argv=None) -> int:
         print("error: --episodes must be at least 1 and --seconds positive", file=sys.stderr)
         return 2
     out = Path(args.out)
-    (out / "runs").mkdir(parents=True, exist_ok=True)
     todo = [f for f in args.families if args.fresh or not (out / "runs" / f"{f}.mcap").exists()]
     print(f"baselines: {len(todo)} of {len(args.families)} families to run, {args.episodes} episodes of "
           f"{args.seconds:g} s per point, JAX on {jax.default_backend()}")
     if todo:
         traj = sources.episodes(cfg, jax.random.key(cfg.seed), args.episodes)
+        (out / "runs").mkdir(parents=True, exist_ok=True)
         with Progress(len(todo), "baselines", unit="family") as bar:
             for fam in todo:
                 run_family(fam, cfg, traj.q, out)

@@ -196,6 +196,13 @@ def bench_predictor_pipeline(batches, repeats: int, num_slots: int, every_list, 
 
 
 def main(argv=None) -> int:
+    """The command; a user error is one line on stderr and exit code 2 (:func:`xsys_jax.errors.run`)."""
+    from xsys_jax import errors
+
+    return errors.run(_main, argv)
+
+
+def _main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="results/bench", help="output folder (default results/bench)")
     parser.add_argument("--only", choices=["kinematics", "pipeline", "predictor", "all"], default="all")

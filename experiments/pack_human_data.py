@@ -121,6 +121,13 @@ Made by (from the repository root):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command; a user error is one line on stderr and exit code 2 (:func:`xsys_jax.errors.run`)."""
+    from xsys_jax import errors
+
+    return errors.run(_main, argv)
+
+
+def _main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("source", nargs="?", default=DEFAULT_SOURCE, help="dataset folder, relative to the repository root")
     ap.add_argument("--out", default=DEFAULT_OUT, help="npz to write, relative to the repository root")

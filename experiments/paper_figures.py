@@ -1,7 +1,7 @@
 """The paper's per-episode figures, regenerated from MCAP: a trained C-PPO policy and the baseline
 framework on the same fresh trajectory.
 
-    python experiments/paper_figures.py --policy results/train/cppo/seed0_policy.npz
+    python experiments/paper_figures.py --policy runs/train/cppo/seed0_policy.npz
     python experiments/paper_figures.py --policy P --seconds 50 --out results/figures
 
 Writes ``OUT/episodes.mcap`` (both episodes with per-slot traces and Foxglove poses), then, read back
@@ -77,6 +77,13 @@ def figures(path: Path, out: Path, gamma: float, gamma_c: float) -> dict:
 
 
 def main(argv=None) -> int:
+    """The command; a user error is one line on stderr and exit code 2 (:func:`xsys_jax.errors.run`)."""
+    from xsys_jax import errors
+
+    return errors.run(_main, argv)
+
+
+def _main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("overrides", nargs="*", metavar="key=value")
     parser.add_argument("--policy", required=True, help="a policy checkpoint written by train")

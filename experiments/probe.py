@@ -51,6 +51,13 @@ def run_point(lcfg, seeds: int, updates: int) -> list[dict]:
 
 
 def main(argv=None) -> int:
+    """The command; a user error is one line on stderr and exit code 2 (:func:`xsys_jax.errors.run`)."""
+    from xsys_jax import errors
+
+    return errors.run(_main, argv)
+
+
+def _main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--grid", action="append", default=[], metavar="learn.FIELD=V1,V2,...",
                     help="a learn field and its values (repeat for a product)")

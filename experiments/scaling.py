@@ -46,6 +46,13 @@ def time_training(cfg: Config, variant: str, seeds: int, devices: int) -> dict:
 
 
 def main(argv=None) -> int:
+    """The command; a user error is one line on stderr and exit code 2 (:func:`xsys_jax.errors.run`)."""
+    from xsys_jax import errors
+
+    return errors.run(_main, argv)
+
+
+def _main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("overrides", nargs="*", metavar="key=value")
     parser.add_argument("--devices", type=int, nargs="+", default=None, help="device counts (default 1, 2, 4, 8 <= visible)")

@@ -69,8 +69,7 @@ def output_states(cfg, learner, folder: Path, seeds: int):
     policies = []
     for s in range(seeds):
         policy, pcfg = load_policy(folder / f"seed{s}_policy.npz")
-        if pcfg.learn.program() != cfg.learn.program() or pcfg.system.num_joints != cfg.system.num_joints:
-            raise PolicyError(f"{folder / f'seed{s}_policy.npz'}: trained with another learner than this config's")
+        check_policy(folder / f"seed{s}_policy.npz", pcfg, cfg)
         policies.append(policy)
     bounds = jax.tree_util.tree_map(lambda a: a[0], _stack([p.bounds for p in policies]))
     states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(jax.random.split(jax.random.key(0), seeds))
@@ -234,6 +233,13 @@ def figure(seeds: list[dict], points: dict[str, front.Points], budget: float, pa
 
 
 def main(argv=None) -> int:
+    """The command; a user error is one line on stderr and exit code 2 (:func:`xsys_jax.errors.run`)."""
+    from xsys_jax import errors
+
+    return errors.run(_main, argv)
+
+
+def _main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("overrides", nargs="*", metavar="key=value")
     parser.add_argument("--scale", choices=list(SCALES), default="cpu")

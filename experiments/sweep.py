@@ -215,6 +215,13 @@ def write_outputs(rows: list[dict], out: Path, note: str) -> None:
 
 
 def main(argv=None) -> int:
+    """The command; a user error is one line on stderr and exit code 2 (:func:`xsys_jax.errors.run`)."""
+    from xsys_jax import errors
+
+    return errors.run(_main, argv)
+
+
+def _main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("grid", nargs="?", default=str(Path(__file__).with_name("sweep.toml")))
     parser.add_argument("--out", default="results/sweep")

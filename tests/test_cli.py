@@ -55,7 +55,7 @@ def test_train_and_evaluate_refuse_user_mistakes_in_one_line(tmp_path, capsys):
     assert main(["evaluate", "--policy", str(tmp_path / "missing.npz"), "--out", str(tmp_path)]) == 2
     assert "missing.npz does not exist" in capsys.readouterr().err
     assert main(["train", "--seeds", "0", "--out", str(tmp_path / "t")]) == 2
-    assert "--seeds must be at least 1" in capsys.readouterr().err
+    assert "--seeds 0: must be at least 1" in capsys.readouterr().err
     junk = tmp_path.parent / f"{tmp_path.name}_junk.npz"
     junk.write_bytes(b"not a policy")
     assert main(["evaluate", "--policy", str(junk), "--out", str(tmp_path / "e")]) == 2

@@ -23,5 +23,5 @@ def test_open_npz_names_the_file_and_what_it_should_be(tmp_path):
     with pytest.raises(KeyError, match="bad.npz is not an .npz policy checkpoint"):
         fileio.open_npz(tmp_path / "bad.npz", "policy checkpoint", KeyError)
     np.save(tmp_path / "one.npy", np.zeros(2))
-    with pytest.raises(ValueError, match="holds a single array"):
+    with pytest.raises(ValueError, match="it is an .npy file"):
         fileio.open_npz(tmp_path / "one.npy", "policy checkpoint")

@@ -9,6 +9,8 @@ Commands:
                    program; one MCAP per seed, the final policies, a summary and the training-curve figure.
   evaluate         run a trained policy (a --policy checkpoint) on fresh episodes; MCAP with traces.
   generate         write trajectories of the configured source to an MCAP (ROS 2 JointState), CSV or NPY.
+  config           print every config key with its value (the defaults, or --config and overrides
+                   applied) and its meaning, as TOML.
 
 Every command takes a TOML config file (``--config``) and ``section.field=value`` overrides, e.g.
 ``python -m xsys_jax demo system.num_joints=7 trajectory.synthetic.tremor_rad=0``.
@@ -25,9 +27,16 @@ from pathlib import Path
 __all__ = ["main"]
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a usage mistake on one line (exit code 2), pointing to ``--help``."""
+
+    def error(self, message: str):
+        self.exit(2, f"error: {message} (see {self.prog} --help)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m xsys_jax", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = _Parser(prog="python -m xsys_jax", description=__doc__,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
 
     def common(p: argparse.ArgumentParser, out_default: str) -> None:
@@ -36,7 +45,7 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--out", default=out_default, help=f"output (default {out_default})")
 
     demo = sub.add_parser("demo", help="the main job at a CPU-sized scale")
-    common(demo, "results/demo")
+    common(demo, "runs/demo")
     demo.add_argument("--episodes", type=int, default=4, help="synthetic episodes to generate (default 4)")
 
     tp = sub.add_parser("train-predictor", help="train and evaluate the attention predictor")
@@ -53,22 +62,66 @@ def _parser() -> argparse.ArgumentParser:
     tp.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                     help="stop training after the epoch that passes this wall-clock time, then evaluate")
 
-    tr = sub.add_parser("train", help="train the C-PPO scheduler")
-    common(tr, "results/train")
+    tr = sub.add_parser("train", help="train the C-PPO scheduler",
+                        description="Train the C-PPO scheduler. The defaults are paper-sized (10 seeds x 800 episodes "
+                                    "of 50 s: minutes on a GPU, hours on a CPU); for a CPU try e.g. learn.seeds=2 "
+                                    "learn.episodes=32 system.episode_ms=10000 learn.predictor=linear.")
+    common(tr, "runs/train")
     tr.add_argument("--variant", default="cppo", help="cppo (default), w2b, wjm, wcvar, wdk, ppo_lagrangian, ppo, cppo_logit or cppo_paper")
     tr.add_argument("--seeds", type=int, default=None, help="override learn.seeds")
     tr.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                     help="stop training after the round that passes this wall-clock time, then save and evaluate")
+    tr.add_argument("--resume", action="store_true",
+                    help="go on from OUT/<variant>/checkpoint.npz (written after every round) of a run started with "
+                         "the same arguments, e.g. after a kill; it ends as the uninterrupted run would")
 
     ev = sub.add_parser("evaluate", help="evaluate a trained policy on fresh episodes")
-    common(ev, "results/evaluate")
+    common(ev, "runs/evaluate")
     ev.add_argument("--policy", required=True, help="a policy checkpoint written by train (seed<k>_policy.npz)")
     ev.add_argument("--episodes", type=int, default=4, help="evaluation episodes (default 4)")
 
     gen = sub.add_parser("generate", help="write trajectories to a file (.mcap, .csv or .npy)")
     common(gen, "trajectory.mcap")
     gen.add_argument("--episodes", type=int, default=1, help="episodes (one topic / file each)")
+
+    conf = sub.add_parser("config", help="print every config key, its value and its meaning")
+    conf.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. system.n_c_ms=4")
+    conf.add_argument("--config", default=None, help="a TOML config file")
     return parser
+
+
+def check_args(args, cfg) -> None:
+    """Refuse what cannot work before anything is computed or written (:class:`~xsys_jax.errors.UsageError`)."""
+    from xsys_jax.errors import UsageError
+
+    episodes = getattr(args, "episodes", None)
+    if episodes is not None and episodes < 1:
+        raise UsageError(f"--episodes {episodes}: must be at least 1")
+    if args.command == "generate":
+        suffix = Path(args.out).suffix.lower()
+        if suffix not in (".mcap", ".csv", ".npy"):
+            raise UsageError(f"--out {args.out}: unknown file type {suffix!r}; use .mcap, .csv or .npy")
+        if suffix != ".mcap" and episodes != 1:
+            raise UsageError(f"--out {args.out}: CSV and NPY hold one trajectory; use --episodes 1 or an .mcap file")
+    if args.command == "train" and args.seeds is not None and args.seeds < 1:
+        raise UsageError(f"--seeds {args.seeds}: must be at least 1")
+    if args.command == "train" and args.time_limit is not None and not args.time_limit > 0:
+        raise UsageError(f"--time-limit {args.time_limit:g}: must be positive")
+
+
+def cmd_config(args, cfg) -> int:
+    from xsys_jax.config import describe
+
+    section = ""
+    rows = describe(cfg)
+    for key, value, meaning in sorted(rows, key=lambda r: "." in r[0]):  # top-level keys before any table
+        head, _, name = key.rpartition(".")
+        if head != section:
+            print(f"\n[{head}]")
+            section = head
+        text = json.dumps(value) if not isinstance(value, bool) else str(value).lower()
+        print(f"{name} = {text}  # {meaning}")
+    return 0
 
 
 def _kinematics_summary(name, q, kin) -> dict:
@@ -169,9 +222,13 @@ def _demo_training(cfg, out: Path) -> dict:
     res = train.train(small, out / "train", "cppo", command="python -m xsys_jax demo")
     fig = train.report(out / "train", "cppo")
     ev = [r for r in res["eval"] if r]
+    held = sum(r["constraint_ok"] for r in ev)
+    stats = ", ".join(f"{r['constraint_statistic']:.2f}" for r in ev)
     print(f"  C-PPO (CPU-sized: {small.learn.seeds} seeds x {small.learn.episodes} episodes of "
           f"{small.system.episode_ms / 1000:g} s): {np.mean([r['packet_rate_hz'] for r in ev]):.1f} packets/s, "
-          f"mean error {np.mean([r['mean_error'] for r in ev]):.4f} after {res['train_wall_s']:.0f} s of training")
+          f"mean error {np.mean([r['mean_error'] for r in ev]):.4f} after {res['train_wall_s']:.0f} s of training; "
+          f"constraint held in {held}/{len(ev)} seeds (CVaR of Q_c {stats} against the budget "
+          f"{ev[0]['constraint_budget']:.2f}; this scale is too small to learn it: a demonstration of the loop)")
     print(f"wrote {out / 'train' / 'cppo'}/seed*.mcap\nwrote {fig}")
     return dict(train_wall_s=res["train_wall_s"], eval=res["eval"], figure=str(fig))
 
@@ -223,9 +280,7 @@ def cmd_generate(args, cfg) -> int:
     if suffix == ".mcap":
         topics = ["/joint_states"] if len(q) == 1 else [f"/episode_{k}/joint_states" for k in range(len(q))]
         files.write_joint_states_mcap(out, {tp: (t, qk) for tp, qk in zip(topics, q)})
-    elif suffix in (".csv", ".npy"):
-        if len(q) != 1:
-            raise SystemExit("error: CSV and NPY hold one trajectory; use --episodes 1 or an .mcap file")
+    else:  # .csv or .npy, one episode (check_args)
         table = np.column_stack([t, q[0]])
         tmp = out.with_name(out.name + ".partial")
         if suffix == ".csv":
@@ -235,42 +290,45 @@ def cmd_generate(args, cfg) -> int:
             with open(tmp, "wb") as f:
                 np.save(f, table)
         tmp.replace(out)
-    else:
-        raise SystemExit(f"error: {out}: unknown file type {suffix!r}; use .mcap, .csv or .npy")
     print(f"wrote {out} ({len(q)} x {q.shape[1] / 1000:g} s from {traj.source})")
     return 0
 
 
+def _main(args) -> int:
+    from xsys_jax.config import load_config
+
+    cfg = load_config(args.config, args.overrides)
+    check_args(args, cfg)
+    if args.command == "config":
+        return cmd_config(args, cfg)
+    if args.command == "demo":
+        return cmd_demo(args, cfg)
+    if args.command == "generate":
+        return cmd_generate(args, cfg)
+    if args.command == "train":
+        from xsys_jax.learn import train
+
+        return train.main_train(args, cfg)
+    if args.command == "evaluate":
+        from xsys_jax.learn import train
+
+        return train.main_evaluate(args, cfg)
+    from xsys_jax.predictor import train as train_predictor
+
+    return train_predictor.main(args, cfg)
+
+
 def main(argv=None) -> int:
-    from xsys_jax.config import ConfigError, load_config
-    from xsys_jax.trajectories.files import TrajectoryFileError
+    from xsys_jax import errors
 
-    args = _parser().parse_args(argv)
-    try:
-        cfg = load_config(args.config, args.overrides)
-        if args.command == "demo":
-            return cmd_demo(args, cfg)
-        if args.command == "generate":
-            return cmd_generate(args, cfg)
-        if args.command == "train":
-            from xsys_jax.learn import train
-
-            return train.main_train(args, cfg)
-        if args.command == "evaluate":
-            from xsys_jax.learn import train
-
-            return train.main_evaluate(args, cfg)
-        if args.command == "train-predictor":
-            from xsys_jax.predictor import train as train_predictor
-
-            return train_predictor.main(args, cfg)
-    except (ConfigError, TrajectoryFileError, FileNotFoundError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
-    return 2
+    parser = _parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # overrides given after an option (``--out x key=value``) are overrides still
+        stray = [a for a in extra if a.startswith("-") or "=" not in a]
+        if stray:
+            parser.error(f"unrecognized arguments: {' '.join(stray)}")
+        args.overrides = list(args.overrides) + extra
+    return errors.run(_main, args)
 
 
 if __name__ == "__main__":

@@ -17,11 +17,15 @@ standard deviation, ...) never exists: it raises :class:`ConfigError` naming the
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import re
 import math
 import tomllib
 import typing
 from pathlib import Path
 from typing import Any, Mapping, Sequence
+
+from xsys_jax.errors import UserError
 
 __all__ = [
     "ConfigError",
@@ -37,7 +41,7 @@ __all__ = [
 ]
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError):
     """An impossible or malformed configuration value. The message names the field."""
 
 
@@ -453,6 +457,10 @@ class TrajectoryConfig(_Validated):
       source: "synthetic" (the embedded default), "human" (the shipped ADL recordings) or "file".
       path: a CSV, NPY or MCAP file when ``source = "file"``.
       units: "rad" or "deg", the angle unit of a user file.
+      topic: the JointState topic of an MCAP file ("": ``/joint_states``, or else every
+        ``/episode_<k>/joint_states`` of a file written by ``generate --episodes N``, in order, or else
+        the file's only JointState topic).
+      episode: with an MCAP file written by ``generate --episodes N``, read only its episode k (``-1``: all).
       synthetic: the generator's parameters.
     """
 
@@ -461,6 +469,8 @@ class TrajectoryConfig(_Validated):
     source: str = "synthetic"
     path: str = ""
     units: str = "rad"
+    topic: str = ""
+    episode: int = -1
     synthetic: SyntheticConfig = dataclasses.field(default_factory=SyntheticConfig)
 
     def _validate(self) -> None:
@@ -470,6 +480,10 @@ class TrajectoryConfig(_Validated):
             self._fail("path", 'source = "file" needs a path to a CSV, NPY or MCAP file')
         if self.units not in ("rad", "deg"):
             self._fail("units", 'must be "rad" or "deg"')
+        if self.episode < -1:
+            self._fail("episode", "must be an episode number (0, 1, ...) or -1 (all)")
+        if self.topic and self.episode >= 0:
+            self._fail("episode", "give trajectory.topic or trajectory.episode, not both")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -520,8 +534,16 @@ def _replace_checked(obj: Any, changes: Mapping[str, Any], prefix: str) -> Any:
     for key in changes:
         if key not in names:
             where = f"{prefix}." if prefix else ""
-            raise ConfigError(f"config has no field {where}{key}; known: {', '.join(sorted(names))}")
+            close = _closest(key, names)
+            hint = f" (did you mean {where}{close}?)" if close else ""
+            raise ConfigError(f"config has no field {where}{key}{hint}; known: {', '.join(sorted(names))}")
     return dataclasses.replace(obj, **changes)
+
+
+def _closest(key: str, names) -> str | None:
+    """The known name a mistyped ``key`` most likely meant, if any is close."""
+    close = difflib.get_close_matches(key, sorted(names), n=1, cutoff=0.6)
+    return close[0] if close else None
 
 
 def _replace_nested(obj: Any, changes: Mapping[str, Any], prefix: str) -> Any:
@@ -532,6 +554,46 @@ def _replace_nested(obj: Any, changes: Mapping[str, Any], prefix: str) -> Any:
             value = _replace_nested(current, value, f"{prefix}.{key}")
         resolved[key] = value
     return _replace_checked(obj, resolved, prefix)
+
+
+def _meanings(cls) -> dict[str, str]:
+    """Field name -> the first sentence of its entry in the class docstring's ``Attributes:`` block
+    (an entry may name several fields: ``kp, kd: ...``)."""
+    doc = (cls.__doc__ or "").split("Attributes:", 1)
+    out: dict[str, str] = {}
+    if len(doc) < 2:
+        return out
+    lines = [ln for ln in doc[1].splitlines() if ln.strip()]
+    indent = len(lines[0]) - len(lines[0].lstrip()) if lines else 0
+    names, text = None, []
+    for line in lines + [" " * indent + "end: ."]:
+        entry = re.match(r"^ {%d}([a-z_][a-z0-9_, ]*): ?(.*)$" % indent, line)
+        if entry:
+            if names:
+                first = re.split(r"(?<=[a-z0-9)\]])[.;] ", " ".join(text) + " ", maxsplit=1)[0].strip().rstrip(".")
+                out.update({n: first for n in names})
+            names, text = [n.strip() for n in entry.group(1).split(",")], [entry.group(2).strip()]
+        elif names:
+            text.append(line.strip())
+    return out
+
+
+def describe(cfg: Any = None, prefix: str = "") -> list[tuple[str, Any, str]]:
+    """Every config key as ``(dotted key, value, meaning)``, depth first (``python -m xsys_jax config``);
+    ``value`` is ``cfg``'s (default: the defaults); the meaning is the first sentence of the field's ``doc``
+    or of its docstring entry."""
+    cfg = Config() if cfg is None else cfg
+    meaning = _meanings(type(cfg))
+    rows = []
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            rows += describe(value, f"{prefix}{f.name}.")
+        else:
+            doc = f.metadata.get("doc") or meaning.get(f.name, "")
+            first = re.split(r"(?<=[a-z0-9)\]])[.;] ", doc + " ", maxsplit=1)[0].strip().rstrip(".")
+            rows.append((prefix + f.name, value, first))
+    return rows
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -575,7 +637,10 @@ def apply_overrides(cfg: Config, overrides: Sequence[str]) -> Config:
         parts = key.split(".")
         for part in parts:
             if not dataclasses.is_dataclass(node) or part not in {f.name for f in dataclasses.fields(node)}:
-                raise ConfigError(f"override {key}: no such config field ({part!r})")
+                names = {f.name for f in dataclasses.fields(node)} if dataclasses.is_dataclass(node) else ()
+                close = _closest(part, names)
+                hint = f" (did you mean {'.'.join(parts[: parts.index(part)] + [close])}?)" if close else ""
+                raise ConfigError(f"override {key}: no such config field ({part!r}){hint}")
             node = getattr(node, part)
         value = _parse_value(text, node, key)
         target = changes

@@ -54,10 +54,17 @@ def open_npz(path: str | os.PathLike, what: str, error: type[Exception] = ValueE
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{what} {path} does not exist")
+    with path.open("rb") as f:
+        head = f.read(6)
+    if head == b"\x93NUMPY":
+        raise error(f"{path} is not an .npz {what} (it is an .npy file: a single array)")
+    if head[:4] != b"PK\x03\x04":
+        kind = "an MCAP file" if head[:5] == b"\x89MCAP" else "empty" if not head else "not a zip archive"
+        raise error(f"{path} is not an .npz {what} ({kind})")
     try:
         data = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
-        raise error(f"{path} is not an .npz {what} ({e})") from None
+        raise error(f"{path} is not a readable .npz {what} (a damaged or cut-short zip archive: {e})") from None
     if not isinstance(data, np.lib.npyio.NpzFile):
         raise error(f"{path} is not an .npz {what} (it holds a single array)")
     return data

@@ -31,7 +31,9 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-__all__ = ["RunWriter", "Run", "read_run", "read_runs", "pose_message", "write_table", "POSE_IN_FRAME_SCHEMA"]
+from xsys_jax.errors import UserError
+
+__all__ = ["RunWriter", "Run", "RunLogError", "read_run", "read_runs", "pose_message", "write_table", "POSE_IN_FRAME_SCHEMA"]
 
 POSE_IN_FRAME_SCHEMA = {
     "title": "foxglove.PoseInFrame",
@@ -164,13 +166,15 @@ class RunWriter:
 class Run:
     """A run read back. Attributes: path; config (the /config message); messages: topic -> list of
     dicts in log order; complete: False when the file was cut short (a killed run); metadata: the file's
-    metadata records, name -> {key: value} (e.g. "run": the command, the device)."""
+    metadata records, name -> {key: value} (e.g. "run": the command, the device); last_message: for a file
+    cut short, where it could be read to (the last whole message's topic, number and log time)."""
 
     path: Path
     config: dict
     messages: dict[str, list[dict]] = field(default_factory=dict)
     complete: bool = True
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    last_message: str = ""
 
     def table(self, topic: str) -> dict[str, np.ndarray]:
         """Numeric columns of a topic: field -> array over its messages (nested dicts flattened with '.')."""
@@ -201,38 +205,68 @@ def _flatten(d: Mapping, prefix: str = "") -> dict:
     return out
 
 
+class RunLogError(UserError):
+    """A file that is not a run log (not an MCAP file, or one whose messages are not a run's JSON)."""
+
+
 def read_run(path: str | Path) -> Run:
     """Read a run's MCAP file record by record; a file cut short by a kill (no footer, maybe a partial
-    last record) yields every message written before the cut, with ``complete = False``."""
-    from mcap.records import Channel, Footer, Message, Metadata
+    last record) yields every message written before the cut, with ``complete = False`` and
+    ``last_message`` saying where the cut is. Raises :class:`RunLogError` for a file that is not a run
+    log (not MCAP, empty, or with messages not in JSON, e.g. a ROS 2 trajectory)."""
+    from mcap.records import Channel, Footer, Header, Message, Metadata
     from mcap.stream_reader import StreamReader
 
     path = Path(path)
+    with open(path, "rb") as f:
+        if f.read(8) != b"\x89MCAP0\r\n":
+            raise RunLogError(f"{path}: not a run log (not an MCAP file)")
     messages: dict[str, list[dict]] = {}
-    topics: dict[int, str] = {}
+    channels: dict[int, Channel] = {}
     metadata: dict[str, dict[str, str]] = {}
-    complete = False
+    complete, library, last = False, None, ""
     with open(path, "rb") as f:
         try:
             for record in StreamReader(f, skip_magic=False).records:
-                if isinstance(record, Channel):
-                    topics[record.id] = record.topic
+                if isinstance(record, Header):
+                    library = record.library
+                    if library != "xsys_jax":
+                        raise RunLogError(f"{path}: not a run log (written by {library or 'an unnamed library'!r}, "
+                                          "not by xsys_jax's run logger)")
+                elif isinstance(record, Channel):
+                    if record.message_encoding != "json":
+                        raise RunLogError(f"{path}: not a run log (topic {record.topic} is {record.message_encoding!r}, "
+                                          "not JSON; a trajectory file is read with trajectory.source=file)")
+                    channels[record.id] = record
                 elif isinstance(record, Message):
-                    messages.setdefault(topics[record.channel_id], []).append(json.loads(record.data))
+                    topic = channels[record.channel_id].topic
+                    messages.setdefault(topic, []).append(json.loads(record.data))
+                    last = f"{topic} message {len(messages[topic])}"
                 elif isinstance(record, Metadata):
                     metadata[record.name] = dict(record.metadata)
                 elif isinstance(record, Footer):
                     complete = True
-        except Exception:  # the truncated end of a killed run
+        except RunLogError:
+            raise
+        except Exception:  # noqa: BLE001 - the truncated end of a killed run
             complete = False
+    if library is None:
+        raise RunLogError(f"{path}: not a run log (no MCAP header could be read)")
     config = messages.pop("/config")[0] if "/config" in messages else {}
-    return Run(path, config, messages, complete, metadata)
+    return Run(path, config, messages, complete, metadata, "" if complete else (last or "no message"))
 
 
 def read_runs(folder: str | Path, pattern: str = "**/*.mcap") -> dict[str, Run]:
-    """Every run below a folder, keyed by path relative to it."""
+    """Every run log below a folder, keyed by path relative to it (other MCAP files, such as
+    trajectories, are left out)."""
     folder = Path(folder)
-    return {str(p.relative_to(folder)): read_run(p) for p in sorted(folder.glob(pattern))}
+    runs = {}
+    for p in sorted(folder.glob(pattern)):
+        try:
+            runs[str(p.relative_to(folder))] = read_run(p)
+        except RunLogError:
+            continue
+    return runs
 
 
 def write_table(path: str | Path, header: Iterable[str], rows: Iterable[Iterable[Any]]) -> None:

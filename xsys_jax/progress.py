@@ -1,11 +1,15 @@
 """A small progress bar for the Python loops around compiled chunks: rate, ETA and live metrics.
 
 On a terminal it redraws one line; in a log (not a TTY) it prints a line every ``log_every`` fraction.
+Until the first step is done (XLA compiles it) the line says ``compiling and running the first step``
+with the seconds elapsed (on a terminal, counted every second); rate and ETA are measured from the
+end of the first step on, so that the compilation does not skew them.
 """
 
 from __future__ import annotations
 
 import sys
+import threading
 import time
 from typing import TextIO
 
@@ -37,12 +41,38 @@ class Progress:
         self._next_log = 0.0
         self._tty = hasattr(self.stream, "isatty") and self.stream.isatty()
         self.metrics: dict[str, float] = {}
+        self._first: tuple[float, float] | None = None  # (time, done) at the end of the first step
+        self._lock = threading.Lock()
+        self._waiting = threading.Event()
+        self._write(self.compiling_line(), final=not self._tty)
+        if self._tty:
+            self._waiting.set()
+            threading.Thread(target=self._tick, daemon=True).start()
+
+    def compiling_line(self) -> str:
+        return f"{self.desc}: compiling and running the first step ... {time.perf_counter() - self.start:.0f} s"
+
+    def _tick(self) -> None:
+        while self._waiting.is_set():
+            time.sleep(1.0)
+            with self._lock:
+                if self._waiting.is_set():
+                    self.stream.write("\r" + self.compiling_line() + "\x1b[K")
+                    self.stream.flush()
+
+    def _write(self, text: str, final: bool) -> None:
+        with self._lock:
+            self.stream.write(("\r" + text + "\x1b[K") if self._tty and not final else text + "\n")
+            self.stream.flush()
 
     def line(self) -> str:
-        elapsed = time.perf_counter() - self.start
+        now = time.perf_counter()
+        elapsed = now - self.start
         frac = min(self.done / self.total, 1.0) if self.total > 0 else 1.0
-        rate = self.done / elapsed if elapsed > 0 else float("nan")
-        eta = (self.total - self.done) / rate if rate and rate > 0 else float("inf")
+        rate = float("nan")
+        if self._first is not None and now > self._first[0] and self.done > self._first[1]:
+            rate = (self.done - self._first[1]) / (now - self._first[0])
+        eta = (self.total - self.done) / rate if rate > 0 else (0.0 if frac >= 1.0 else float("inf"))
         filled = int(round(frac * self.width))
         bar = "#" * filled + "-" * (self.width - filled)
         extra = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in self.metrics.items())
@@ -50,21 +80,24 @@ class Progress:
                 f"[{format_duration(elapsed)}<{format_duration(eta)}, {rate:.3g} {self.unit}/s] {extra}").rstrip()
 
     def update(self, n: float = 1, **metrics) -> None:
+        self._waiting.clear()
         self.done += n
+        if self._first is None:
+            self._first = (time.perf_counter(), self.done)
         self.metrics.update(metrics)
         frac = self.done / self.total if self.total > 0 else 1.0
         if self._tty:
-            self.stream.write("\r" + self.line() + "\x1b[K")
-            self.stream.flush()
+            self._write(self.line(), final=False)
         elif frac >= self._next_log or self.done >= self.total:
-            self.stream.write(self.line() + "\n")
-            self.stream.flush()
+            self._write(self.line(), final=True)
             self._next_log = frac + self.log_every
 
     def close(self) -> None:
+        self._waiting.clear()
         if self._tty:
-            self.stream.write("\n")
-            self.stream.flush()
+            with self._lock:
+                self.stream.write("\n")
+                self.stream.flush()
 
     def __enter__(self) -> "Progress":
         return self

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from xsys_jax.config import Config, LearnProgram, SystemConfig, to_dict
+from xsys_jax.errors import UserError
 from xsys_jax.fileio import open_npz, tree_arrays, tree_from_arrays, write_npz_atomic
 from xsys_jax.learn import rl
 from xsys_jax.system import kinematics, scheduling
@@ -79,7 +80,7 @@ class SchedState(NamedTuple):
     prev_value: jax.Array
 
 
-class PolicyError(ValueError):
+class PolicyError(UserError):
     """A file that is not a policy checkpoint, or one that does not fit its own config."""
 
 
@@ -236,6 +237,16 @@ def _template(cfg: Config) -> PolicyParams:
     d = base_dim(n_j, prog.use_jacobian)
     return jax.eval_shape(lambda k: PolicyParams(rl.policy_init(k, policy_config(prog, cfg.system)),
                                                  rl.MinMax(jnp.zeros(d), jnp.ones(d))), jax.random.key(0))
+
+
+def check_policy(path: str | Path, trained: Config, cfg: Config) -> None:
+    """Refuse (:class:`PolicyError`) to run a policy trained under ``trained`` with config ``cfg`` when they
+    differ in what shapes or reads the policy: the learner's ``program`` fields and the scheduled joints."""
+    keys = [("system", "num_joints")] + [("learn", f) for f in LearnProgram.__dataclass_fields__]
+    diffs = [f"{sec}.{f} = {getattr(getattr(trained, sec), f)!r} (given {getattr(getattr(cfg, sec), f)!r})"
+             for sec, f in keys if getattr(getattr(trained, sec), f) != getattr(getattr(cfg, sec), f)]
+    if diffs:
+        raise PolicyError(f"{path}: the policy was trained with " + ", ".join(diffs) + "; drop those overrides")
 
 
 def save_policy(path: str | Path, policy: PolicyParams, cfg: Config, meta: dict | None = None) -> Path:

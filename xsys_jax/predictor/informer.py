@@ -77,6 +77,7 @@ import numpy as np
 
 from xsys_jax import nn
 from xsys_jax import optim
+from xsys_jax.errors import UserError
 from xsys_jax.fileio import open_npz, tree_arrays, tree_from_arrays, write_npz_atomic
 
 __all__ = [
@@ -270,7 +271,7 @@ class EpochCarry(NamedTuple):
     opt_state: Any
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError):
     """A checkpoint file that is not one :func:`save` wrote (not an npz, keys or leaves missing)."""
 
 

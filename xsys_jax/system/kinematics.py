@@ -18,7 +18,10 @@ All functions accept any batch shape ``[..., 7]`` and are un-jitted, so they com
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import io
+import re
 from typing import Callable, NamedTuple
 
 import jax
@@ -104,6 +107,18 @@ def canonical_quat(q: jax.Array) -> jax.Array:
 # --- backends: one configuration q [7] -> (pos [3], quat [4], jac [6, 7]) ------------------------
 
 
+def quiet_import_mjx():
+    """``mujoco.mjx``, imported without the notice its optional NVIDIA Warp backend prints to stdout when
+    Warp is not installed (any other output is passed on)."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        from mujoco import mjx
+    rest = [ln for ln in buf.getvalue().splitlines() if not re.match(r"Failed to import (mujoco_)?warp\b", ln)]
+    if rest:
+        print("\n".join(rest))
+    return mjx
+
+
 class _Backend(NamedTuple):
     pose: Callable[[jax.Array], Pose]
     pose_and_jac: Callable[[jax.Array], tuple[Pose, jax.Array]]
@@ -112,8 +127,8 @@ class _Backend(NamedTuple):
 @functools.lru_cache(maxsize=None)
 def _mjx_backend() -> _Backend:
     import mujoco
-    from mujoco import mjx
 
+    mjx = quiet_import_mjx()
     mj = panda.mj_model()
     mx = mjx.put_model(mj)
     site = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, panda.FLANGE_SITE)
@@ -150,6 +165,8 @@ def _brax_backend() -> _Backend:
     import warnings
 
     import mujoco
+
+    quiet_import_mjx()  # brax imports it
     from brax import kinematics as brax_kinematics
     from brax.io import mjcf
 

@@ -154,9 +154,10 @@ def _rigid_model(slot_s: float):
 
 @functools.lru_cache(maxsize=None)
 def _rigid_model_cached(slot_s: float):
-    from mujoco import mjx
-
     from xsys_jax.system import model as panda
+    from xsys_jax.system.kinematics import quiet_import_mjx
+
+    mjx = quiet_import_mjx()
 
     mj = panda.mj_model().__copy__()
     mj.actuator_gainprm[:] = 0.0  # the twin is driven by joint torques only
@@ -180,7 +181,9 @@ def rigid_control(tw: RigidState, target: jax.Array, target_velocity: jax.Array,
     ``a = kp (q* - q) + kd (qd* - qd)``; the scheduled joints track the forecast, the others the real arm
     (copied without delay). With an exact model this makes each joint the double integrator of
     :func:`control`, up to MuJoCo's integrator and the torque (not acceleration) being held."""
-    from mujoco import mjx
+    from xsys_jax.system.kinematics import quiet_import_mjx
+
+    mjx = quiet_import_mjx()
 
     n_j = target.shape[0]
     mx, d0 = _rigid_model(slot_s)
@@ -195,7 +198,9 @@ def rigid_control(tw: RigidState, target: jax.Array, target_velocity: jax.Array,
 
 
 def rigid_advance(tw: RigidState, slot_s: float) -> RigidState:
-    from mujoco import mjx
+    from xsys_jax.system.kinematics import quiet_import_mjx
+
+    mjx = quiet_import_mjx()
 
     mx, d0 = _rigid_model(slot_s)
     with jax.numpy_rank_promotion("allow"):

@@ -20,15 +20,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from xsys_jax import logs, sharding
+from xsys_jax.errors import UserError
 from xsys_jax.config import Config, apply_overrides, to_dict
-from xsys_jax.learn import cppo
+from xsys_jax.learn import checkpoint, cppo
 from xsys_jax.learn.cppo import Hyper, Learner, Stream, hyper_of, make_learner, stream_keys
-from xsys_jax.learn.policy import PolicyError, fit_bounds, load_policy, save_policy
+from xsys_jax.learn.policy import check_policy, fit_bounds, load_policy, save_policy
 from xsys_jax.learn.selection import Runs, Selection, host, trajectories, trajectory_program
 from xsys_jax.learn.variants import variant_config
 from xsys_jax.system import kinematics, pipeline as P
 
-__all__ = ["run_keys", "train", "evaluate", "report", "main_train", "main_evaluate"]
+__all__ = ["run_keys", "train", "evaluate", "report", "main_train", "main_evaluate", "NonFiniteError"]
 
 
 def run_keys(cfg: Config, seeds: list[int]) -> jax.Array:
@@ -54,9 +55,50 @@ def _train_message(r: int, j: int, learner: Learner, e_n: int, m, u, s: int, bud
                 approx_kl=float(u.approx_kl[j]), clip_frac=float(u.clip_frac[j]))
 
 
+class NonFiniteError(UserError):
+    """Training produced a non-finite loss, gradient step, parameter or metric (e.g. from a learning rate
+    far too large): the message names the quantity, the update and the run."""
+
+
+def _first_non_finite(m, nets, names: list[str], r: int, num_segments: int) -> str | None:
+    """Where the first non-finite value of round ``r`` is: its quantity, update and run; None if all are
+    finite. ``m`` is the round's metrics and ``nets`` the runs' (policy, reward critic, cost critic) after
+    it, on the host."""
+    fields = [(f"update metric {k}", getattr(m.update, k)) for k in m.update._fields]
+    fields += [("episode packet rate", m.packet_rate_hz), ("episode mean error", m.mean_error)]
+    for s, name in enumerate(names):
+        for label, arr in fields:
+            bad = ~np.isfinite(np.asarray(arr[s], float))
+            if bad.any():
+                j = int(np.flatnonzero(bad.reshape(bad.shape[0], -1).any(axis=1) if bad.ndim else [0])[0])
+                where = f"update {r * num_segments + j + 1}" if label.startswith("update") else f"round {r + 1}"
+                return f"{label} is not finite at {where} of run {name}"
+        for part, tree in zip(("policy", "critic_r", "critic_c"), nets):
+            for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
+                if not np.all(np.isfinite(np.asarray(leaf[s], float))):
+                    return (f"parameter {part}{jax.tree_util.keystr(path)} is not finite after round {r + 1} "
+                            f"(updates {r * num_segments + 1}..{(r + 1) * num_segments}) of run {name}")
+    return None
+
+
+def _replay(path: Path, writer, upto_update: int, upto_episode: int) -> None:
+    """The messages of a run's log (possibly cut short by a kill) up to a checkpoint, written again."""
+    run = logs.read_run(path)
+    for topic, msgs in run.messages.items():
+        for m in msgs:
+            if topic == "/train" and m.get("update", 0) > upto_update:
+                continue
+            if topic in ("/train/episodes", "/select") and m.get("episode", 0) > upto_episode:
+                continue
+            if topic not in ("/train", "/train/episodes", "/select"):
+                continue
+            writer.write(topic, m)
+
+
 def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None = None, progress: bool = True,
           command: str = "", hyper: Hyper | None = None, run_names: list[str] | None = None,
-          run_seeds: list[int] | None = None, time_limit_s: float | None = None) -> dict:
+          run_seeds: list[int] | None = None, time_limit_s: float | None = None, resume: bool = False,
+          stop_after: int | None = None) -> dict:
     """Train runs of ``variant`` in one program, vmapped over runs, and evaluate each; one MCAP per run,
     ``OUT/<variant>/<run name>.mcap`` (default names ``seed<k>``), and the output policies beside them.
 
@@ -65,7 +107,14 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     ``run_names`` and ``run_seeds`` (the seed index of each run: equal seeds share their random numbers
     across points). With ``time_limit_s``, training stops after the first round that ends past that many
     seconds; the policies are then saved and evaluated as at the end (the summary's ``episodes`` says how
-    far it got). Returns a summary."""
+    far it got).
+
+    After every round the state goes to ``OUT/<variant>/checkpoint.npz`` (:mod:`xsys_jax.learn.checkpoint`);
+    with ``resume`` a run started with the same arguments goes on from it, its logs rewritten up to the
+    checkpoint, and ends as an uninterrupted run would. ``stop_after`` (rounds) returns after that many
+    rounds with nothing evaluated, as a kill would leave it. A non-finite loss, step, parameter or metric
+    raises :class:`NonFiniteError` in the round it appears; the previous round's checkpoint and the logs
+    up to it are kept. Returns a summary."""
     from xsys_jax.progress import Progress
 
     cfg = variant_config(cfg, variant)
@@ -105,21 +154,46 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     runs = Runs(learner, cfg, eparams, hyper_s, seed_keys, budgets)
     hyper_host = host(hyper_s)._asdict()
     device = jax.devices()[0].device_kind
-    writers = [logs.RunWriter(out / f"{names[s]}.mcap",
-                              config=dict(to_dict(cfg), hyper={k: float(v[s]) for k, v in hyper_host.items()}),
-                              metadata={"command": command, "variant": variant, "seed": str(seeds_of[s]),
-                                        "device": device, "platform": jax.default_backend(),
-                                        "devices": sharding.describe(mesh)})
-               for s in range(n_runs)]
-    t0 = time.perf_counter()
-    episodes_done = 0
-    bar = Progress(lcfg.episodes, f"train {variant}", unit="ep") if progress else None
     select = Selection(runs, states.policy, e_n) if lcfg.select_episodes else None
+    ckpt = out / "checkpoint.npz"
+    print_ = checkpoint.fingerprint(to_dict(cfg), variant, names, seeds_of,
+                                    {k: np.asarray(v).tolist() for k, v in hyper_host.items()})
+    start, before_s = 0, 0.0
+    if not resume:
+        ckpt.unlink(missing_ok=True)
+    elif ckpt.exists():
+        start, states, before_s = checkpoint.load(ckpt, states, select, print_)
+        if mesh.devices.size > 1:
+            states = sharding.shard_runs(states, mesh)
+        if progress:
+            print(f"train {variant}: resuming after round {start} of {rounds} ({start * e_n} episodes) from {ckpt}",
+                  file=sys.stderr)
+    writers = []
+    for s in range(n_runs):
+        path = out / f"{names[s]}.mcap"
+        old = path if start and path.exists() else None
+        tmp = path.with_name(path.name + ".partial") if old else path
+        w = logs.RunWriter(tmp, config=dict(to_dict(cfg), hyper={k: float(v[s]) for k, v in hyper_host.items()}),
+                           metadata={"command": command, "variant": variant, "seed": str(seeds_of[s]),
+                                     "device": device, "platform": jax.default_backend(),
+                                     "devices": sharding.describe(mesh)})
+        if old:  # the log up to the checkpoint, then on as if never cut
+            _replay(old, w, start * learner.num_segments, start * e_n)
+            w.flush()
+            tmp.replace(path)
+        writers.append(w)
+    t0 = time.perf_counter() - before_s
+    episodes_done = start * e_n
+    bar = Progress(lcfg.episodes, f"train {variant}", unit="ep") if progress else None
+    if bar is not None and start:
+        bar.done = float(start * e_n)
     try:
-        for r in range(rounds):
+        for r in range(start, rounds):
             q = traj_fn(stream_keys(seed_keys, Stream.TRAIN, r))
             states, m = round_fn(hyper_s, eparams, states, q)
             m = host(m)
+            bad = _first_non_finite(m, host((states.policy, states.critic_r, states.critic_c)), names, r,
+                                    learner.num_segments)
             for s, w in enumerate(writers):
                 u = jax.tree_util.tree_map(lambda a: a[s], m.update)
                 for j in range(learner.num_segments):
@@ -132,6 +206,11 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                     within_budget=bool(statistic <= budgets[s]), mean_horizon=m.mean_horizon[s].tolist(),
                     wall_s=time.perf_counter() - t0, device=device))
                 w.flush()
+            if bad is not None:
+                if bar is not None:
+                    bar.close()
+                kept = f"the checkpoint after round {r} ({ckpt}) and the logs" if r else "the logs"
+                raise NonFiniteError(f"train {variant}: stopped in round {r + 1}: {bad}; {kept} up to here are kept")
             if bar is not None:
                 bar.update(e_n, pkt_s=float(np.mean(m.packet_rate_hz)), err=float(np.mean(m.mean_error)),
                            stat=float(np.mean(m.update.statistic)), budget=float(budgets[0]))
@@ -141,6 +220,11 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                 select.validate(r, states, writers)
                 for w in writers:
                     w.flush()
+            checkpoint.save(ckpt, r + 1, states, select, time.perf_counter() - t0, print_)
+            if stop_after is not None and r + 1 >= stop_after and r + 1 < rounds:
+                if bar is not None:
+                    bar.close()
+                return dict(variant=variant, seeds=n_runs, episodes=episodes_done, stopped_after=r + 1)
             if stop:
                 if bar is not None:
                     bar.close()
@@ -228,7 +312,8 @@ def main_train(args, cfg: Config) -> int:
         return 2
     print(f"xsys_jax train: variant {args.variant}, {n_runs} seeds x {cfg.learn.episodes} episodes "
           f"of {cfg.system.episode_ms / 1000:g} s, predictor {cfg.learn.predictor}, JAX on {jax.default_backend()}")
-    res = train(cfg, out, args.variant, seeds=n_runs, command=command, time_limit_s=args.time_limit)
+    res = train(cfg, out, args.variant, seeds=n_runs, command=command, time_limit_s=args.time_limit,
+                resume=args.resume)
     try:
         fig = report(out, args.variant)
     except ImportError as e:  # a machine without matplotlib: the MCAP logs are there to plot later
@@ -256,23 +341,25 @@ def main_train(args, cfg: Config) -> int:
 def main_evaluate(args, cfg_cli: Config) -> int:
     from xsys_jax.system import trace
 
-    try:
-        policy, cfg = load_policy(args.policy)
-    except PolicyError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    cfg = apply_overrides(cfg, args.overrides)
+    policy, trained = load_policy(args.policy)
+    cfg = apply_overrides(trained, args.overrides)
+    check_policy(args.policy, trained, cfg)
     learner, pred_params = make_learner(cfg)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     eparams = P.EpisodeParams(P.system_params(cfg.system), policy, pred_params)
     q = trajectories(cfg, jax.random.key(cfg.seed + 12345), args.episodes)
-    with logs.RunWriter(out / "evaluate.mcap", config=to_dict(cfg), metadata={"policy": str(args.policy)}) as log:
-        for k in range(args.episodes):
-            kin = kinematics.along_trajectory(q[k], backend=learner.backend, with_jacobian=cfg.learn.use_jacobian)
-            summary, slots = trace.run_traced(learner.pipe, eparams, jax.random.key(k), q[k], kin)
-            trace.log_episode(log, f"episode{k}", learner.pipe, summary, slots, np.asarray(q[k]), kin)
-            print(f"  episode {k}: {float(summary.packet_rate_hz):.1f} packets/s, mean error "
-                  f"{float(summary.mean_error):.4f}, CVaR of e(t) {float(summary.cvar):.4f}")
-    print(f"wrote {out / 'evaluate.mcap'}")
+    path = Path(args.out) / "evaluate.mcap"
+    tmp = path.with_name(path.name + ".partial")
+    try:
+        with logs.RunWriter(tmp, config=to_dict(cfg), metadata={"policy": str(args.policy)}) as log:
+            for k in range(args.episodes):
+                kin = kinematics.along_trajectory(q[k], backend=learner.backend, with_jacobian=cfg.learn.use_jacobian)
+                summary, slots = trace.run_traced(learner.pipe, eparams, jax.random.key(k), q[k], kin)
+                trace.log_episode(log, f"episode{k}", learner.pipe, summary, slots, np.asarray(q[k]), kin)
+                print(f"  episode {k}: {float(summary.packet_rate_hz):.1f} packets/s, mean error "
+                      f"{float(summary.mean_error):.4f}, CVaR of e(t) {float(summary.cvar):.4f}")
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    tmp.replace(path)
+    print(f"wrote {path}")
     return 0

@@ -65,7 +65,7 @@ def run_family(name: str, cfg: Config, traj_q, out: Path, keys=None) -> Path:
                         family=name, scheduler=fam.scheduler, predictor=fam.predictor, param=fam.param,
                         value=np.atleast_1d(v).tolist(), horizon=int(z), episode=e,
                         packet_rate_hz=float(pts.packet_rate_hz[e, i, j]), mean_error=float(pts.mean_error[e, i, j]),
-                        cvar=float(pts.error_cvar[e, i, j]), cost_return_cvar=float(pts.statistic[e, i, j]),
+                        error_cvar=float(pts.error_cvar[e, i, j]), cost_cvar=float(pts.statistic[e, i, j]),
                         per_joint_rate_hz=pts.joint_rate_hz[e, i, j].tolist()))
             log.flush()
         log.write("/timing", dict(seconds=seconds, slots=int(pts.statistic.size * traj_q.shape[1])))
@@ -88,10 +88,10 @@ def aggregate(out: Path) -> list[dict]:
                 m = at_v & (t["horizon"] == z)
                 cand = dict(family=str(t["family"][m][0]), value=v[0] if len(v) == 1 else list(v), horizon=int(z),
                             episodes=int(m.sum()), param=str(t["param"][m][0]))
-                for key in ("packet_rate_hz", "mean_error", "cvar", "cost_return_cvar"):
+                for key in ("packet_rate_hz", "mean_error", "error_cvar", "cost_cvar"):
                     cand[key], cand[key + "_sd"] = float(t[key][m].mean()), float(t[key][m].std())
                 cand["per_joint_rate_hz"] = np.mean(np.stack(t["per_joint_rate_hz"][m].tolist()), axis=0).round(1).tolist()
-                if best is None or cand["cost_return_cvar"] < best["cost_return_cvar"]:
+                if best is None or cand["cost_cvar"] < best["cost_cvar"]:
                     best = cand
             rows.append(best)
     return rows
@@ -108,8 +108,8 @@ def learned_points(folder: Path) -> list[dict]:
         if not rows:
             continue
         pt = dict(name=d.name, seeds=len(rows), budget=float(rows[0]["constraint_budget"]))
-        for key, src in (("packet_rate_hz", "packet_rate_hz"), ("mean_error", "mean_error"), ("cvar", "error_cvar"),
-                         ("cost_return_cvar", "constraint_statistic")):
+        for key, src in (("packet_rate_hz", "packet_rate_hz"), ("mean_error", "mean_error"), ("error_cvar", "error_cvar"),
+                         ("cost_cvar", "constraint_statistic")):
             v = np.asarray([r[src] for r in rows], float)
             pt[key], pt[key + "_sd"] = float(v.mean()), float(v.std())
         points.append(pt)
@@ -135,12 +135,12 @@ def figure(rows: list[dict], path: Path, learned: list[dict] = ()) -> None:
         color, marker = styles[fam]
         x = [r["packet_rate_hz"] for r in pts]
         scatter = fam == "per_joint_deadband"  # a search over delta vectors, not one curve
-        for ax, key in zip(axes, ("mean_error", "cvar", "cost_return_cvar")):
+        for ax, key in zip(axes, ("mean_error", "error_cvar", "cost_cvar")):
             ax.errorbar(x, [r.get(key, np.nan) for r in pts], yerr=None if scatter else [r.get(key + "_sd", 0.0) for r in pts],
                         color=color, marker=marker, ms=6 if marker != "*" else 14, lw=0 if scatter else 1.3, capsize=2,
                         alpha=0.5 if scatter else 1.0, label=fam.replace("_", " "))
     for k, pt in enumerate(learned):
-        for ax, key in zip(axes, ("mean_error", "cvar", "cost_return_cvar")):
+        for ax, key in zip(axes, ("mean_error", "error_cvar", "cost_cvar")):
             ax.errorbar([pt["packet_rate_hz"]], [pt[key]], xerr=[pt["packet_rate_hz_sd"]], yerr=[pt[key + "_sd"]],
                         color=f"C{(k + 5) % 10}", marker="X", ms=11, mec="k", ls="none", capsize=3,
                         label=f"{pt['name']} ({pt['seeds']} seeds)")
@@ -166,8 +166,8 @@ def table(rows: list[dict], path: Path, header_note: str) -> None:
             val = f"{r['param']} = " + (f"{r['value']:g}" if np.ndim(r["value"]) == 0 else
                                         "(" + ", ".join(f"{x:.3g}" for x in r["value"]) + ")")
             lines.append(f"| {fam} | {val} | {r['horizon']} | {r['packet_rate_hz']:.1f} | "
-                         f"{r['mean_error']:.5f} +- {r['mean_error_sd']:.5f} | {r['cvar']:.5f} +- {r['cvar_sd']:.5f} | "
-                         f"{r.get('cost_return_cvar', float('nan')):.3f} | {r['per_joint_rate_hz']} |")
+                         f"{r['mean_error']:.5f} +- {r['mean_error_sd']:.5f} | {r['error_cvar']:.5f} +- {r['error_cvar_sd']:.5f} | "
+                         f"{r['cost_cvar']:.3f} | {r['per_joint_rate_hz']} |")
     write_text_atomic(path, "\n".join(lines) + "\n")
 
 
@@ -225,7 +225,7 @@ def _main(argv=None) -> int:
         learned = learned_points(Path(args.learned))
         note += (f" Trained schedulers ({args.learned}): " + "; ".join(
             f"{p['name']} {p['packet_rate_hz']:.1f} packets/s, mean error {p['mean_error']:.4f}, CVaR of Q_c "
-            f"{p['cost_return_cvar']:.2f} ({p['seeds']} seeds)" for p in learned) + ".") if learned else ""
+            f"{p['cost_cvar']:.2f} ({p['seeds']} seeds)" for p in learned) + ".") if learned else ""
     table(rows, out / "baselines.md", note)
     figure(rows, out / "baselines.png", learned)
     print(f"wrote {out / 'baselines.md'}\nwrote {out / 'baselines.png'}")

@@ -97,7 +97,7 @@ def _main(argv=None) -> int:
         return 2
     for name, m in res["evals"].items():
         print(f"  {name:>20s}: {m['packet_rate_hz']:8.1f} packets/s, mean error {m['mean_error']:.4f}, "
-              f"CVaR {m['cvar']:.4f}, P(Q_c <= budget) = {res['p_within'][name] * 100:.1f} %")
+              f"CVaR of e(t) {m['error_cvar']:.4f}, P(Q_c <= budget) = {res['p_within'][name] * 100:.1f} %")
     for p in res["figures"].values():
         print(f"wrote {p}")
     return 0

@@ -42,9 +42,9 @@ def run_point(lcfg, seeds: int, updates: int) -> list[dict]:
     for seed in range(seeds):
         st = probe.initial_state(learner, jax.random.key(seed))
         st, m = fn(learner, hyper, st, jax.random.key(seed + 1000), updates)
-        reward, cvar = probe.measure(learner, st.policy, jax.random.key(seed + 2000))
+        reward, cost_cvar = probe.measure(learner, st.policy, jax.random.key(seed + 2000))
         step, kl = np.asarray(m.reward_step) > 0.5, np.asarray(m.approx_kl)
-        rows.append(dict(seed=seed, reward=reward, cvar=cvar, reward_share=float(step.mean()),
+        rows.append(dict(seed=seed, reward=reward, cost_cvar=cost_cvar, reward_share=float(step.mean()),
                          kl_reward=float(kl[step].mean()) if step.any() else float("nan"),
                          kl_cost=float(kl[~step].mean()) if (~step).any() else float("nan")))
     return rows
@@ -92,7 +92,7 @@ def _main(argv=None) -> int:
         rows = run_point(lcfg, args.seeds, args.updates)
         name = " ".join(overrides) or "probe"
         for r in rows:
-            lines.append(f"| {name} | {r['seed']} | {r['reward']:.3f} | {r['cvar']:.3f} | {r['reward_share']:.2f} | "
+            lines.append(f"| {name} | {r['seed']} | {r['reward']:.3f} | {r['cost_cvar']:.3f} | {r['reward_share']:.2f} | "
                          f"{r['kl_reward']:.2g} / {r['kl_cost']:.2g} |")
         print(f"{name}: {len(rows)} seeds in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     text = "\n".join(lines) + "\n"

@@ -155,16 +155,16 @@ def summarise(out: Path) -> list[dict]:
         table.append(dict(loop=loop, point=point, seeds=len(rs), hyper=rs[0]["hyper"],
                           packet_rate_hz=float(np.mean([r["packet_rate_hz"] for r in rs])),
                           mean_error=float(np.mean([r["mean_error"] for r in rs])),
-                          cvar=float(np.mean([r["constraint_statistic"] for r in rs])),
+                          cost_cvar=float(np.mean([r["constraint_statistic"] for r in rs])),
                           budget=float(rs[0]["constraint_budget"]),
                           held=int(sum(bool(r["constraint_ok"]) for r in rs)),
                           device=rs[0].get("device", ""),
                           **{k: _finite_mean([r[k] for r in rs]) for k in ("reward_share", "kl_reward", "kl_cost")},
                           seed_packet_rate_hz=[float(r["packet_rate_hz"]) for r in rs],
-                          seed_cvar=[float(r["constraint_statistic"]) for r in rs]))
+                          seed_cost_cvar=[float(r["constraint_statistic"]) for r in rs]))
         if all("last_packet_rate_hz" in r for r in rs):  # learn.select_episodes: the last iterates beside them
             table[-1].update(last_packet_rate_hz=float(np.mean([r["last_packet_rate_hz"] for r in rs])),
-                             last_cvar=float(np.mean([r["last_constraint_statistic"] for r in rs])),
+                             last_cost_cvar=float(np.mean([r["last_constraint_statistic"] for r in rs])),
                              last_held=int(sum(bool(r["last_constraint_ok"]) for r in rs)),
                              selected=int(sum(int(r["selected_episode"]) >= 0 for r in rs)))
     return table
@@ -176,7 +176,7 @@ def write_outputs(rows: list[dict], out: Path, note: str) -> None:
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['loop']} | {r['point']} | {r['seeds']} | {r['packet_rate_hz']:.1f} | {r['mean_error']:.4f} | "
-                     f"{r['cvar']:.3f} ({r['budget']:.3f}) | {r['held']}/{r['seeds']} | {r['reward_share']:.2f} | "
+                     f"{r['cost_cvar']:.3f} ({r['budget']:.3f}) | {r['held']}/{r['seeds']} | {r['reward_share']:.2f} | "
                      f"{r['kl_reward']:.2g} / {r['kl_cost']:.2g} |")
     lines += ["", "* over the second half of the updates, mean over seeds: the share of C-PPO's reward steps (the "
               "updates whose constraint statistic was within the learner's target; the rest are cost steps), and "
@@ -188,7 +188,7 @@ def write_outputs(rows: list[dict], out: Path, note: str) -> None:
                   "| loop | grid point | seeds with a snapshot | last iterate: packet rate (1/s) | CVaR of Q_c | held |",
                   "|---|---|---|---|---|---|"]
         lines += [f"| {r['loop']} | {r['point']} | {r['selected']}/{r['seeds']} | {r['last_packet_rate_hz']:.1f} | "
-                  f"{r['last_cvar']:.3f} | {r['last_held']}/{r['seeds']} |" for r in chosen]
+                  f"{r['last_cost_cvar']:.3f} | {r['last_held']}/{r['seeds']} |" for r in chosen]
     write_text_atomic(out / "sweep.md", "\n".join(lines) + "\n")
     try:
         from xsys_jax.plotting import _pyplot
@@ -201,8 +201,8 @@ def write_outputs(rows: list[dict], out: Path, note: str) -> None:
         ax.axvline(b, color="k", ls="--", lw=1, label=f"budget {b:.2f}")
     for r in rows:  # each seed faint, the mean over seeds bold and named
         label = r["point"] if r["loop"] == "default" else f"{r['loop']} {r['point']}"
-        sc = ax.scatter(r["seed_cvar"], r["seed_packet_rate_hz"], s=14, alpha=0.35)
-        ax.scatter([r["cvar"]], [r["packet_rate_hz"]], s=70, marker="D", color=sc.get_facecolor()[0],
+        sc = ax.scatter(r["seed_cost_cvar"], r["seed_packet_rate_hz"], s=14, alpha=0.35)
+        ax.scatter([r["cost_cvar"]], [r["packet_rate_hz"]], s=70, marker="D", color=sc.get_facecolor()[0],
                    edgecolor="k", label=f"{label} ({r['held']}/{r['seeds']} held)")
     ax.set(xlabel="CVaR$_{0.95}$ of the cost returns (final policy)", ylabel="packet rate (packets/s)", yscale="log",
            xscale="log", title="C-PPO across the grid (dots: seeds; diamonds: mean over seeds)")

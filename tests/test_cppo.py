@@ -216,7 +216,7 @@ def test_crpo_switch_steers_under_the_margin_below_the_budget():
     which step was taken: ``within_budget`` is not ``reward_step``."""
     lcfg, learner, seg, st = _probe(gamma_c=1.0, entropy_coef=0.01)
     _, m = _STEP(learner, cppo.hyper_of(lcfg), st, seg)
-    gamma_c = 2.0 * float(m.cvar) * (1.0 - lcfg.gamma)
+    gamma_c = 2.0 * float(m.cost_cvar) * (1.0 - lcfg.gamma)
     for margin, cost_step in ((0.0, False), (0.9, True)):
         hyper = cppo.hyper_of(lcfg)._replace(gamma_c=jnp.asarray(gamma_c, jnp.float32),
                                              constraint_margin=jnp.asarray(margin, jnp.float32))
@@ -246,8 +246,8 @@ def test_constraint_statistic_pools_the_last_updates_cost_returns():
                 np.testing.assert_allclose(row, refs[0], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(st.pool), np.stack([refs[3], refs[1], refs[2]]), rtol=1e-5, atol=1e-6)
     pooled = jnp.asarray(np.concatenate([refs[3], refs[1], refs[2]]))
-    assert math.isclose(float(m.cvar), float(rl.cvar_objective(m.v, pooled, lcfg.cvar_tail)), rel_tol=1e-5)
-    assert float(m.cvar) >= float(rl.cvar_sorted(pooled, lcfg.cvar_tail)) - 1e-5
+    assert math.isclose(float(m.cost_cvar), float(rl.cvar_objective(m.v, pooled, lcfg.cvar_tail)), rel_tol=1e-5)
+    assert float(m.cost_cvar) >= float(rl.cvar_sorted(pooled, lcfg.cvar_tail)) - 1e-5
 
 
 def test_target_kl_stops_the_policy_after_the_first_minibatch_that_passes_it():
@@ -367,7 +367,7 @@ def test_training_is_deterministic_and_logged(tiny, tmp_path):
     rc = logs.read_run(tmp_path / "c/cppo/seed1.mcap")
     tc = rc.table("/train")
     assert len(tc["episode"]) == 5 and rc.messages["/summary"][-1]["episodes"] == e_n
-    for k in ("packet_rate_hz", "mean_error", "cvar", "v", "loss_policy", "reward_step"):
+    for k in ("packet_rate_hz", "mean_error", "cost_cvar", "v", "loss_policy", "reward_step"):
         np.testing.assert_array_equal(tc[k], ta[k][:5])
     assert (tmp_path / "c/cppo/seed1_policy.npz").exists()
 

@@ -35,9 +35,9 @@ def test_baseline_family_logs_and_aggregates(tmp_path):
     assert len(rows) == len(fam.values)
     for r in rows:  # the reported horizon is the one with the lowest mean CVaR of Q_c for that k
         m = value == r["value"]
-        per_z = {z: ev["cost_return_cvar"][m & (ev["horizon"] == z)].mean() for z in fam.horizons}
+        per_z = {z: ev["cost_cvar"][m & (ev["horizon"] == z)].mean() for z in fam.horizons}
         assert r["horizon"] == min(per_z, key=per_z.get)
-        assert r["cost_return_cvar"] == pytest.approx(per_z[r["horizon"]])
+        assert r["cost_cvar"] == pytest.approx(per_z[r["horizon"]])
     bl.table(rows, tmp_path / "t.md", "note")
     text = (tmp_path / "t.md").read_text()
     assert text.count("| periodic_linear |") == len(fam.values)
@@ -60,4 +60,4 @@ def test_learned_points_average_the_evaluated_seeds(tmp_path):
     p = pts[0]
     assert p["seeds"] == 2 and p["budget"] == 2.0
     assert p["packet_rate_hz"] == pytest.approx(12.0) and p["packet_rate_hz_sd"] == pytest.approx(2.0)
-    assert p["cost_return_cvar"] == pytest.approx(2.0) and p["mean_error"] == pytest.approx(0.015)
+    assert p["cost_cvar"] == pytest.approx(2.0) and p["mean_error"] == pytest.approx(0.015)

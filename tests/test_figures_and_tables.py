@@ -31,7 +31,7 @@ def _fake_training_run(path, seed, n=5, budget=2.0, summary=True, last=False):
         for k in range(n):
             statistic = 3.0 - 0.2 * k
             w.write("/train/episodes", dict(episode=(k + 1) * 4, packet_rate_hz=100.0 - 10 * k + seed,
-                                            mean_error=0.01 + 0.001 * seed, error_cvar=0.05, cvar=statistic + 1.0,
+                                            mean_error=0.01 + 0.001 * seed, error_cvar=0.05, cost_cvar=statistic + 1.0,
                                             statistic=statistic, budget=budget, within_budget=False,
                                             mean_horizon=[10.0] * 5, wall_s=1.0 + k))
             for j in range(2):  # two updates per round, the first within the budget in even rounds

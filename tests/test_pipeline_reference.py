@@ -75,7 +75,7 @@ def test_jax_pipeline_matches_numpy_reference(case, arm):
     assert int(summary.packets) == ref["packets"]
     assert float(summary.packet_rate_hz) == pytest.approx(ref["packet_rate_hz"])
     assert float(summary.mean_error) == pytest.approx(ref["mean_error"], rel=1e-4)
-    assert float(summary.cvar) == pytest.approx(ref["cvar"], rel=1e-4)
+    assert float(summary.error_cvar) == pytest.approx(ref["error_cvar"], rel=1e-4)
     assert int(summary.clipped_delays) == ref["clipped_delays"]
     assert int(summary.overwrites) == 0
 

@@ -498,7 +498,7 @@ def test_constant_trajectory_zero_error():
         out = R.reference_episode(cfg, constant_q(T), zeta, u, predictor, "every_slot", horizon=5)
         np.testing.assert_array_equal(out["theta"], np.tile(Q0[:I], (T, 1)))
         assert np.max(np.abs(out["e"])) <= 1e-12
-        assert out["mean_error"] <= 1e-12 and out["cvar"] <= 1e-12
+        assert out["mean_error"] <= 1e-12 and out["error_cvar"] <= 1e-12
 
 
 def test_quaternion_sign_in_error():
@@ -548,7 +548,7 @@ def test_rendering_latency_and_hold():
     np.testing.assert_allclose(out["real_pos"], rp, atol=1e-15)
     np.testing.assert_allclose(out["real_quat"], R.rotmat_to_quat(rr), atol=1e-15)
     # CVaR: mean of the worst ceil(0.05 * 700) = 35 values
-    assert out["cvar"] == pytest.approx(np.sort(out["e"])[-35:].mean(), rel=1e-12)
+    assert out["error_cvar"] == pytest.approx(np.sort(out["e"])[-35:].mean(), rel=1e-12)
     assert out["mean_error"] == pytest.approx(out["e"].mean(), rel=1e-12)
 
 
@@ -620,12 +620,12 @@ def test_episode_shapes_and_determinism():
         np.testing.assert_array_equal(a[key], b[key])
         assert np.all(np.isfinite(a[key])), key
     assert a["send"].dtype.kind == "i" and a["lost"].dtype == bool and a["delay"].dtype.kind == "i"
-    for key in ("packets", "packet_rate_hz", "mean_error", "cvar", "mean_reward", "clipped_delays"):
+    for key in ("packets", "packet_rate_hz", "mean_error", "error_cvar", "mean_reward", "clipped_delays"):
         assert a[key] == b[key] and np.isfinite(a[key]), key
     assert a["packets"] == a["send"].sum()
     assert a["packet_rate_hz"] == pytest.approx(a["packets"] / 0.3)
     assert a["mean_reward"] == pytest.approx(1 - a["send"].mean())
-    assert a["cvar"] >= a["mean_error"] > 0
+    assert a["error_cvar"] >= a["mean_error"] > 0
     # T shorter than the config's episode is fine
     c = R.reference_episode(cfg, q[:120], zeta[:120], u[:120], "hold", "every_slot")
     assert c["e"].shape == (120,)

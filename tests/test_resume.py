@@ -2,6 +2,7 @@
 value stops it in the round it appears, naming what, where and which run."""
 
 import dataclasses
+import json
 import os
 import random
 import signal
@@ -72,34 +73,48 @@ def test_a_non_finite_value_stops_training_in_its_round_naming_it(tmp_path):
     assert not (tmp_path / "nan/cppo/checkpoint.npz").exists()  # none was good
 
 
+def _rounds_done(ckpt: Path) -> int:
+    if not ckpt.exists():
+        return 0
+    with np.load(ckpt) as data:
+        return json.loads(str(data["meta"]))["rounds_done"]
+
+
 def _cli(out: Path, resume: bool) -> list[str]:
-    return [sys.executable, "-m", "xsys_jax", "train", "--out", str(out), *TINY, *(["--resume"] if resume else [])]
+    return [sys.executable, "-m", "xsys_jax", "train", "--out", str(out), *TINY, "learn.episodes=12",
+            *(["--resume"] if resume else [])]
 
 
 @pytest.mark.slow
 def test_sigkill_at_random_points_then_resume_is_bit_identical(tmp_path):
-    """The CLI run killed with SIGKILL at random moments (each after a new checkpoint), resumed each time
-    until it finishes, against one run never killed."""
+    """The CLI run (6 rounds) killed with SIGKILL four times at random moments (during start-up and
+    compilation, or just after a new checkpoint: in the next round, its validation or its logs), resumed
+    each time, then let finish; against one run never killed."""
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     subprocess.run(_cli(tmp_path / "whole", False), check=True, env=env, capture_output=True)
     rng = random.Random(0)
     ckpt = tmp_path / "killed/cppo/checkpoint.npz"
-    kills, resume = 0, False
-    for _ in range(12):
+    kills, resume, rounds_at_kill = 0, False, []
+    while True:
         proc = subprocess.Popen(_cli(tmp_path / "killed", resume), env=env, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
-        seen = ckpt.stat().st_mtime_ns if ckpt.exists() else 0
-        while proc.poll() is None and (not ckpt.exists() or ckpt.stat().st_mtime_ns == seen):
-            time.sleep(0.05)
-        if proc.poll() is None:
-            time.sleep(rng.uniform(0.0, 1.5))  # somewhere in the next round, its validation or its logs
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGKILL)
-            proc.wait()
-            kills += 1
-            resume = True
-            continue
-        assert proc.returncode == 0
+        if kills < 4:
+            seen = ckpt.stat().st_mtime_ns if ckpt.exists() else 0
+            if rng.random() < 0.25:
+                time.sleep(rng.uniform(1.0, 10.0))  # start-up, compilation or the log's replay
+            else:
+                while proc.poll() is None and (not ckpt.exists() or ckpt.stat().st_mtime_ns == seen):
+                    time.sleep(0.02)
+                time.sleep(rng.uniform(0.0, 0.6))
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGKILL)
+                proc.wait()
+                kills += 1
+                rounds_at_kill.append(_rounds_done(ckpt))
+                resume = True
+                continue
+        assert proc.wait() == 0
         break
-    assert kills >= 2, kills
+    assert kills == 4, kills
+    print("rounds done at each kill:", rounds_at_kill)
     _same_run(tmp_path / "whole/cppo", tmp_path / "killed/cppo", 2)

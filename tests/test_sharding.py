@@ -29,7 +29,7 @@ for name, devices in (("one", 1), ("all", 0)):
     cfg = load_config(None, TINY + ["learn.seeds=4", "learn.episodes=2", "learn.eval_episodes=0", f"learn.devices={devices}"])
     res = train.train(cfg, sys.argv[1] + "/" + name, "cppo", progress=False)
     runs = logs.read_runs(sys.argv[1] + "/" + name + "/cppo", "seed*.mcap")
-    out[name] = {k: {f: r.table("/train")[f].tolist() for f in ("packet_rate_hz", "mean_error", "cvar", "loss_policy")}
+    out[name] = {k: {f: r.table("/train")[f].tolist() for f in ("packet_rate_hz", "mean_error", "cost_cvar", "loss_policy")}
                  for k, r in sorted(runs.items())}
     out[name + "_mesh"] = next(iter(runs.values())).metadata["run"]["devices"]
 print("RESULT " + json.dumps(out))

@@ -201,7 +201,7 @@ def cmd_demo(args, cfg) -> int:
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     for r in eval_rows:
         print(f"  {r['name']:>28s}: {r['packet_rate_hz']:8.1f} packets/s, mean error {r['mean_error']:.5f}, "
-              f"CVaR {r['cvar']:.5f}")
+              f"CVaR of e(t) {r['error_cvar']:.5f}")
     print(f"wrote {log}\nwrote {fig}\nwrote {episodes_log}\nwrote {episodes_fig}\nwrote {out / 'summary.json'}")
     return 0
 

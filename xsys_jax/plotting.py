@@ -86,7 +86,7 @@ def episodes_figure(traces: Mapping[str, Mapping[str, np.ndarray]], summaries: M
 
     Args:
       traces: name -> arrays read back from the log (slot, e, real_pos, disp_pos, send).
-      summaries: name -> the /eval message (packet_rate_hz, mean_error, cvar).
+      summaries: name -> the /eval message (packet_rate_hz, mean_error, error_cvar).
       window_s: the time window of the trajectory panels (s).
     """
     plt = _pyplot()
@@ -101,7 +101,7 @@ def episodes_figure(traces: Mapping[str, Mapping[str, np.ndarray]], summaries: M
             ax.plot(t[sel], tr["real_pos"][sel, k], color=f"C{k}", lw=1.6, label=f"real {axis}")
             ax.plot(t[sel], tr["disp_pos"][sel, k], color=f"C{k}", lw=1.0, ls="--", label=f"displayed {axis}")
         ax.set(title=f"{name}\n{sm['packet_rate_hz']:.1f} packets/s, mean e {sm['mean_error']:.4f}, "
-                     f"CVaR {sm['cvar']:.4f}", xlabel="time (s)", ylabel="end-effector position (m)")
+                     f"CVaR of e(t) {sm['error_cvar']:.4f}", xlabel="time (s)", ylabel="end-effector position (m)")
         ax.legend(fontsize=7, ncol=3)
         ax.grid(alpha=0.3)
         ax = axes[1, col]
@@ -118,7 +118,7 @@ def episodes_figure(traces: Mapping[str, Mapping[str, np.ndarray]], summaries: M
         ax.grid(alpha=0.3)
         ax = axes[2, col]
         ax.plot(t, tr["e"], lw=0.5, color="C0")
-        ax.axhline(sm["cvar"], color="C3", ls="--", lw=1, label="CVaR$_{0.95}$")
+        ax.axhline(sm["error_cvar"], color="C3", ls="--", lw=1, label="CVaR$_{0.95}$")
         ax.axhline(sm["mean_error"], color="k", ls=":", lw=1, label="mean")
         ax.set(xlabel="time (s)", ylabel="e(t)", title="modelling error over the episode", yscale="log")
         ax.legend(fontsize=8)
@@ -145,7 +145,7 @@ def training_curves(groups: Mapping[str, Mapping[str, "object"]], path: str | Pa
 
     Args:
       groups: name -> {run name -> :class:`xsys_jax.logs.Run`} (one run per seed), each with
-        ``/train/episodes`` messages (``episode``, ``packet_rate_hz``, ``mean_error``, ``cvar``,
+        ``/train/episodes`` messages (``episode``, ``packet_rate_hz``, ``mean_error``, ``statistic``,
         ``budget``).
     """
     plt = _pyplot()

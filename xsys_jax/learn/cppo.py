@@ -139,14 +139,14 @@ class Batch(NamedTuple):
 
 
 class UpdateMetrics(NamedTuple):
-    """Per update (scalars): cvar (of the cost returns, at the new v); mean_cost_return; v; lam;
+    """Per update (scalars): cost_cvar (the CVaR of the cost returns, at the new v); mean_cost_return; v; lam;
     statistic (the constrained statistic the learner acted on: the CVaR or the mean of Q_c);
     within_budget (1: the statistic is within the budget ``Gamma_c / (1 - gamma)``); reward_step (the
     reward objective's weight in the step: CRPO 1 or 0, by the statistic against ``(1 - margin)`` x the
     budget; PPO-Lagrangian ``1 / (1 + lam)``; PPO 1); loss_policy, loss_reward_critic, loss_cost_critic,
     entropy, approx_kl, clip_frac (means over minibatches)."""
 
-    cvar: jax.Array
+    cost_cvar: jax.Array
     mean_cost_return: jax.Array
     v: jax.Array
     lam: jax.Array
@@ -445,7 +445,7 @@ def update(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment) -> t
     if prog.algorithm == "lagrangian":
         lam = rl.lagrange_update(state.lam, statistic, target, hyper.lagrange_lr)
     state = state._replace(v=v, lam=lam, updates=state.updates + 1, pool=pool)
-    return state, UpdateMetrics(cvar=cvar, mean_cost_return=jnp.mean(q_c), v=v, lam=lam, statistic=statistic,
+    return state, UpdateMetrics(cost_cvar=cvar, mean_cost_return=jnp.mean(q_c), v=v, lam=lam, statistic=statistic,
                                 within_budget=(statistic <= budget).astype(jnp.float32), reward_step=reward_step,
                                 **ms)
 

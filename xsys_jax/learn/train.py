@@ -47,7 +47,7 @@ def _round_program(learner: Learner):
 def _train_message(r: int, j: int, learner: Learner, e_n: int, m, u, s: int, budget: float) -> dict:
     return dict(episode=(r + (j + 1) / learner.num_segments) * e_n, update=r * learner.num_segments + j + 1,
                 packet_rate_hz=float(m.segment_packet_rate_hz[s, j]), mean_error=float(m.segment_mean_error[s, j]),
-                cvar=float(u.cvar[j]), budget=budget, statistic=float(u.statistic[j]),
+                cost_cvar=float(u.cost_cvar[j]), budget=budget, statistic=float(u.statistic[j]),
                 within_budget=bool(u.within_budget[j] > 0.5), reward_step=float(u.reward_step[j]),
                 v=float(u.v[j]), lam=float(u.lam[j]), mean_cost_return=float(u.mean_cost_return[j]),
                 loss_policy=float(u.loss_policy[j]), loss_reward_critic=float(u.loss_reward_critic[j]),
@@ -202,7 +202,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                 w.write("/train/episodes", dict(
                     episode=(r + 1) * e_n, packet_rate_hz=float(np.mean(m.packet_rate_hz[s])),
                     mean_error=float(np.mean(m.mean_error[s])), error_cvar=float(np.mean(m.error_cvar[s])),
-                    cvar=float(np.mean(u.cvar)), statistic=statistic, budget=float(budgets[s]),
+                    cost_cvar=float(np.mean(u.cost_cvar)), statistic=statistic, budget=float(budgets[s]),
                     within_budget=bool(statistic <= budgets[s]), mean_horizon=m.mean_horizon[s].tolist(),
                     wall_s=time.perf_counter() - t0, device=device))
                 w.flush()
@@ -213,7 +213,8 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                 raise NonFiniteError(f"train {variant}: stopped in round {r + 1}: {bad}; {kept} up to here are kept")
             if bar is not None:
                 bar.update(e_n, pkt_s=float(np.mean(m.packet_rate_hz)), err=float(np.mean(m.mean_error)),
-                           stat=float(np.mean(m.update.statistic)), budget=float(budgets[0]))
+                           **{"cost_cvar" if lcfg.constraint == "cvar" else "cost_mean": float(np.mean(m.update.statistic))},
+                           budget=float(budgets[0]))
             episodes_done = (r + 1) * e_n
             stop = time_limit_s is not None and r + 1 < rounds and time.perf_counter() - t0 > time_limit_s
             if select is not None:
@@ -356,7 +357,7 @@ def main_evaluate(args, cfg_cli: Config) -> int:
                 summary, slots = trace.run_traced(learner.pipe, eparams, jax.random.key(k), q[k], kin)
                 trace.log_episode(log, f"episode{k}", learner.pipe, summary, slots, np.asarray(q[k]), kin)
                 print(f"  episode {k}: {float(summary.packet_rate_hz):.1f} packets/s, mean error "
-                      f"{float(summary.mean_error):.4f}, CVaR of e(t) {float(summary.cvar):.4f}")
+                      f"{float(summary.mean_error):.4f}, CVaR of e(t) {float(summary.error_cvar):.4f}")
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

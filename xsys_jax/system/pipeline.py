@@ -208,13 +208,13 @@ class SlotOutput(NamedTuple):
 
 class Summary(NamedTuple):
     """One episode's results. Attributes: packets (total), packets_per_joint ``[I]``, packet_rate_hz,
-    mean_error, cvar (CVaR_0.95 of e(t) over slots), mean_reward, clipped_delays, overwrites (0)."""
+    mean_error, error_cvar (CVaR_0.95 of e(t) over slots), mean_reward, clipped_delays, overwrites (0)."""
 
     packets: jax.Array
     packets_per_joint: jax.Array
     packet_rate_hz: jax.Array
     mean_error: jax.Array
-    cvar: jax.Array
+    error_cvar: jax.Array
     mean_reward: jax.Array
     clipped_delays: jax.Array
     overwrites: jax.Array
@@ -389,7 +389,7 @@ def summarise(pipe: Pipeline, carry: Carry, errors: jax.Array, rewards: jax.Arra
         packets_per_joint=carry.packets,
         packet_rate_hz=packets.astype(jnp.float32) / seconds,
         mean_error=jnp.mean(errors),
-        cvar=kpi.cvar(errors, 0.95),
+        error_cvar=kpi.cvar(errors, 0.95),
         mean_reward=jnp.mean(rewards),
         clipped_delays=carry.clipped,
         overwrites=carry.overwrites,

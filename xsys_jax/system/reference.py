@@ -497,7 +497,7 @@ def _simulate(cfg, q, zeta, u, predictor, scheduler, horizon, period, threshold,
         "packets": packets,
         "packet_rate_hz": packets / (T * cfg.slot_ms / 1000.0),
         "mean_error": float(out_e.mean()),
-        "cvar": float(worst.mean()),
+        "error_cvar": float(worst.mean()),
         "mean_reward": float(out_r.mean()),
         "clipped_delays": int(clipped),
         "capacity": C,
@@ -533,7 +533,7 @@ def reference_episode(
     after step 3), ``disp_pos``, ``disp_quat`` (after step 6), ``real_pos``, ``real_quat``, ``e``, ``r``,
     ``received`` (packets received per joint up to and including the slot), ``newest_stamp`` (``s1``
     after step 1, -1 for none), ``delay`` (slots, 0 if not sent or lost), ``lost``, ``refresh``.
-    Scalars: ``packets``, ``packet_rate_hz``, ``mean_error``, ``cvar``, ``mean_reward``,
+    Scalars: ``packets``, ``packet_rate_hz``, ``mean_error``, ``error_cvar``, ``mean_reward``,
     ``clipped_delays``, ``capacity``.
     """
     return _simulate(cfg, q, zeta, u, predictor, scheduler, horizon, period, threshold, capacity)

@@ -34,7 +34,7 @@ def log_episode(log: logs.RunWriter, name: str, pipe: P.Pipeline, summary: P.Sum
     seconds = pipe.num_slots * pipe.slot_s
     log.write("/eval", dict(
         name=name, scheduler=pipe.scheduler.name, predictor=pipe.predictor.name,
-        packet_rate_hz=float(summary.packet_rate_hz), mean_error=float(summary.mean_error), cvar=float(summary.cvar),
+        packet_rate_hz=float(summary.packet_rate_hz), mean_error=float(summary.mean_error), error_cvar=float(summary.error_cvar),
         per_joint_rate_hz=(np.asarray(summary.packets_per_joint) / seconds).tolist(),
         mean_horizon=np.asarray(trace.horizon).mean(axis=0).tolist(),
         clipped_delays=int(summary.clipped_delays),

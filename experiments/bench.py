@@ -4,10 +4,15 @@
     python experiments/bench.py --only kinematics --batches 1 1024 65536
     python experiments/bench.py --only pipeline --slots 50000 --batches 1 64 4096 --unrolls 1 8
     python experiments/bench.py --only predictor --slots 2500 --predict-every 1 10 50
+    python experiments/bench.py --only floor --batches 64
 
 Pipeline: simulated slots per second (batch x episode slots / median seconds) of whole jitted, vmapped
 episodes, for the baseline framework and for linear prediction with predictive deadband, against the
 plain NumPy reference loop (xsys_jax.system.reference) run in the same process.
+
+Floor: per slot, the FLOPs and bytes of one pipeline step as XLA counts them, and the time a
+paper-scale run's rollouts would take at the device's peak rates, beside the count of slot steps that
+must run in sequence.
 
 Kinematics: configurations per second of FK (pose) and FK + Jacobian for the MJX and brax backends at
 several batch sizes, each the median of ``--repeats`` timed calls after a compiling warm-up, with
@@ -202,10 +207,72 @@ def main(argv=None) -> int:
     return errors.run(_main, argv)
 
 
+PEAKS = {  # dense float32 (non-tensor-core) FLOP/s and HBM bytes/s, from the vendors' data sheets (SXM parts)
+    "H100": dict(flops=67e12, bytes=3.35e12),
+    "H200": dict(flops=67e12, bytes=4.8e12),
+}
+PAPER_SLOTS = 10 * 800 * 50_000  # slot steps of the training rollouts of a paper-scale run (10 seeds x 800 x 50 s)
+PAPER_SEQUENTIAL = 800 // 80 * 50_000  # of them in sequence: 10 rounds of 50,000 slots (80 episodes side by side)
+
+
+def _cost(compiled) -> tuple[float, float]:
+    ca = compiled.cost_analysis()
+    ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+    return float(ca.get("flops", float("nan"))), float(ca.get("bytes accessed", float("nan")))
+
+
+def bench_floor(batch: int, checkpoint=None) -> list[dict]:
+    """Per slot, the FLOPs and the bytes accessed of one pipeline step as XLA's cost analysis counts them
+    (one compiled, vmapped step over ``batch`` episodes, divided by ``batch``), for the baseline framework
+    and the predictive deadband with the linear and the attention predictor (a predicting slot and a
+    slot between predictions); from them the floor of a paper-scale run's rollouts on each device of
+    :data:`PEAKS`, against the floor set by the slots that must run one after another."""
+    from xsys_jax.system import pipeline as P, scheduling as S
+    from xsys_jax.config import SystemConfig
+    from xsys_jax.predictor.load import load_predictor
+    from xsys_jax.trajectories import synthetic
+
+    predictor, pparams = load_predictor(checkpoint)
+    cfg = SystemConfig(episode_ms=4000.0, predict_every=10)
+    traj = synthetic.generate_batch(jax.random.key(0), batch, 4000)
+    kin = K.along_trajectory(traj.q, with_jacobian=False)
+    rows = []
+    setups = [("baseline framework (hold, every slot)", "hold", "every_slot", S.fixed_params(1), (), (None,)),
+              ("linear + predictive deadband", "linear", "deadband_linear", S.deadband_params(0.005, 10), (), (None,)),
+              ("attention + predictive deadband", predictor, "deadband_linear", S.deadband_params(0.005, 10), pparams,
+               (True, False))]
+    for label, pred, sched, sp, pp, modes in setups:
+        pipe = P.Pipeline.build(cfg, pred, sched, num_slots=4000)
+        ep = P.EpisodeParams(P.system_params(cfg), sp, pp)
+        carry = jax.vmap(lambda q: P.init_carry(pipe, ep, q[0]))(traj.q)
+        x = jax.tree_util.tree_map(lambda a: a[:, 2500], jax.vmap(lambda q, pos, quat: P.slot_inputs(
+            pipe, q, K.ArmKinematics(pos, quat, None)))(traj.q, kin.pos, kin.quat))
+        keys = jax.random.split(jax.random.key(1), batch)
+        for mode in modes:
+            fn = jax.jit(jax.vmap(lambda k, q, c, xi, m=mode: P.step(pipe, ep, k, q[0], c, xi, m)[0]))
+            compiled = fn.lower(keys, traj.q, carry, x).compile()
+            flops, nbytes = _cost(compiled)
+            loops = "while" in compiled.as_text()
+            row = dict(op="floor", setup=label, predict_now={None: "every slot", True: "yes", False: "no"}[mode],
+                       batch=batch, flops_per_slot=flops / batch, bytes_per_slot=nbytes / batch,
+                       has_inner_loops=loops)
+            for dev, peak in PEAKS.items():
+                row[f"{dev}_floor_s"] = PAPER_SLOTS * max(flops / batch / peak["flops"], nbytes / batch / peak["bytes"])
+            rows.append(row)
+            print(f"floor {label:34s} predict {row['predict_now']:10s}: {flops / batch:10.4g} FLOP/slot, "
+                  f"{nbytes / batch:10.4g} B/slot{' (inner loops counted once)' if loops else ''}; paper-scale "
+                  f"rollouts at peak: H100 {row['H100_floor_s']:.3g} s, H200 {row['H200_floor_s']:.3g} s", flush=True)
+    print(f"floor: {PAPER_SEQUENTIAL} slot steps of a paper-scale run's rollouts run one after another: "
+          f"{PAPER_SEQUENTIAL * 5e-6:.3g} s at 5 us per step, {PAPER_SEQUENTIAL * 50e-6:.3g} s at 50 us", flush=True)
+    rows.append(dict(op="sequential floor", sequential_slot_steps=PAPER_SEQUENTIAL,
+                     seconds_at_5us=PAPER_SEQUENTIAL * 5e-6, seconds_at_50us=PAPER_SEQUENTIAL * 50e-6))
+    return rows
+
+
 def _main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="results/bench", help="output folder (default results/bench)")
-    parser.add_argument("--only", choices=["kinematics", "pipeline", "predictor", "all"], default="all")
+    parser.add_argument("--only", choices=["kinematics", "pipeline", "predictor", "floor", "all"], default="all")
     parser.add_argument("--predict-every", type=int, nargs="+", default=[1, 10, 50])
     parser.add_argument("--slots", type=int, default=None,
                         help="episode length (default: 50000 for pipeline; 5000 GPU / 2500 CPU for predictor)")
@@ -250,6 +317,8 @@ def _main(argv=None) -> int:
         slots = args.slots or (5000 if on_gpu else 2500)
         repeats = args.repeats or 2
         save("pipeline-predictor", bench_predictor_pipeline(batches, repeats, slots, args.predict_every), repeats)
+    if args.only in ("floor", "all"):
+        save("floor", bench_floor((args.batches or [64])[0]), 0)
     return 0
 
 

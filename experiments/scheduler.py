@@ -20,6 +20,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -152,6 +153,25 @@ def read_front(path: Path) -> dict[str, front.Points]:
     return points
 
 
+FRONT_KEYS = (("system", None), ("trajectory", None), ("seed", None), ("learn", "seeds"), ("learn", "eval_episodes"),
+              ("learn", "gamma"), ("learn", "cvar_level"), ("learn", "constraint"))
+
+
+def check_front(path: Path, cfg) -> None:
+    """Refuse (:class:`~xsys_jax.errors.UsageError`) a front.mcap made on other evaluation episodes or with
+    another statistic than ``cfg``'s."""
+    from xsys_jax.errors import UsageError
+
+    made = logs.read_run(path).config
+    now = to_dict(cfg)
+    for sec, key in FRONT_KEYS:
+        a, b = (made.get(sec), now[sec]) if key is None else (made.get(sec, {}).get(key), now[sec][key])
+        if a != b:
+            name = sec if key is None else f"{sec}.{key}"
+            raise UsageError(f"--front {path}: made with another {name} than this run's, so on other episodes or "
+                             "another statistic; leave --front out to sweep the families")
+
+
 def compare(rows: list[dict], points: dict[str, front.Points]) -> list[dict]:
     """Per seed: the output (sampled and greedy) beside random and the front at its own CVaR of Q_c."""
     seeds = []
@@ -250,6 +270,10 @@ def _main(argv=None) -> int:
                         help="evaluate the output policies in DIR/<variant>/ instead of training")
     parser.add_argument("--families", nargs="+", default=["random", "periodic_linear", *front.FRONT],
                         choices=list(front.FAMILIES))
+    parser.add_argument("--front", default=None, metavar="FILE",
+                        help="reuse the front.mcap of a run on the same evaluation episodes (same system, "
+                             "trajectories, seed, learn.seeds, learn.eval_episodes and statistic) instead of "
+                             "sweeping the families again")
     args = parser.parse_args(argv)
     if "random" not in args.families or not set(front.FRONT) & set(args.families):
         print("error: --families needs random and at least one of " + ", ".join(front.FRONT), file=sys.stderr)
@@ -262,6 +286,8 @@ def _main(argv=None) -> int:
     except (ConfigError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if args.front is not None:
+        check_front(Path(args.front), cfg)
     out = Path(args.out)
     command = "python experiments/scheduler.py " + " ".join(argv if argv is not None else sys.argv[1:])
     seeds = cfg.learn.seeds
@@ -279,7 +305,10 @@ def _main(argv=None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     out.mkdir(parents=True, exist_ok=True)
-    run_front(cfg, runs, out, args.families)
+    if args.front is None:
+        run_front(cfg, runs, out, args.families)
+    elif Path(args.front).resolve() != (out / "front.mcap").resolve():
+        shutil.copyfile(args.front, out / "front.mcap")
     points = read_front(out / "front.mcap")
     budget = float(runs.budgets[0])
     seeds_out = compare(rows, points)

@@ -142,4 +142,12 @@ def test_scheduler_compares_each_seed_with_random_and_the_front_at_its_own_cvar(
     assert f"| sampled | output - front | {4 - np.sqrt(50):.2f} | {6 - np.sqrt(150):.2f} |" in text
     assert sched.main(["--families", "predictive_deadband", "--out", str(tmp_path / "a")]) == 2
     assert sched.main(["--policies", str(tmp_path / "none"), "--out", str(tmp_path / "b")]) == 2
-    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    from xsys_jax import logs
+    from xsys_jax.config import to_dict
+
+    made = sched.load_config(str(sched.HELD), sched.SCALES["cpu"] + ["seed=3"])
+    with logs.RunWriter(tmp_path / "front.mcap", config=to_dict(made)):
+        pass
+    sched.check_front(tmp_path / "front.mcap", made)  # the same episodes: accepted
+    assert sched.main(["--front", str(tmp_path / "front.mcap"), "--out", str(tmp_path / "c")]) == 2  # seed 0
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists() and not (tmp_path / "c").exists()

@@ -202,5 +202,5 @@ def test_progress_says_compiling_and_measures_rate_from_the_first_step(monkeypat
     bar.update(1)  # at 101 s: one episode per second from here
     lines = stream.getvalue().splitlines()
     assert lines[0].startswith("train: compiling and running the first step")
-    assert "<--:--" in lines[1]  # no rate yet after the first step
+    assert "<--:--, -- ep/s]" in lines[1]  # no rate yet after the first step
     assert "[01:41<00:08, 1 ep/s]" in lines[2]  # 8 episodes left at 1 ep/s (not 101 s / 2 episodes)

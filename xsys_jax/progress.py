@@ -73,11 +73,12 @@ class Progress:
         if self._first is not None and now > self._first[0] and self.done > self._first[1]:
             rate = (self.done - self._first[1]) / (now - self._first[0])
         eta = (self.total - self.done) / rate if rate > 0 else (0.0 if frac >= 1.0 else float("inf"))
+        rate_text = f"{rate:.3g}" if rate == rate else "--"
         filled = int(round(frac * self.width))
         bar = "#" * filled + "-" * (self.width - filled)
         extra = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in self.metrics.items())
         return (f"{self.desc} {frac * 100:5.1f}% |{bar}| {self.done:g}/{self.total:g} {self.unit} "
-                f"[{format_duration(elapsed)}<{format_duration(eta)}, {rate:.3g} {self.unit}/s] {extra}").rstrip()
+                f"[{format_duration(elapsed)}<{format_duration(eta)}, {rate_text} {self.unit}/s] {extra}").rstrip()
 
     def update(self, n: float = 1, **metrics) -> None:
         self._waiting.clear()

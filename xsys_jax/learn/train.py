@@ -138,6 +138,9 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
         raise ValueError(f"train: {n_runs} runs need as many run names and seeds (got {len(names)}, {len(seeds_of)})")
     eparams = P.EpisodeParams(P.system_params(cfg.system), (), pred_params)
 
+    if progress:
+        print(f"train {variant}: preparing {n_runs} runs (the state's input bounds, the initial policies; "
+              "compiling) ...", file=sys.stderr, flush=True)
     key_bounds = jax.random.split(jax.random.key(cfg.seed))[0]
     bounds = fit_bounds(learner.program, cfg.system, learner.backend, trajectories(cfg, key_bounds, min(8, e_n)))
     seed_keys = run_keys(cfg, seeds_of)

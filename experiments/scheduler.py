@@ -37,7 +37,7 @@ from xsys_jax.config import ConfigError, load_config, to_dict  # noqa: E402
 from xsys_jax.fileio import write_text_atomic  # noqa: E402
 from xsys_jax.learn import cppo  # noqa: E402
 from xsys_jax.learn.cppo import Stream, hyper_of, make_learner  # noqa: E402
-from xsys_jax.learn.policy import PolicyError, load_policy  # noqa: E402
+from xsys_jax.learn.policy import PolicyError, check_policy, load_policy  # noqa: E402
 from xsys_jax.learn.selection import Runs, episode_keys  # noqa: E402
 from xsys_jax.learn.train import run_keys, train  # noqa: E402
 from xsys_jax.learn.variants import variant_config  # noqa: E402
@@ -220,7 +220,7 @@ def report(seeds: list[dict], points: dict[str, front.Points], budget: float, ou
     if n_joints:
         lines += ["", "Per joint (1/s; mean over seeds): the output's packets against the front family's at the output's "
                   "own CVaR of Q_c, and their difference:", "",
-                  "| output | | " + " | ".join(f"joint {i}" for i in range(n_joints)) + " |", "|---|---|" + "---|" * n_joints]
+                  "| output | | " + " | ".join(f"joint {i + 1}" for i in range(n_joints)) + " |", "|---|---|" + "---|" * n_joints]
         for mode in ("sampled", "greedy"):
             own = np.array([s[mode]["joint_rate_hz"] for s in seeds], float)
             ref = np.array([s[mode]["front_joint_rate_hz"] or [np.nan] * n_joints for s in seeds], float)

@@ -119,7 +119,7 @@ def test_a_family_statistic_is_the_pooled_cvar_of_the_pipelines_cost_returns(sho
     assert np.all(stat <= pts.statistic[0].min(axis=1) + 1e-9) and set(z) <= set(pts.horizons)
 
 
-def test_scheduler_compares_each_seed_with_random_and_the_front_at_its_own_cvar(tmp_path):
+def test_scheduler_compares_each_seed_with_random_and_the_front_at_its_own_cvar(tmp_path, capsys):
     from conftest import load_experiment
 
     sched = load_experiment("scheduler")
@@ -150,4 +150,13 @@ def test_scheduler_compares_each_seed_with_random_and_the_front_at_its_own_cvar(
         pass
     sched.check_front(tmp_path / "front.mcap", made)  # the same episodes: accepted
     assert sched.main(["--front", str(tmp_path / "front.mcap"), "--out", str(tmp_path / "c")]) == 2  # seed 0
-    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
+    # saved outputs of another learner are refused before anything runs
+    import jax as _jax
+    from xsys_jax.learn import policy as pol
+
+    other = made.replace(seed=0, learn=dict(hidden=16))
+    template = _jax.tree_util.tree_map(lambda a: np.zeros(a.shape, a.dtype), pol._template(other))
+    pol.save_policy(tmp_path / "pol/cppo/seed0_policy.npz", template, other)
+    assert sched.main(["--policies", str(tmp_path / "pol"), "--out", str(tmp_path / "d")]) == 2
+    assert "learn.hidden = 16 (given 64)" in capsys.readouterr().err
+    assert not any((tmp_path / n).exists() for n in "abcd")

@@ -455,7 +455,8 @@ class TrajectoryConfig(_Validated):
 
     Attributes:
       source: "synthetic" (the embedded default), "human" (the shipped ADL recordings) or "file".
-      path: a CSV, NPY or MCAP file when ``source = "file"``.
+      path: a CSV, NPY or MCAP file when ``source = "file"``; one shorter than the episodes asked for is
+        tiled back and forth, with a warning.
       units: "rad" or "deg", the angle unit of a user file.
       topic: the JointState topic of an MCAP file ("": ``/joint_states``, or else every
         ``/episode_<k>/joint_states`` of a file written by ``generate --episodes N``, in order, or else

@@ -190,6 +190,11 @@ def compare(rows: list[dict], points: dict[str, front.Points]) -> list[dict]:
     return seeds
 
 
+def _ratio(a: float, b: float) -> float:
+    """``a / b``, NaN where ``b`` is 0 (an output that never sends): left out of the means."""
+    return a / b if b > 0 else float("nan")
+
+
 def report(seeds: list[dict], points: dict[str, front.Points], budget: float, out: Path, note: str) -> None:
     lines = [note, "",
              "| output | seeds held | packet rate (1/s) | CVaR of Q_c | random at the same CVaR (1/s) | front at the same "
@@ -198,8 +203,8 @@ def report(seeds: list[dict], points: dict[str, front.Points], budget: float, ou
         rs = [s[mode] for s in seeds]
         rate, cv = mean_ci([r["packet_rate_hz"] for r in rs]), mean_ci([r["cvar_qc"] for r in rs])
         rnd, fr = mean_ci([r["random_rate_at_same_cvar_hz"] for r in rs]), mean_ci([r["front_rate_at_same_cvar_hz"] for r in rs])
-        ratio_r = mean_ci([r["random_rate_at_same_cvar_hz"] / r["packet_rate_hz"] for r in rs])
-        ratio_f = mean_ci([r["packet_rate_hz"] / r["front_rate_at_same_cvar_hz"] for r in rs])
+        ratio_r = mean_ci([_ratio(r["random_rate_at_same_cvar_hz"], r["packet_rate_hz"]) for r in rs])
+        ratio_f = mean_ci([_ratio(r["packet_rate_hz"], r["front_rate_at_same_cvar_hz"]) for r in rs])
         f = lambda m: f"{m[0]:.2f} +- {m[1]:.2f}"  # noqa: E731
         lines.append(f"| {mode} | {sum(r['held'] for r in rs)}/{len(rs)} | {f(rate)} | {f(cv)} | {f(rnd)} | {f(fr)} | "
                      f"{f(ratio_r)} | {f(ratio_f)} |")

@@ -230,7 +230,8 @@ def report(seeds: list[dict], points: dict[str, front.Points], budget: float, ou
             own = np.array([s[mode]["joint_rate_hz"] for s in seeds], float)
             ref = np.array([s[mode]["front_joint_rate_hz"] or [np.nan] * n_joints for s in seeds], float)
             for label, v in (("output", own), ("front", ref), ("output - front", own - ref)):
-                lines.append(f"| {mode} | {label} | " + " | ".join(f"{x:.2f}" for x in np.nanmean(v, axis=0)) + " |")
+                means = [np.nanmean(c) if np.isfinite(c).any() else np.nan for c in v.T]
+                lines.append(f"| {mode} | {label} | " + " | ".join(f"{x:.2f}" for x in means) + " |")
     write_text_atomic(out / "scheduler.md", "\n".join(lines) + "\n")
 
 

@@ -55,6 +55,10 @@ def test_a_run_stopped_after_each_round_and_resumed_ends_as_an_uninterrupted_one
     rest = train.train(cfg, tmp_path / "parts", "cppo", progress=False, resume=True)
     assert [r["constraint_statistic"] for r in rest["eval"]] == [r["constraint_statistic"] for r in whole["eval"]]
     _same_run(tmp_path / "whole/cppo", tmp_path / "parts/cppo", cfg.learn.seeds)
+    # one name per quantity: no bare "cvar" anywhere in a run's log (error_cvar, cost_cvar, statistic)
+    run = logs.read_run(tmp_path / "whole/cppo/seed0.mcap")
+    keys = {k for msgs in run.messages.values() for m in msgs for k in m}
+    assert "cvar" not in keys and {"error_cvar", "cost_cvar", "constraint_statistic"} <= keys
     # another config cannot resume from this checkpoint
     other = cfg.replace(learn=dataclasses.replace(cfg.learn, lr_actor=1e-3))
     with pytest.raises(checkpoint.CheckpointMismatch, match="learn.lr_actor: 0.0003 in the checkpoint, 0.001 now"):

@@ -204,3 +204,39 @@ def test_progress_says_compiling_and_measures_rate_from_the_first_step(monkeypat
     assert lines[0].startswith("train: compiling and running the first step")
     assert "<--:--, -- ep/s]" in lines[1]  # no rate yet after the first step
     assert "[01:41<00:08, 1 ep/s]" in lines[2]  # 8 episodes left at 1 ep/s (not 101 s / 2 episodes)
+
+
+def test_the_demo_says_whether_the_constraint_held():
+    from xsys_jax.__main__ import constraint_line
+
+    ev = [dict(constraint_ok=True, constraint_statistic=1.114, constraint_budget=2.0),
+          dict(constraint_ok=False, constraint_statistic=2.806, constraint_budget=2.0)]
+    assert constraint_line(ev).startswith("constraint held in 1/2 seeds (CVaR of Q_c 1.11, 2.81 against the budget 2.00")
+
+
+def test_runs_of_make_demo_and_the_cli_go_where_git_does_not_look():
+    from pathlib import Path
+
+    from xsys_jax.__main__ import _parser
+
+    root = Path(__file__).resolve().parents[1]
+    assert "runs/" in (root / ".gitignore").read_text().split()
+    make = (root / "Makefile").read_text()
+    assert "demo --out $(RUNS)/demo" in make and "SWEEP_OUT ?= $(RUNS)/sweep" in make and "RUNS ?= runs" in make
+    for cmd in ("demo", "train", "evaluate"):
+        argv = [cmd] + (["--policy", "p.npz"] if cmd == "evaluate" else [])
+        assert _parser().parse_args(argv).out.startswith("runs/")
+
+
+def test_no_warp_notice_on_the_console(tmp_path):
+    import subprocess
+    import sys
+
+    code = "from xsys_jax.system import kinematics; kinematics.quiet_import_mjx(); import brax.kinematics"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "warp" not in (done.stdout + done.stderr).lower()
+    loud = subprocess.run([sys.executable, "-c", "import brax.kinematics"], capture_output=True, text=True, check=True)
+    try:
+        import warp  # noqa: F401
+    except ImportError:  # without Warp installed, brax alone prints the notice: the test above can fail
+        assert "warp" in (loud.stdout + loud.stderr).lower()

@@ -210,6 +210,14 @@ DEMO_TRAINING = ["system.episode_ms=5000", "learn.segment_ms=500", "learn.parall
                  "learn.seeds=2", "learn.predictor=linear", "learn.eval_episodes=1", "learn.cvar_steps=100"]
 
 
+def constraint_line(ev: list[dict]) -> str:
+    """Whether each run's evaluated output held the constraint, as the demo prints it."""
+    held = sum(bool(r["constraint_ok"]) for r in ev)
+    stats = ", ".join(f"{r['constraint_statistic']:.2f}" for r in ev)
+    return (f"constraint held in {held}/{len(ev)} seeds (CVaR of Q_c {stats} against the budget "
+            f"{ev[0]['constraint_budget']:.2f}; a demonstration of the loop: this scale is too small to learn the task)")
+
+
 def _demo_training(cfg, out: Path) -> dict:
     """C-PPO at a CPU size (2 seeds x 16 episodes of 5 s, the linear predictor): MCAP per seed and the
     training-curve figure, drawn from the MCAP files."""
@@ -222,13 +230,10 @@ def _demo_training(cfg, out: Path) -> dict:
     res = train.train(small, out / "train", "cppo", command="python -m xsys_jax demo")
     fig = train.report(out / "train", "cppo")
     ev = [r for r in res["eval"] if r]
-    held = sum(r["constraint_ok"] for r in ev)
-    stats = ", ".join(f"{r['constraint_statistic']:.2f}" for r in ev)
     print(f"  C-PPO (CPU-sized: {small.learn.seeds} seeds x {small.learn.episodes} episodes of "
           f"{small.system.episode_ms / 1000:g} s): {np.mean([r['packet_rate_hz'] for r in ev]):.1f} packets/s, "
           f"mean error {np.mean([r['mean_error'] for r in ev]):.4f} after {res['train_wall_s']:.0f} s of training; "
-          f"constraint held in {held}/{len(ev)} seeds (CVaR of Q_c {stats} against the budget "
-          f"{ev[0]['constraint_budget']:.2f}; this scale is too small to learn it: a demonstration of the loop)")
+          + constraint_line(ev))
     print(f"wrote {out / 'train' / 'cppo'}/seed*.mcap\nwrote {fig}")
     return dict(train_wall_s=res["train_wall_s"], eval=res["eval"], figure=str(fig))
 

@@ -10,7 +10,9 @@ the held preset), or with ``--policies DIR`` loads the output policies a previou
 ``learn.eval_episodes`` fresh episodes; the random sender, periodic sampling and the front's triggers
 (``--families``, any of :mod:`xsys_jax.front`'s) run on those same episodes, with the same network noise. Per seed the summary gives the policy's packet rate and
 CVaR of Q_c, the state-blind random sender's rate at that CVaR and the front's (the best hand-made
-trigger's), in all and per joint. Writes ``OUT/front.mcap`` (every family point per seed), ``OUT/summary.json``,
+trigger's), in all and per joint (for the variants that constrain the mean of Q_c, ``wcvar`` and ``wdk``,
+the statistic and the front are the mean's: ``summary.json`` says which in ``statistic``, and its
+per-seed ``cvar_qc`` then holds the mean). Writes ``OUT/front.mcap`` (every family point per seed), ``OUT/summary.json``,
 ``OUT/scheduler.md`` and ``OUT/scheduler.png``; the table and the figure are made from the MCAP files.
 """
 
@@ -195,10 +197,13 @@ def _ratio(a: float, b: float) -> float:
     return a / b if b > 0 else float("nan")
 
 
-def report(seeds: list[dict], points: dict[str, front.Points], budget: float, out: Path, note: str) -> None:
+def report(seeds: list[dict], points: dict[str, front.Points], budget: float, out: Path, note: str,
+           statistic: str = "CVaR of Q_c") -> None:
+    """``scheduler.md``; ``statistic`` names the constrained statistic (the mean of Q_c for WCVaR and WDK)."""
+    short = "mean" if statistic.startswith("mean") else "CVaR"
     lines = [note, "",
-             "| output | seeds held | packet rate (1/s) | CVaR of Q_c | random at the same CVaR (1/s) | front at the same "
-             "CVaR (1/s) | random / policy | policy / front |", "|---|---|---|---|---|---|---|---|"]
+             f"| output | seeds held | packet rate (1/s) | {statistic} | random at the same {short} (1/s) | front at the "
+             f"same {short} (1/s) | random / policy | policy / front |", "|---|---|---|---|---|---|---|---|"]
     for mode in ("sampled", "greedy"):
         rs = [s[mode] for s in seeds]
         rate, cv = mean_ci([r["packet_rate_hz"] for r in rs]), mean_ci([r["cvar_qc"] for r in rs])
@@ -208,13 +213,14 @@ def report(seeds: list[dict], points: dict[str, front.Points], budget: float, ou
         f = lambda m: f"{m[0]:.2f} +- {m[1]:.2f}"  # noqa: E731
         lines.append(f"| {mode} | {sum(r['held'] for r in rs)}/{len(rs)} | {f(rate)} | {f(cv)} | {f(rnd)} | {f(fr)} | "
                      f"{f(ratio_r)} | {f(ratio_f)} |")
-    lines += ["", "At the budget (CVaR of Q_c = %.2f), the rate each family needs (mean over seeds' episode sets):" % budget,
+    lines += ["", f"At the budget ({statistic} = {budget:.2f}), the rate each family needs (mean over seeds' episode sets):",
               "", "| family | packet rate at the budget (1/s) |", "|---|---|"]
     for name, pts in points.items():
         v = [front.rate_at(*front.curve(pts, s)[:2], budget) for s in range(pts.statistic.shape[0])]
         lines.append(f"| {name} | {mean_ci(v)[0]:.2f} +- {mean_ci(v)[1]:.2f} |")
-    lines += ["", "Per seed (sampled output): packet rate, CVaR of Q_c, random and front at that CVaR (1/s), the front's family:",
-              "", "| seed | rate | CVaR of Q_c | held | random | front | family | greedy rate | greedy CVaR |",
+    lines += ["", f"Per seed (sampled output): packet rate, {statistic}, random and front at that {short} (1/s), the "
+              "front's family:", "", f"| seed | rate | {statistic} | held | random | front | family | greedy rate | "
+              f"greedy {short} |",
               "|---|---|---|---|---|---|---|---|---|"]
     for s in seeds:
         g = s["greedy"]
@@ -224,7 +230,7 @@ def report(seeds: list[dict], points: dict[str, front.Points], budget: float, ou
     n_joints = len(seeds[0]["joint_rate_hz"])
     if n_joints:
         lines += ["", "Per joint (1/s; mean over seeds): the output's packets against the front family's at the output's "
-                  "own CVaR of Q_c, and their difference:", "",
+                  f"own {statistic}, and their difference:", "",
                   "| output | | " + " | ".join(f"joint {i + 1}" for i in range(n_joints)) + " |", "|---|---|" + "---|" * n_joints]
         for mode in ("sampled", "greedy"):
             own = np.array([s[mode]["joint_rate_hz"] for s in seeds], float)
@@ -321,13 +327,15 @@ def _main(argv=None) -> int:
     device = jax.devices()[0].device_kind
     summary = dict(device=device, platform=jax.default_backend(), command=command, date=time.strftime("%Y-%m-%d"),
                    variant=args.variant, budget=budget, train_wall_s=train_s, trajectory_source=cfg.trajectory.source,
-                   eval_episodes=cfg.learn.eval_episodes, episode_s=cfg.system.episode_ms / 1000, seeds=seeds_out)
+                   eval_episodes=cfg.learn.eval_episodes, episode_s=cfg.system.episode_ms / 1000,
+                   statistic="cvar" if cfg.learn.constraint == "cvar" else "mean", seeds=seeds_out)
     write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     note = (f"{args.variant} on `{args.config}` ({args.scale} scale; trajectories {cfg.trajectory.source}): {seeds} seeds, "
             f"each output evaluated on {cfg.learn.eval_episodes} fresh episodes of {cfg.system.episode_ms / 1000:g} s, "
             f"the non-learning families on the same episodes; mean +- 95 % CI over seeds. Made by `{command}`, "
             f"JAX on {jax.default_backend()} ({device}), {summary['date']}.")
-    report(seeds_out, points, budget, out, note)
+    statistic = "CVaR of Q_c" if cfg.learn.constraint == "cvar" else "mean of Q_c"
+    report(seeds_out, points, budget, out, note, statistic)
     figure(seeds_out, points, budget, out / "scheduler.png")
     for line in (out / "scheduler.md").read_text().splitlines()[2:6]:
         print(line)

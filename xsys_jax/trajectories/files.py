@@ -612,60 +612,67 @@ def load_mcap(path, topic: str = "/joint_states", units: str = "rad") -> Traject
     return _to_trajectory(tab, units, "mcap")
 
 
+def _records_until_cut(path):
+    """The records of an MCAP file in order (chunks opened), ending where a file cut short stops parsing."""
+    from mcap.stream_reader import StreamReader
+
+    with open(path, "rb") as f:
+        records = iter(StreamReader(f, skip_magic=False).records)
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                return
+            except Exception:  # noqa: BLE001 - the cut: the record it falls in cannot be parsed
+                return
+            yield record
+
+
+def _summary(path):
+    """The MCAP summary section, or None where there is none to read (e.g. a file cut short)."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            return make_reader(f).get_summary()
+    except Exception:  # noqa: BLE001 - the mcap library raises many types for a missing footer
+        return None
+
+
 def joint_state_topics(path) -> list[str]:
     """The topics of an MCAP file that carry ``sensor_msgs/msg/JointState``, in the order of their
-    channels (:class:`TrajectoryFileError` if it cannot be read)."""
-    from mcap.reader import make_reader
+    channels: from the summary, or for a file without one, from the channels before its end."""
+    from mcap.records import Channel, Schema
 
     _check_readable(path)
     with open(path, "rb") as f:
         if f.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
             raise TrajectoryFileError(path, "not an MCAP file (the first bytes are not the MCAP magic)")
-    try:
-        with open(path, "rb") as f:
-            summary = make_reader(f).get_summary()
-            if summary is not None:
-                return [c.topic for _, c in sorted(summary.channels.items())
-                        if summary.schemas.get(c.schema_id) is not None
-                        and summary.schemas[c.schema_id].name in _JOINT_STATE_SCHEMAS]
-    except Exception:  # noqa: BLE001 - no usable summary (e.g. a file cut short): scan the records below
-        pass
-    from mcap.records import Channel, Schema
-    from mcap.stream_reader import StreamReader
-
+    summary = _summary(path)
+    if summary is not None:
+        return [c.topic for _, c in sorted(summary.channels.items())
+                if summary.schemas.get(c.schema_id) is not None
+                and summary.schemas[c.schema_id].name in _JOINT_STATE_SCHEMAS]
     schemas, topics = {}, []
-    try:
-        with open(path, "rb") as f:
-            for record in StreamReader(f, skip_magic=False).records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record.name
-                elif isinstance(record, Channel) and schemas.get(record.schema_id) in _JOINT_STATE_SCHEMAS:
-                    topics.append(record.topic)
-    except Exception:  # noqa: BLE001 - a cut-short file: the channels seen before the cut
-        pass
+    for record in _records_until_cut(path):
+        if isinstance(record, Schema):
+            schemas[record.id] = record.name
+        elif isinstance(record, Channel) and schemas.get(record.schema_id) in _JOINT_STATE_SCHEMAS:
+            topics.append(record.topic)
     return topics
 
 
-def mcap_cut(path) -> tuple[int, int, int] | None:
-    """None if an MCAP file ends with its footer and closing magic; for a file cut short, ``(bytes it
-    has, messages readable before the cut, log time of the last of them in ns)``."""
+def mcap_cut(path) -> tuple[int, int] | None:
+    """None if an MCAP file ends with its closing magic; for a file cut short, ``(bytes it has, messages
+    readable before the cut)``."""
+    from mcap.records import Message
+
     size = os.path.getsize(path)
     with open(path, "rb") as f:
         f.seek(max(0, size - len(_MCAP_MAGIC)))
         if f.read() == _MCAP_MAGIC and size > 2 * len(_MCAP_MAGIC):
             return None
-    from mcap.records import Message
-    from mcap.stream_reader import StreamReader
-
-    count, last = 0, 0
-    try:
-        with open(path, "rb") as f:
-            for record in StreamReader(f, skip_magic=False).records:
-                if isinstance(record, Message):
-                    count, last = count + 1, record.log_time
-    except Exception:  # noqa: BLE001 - the cut: whatever record it falls in cannot be parsed
-        pass
-    return size, count, last
+    return size, sum(isinstance(r, Message) for r in _records_until_cut(path))
 
 
 def _read_joint_states(path, topic: str):

@@ -25,7 +25,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from xsys_jax.learn import cppo  # noqa: E402
-from xsys_jax.learn.policy import load_policy  # noqa: E402
+from xsys_jax.learn.policy import acting, load_policy  # noqa: E402
 from xsys_jax.learn.selection import trajectories  # noqa: E402
 from xsys_jax.system import trace, kinematics, pipeline as P, scheduling as S  # noqa: E402
 from xsys_jax import logs, plotting  # noqa: E402
@@ -41,7 +41,7 @@ def run(policy_path: Path, out: Path, seconds: float | None, overrides, seed: in
     q = trajectories(cfg, jax.random.key(seed), 1)[0]
     kin = kinematics.along_trajectory(q, backend=learner.backend, with_jacobian=cfg.learn.use_jacobian)
     base = P.Pipeline.build(cfg.system, "hold", "every_slot", backend=learner.backend)
-    episodes = [("cross_system", learner.pipe, P.EpisodeParams(P.system_params(cfg.system), policy, pred_params)),
+    episodes = [("cross_system", learner.pipe, P.EpisodeParams(P.system_params(cfg.system), acting(policy), pred_params)),
                 ("baseline_framework", base, P.EpisodeParams(P.system_params(cfg.system), S.fixed_params(1)))]
     out.mkdir(parents=True, exist_ok=True)
     path = out / "episodes.mcap"

@@ -88,12 +88,10 @@ def evaluate_outputs(cfg, variant: str, folder: Path, seeds: int) -> tuple[list[
     runs = Runs(learner, cfg, eparams, hyper, run_keys(cfg, list(range(seeds))), budgets)
     states = output_states(cfg, learner, folder, seeds)
     n = cfg.learn.eval_episodes
-    m, q_c = runs.fresh(states, Stream.EVALUATE, 0, n)
+    (m, q_c), (m_g, q_c_g) = runs.fresh_many([(states, False), (states, True)], Stream.EVALUATE, 0, n)
     rows = [runs.result(m, q_c, s) for s in range(seeds)]
-    greedy = Runs(make_learner(cfg, greedy=True)[0], cfg, eparams, hyper, runs.seed_keys, budgets)
-    m, q_c = greedy.fresh(states, Stream.EVALUATE, 0, n)
     for s in range(seeds):
-        rows[s].update({f"greedy_{k}": v for k, v in greedy.result(m, q_c, s).items() if k != "constraint_budget"})
+        rows[s].update({f"greedy_{k}": v for k, v in runs.result(m_g, q_c_g, s).items() if k != "constraint_budget"})
     return rows, runs
 
 

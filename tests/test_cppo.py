@@ -319,7 +319,7 @@ def test_recomputed_states_are_those_the_policy_acted_on(tiny):
     q = trajectories(cfg, jax.random.key(3), 2)
     bounds = pol.fit_bounds(learner.program, cfg.system, learner.backend, q)
     st = cppo.init_state(learner, jax.random.key(4), bounds)
-    ep = P.EpisodeParams(P.system_params(cfg.system), st.policy, pred)
+    ep = P.EpisodeParams(P.system_params(cfg.system), pol.acting(st.policy), pred)
     keys = jax.random.split(jax.random.key(5), 2)
     carry = jax.vmap(lambda qe: P.init_carry(learner.pipe, ep, qe[0]))(q)
     start = jnp.asarray(learner.segment, jnp.int32)
@@ -387,13 +387,16 @@ def test_stream_keys_are_distinct_and_fresh_episodes_ignore_the_training_key(tin
     hyper = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (2,)), cppo.hyper_of(cfg.learn))
     runs = Runs(learner, cfg, P.EpisodeParams(P.system_params(cfg.system), (), pred), hyper, seed_keys,
                 np.full(2, 2.0))
-    m, q_c = runs.fresh(states, Stream.VALIDATE, 0, 1)
     other_key = states._replace(key=jax.random.split(jax.random.key(9), 2))
-    m2, q_c2 = runs.fresh(other_key, Stream.VALIDATE, 0, 1)
+    # two tries per call, as the final evaluation makes them (sampled and greedy): one compiled program
+    (m, q_c), (m2, q_c2) = runs.fresh_many([(states, False), (other_key, False)], Stream.VALIDATE, 0, 1)
     np.testing.assert_array_equal(q_c, q_c2)
     np.testing.assert_array_equal(m.packet_rate_hz, m2.packet_rate_hz)
-    _, q_c3 = runs.fresh(states, Stream.VALIDATE, 1, 1)
+    (_, q_c3), (m_g, _) = runs.fresh_many([(states, False), (states, True)], Stream.VALIDATE, 1, 1)
     assert not np.array_equal(q_c, q_c3)
+    # greedy, the untrained trigger head sends where its pose-error share passes init_threshold; sampled,
+    # the sigmoid's tail sends besides: more packets
+    assert 0 < float(np.sum(m_g.packet_rate_hz)) < float(np.sum(m.packet_rate_hz))
 
 
 def test_policy_checkpoint_round_trip(tiny, tmp_path):

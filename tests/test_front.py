@@ -5,7 +5,6 @@ evaluation statistic, and the interpolation of a curve."""
 
 from __future__ import annotations
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -80,7 +79,7 @@ def test_the_untrained_trigger_head_run_greedily_is_the_task_trigger(short):
     """With the send branch's output at zero the trigger head's greedy policy sends exactly where the
     task trigger at ``init_threshold`` does (the share floor of 1e-7 aside)."""
     cfg, q = short
-    learner = cppo.make_learner(cfg, greedy=True)[0]
+    learner = cppo.make_learner(cfg)[0]
     st = cppo.init_state(learner, jax.random.key(0), pol.fit_bounds(learner.program, cfg.system, "brax", q))
     net = st.policy.net
     net["send"][-1] = dict(net["send"][-1], w=jnp.zeros_like(net["send"][-1]["w"]))
@@ -90,7 +89,8 @@ def test_the_untrained_trigger_head_run_greedily_is_the_task_trigger(short):
     z = int(rl.bin_to_horizon(jnp.asarray(pol.initial_horizon_bin(learner.program, cfg.system)), 10, cfg.system.h))
     trig = P.Pipeline.build(cfg.system, "linear", "task_trigger", backend="brax")
     tp = S.trigger_params(cfg.learn.init_threshold, z, cfg.system.omega_pos, cfg.system.omega_rot)
-    _, a = P.episode(learner.pipe, P.EpisodeParams(sysp, policy, ()), jax.random.key(2), q[0], kin, trace=True)
+    _, a = P.episode(learner.pipe, P.EpisodeParams(sysp, pol.acting(policy, True), ()), jax.random.key(2), q[0], kin,
+                     trace=True)
     _, b = P.episode(trig, P.EpisodeParams(sysp, tp, ()), jax.random.key(2), q[0], kin, trace=True)
     assert 5 < int(np.asarray(b.send).sum()) and np.array_equal(np.asarray(a.send), np.asarray(b.send))
 

@@ -37,8 +37,8 @@ import jax.numpy as jnp
 from xsys_jax import optim
 from xsys_jax.config import Config, ConfigError, LearnConfig, LearnProgram, SystemConfig
 from xsys_jax.learn import rl
-from xsys_jax.learn.policy import PolicyParams, advance, initial_horizon_bin, init_policy, policy_config, \
-    policy_scheduler, state_features
+from xsys_jax.learn.policy import PolicyParams, acting, advance, initial_horizon_bin, init_policy, \
+    policy_config, policy_scheduler, state_features
 from xsys_jax.system import kinematics, kpi, pipeline as P
 
 __all__ = [
@@ -215,9 +215,8 @@ def _predictor(name: str):
     return name, ()
 
 
-def make_learner(cfg: Config, greedy: bool = False) -> tuple[Learner, Any]:
-    """``(Learner, predictor params)`` for a config; with ``greedy`` its pipeline runs the policy greedily
-    (for evaluation: see :func:`xsys_jax.learn.policy.policy_scheduler`)."""
+def make_learner(cfg: Config) -> tuple[Learner, Any]:
+    """``(Learner, predictor params)`` for a config."""
     cfg.check_learner()
     scfg, prog = cfg.system, cfg.learn.program()
     seg = scfg.slots(prog.segment_ms)
@@ -226,7 +225,7 @@ def make_learner(cfg: Config, greedy: bool = False) -> tuple[Learner, Any]:
                           f"(system.decide_every={scfg.decide_every})")
     predictor, pred_params = _predictor(prog.predictor)
     backend = kinematics.default_backend() if cfg.kinematics_backend == "auto" else cfg.kinematics_backend
-    pipe = P.Pipeline.build(scfg, predictor=predictor, scheduler=policy_scheduler(prog, scfg, greedy),
+    pipe = P.Pipeline.build(scfg, predictor=predictor, scheduler=policy_scheduler(prog, scfg),
                            backend=backend)
     return Learner(scfg, prog, backend, pipe, policy_config(prog, scfg), seg), pred_params
 
@@ -293,12 +292,13 @@ def _block_mean(learner: Learner, x: jax.Array) -> jax.Array:
 
 
 def collect(learner: Learner, policy: PolicyParams, eparams: P.EpisodeParams, keys: jax.Array, q: jax.Array,
-            carry: P.Carry, start: jax.Array) -> tuple[P.Carry, Segment, P.SlotOutput]:
-    """Roll ``E`` episodes through one segment: ``keys [E]``, ``q [E, T, 7]``, ``carry`` batched ``[E]``.
-    Returns the new carry, the :class:`Segment` of transitions and the raw per-slot outputs ``[E, L]``."""
+            carry: P.Carry, start: jax.Array, greedy: bool | jax.Array = False) -> tuple[P.Carry, Segment, P.SlotOutput]:
+    """Roll ``E`` episodes through one segment: ``keys [E]``, ``q [E, T, 7]``, ``carry`` batched ``[E]``;
+    ``greedy`` (``[]`` bool) runs the policy greedily. Returns the new carry, the :class:`Segment` of
+    transitions and the raw per-slot outputs ``[E, L]``."""
     prog, scfg = learner.program, learner.system
     h, d = scfg.h, scfg.decide_every
-    eparams = eparams._replace(scheduler=policy)
+    eparams = eparams._replace(scheduler=acting(policy, greedy))
 
     def one(key, qe, c):
         inputs, q_next, jac_next = _segment_inputs(learner, qe, start)
@@ -454,19 +454,19 @@ def update(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment) -> t
 
 
 def _rollout(learner: Learner, hyper: Hyper, eparams: P.EpisodeParams, state: TrainState, q: jax.Array,
-             key: jax.Array, learn: bool) -> tuple[TrainState, RoundMetrics, jax.Array]:
+             key: jax.Array, learn: bool, greedy: bool | jax.Array = False) -> tuple[TrainState, RoundMetrics, jax.Array]:
     """``q [E, T, 7]`` rolled out segment by segment with the episodes' noise from ``key``, with an update
     after each segment when ``learn``. Returns the state, the metrics and the errors ``[E, T]``."""
     e_n = q.shape[0]
     keys = jax.random.split(key, e_n)
-    eparams_pi = eparams._replace(scheduler=state.policy)
+    eparams_pi = eparams._replace(scheduler=acting(state.policy, greedy))
     carry = jax.vmap(lambda qe: P.init_carry(learner.pipe, eparams_pi, qe[0]))(q)
     seg_s = learner.segment * learner.pipe.slot_s
 
     def body(c, j):
         st, episodes = c
         start = (j * learner.segment).astype(jnp.int32)
-        episodes, seg, out = collect(learner, st.policy, eparams, keys, q, episodes, start)
+        episodes, seg, out = collect(learner, st.policy, eparams, keys, q, episodes, start, greedy)
         if learn:
             st, um = update(learner, hyper, st, seg)
         else:
@@ -496,12 +496,12 @@ def run_round(learner: Learner, hyper: Hyper, eparams: P.EpisodeParams, state: T
 
 
 def eval_round(learner: Learner, hyper: Hyper, eparams: P.EpisodeParams, state: TrainState, q: jax.Array,
-               key: jax.Array) -> tuple[RoundMetrics, jax.Array]:
-    """Episodes ``q`` run by the state's policy without learning, their noise from ``key`` (never the
-    state's): the metrics and every decision's discounted cost return (the long-term cost of Fig. 9; the
+               key: jax.Array, greedy: bool | jax.Array = False) -> tuple[RoundMetrics, jax.Array]:
+    """Episodes ``q`` run by the state's policy without learning (sampled, or with ``greedy`` ``[]`` bool
+    greedily), their noise from ``key`` (never the state's): the metrics and every decision's discounted cost return (the long-term cost of Fig. 9; the
     last ``5 / (1 - gamma)`` decisions left out when the episode is long enough, their sums being cut
     short by its end)."""
-    _, m, errors = _rollout(learner, hyper, eparams, state, q, key, False)
+    _, m, errors = _rollout(learner, hyper, eparams, state, q, key, False, greedy)
     d = learner.system.decide_every
     n_dec = errors.shape[1] // d
     tail = int(5.0 / (1.0 - learner.program.gamma))

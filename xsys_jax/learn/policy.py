@@ -41,6 +41,7 @@ from xsys_jax.system.model import NOMINAL_POSE
 
 __all__ = [
     "PolicyParams",
+    "Acting",
     "SchedState",
     "PolicyError",
     "state_dim",
@@ -65,6 +66,20 @@ class PolicyParams(NamedTuple):
 
     net: Any
     bounds: rl.MinMax
+
+
+class Acting(NamedTuple):
+    """The policy scheduler's params (the pipeline's ``EpisodeParams.scheduler``). Attributes: policy
+    (:class:`PolicyParams`); greedy ``[]`` bool: send where ``p > 0.5`` and take the most likely horizon
+    bin instead of sampling. A traced flag, so that sampled and greedy runs share one compiled program."""
+
+    policy: PolicyParams
+    greedy: jax.Array
+
+
+def acting(policy: PolicyParams, greedy: bool | jax.Array = False) -> Acting:
+    """The scheduler params that run ``policy``, greedily or not."""
+    return Acting(policy, jnp.asarray(greedy, bool))
 
 
 class SchedState(NamedTuple):
@@ -166,31 +181,31 @@ def advance(st: SchedState, send: jax.Array, t: jax.Array, q: jax.Array, horizon
 
 
 @functools.lru_cache(maxsize=None)
-def policy_scheduler(prog: LearnProgram, scfg: SystemConfig, greedy: bool = False) -> scheduling.Scheduler:
-    """The policy as a :class:`~xsys_jax.system.scheduling.Scheduler` (params: :class:`PolicyParams`).
-    With ``greedy`` it sends where ``p > 0.5`` and takes the most likely horizon bin instead of sampling.
+def policy_scheduler(prog: LearnProgram, scfg: SystemConfig) -> scheduling.Scheduler:
+    """The policy as a :class:`~xsys_jax.system.scheduling.Scheduler` (params: :class:`Acting`). Sampled, it
+    draws each joint's send and horizon bin from the policy; greedy, it sends where ``p > 0.5`` and takes
+    the most likely bin (the draws are made and discarded, so the two consume the same random numbers).
     Cached, so that equal configs give the same (hashable) pipeline and the compiled program is reused."""
     pcfg = policy_config(prog, scfg)
     n_j, h = scfg.num_joints, scfg.h
     b0 = initial_horizon_bin(prog, scfg)
     z0 = 1 if b0 is None else int(rl.bin_to_horizon(jnp.asarray(b0), pcfg.num_bins, h))
 
-    def init(params: PolicyParams, q0):
+    def init(params: Acting, q0):
         none = jnp.full((n_j,), -1, jnp.int32)
         q0 = q0[:n_j].astype(jnp.float32)
         return SchedState(none, q0, jnp.full((n_j,), z0, jnp.int32), none, q0)
 
-    def act(params: PolicyParams, st: SchedState, obs: scheduling.Observation, key):
-        s = state_features(prog, scfg, params.bounds, obs.q, obs.jac, obs.t, st)
-        send_logits, horizon_logits = rl.policy_apply(params.net, pcfg, s)
-        if greedy:
-            send, b = send_logits > 0, jnp.argmax(horizon_logits, axis=-1).astype(jnp.int32)
-        else:
-            send, b = rl.sample_action(key, send_logits, horizon_logits)
+    def act(params: Acting, st: SchedState, obs: scheduling.Observation, key):
+        s = state_features(prog, scfg, params.policy.bounds, obs.q, obs.jac, obs.t, st)
+        send_logits, horizon_logits = rl.policy_apply(params.policy.net, pcfg, s)
+        send, b = rl.sample_action(key, send_logits, horizon_logits)
+        send = jnp.where(params.greedy, send_logits > 0, send)
+        b = jnp.where(params.greedy, jnp.argmax(horizon_logits, axis=-1).astype(b.dtype), b)
         z = jnp.where(send, rl.bin_to_horizon(b, pcfg.num_bins, h), st.horizon)
         return scheduling.Action(send, z), advance(st, send, obs.t, obs.q, z)
 
-    return scheduling.Scheduler("cppo_greedy" if greedy else "cppo", init, act)
+    return scheduling.Scheduler("cppo", init, act)
 
 
 def init_policy(key: jax.Array, pcfg: rl.PolicyConfig, bounds: rl.MinMax, send_prob: float,

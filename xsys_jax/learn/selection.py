@@ -50,7 +50,7 @@ def trajectory_program(cfg: Config, n: int):
 
 @functools.lru_cache(maxsize=16)
 def _eval_program(learner: Learner):
-    return jax.jit(jax.vmap(functools.partial(eval_round, learner), in_axes=(0, None, 0, 0, 0)))
+    return jax.jit(jax.vmap(functools.partial(eval_round, learner), in_axes=(0, None, 0, 0, 0, 0)))
 
 
 @dataclasses.dataclass
@@ -66,11 +66,25 @@ class Runs:
     seed_keys: jax.Array
     budgets: np.ndarray
 
-    def fresh(self, states: TrainState, stream: Stream, index: int, n: int):
+    def fresh(self, states: TrainState, stream: Stream, index: int, n: int, greedy: bool = False):
         """``n`` fresh episodes per run from ``stream`` (folded with ``index``), run by ``states``'
-        policies without learning: the metrics and every decision's cost return ``[S, ...]``, on the host."""
+        policies without learning (sampled, or ``greedy``): the metrics and every decision's cost return
+        ``[S, ...]``, on the host."""
+        return self.fresh_many([(states, greedy)], stream, index, n)[0]
+
+    def fresh_many(self, tries: list[tuple[TrainState, bool]], stream: Stream, index: int, n: int) -> list:
+        """:meth:`fresh` for several ``(states, greedy)`` on the same episodes, in one program call (the runs
+        of all of them side by side): one result per try, in order."""
+        k = len(tries)
         q, key_noise = self.episodes(stream, index, n)
-        return host(_eval_program(self.learner)(self.hyper, self.eparams, states, q, key_noise))
+        tile = lambda a: jnp.concatenate([a] * k) if k > 1 else a  # noqa: E731
+        cat = lambda *a: jnp.concatenate(a) if k > 1 else a[0]  # noqa: E731
+        states = jax.tree_util.tree_map(cat, *[st for st, _ in tries])
+        greedy = jnp.concatenate([jnp.full(self.budgets.shape, bool(g)) for _, g in tries])
+        hyper = jax.tree_util.tree_map(tile, self.hyper)
+        out = host(_eval_program(self.learner)(hyper, self.eparams, states, tile(q), tile(key_noise), greedy))
+        s_n = len(self.budgets)
+        return [jax.tree_util.tree_map(lambda a, j=j: a[j * s_n:(j + 1) * s_n], out) for j in range(k)]
 
     def episodes(self, stream: Stream, index: int, n: int) -> tuple[jax.Array, jax.Array]:
         """The episodes :meth:`fresh` runs: trajectories ``[S, n, T, 7]`` and each run's noise key ``[S]``

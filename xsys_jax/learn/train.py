@@ -8,7 +8,6 @@ and one ``/train/episodes`` per round to each run's MCAP, and draws the progress
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import sys
@@ -24,7 +23,7 @@ from xsys_jax.errors import UserError
 from xsys_jax.config import Config, apply_overrides, to_dict
 from xsys_jax.learn import checkpoint, cppo
 from xsys_jax.learn.cppo import Hyper, Learner, Stream, hyper_of, make_learner, stream_keys
-from xsys_jax.learn.policy import check_policy, fit_bounds, load_policy, save_policy
+from xsys_jax.learn.policy import acting, check_policy, fit_bounds, load_policy, save_policy
 from xsys_jax.learn.selection import Runs, Selection, host, trajectories, trajectory_program
 from xsys_jax.learn.variants import variant_config
 from xsys_jax.system import kinematics, pipeline as P
@@ -255,18 +254,19 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
             save_policy(out / f"{names[s]}_policy.npz", jax.tree_util.tree_map(lambda a: a[s], states.policy), cfg, meta)
         if progress:
             print(f"evaluating the output policies on {lcfg.eval_episodes} fresh episodes per run", file=sys.stderr)
-        results = evaluate(runs, states, writers)
-        if lcfg.eval_episodes:  # the same policies run greedily, on the same episodes
-            greedy = dataclasses.replace(runs, learner=make_learner(cfg, greedy=True)[0])
-            m, q_c = greedy.fresh(states, Stream.EVALUATE, 0, lcfg.eval_episodes)
-            for s in range(n_runs):
-                results[s].update({f"greedy_{k}": v for k, v in greedy.result(m, q_c, s).items()
-                                   if k != "constraint_budget"})
-        if select is not None and lcfg.eval_episodes:  # the last iterates on the same episodes
-            m, q_c = runs.fresh(last, Stream.EVALUATE, 0, lcfg.eval_episodes)
-            for s in range(n_runs):
-                results[s].update({f"last_{k}": v for k, v in runs.result(m, q_c, s).items() if k != "constraint_budget"})
-                results[s]["selected_episode"] = int(select.episode[s])
+        n_ev = lcfg.eval_episodes
+        # the output policies sampled and greedily, and the last iterates, on the same episodes, in one call
+        tries = [(states, False), (states, True)] + ([(last, False)] if select is not None else [])
+        done = runs.fresh_many(tries, Stream.EVALUATE, 0, n_ev) if n_ev else None
+        results = evaluate(runs, states, writers, done[0] if done else None)
+        if n_ev:
+            for prefix, (m, q_c) in zip(["greedy_", "last_"], done[1:]):
+                for s in range(n_runs):
+                    results[s].update({f"{prefix}{k}": v for k, v in runs.result(m, q_c, s).items()
+                                       if k != "constraint_budget"})
+            if select is not None:
+                for s in range(n_runs):
+                    results[s]["selected_episode"] = int(select.episode[s])
         for s, w in enumerate(writers):
             w.write("/summary", dict(train_wall_s=train_s, device=device, episodes=episodes_done, **results[s]))
     finally:
@@ -276,13 +276,14 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                 train_wall_s=train_s, eval=results, out=str(out), device=device)
 
 
-def evaluate(runs: Runs, states: cppo.TrainState, writers) -> list[dict]:
+def evaluate(runs: Runs, states: cppo.TrainState, writers, done=None) -> list[dict]:
     """``eval_episodes`` fresh episodes per run with the output (sampled) policies: ``/eval`` messages and a
-    per-run result (packet rate, mean error, CVaR of e(t), the constraint statistic against its budget)."""
+    per-run result (packet rate, mean error, CVaR of e(t), the constraint statistic against its budget).
+    ``done``: their ``(metrics, cost returns)`` if already run."""
     n_ev = runs.cfg.learn.eval_episodes
     if n_ev == 0:
         return [dict() for _ in writers]
-    m, q_c = runs.fresh(states, Stream.EVALUATE, 0, n_ev)
+    m, q_c = runs.fresh(states, Stream.EVALUATE, 0, n_ev) if done is None else done
     results = []
     for s, w in enumerate(writers):
         for k in range(n_ev):
@@ -349,7 +350,7 @@ def main_evaluate(args, cfg_cli: Config) -> int:
     cfg = apply_overrides(trained, args.overrides)
     check_policy(args.policy, trained, cfg)
     learner, pred_params = make_learner(cfg)
-    eparams = P.EpisodeParams(P.system_params(cfg.system), policy, pred_params)
+    eparams = P.EpisodeParams(P.system_params(cfg.system), acting(policy), pred_params)
     q = trajectories(cfg, jax.random.key(cfg.seed + 12345), args.episodes)
     path = Path(args.out) / "evaluate.mcap"
     tmp = path.with_name(path.name + ".partial")

@@ -372,6 +372,35 @@ def test_training_is_deterministic_and_logged(tiny, tmp_path):
     assert (tmp_path / "c/cppo/seed1_policy.npz").exists()
 
 
+def test_a_validating_round_is_a_round_and_an_evaluation_in_one_scan(tiny):
+    """(After the training test, whose round and two-try evaluation programs it reuses.) run_round_validating
+    steps the validation episodes (the starting policy, no learning) in the same slot scan as the round's:
+    its training state and metrics are run_round's, and its validation is what eval_round gives for the
+    starting policy on those episodes."""
+    from xsys_jax.learn.selection import _eval_program
+
+    cfg, learner, pred = tiny
+    s_n, e_n = cfg.learn.seeds, cfg.learn.parallel_episodes
+    q = trajectories(cfg, jax.random.key(11), s_n * (e_n + 1)).reshape(s_n, e_n + 1, -1, 7)
+    bounds = pol.fit_bounds(learner.program, cfg.system, learner.backend, q[0])
+    st = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(jax.random.split(jax.random.key(12), s_n))
+    hyper = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (s_n,)), cppo.hyper_of(cfg.learn))
+    ep = P.EpisodeParams(P.system_params(cfg.system), (), pred)
+    q_t, q_v, key_v = q[:, :e_n], q[:, e_n:], jax.random.split(jax.random.key(13), s_n)
+    st_b, m_b, (m_v, q_cv) = train._validating_round_program(learner)(hyper, ep, st, q_t, q_v, key_v)
+    st_a, m_a = train._round_program(learner)(hyper, ep, st, q_t)
+    two = lambda x: jax.tree_util.tree_map(lambda a: jnp.concatenate([a, a]), x)  # noqa: E731
+    m_e, q_ce = _eval_program(learner)(two(hyper), ep, two(st), two(q_v), two(key_v), jnp.zeros(2 * s_n, bool))
+    np.testing.assert_array_equal(jax.random.key_data(st_a.key), jax.random.key_data(st_b.key))
+    for a, b in zip(jax.tree_util.tree_leaves((st_a._replace(key=()), m_a)),
+                    jax.tree_util.tree_leaves((st_b._replace(key=()), m_b))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(m_v.packet_rate_hz, m_e.packet_rate_hz[:s_n])  # the same sends
+    np.testing.assert_allclose(q_cv, q_ce[:s_n], rtol=1e-5)
+    np.testing.assert_allclose(m_v.mean_error, m_e.mean_error[:s_n], rtol=1e-5)
+    assert not np.allclose(st_b.policy.net["send"][0]["w"], st.policy.net["send"][0]["w"])  # it learned
+
+
 def test_stream_keys_are_distinct_and_fresh_episodes_ignore_the_training_key(tiny):
     """(After the training test: it compiles the same evaluation program.) Validation, confirmation and evaluation draw their episodes and noise from streams of their own: the
     result does not depend on the training state's key (which the next training round splits), and two

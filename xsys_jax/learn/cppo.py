@@ -19,9 +19,9 @@ CRPO reward step leaves the horizon branch as it is, its parameters and its Adam
 
 The critics predict in per-slot units: ``V = (1 / (1 - gamma)) net(s)``, so their targets are O(1) for
 both reward (in [0, 1] per slot) and cost. Transitions are the decision slots (``system.decide_every``);
-with ``decide_every > 1`` a transition's reward and cost are the means over its slots. The states of a
-segment depend only on the real arm and the sends, so they are recomputed after the rollout rather than
-carried through it.
+with ``decide_every > 1`` a transition's reward and cost are the means over its slots. The rollout keeps
+the scheduler's state before each decision (a few numbers per joint); the policy's inputs are rebuilt
+from it and the real arm after the rollout rather than carried through it.
 """
 
 from __future__ import annotations
@@ -37,8 +37,8 @@ import jax.numpy as jnp
 from xsys_jax import optim
 from xsys_jax.config import Config, ConfigError, LearnConfig, LearnProgram, SystemConfig
 from xsys_jax.learn import rl
-from xsys_jax.learn.policy import PolicyParams, acting, advance, initial_horizon_bin, init_policy, \
-    policy_config, policy_scheduler, state_features
+from xsys_jax.learn.policy import PolicyParams, acting, initial_horizon_bin, init_policy, policy_config, \
+    policy_scheduler, state_features
 from xsys_jax.system import kinematics, kpi, pipeline as P
 
 __all__ = [
@@ -54,11 +54,14 @@ __all__ = [
     "Learner",
     "make_learner",
     "init_state",
+    "Group",
     "collect",
+    "collect_groups",
     "policy_loss",
     "critic_loss",
     "update",
     "run_round",
+    "run_round_validating",
     "eval_round",
     "cost_returns",
 ]
@@ -291,32 +294,67 @@ def _block_mean(learner: Learner, x: jax.Array) -> jax.Array:
     return x.reshape((x.shape[0], -1, d) + x.shape[2:]).mean(axis=2)
 
 
+class Group(NamedTuple):
+    """Episodes run side by side by one policy through a segment. Attributes: policy
+    (:class:`~xsys_jax.learn.policy.PolicyParams`); greedy ``[]`` bool; keys ``[E]`` (each episode's
+    noise); q ``[E, T, 7]``; carry (:class:`~xsys_jax.system.pipeline.Carry`, batched ``[E]``)."""
+
+    policy: PolicyParams
+    greedy: jax.Array
+    keys: jax.Array
+    q: jax.Array
+    carry: P.Carry
+
+
 def collect(learner: Learner, policy: PolicyParams, eparams: P.EpisodeParams, keys: jax.Array, q: jax.Array,
             carry: P.Carry, start: jax.Array, greedy: bool | jax.Array = False) -> tuple[P.Carry, Segment, P.SlotOutput]:
     """Roll ``E`` episodes through one segment: ``keys [E]``, ``q [E, T, 7]``, ``carry`` batched ``[E]``;
     ``greedy`` (``[]`` bool) runs the policy greedily. Returns the new carry, the :class:`Segment` of
     transitions and the raw per-slot outputs ``[E, L]``."""
+    (res,) = collect_groups(learner, eparams, start, (Group(policy, jnp.asarray(greedy, bool), keys, q, carry),))
+    return res
+
+
+def collect_groups(learner: Learner, eparams: P.EpisodeParams, start: jax.Array,
+                   groups: tuple[Group, ...]) -> tuple[tuple[P.Carry, Segment, P.SlotOutput], ...]:
+    """:func:`collect` for several :class:`Group` at once, in one scan over the segment's slots (each slot
+    steps every group's episodes), so that episodes of other policies (a validation's) add no slots to
+    run one after another. One ``(carry, Segment, outputs)`` per group."""
     prog, scfg = learner.program, learner.system
     h, d = scfg.h, scfg.decide_every
-    eparams = eparams._replace(scheduler=acting(policy, greedy))
+    aligned = learner.segment % scfg.predict_every == 0  # segments start at multiples of their length
+    swap = lambda a: jnp.swapaxes(a, 0, 1)  # noqa: E731  [E, L, ...] <-> [L, E, ...]
+    tree = jax.tree_util.tree_map
+    prepared = [jax.vmap(lambda qe: _segment_inputs(learner, qe, start))(g.q) for g in groups]
+    params = [eparams._replace(scheduler=acting(g.policy, g.greedy)) for g in groups]
 
-    def one(key, qe, c):
-        inputs, q_next, jac_next = _segment_inputs(learner, qe, start)
-        sched0 = c.sched
-        aligned = learner.segment % scfg.predict_every == 0  # segments start at multiples of their length
-        c, out = P.rollout(learner.pipe, eparams, key, qe[0], c, inputs, aligned)
-        # the scheduler states before each decision, recomputed from the sends
-        t, q_dec, send, z = inputs.t[::d], inputs.q[::d], out.send[::d], out.horizon[::d]
-        sched_end, scheds = jax.lax.scan(lambda st, x: (advance(st, *x), st), sched0, (send, t, q_dec, z))
-        jac = inputs.jac[::d] if prog.use_jacobian else None
-        states = state_features(prog, scfg, policy.bounds, q_dec, jac, t, scheds)
-        boot = state_features(prog, scfg, policy.bounds, q_next, jac_next if prog.use_jacobian else None,
-                              start + learner.segment, sched_end)
+    def body(cs, xs, predict_now):  # a slot of every group, and the scheduler's state each decision read
+        new, ys = [], []
+        for g, ep, c, x in zip(groups, params, cs, xs):
+            def one(key, q0, ce, xe, ep=ep):
+                c_next, out = P.step(learner.pipe, ep, key, q0, ce, xe, predict_now)
+                return c_next, (out, ce.sched)
+
+            c_next, y = jax.vmap(one)(g.keys, g.q[:, 0], c, x)
+            new.append(c_next)
+            ys.append(y)
+        return tuple(new), tuple(ys)
+
+    carries, ys = P.scan_slots(learner.pipe, body, tuple(g.carry for g in groups),
+                               tuple(tree(swap, inputs) for inputs, _, _ in prepared), aligned)
+    results = []
+    for g, (inputs, q_next, jac_next), c, y in zip(groups, prepared, carries, ys):
+        out, scheds = tree(swap, y)  # [E, L, ...]
+        t, q_dec, send, z = inputs.t[:, ::d], inputs.q[:, ::d], out.send[:, ::d], out.horizon[:, ::d]
+        scheds = tree(lambda a: a[:, ::d], scheds)
+        jac = inputs.jac[:, ::d] if prog.use_jacobian else None
+        states = state_features(prog, scfg, g.policy.bounds, q_dec, jac, t, scheds)
+        boot = state_features(prog, scfg, g.policy.bounds, q_next, jac_next if prog.use_jacobian else None,
+                              jnp.broadcast_to(start + learner.segment, q_next.shape[:1]), c.sched)
         bins = rl.horizon_to_bin(z, learner.pcfg.num_bins, h)
-        return c, (states, send, bins, boot), out
-
-    carry, (states, send, bins, boot), out = jax.vmap(one)(keys, q, carry)
-    return carry, Segment(states, send, bins, _block_mean(learner, out.r), _block_mean(learner, out.e), boot), out
+        seg = Segment(states, send, bins, _block_mean(learner, out.r), _block_mean(learner, out.e), boot)
+        results.append((c, seg, out))
+    return tuple(results)
 
 
 # ----------------------------------------------------------------------------------------- the losses
@@ -453,37 +491,61 @@ def update(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment) -> t
 # ---------------------------------------------------------------------------------------------- rounds
 
 
-def _rollout(learner: Learner, hyper: Hyper, eparams: P.EpisodeParams, state: TrainState, q: jax.Array,
-             key: jax.Array, learn: bool, greedy: bool | jax.Array = False) -> tuple[TrainState, RoundMetrics, jax.Array]:
-    """``q [E, T, 7]`` rolled out segment by segment with the episodes' noise from ``key``, with an update
-    after each segment when ``learn``. Returns the state, the metrics and the errors ``[E, T]``."""
-    e_n = q.shape[0]
-    keys = jax.random.split(key, e_n)
-    eparams_pi = eparams._replace(scheduler=acting(state.policy, greedy))
-    carry = jax.vmap(lambda qe: P.init_carry(learner.pipe, eparams_pi, qe[0]))(q)
-    seg_s = learner.segment * learner.pipe.slot_s
-
-    def body(c, j):
-        st, episodes = c
-        start = (j * learner.segment).astype(jnp.int32)
-        episodes, seg, out = collect(learner, st.policy, eparams, keys, q, episodes, start, greedy)
-        if learn:
-            st, um = update(learner, hyper, st, seg)
-        else:
-            um = UpdateMetrics(*([jnp.zeros((), jnp.float32)] * len(UpdateMetrics._fields)))
-        rate = jnp.mean(jnp.sum(out.send, axis=(1, 2)).astype(jnp.float32)) / seg_s
-        ys = (um, rate, jnp.mean(out.e), out.e, jnp.mean(out.horizon.astype(jnp.float32), axis=(0, 1)))
-        return (st, episodes), ys
-
-    (state, episodes), (um, rates, errs, e_all, hor) = jax.lax.scan(body, (state, carry),
-                                                                      jnp.arange(learner.num_segments))
+def _metrics(learner: Learner, um: UpdateMetrics, episodes: P.Carry, rates, errs, e_all, hor) -> tuple[RoundMetrics, jax.Array]:
+    """A round's metrics from the segment scan's outputs; and the errors ``[E, T]``."""
+    e_n = episodes.packets.shape[0]
     errors = jnp.moveaxis(e_all, 0, 1).reshape(e_n, -1)  # [E, T]
     per_joint = episodes.packets.astype(jnp.float32)  # [E, I]
     seconds = learner.pipe.num_slots * learner.pipe.slot_s
     metrics = RoundMetrics(um, jnp.sum(per_joint, axis=-1) / seconds, jnp.mean(errors, axis=-1),
                            kpi.cvar(errors, learner.program.cvar_level), rates, errs, jnp.mean(hor, axis=0),
                            per_joint / seconds)
-    return state, metrics, errors
+    return metrics, errors
+
+
+def _rollout(learner: Learner, hyper: Hyper, eparams: P.EpisodeParams, state: TrainState, q: jax.Array,
+             key: jax.Array, learn: bool, greedy: bool | jax.Array = False, beside: tuple | None = None):
+    """``q [E, T, 7]`` rolled out segment by segment with the episodes' noise from ``key``, with an update
+    after each segment when ``learn``. Returns the state, the metrics and the errors ``[E, T]``; with
+    ``beside = (policy, q_b, key_b)`` the episodes ``q_b`` run alongside, in the same slot scan, by that
+    fixed policy without learning, and their ``(metrics, errors)`` come fourth."""
+    greedy = jnp.asarray(greedy, bool)
+    seg_s = learner.segment * learner.pipe.slot_s
+
+    def group(policy, q_g, key_g, greedy_g):
+        ep = eparams._replace(scheduler=acting(policy, greedy_g))
+        carry = jax.vmap(lambda qe: P.init_carry(learner.pipe, ep, qe[0]))(q_g)
+        return Group(policy, greedy_g, jax.random.split(key_g, q_g.shape[0]), q_g, carry)
+
+    groups = [group(state.policy, q, key, greedy)]
+    if beside is not None:
+        groups.append(group(beside[0], beside[1], beside[2], jnp.zeros((), bool)))
+
+    def outputs(out):
+        rate = jnp.mean(jnp.sum(out.send, axis=(1, 2)).astype(jnp.float32)) / seg_s
+        return rate, jnp.mean(out.e), out.e, jnp.mean(out.horizon.astype(jnp.float32), axis=(0, 1))
+
+    def body(c, j):
+        st, carries = c
+        start = (j * learner.segment).astype(jnp.int32)
+        gs = tuple(g._replace(policy=st.policy if k == 0 else g.policy, carry=cg)
+                   for k, (g, cg) in enumerate(zip(groups, carries)))
+        res = collect_groups(learner, eparams, start, gs)
+        (episodes, seg, out), rest = res[0], res[1:]
+        if learn:
+            st, um = update(learner, hyper, st, seg)
+        else:
+            um = UpdateMetrics(*([jnp.zeros((), jnp.float32)] * len(UpdateMetrics._fields)))
+        ys = (um, outputs(out)) + tuple(outputs(o) for _, _, o in rest)
+        return (st, (episodes,) + tuple(c for c, _, _ in rest)), ys
+
+    (state, carries), ys = jax.lax.scan(body, (state, tuple(g.carry for g in groups)),
+                                        jnp.arange(learner.num_segments))
+    metrics, errors = _metrics(learner, ys[0], carries[0], *ys[1])
+    if beside is None:
+        return state, metrics, errors
+    zero = UpdateMetrics(*([jnp.zeros((learner.num_segments,), jnp.float32)] * len(UpdateMetrics._fields)))
+    return state, metrics, errors, _metrics(learner, zero, carries[1], *ys[2])
 
 
 def run_round(learner: Learner, hyper: Hyper, eparams: P.EpisodeParams, state: TrainState,
@@ -495,6 +557,18 @@ def run_round(learner: Learner, hyper: Hyper, eparams: P.EpisodeParams, state: T
     return state, metrics
 
 
+def run_round_validating(learner: Learner, hyper: Hyper, eparams: P.EpisodeParams, state: TrainState, q: jax.Array,
+                         q_val: jax.Array, key_val: jax.Array) -> tuple[TrainState, RoundMetrics, tuple]:
+    """:func:`run_round`, with the policy it starts from run beside it, without learning, on the episodes
+    ``q_val [V, T, 7]`` with noise from ``key_val``, in the same slot scan: the training state and metrics
+    are those of :func:`run_round`, and third comes what :func:`eval_round` gives for the starting policy
+    on those episodes, ``(metrics, cost returns)``."""
+    key, key_episodes = jax.random.split(state.key)
+    state1, metrics, _, (m_val, errors_val) = _rollout(learner, hyper, eparams, state._replace(key=key), q, key_episodes,
+                                                       True, beside=(state.policy, q_val, key_val))
+    return state1, metrics, (m_val, _eval_cost_returns(learner, errors_val))
+
+
 def eval_round(learner: Learner, hyper: Hyper, eparams: P.EpisodeParams, state: TrainState, q: jax.Array,
                key: jax.Array, greedy: bool | jax.Array = False) -> tuple[RoundMetrics, jax.Array]:
     """Episodes ``q`` run by the state's policy without learning (sampled, or with ``greedy`` ``[]`` bool
@@ -502,10 +576,14 @@ def eval_round(learner: Learner, hyper: Hyper, eparams: P.EpisodeParams, state: 
     last ``5 / (1 - gamma)`` decisions left out when the episode is long enough, their sums being cut
     short by its end)."""
     _, m, errors = _rollout(learner, hyper, eparams, state, q, key, False, greedy)
+    return m, _eval_cost_returns(learner, errors)
+
+
+def _eval_cost_returns(learner: Learner, errors: jax.Array) -> jax.Array:
     d = learner.system.decide_every
     n_dec = errors.shape[1] // d
     tail = int(5.0 / (1.0 - learner.program.gamma))
-    return m, cost_returns(errors, learner.program.gamma, d, tail if n_dec > 4 * tail else 0)
+    return cost_returns(errors, learner.program.gamma, d, tail if n_dec > 4 * tail else 0)
 
 
 def cost_returns(errors: jax.Array, gamma: float, decide_every: int = 1, drop_tail: int = 0) -> jax.Array:

@@ -90,14 +90,6 @@ NetParams = dict[str, list[dict[str, jax.Array]]]  # policy_init output: layer l
 # ----------------------------------------------------------------------------------------------- GAE
 
 
-class _GaeCarry(NamedTuple):
-    """The reverse scan's carry. Attributes: ``advantage [B]``, the GAE of step ``t + 1``;
-    ``value [B]``, the value of the state after step ``t`` (``V(s_{t+1})``)."""
-
-    advantage: jax.Array
-    value: jax.Array
-
-
 def gae(
     rewards: jax.Array,
     values: jax.Array,
@@ -106,7 +98,7 @@ def gae(
     lam: float | jax.Array,
     dones: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
-    """Generalised advantage estimation, by a reverse ``lax.scan`` over time.
+    """Generalised advantage estimation, by a reverse ``lax.associative_scan`` over time.
 
     Args:
       rewards: ``[T, B]``, the per-step signal (the reward ``r`` or the cost ``c``).
@@ -120,6 +112,11 @@ def gae(
       ``(advantages [T, B], returns [T, B])`` with ``returns = advantages + values`` (the critic's
       regression target). With ``m_t = 1 - done_t``:
       ``delta_t = r_t + gamma m_t V(s_{t+1}) - V(s_t)``, ``A_t = delta_t + gamma lam m_t A_{t+1}``.
+
+    The recursion is linear, ``A_t = b_t + a_t A_{t+1}`` with ``a_t = gamma lam m_t`` and ``b_t = delta_t``,
+    and affine maps compose associatively (``(a, b)`` after ``(a', b')`` is ``(a a', b + a b')``), so it
+    is evaluated in ``log2 T`` parallel steps rather than ``T`` sequential ones; the sums are the same up
+    to float rounding.
     """
     rewards = jnp.asarray(rewards)
     values = jnp.asarray(values, rewards.dtype)
@@ -130,15 +127,15 @@ def gae(
         not_done = 1.0 - jnp.asarray(dones, rewards.dtype)
     gamma = jnp.asarray(gamma, rewards.dtype)
     lam = jnp.asarray(lam, rewards.dtype)
+    next_values = jnp.concatenate([values[1:], bootstrap[None]], axis=0)
+    delta = rewards + gamma * not_done * next_values - values
 
-    def step(carry: _GaeCarry, xs):
-        reward, value, mask = xs
-        delta = reward + gamma * mask * carry.value - value
-        advantage = delta + gamma * lam * mask * carry.advantage
-        return _GaeCarry(advantage=advantage, value=value), advantage
+    def compose(later, earlier):  # the map of the earlier steps applied after the later ones'
+        a_l, b_l = later
+        a_e, b_e = earlier
+        return a_e * a_l, b_e + a_e * b_l
 
-    init = _GaeCarry(advantage=jnp.zeros_like(bootstrap), value=bootstrap)
-    _, advantages = lax.scan(step, init, (rewards, values, not_done), reverse=True)
+    _, advantages = lax.associative_scan(compose, (gamma * lam * not_done, delta), reverse=True)
     return advantages, advantages + values
 
 
@@ -166,6 +163,9 @@ def cvar_subgradient(v: jax.Array, samples: jax.Array, alpha: float | jax.Array)
     return 1.0 - tail / alpha
 
 
+_CVAR_UNROLL = 10  # steps per loop iteration: the same arithmetic, a tenth of the loop's sequential iterations
+
+
 def cvar_threshold_update(
     v: jax.Array,
     samples: jax.Array,
@@ -187,7 +187,7 @@ def cvar_threshold_update(
     def body(_, v_k):
         return v_k - beta * cvar_subgradient(v_k, samples, alpha)
 
-    return lax.fori_loop(0, int(steps), body, v)
+    return lax.fori_loop(0, int(steps), body, v, unroll=_CVAR_UNROLL if int(steps) % _CVAR_UNROLL == 0 else 1)
 
 
 def cvar_update(

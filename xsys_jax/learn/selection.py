@@ -163,19 +163,21 @@ class Selection:
         self.episode = np.full(len(self.limits), -1, int)
         self.snapshots: list[tuple[int, object, np.ndarray, np.ndarray]] = []  # (episode, policy, qualified, rate)
 
-    def _bounds(self, states: TrainState, stream: Stream, index: int, n: int):
-        """Per run: the result over ``n`` fresh episodes of ``stream`` and the statistic's upper bound."""
-        m, q_c = self.runs.fresh(states, stream, index, n)
+    def _bounds(self, states: TrainState, stream: Stream, index: int, n: int, done=None):
+        """Per run: the result over ``n`` fresh episodes of ``stream`` and the statistic's upper bound
+        (``done``: those episodes' ``(metrics, cost returns)`` if already run)."""
+        m, q_c = self.runs.fresh(states, stream, index, n) if done is None else done
         res = [self.runs.result(m, q_c, s) for s in range(len(self.limits))]
         stat = np.array([x["constraint_statistic"] for x in res])
         spread = np.array([statistic_spread(self.runs.learner.program, q_c[s].reshape(n, -1), self.confidence,
                                             np.random.default_rng([int(stream), index, s])) for s in range(len(res))])
         return res, stat, stat + spread
 
-    def validate(self, r: int, states: TrainState, writers) -> None:
+    def validate(self, r: int, states: TrainState, writers, done=None) -> None:
         """Validate the policies after round ``r`` (``(r + 1) e_n`` episodes of experience); keep the better
-        (with ``select_confirm``: keep every qualifying snapshot)."""
-        res, stat, bound = self._bounds(states, Stream.VALIDATE, r, self.episodes)
+        (with ``select_confirm``: keep every qualifying snapshot). ``done``: the ``(metrics, cost
+        returns)`` of those policies on :meth:`validation_episodes` ``(r)``, if already run."""
+        res, stat, bound = self._bounds(states, Stream.VALIDATE, r, self.episodes, done)
         rate = np.array([x["packet_rate_hz"] for x in res])
         ok = bound <= self.limits
         better = ok if self.confirm_episodes else ok & (rate < self.rate)
@@ -192,6 +194,10 @@ class Selection:
             self.policy = _where_runs(better, states.policy, self.policy)
             self.rate = np.where(better, rate, self.rate)
             self.episode = np.where(better, episode, self.episode)
+
+    def validation_episodes(self, r: int) -> tuple[jax.Array, jax.Array]:
+        """The episodes ``[S, V, T, 7]`` and noise keys ``[S]`` that validate the policies after round ``r``."""
+        return self.runs.episodes(Stream.VALIDATE, r, self.episodes)
 
     def confirm(self, states: TrainState, writers) -> None:
         """Each run's qualifying snapshots, cheapest (on validation) first, are run on fresh, independent

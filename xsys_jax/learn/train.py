@@ -43,6 +43,13 @@ def _round_program(learner: Learner):
     return jax.jit(jax.vmap(functools.partial(cppo.run_round, learner), in_axes=(0, None, 0, 0)))
 
 
+@functools.lru_cache(maxsize=16)
+def _validating_round_program(learner: Learner):
+    """The compiled round that validates the policies it starts from alongside
+    (:func:`~xsys_jax.learn.cppo.run_round_validating`), vmapped over runs."""
+    return jax.jit(jax.vmap(functools.partial(cppo.run_round_validating, learner), in_axes=(0, None, 0, 0, 0, 0)))
+
+
 def _train_message(r: int, j: int, learner: Learner, e_n: int, m, u, s: int, budget: float) -> dict:
     return dict(episode=(r + (j + 1) / learner.num_segments) * e_n, update=r * learner.num_segments + j + 1,
                 packet_rate_hz=float(m.segment_packet_rate_hz[s, j]), mean_error=float(m.segment_mean_error[s, j]),
@@ -80,14 +87,17 @@ def _first_non_finite(m, nets, names: list[str], r: int, num_segments: int) -> s
     return None
 
 
-def _replay(path: Path, writer, upto_update: int, upto_episode: int) -> None:
-    """The messages of a run's log (possibly cut short by a kill) up to a checkpoint, written again."""
+def _replay(path: Path, writer, upto_update: int, upto_episode: int, upto_validated: int) -> None:
+    """The messages of a run's log (possibly cut short by a kill) up to a checkpoint, written again
+    (``/select`` up to the last validated episode: a round's validation is made in the next round)."""
     run = logs.read_run(path)
     for topic, msgs in run.messages.items():
         for m in msgs:
             if topic == "/train" and m.get("update", 0) > upto_update:
                 continue
-            if topic in ("/train/episodes", "/select") and m.get("episode", 0) > upto_episode:
+            if topic == "/train/episodes" and m.get("episode", 0) > upto_episode:
+                continue
+            if topic == "/select" and m.get("episode", 0) > upto_validated:
                 continue
             if topic not in ("/train", "/train/episodes", "/select"):
                 continue
@@ -149,7 +159,6 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     if mesh.devices.size > 1:  # the runs split over the devices; jit partitions the vmapped program
         states, hyper_s, seed_keys = sharding.shard_runs((states, hyper_s, seed_keys), mesh)
         eparams = sharding.replicate(eparams, mesh)
-    round_fn = _round_program(learner)
     traj_fn = trajectory_program(cfg, e_n)
 
     budgets = np.asarray(hyper_s.gamma_c, float) / (1.0 - lcfg.gamma)
@@ -157,6 +166,9 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     hyper_host = host(hyper_s)._asdict()
     device = jax.devices()[0].device_kind
     select = Selection(runs, states.policy, e_n) if lcfg.select_episodes else None
+    # With the output rule, each round also runs the policies it starts from (the last round's) on that
+    # round's validation episodes, in the same slot scan; the last round's are validated after the loop.
+    round_fn = _validating_round_program(learner) if select is not None else _round_program(learner)
     ckpt = out / "checkpoint.npz"
     print_ = checkpoint.fingerprint(to_dict(cfg), variant, names, seeds_of,
                                     {k: np.asarray(v).tolist() for k, v in hyper_host.items()})
@@ -180,7 +192,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                                      "device": device, "platform": jax.default_backend(),
                                      "devices": sharding.describe(mesh)})
         if old:  # the log up to the checkpoint, then on as if never cut
-            _replay(old, w, start * learner.num_segments, start * e_n)
+            _replay(old, w, start * learner.num_segments, start * e_n, (start - 1) * e_n)
             w.flush()
             tmp.replace(path)
         writers.append(w)
@@ -192,7 +204,11 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     try:
         for r in range(start, rounds):
             q = traj_fn(stream_keys(seed_keys, Stream.TRAIN, r))
-            states, m = round_fn(hyper_s, eparams, states, q)
+            if select is not None:  # round 0 runs the initial policies beside it: same program, result unused
+                before = states
+                states, m, checked = round_fn(hyper_s, eparams, states, q, *select.validation_episodes(max(r - 1, 0)))
+            else:
+                states, m = round_fn(hyper_s, eparams, states, q)
             m = host(m)
             bad = _first_non_finite(m, host((states.policy, states.critic_r, states.critic_c)), names, r,
                                     learner.num_segments)
@@ -219,8 +235,8 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                            budget=float(budgets[0]))
             episodes_done = (r + 1) * e_n
             stop = time_limit_s is not None and r + 1 < rounds and time.perf_counter() - t0 > time_limit_s
-            if select is not None:
-                select.validate(r, states, writers)
+            if select is not None and r > 0:
+                select.validate(r - 1, before, writers, host(checked))
                 for w in writers:
                     w.flush()
             checkpoint.save(ckpt, r + 1, states, select, time.perf_counter() - t0, print_)
@@ -237,6 +253,8 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                 break
         if bar is not None:
             bar.close()
+        if select is not None and episodes_done >= e_n:  # the last round's policies, validated on their own
+            select.validate(episodes_done // e_n - 1, states, writers)
         train_s = time.perf_counter() - t0
         last = states
         if select is not None:  # the output is each run's chosen snapshot; the last iterate is kept beside it

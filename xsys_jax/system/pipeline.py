@@ -350,8 +350,9 @@ def slot_inputs(pipe: Pipeline, q: jax.Array, kin: kinematics.ArmKinematics, sta
     return SlotInput(t, mask, q, kin.pos, kin.quat, kin.jac if kin.jac is not None else ())
 
 
-def scan_slots(pipe: Pipeline, body, carry, inputs: SlotInput, aligned: bool):
-    """``lax.scan`` of ``body(carry, slot_input, predict_now) -> (carry, y)`` over the slots of ``inputs``.
+def scan_slots(pipe: Pipeline, body, carry, inputs, aligned: bool):
+    """``lax.scan`` of ``body(carry, slot_input, predict_now) -> (carry, y)`` over the slots of ``inputs`` (a
+    :class:`SlotInput`, or any pytree whose leaves lead with the slot axis, e.g. several batches' inputs).
 
     With ``predict_every = n > 1``, and the slots in whole blocks of ``n`` whose first slot is a multiple of
     ``n`` (``aligned``, the caller's promise), it scans over blocks instead: each block's first slot runs
@@ -359,7 +360,7 @@ def scan_slots(pipe: Pipeline, body, carry, inputs: SlotInput, aligned: bool):
     prediction only to discard it, as the branchless select does (the GPU default), and no slot pays for
     a conditional. The results are those of the per-slot scan with ``lax.cond``."""
     n = pipe.cfg.predict_every
-    length = inputs.t.shape[0]
+    length = jax.tree_util.tree_leaves(inputs)[0].shape[0]
     if n == 1 or not aligned or length % n or not pipe.block_scan:
         return jax.lax.scan(lambda c, x: body(c, x, None), carry, inputs, unroll=pipe.unroll)
     tree = jax.tree_util.tree_map

@@ -1,18 +1,42 @@
 """Benchmarks, written to results/bench/ as JSON with the command, the device and the date.
 
-    python experiments/bench.py                 # all benchmarks on the default JAX device
-    python experiments/bench.py --only kinematics --batches 1 1024 65536
+    python experiments/bench.py                 # floor, scaling, round and training on the default JAX device
+    python experiments/bench.py --only scaling --batches 1024 4096 --predict-every 1 10 --slots 5000
+    python experiments/bench.py --only round --scale paper --predictors linear:1 attention:10
+    python experiments/bench.py --only round --scale cpu learn.seeds=1          # trailing key=value overrides
+    python experiments/bench.py --only training --time-limit 600 --predictors attention:10
+    python experiments/bench.py --only floor --batches 64
+    python experiments/bench.py --only kinematics --batches 1 1024 65536        # not part of "all"
     python experiments/bench.py --only pipeline --slots 50000 --batches 1 64 4096 --unrolls 1 8
     python experiments/bench.py --only predictor --slots 2500 --predict-every 1 10 50
-    python experiments/bench.py --only floor --batches 64
 
-Pipeline: simulated slots per second (batch x episode slots / median seconds) of whole jitted, vmapped
-episodes, for the baseline framework and for linear prediction with predictive deadband, against the
-plain NumPy reference loop (xsys_jax.system.reference) run in the same process.
+The learner's speed (``make bench``; the learner is the preset of the paper-scale runs,
+experiments/cppo-held.toml, or ``--config``, with the trailing overrides):
+
+Scaling (pipeline-scaling-<platform>.json): simulated slots per second against the number of parallel
+episodes, for the baseline framework (hold, every slot) and for the policy scheduler as training runs it
+(the learner's initial policy, one run's episodes rolled out by ``cppo.eval_round`` without updates),
+per predictor and ``predict_every``; first call (compiling) and median apart, and the device memory.
+An out-of-memory batch is recorded as such and ends its setup.
+
+Round (round-<platform>.json): one C-PPO round at the paper layout (``--scale paper``: 10 seeds x 80
+parallel episodes of 50 s; ``--scale cpu``: 2 x 8 of 4 s) split into the round's trajectories, the
+rollout (the slot scan alone), the whole round, update = round - rollout, and the validation after it;
+with the round's counts (slot steps in sequence, updates, minibatch steps, CVaR threshold iterations).
+
+Training (training-<platform>.json): whole training runs (``train.train``, evaluation included) per
+predictor (``--scale paper``: the held preset, 10 seeds x 800 episodes of 50 s; ``--scale cpu``: 2 x 32
+of 2.4 s, 8 parallel, four rounds so that the median round is past the compiling ones): training time,
+samples per second, the first (compiling) and the median round from the run's MCAP log; with
+``--time-limit`` a run stopped early says so and projects its full length.
 
 Floor: per slot, the FLOPs and bytes of one pipeline step as XLA counts them, and the time a
 paper-scale run's rollouts would take at the device's peak rates, beside the count of slot steps that
 must run in sequence.
+
+Pipeline: simulated slots per second (batch x episode slots / median seconds) of whole jitted, vmapped
+episodes, for the baseline framework and for linear prediction with predictive deadband, against the
+plain NumPy reference loop (xsys_jax.system.reference) run in the same process.
 
 Kinematics: configurations per second of FK (pose) and FK + Jacobian for the MJX and brax backends at
 several batch sizes, each the median of ``--repeats`` timed calls after a compiling warm-up, with
@@ -24,7 +48,10 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
+import gc
 import json
+import math
 import os
 import platform
 import statistics
@@ -269,56 +296,553 @@ def bench_floor(batch: int, checkpoint=None) -> list[dict]:
     return rows
 
 
+# ------------------------------------------------------------------------------ the learner's speed
+
+HELD = Path(__file__).resolve().parent / "cppo-held.toml"  # the preset of the paper-scale runs
+DEFAULT_EVERY = {"linear": 1, "hold": 1, "attention": 10}  # predict_every of a --predictors name without ":N"
+ROW_KEYS = ("learn.predictor", "system.predict_every")  # set by --predictors, not by overrides
+CHUNK = 4096  # episodes generated (and their kinematics computed) per call when building a large batch
+
+
+def _is_oom(err: BaseException) -> bool:
+    """An XLA out-of-memory error (``XlaRuntimeError`` / ``JaxRuntimeError`` with ``RESOURCE_EXHAUSTED``)."""
+    runtime = getattr(jax.errors, "JaxRuntimeError", None)
+    named = type(err).__name__ in ("XlaRuntimeError", "JaxRuntimeError")
+    return (named or (runtime is not None and isinstance(err, runtime))) and "RESOURCE_EXHAUSTED" in str(err)
+
+
+def _peak_bytes() -> int | None:
+    """``peak_bytes_in_use`` of the first device, where the platform reports it (not on the CPU). It is the
+    process's peak so far: it never goes down, so a row's value covers every earlier row too."""
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:  # noqa: BLE001  a platform without memory statistics
+        return None
+    return int(stats["peak_bytes_in_use"]) if stats and "peak_bytes_in_use" in stats else None
+
+
+def _program_bytes(compiled) -> int | None:
+    """Arguments + outputs + temporaries (less aliased) of one compiled program, as XLA plans them."""
+    try:
+        ma = compiled.memory_analysis()
+        return int(ma.argument_size_in_bytes + ma.output_size_in_bytes + ma.temp_size_in_bytes
+                   - ma.alias_size_in_bytes)
+    except Exception:  # noqa: BLE001  not every backend plans it
+        return None
+
+
+def _first_call(fn, args):
+    """``(first_call_s, compiled, output)`` of a jitted ``fn``: ``lower`` + ``compile`` (which fills the same
+    cache as a plain call) and one call."""
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    out = jax.block_until_ready(compiled(*args))
+    return time.perf_counter() - t0, compiled, out
+
+
+def _medians(calls, repeats: int) -> list[float]:
+    """The median seconds of each zero-argument callable over ``repeats`` rounds, the calls interleaved
+    (so that a change in the machine's load falls on all of them alike)."""
+    times = [[] for _ in calls]
+    for _ in range(repeats):
+        for t, call in zip(times, calls):
+            t0 = time.perf_counter()
+            jax.block_until_ready(call())
+            t.append(time.perf_counter() - t0)
+    return [statistics.median(t) for t in times]
+
+
+def _first_and_median(fn, args, repeats: int):
+    """``(first_call_s, seconds_median, compiled)``: :func:`_first_call`, then the median of ``repeats``
+    timed calls."""
+    first, compiled, out = _first_call(fn, args)
+    del out
+    return first, _medians([lambda: compiled(*args)], repeats)[0], compiled
+
+
+def _oom_line(err: BaseException) -> str:
+    return " ".join(str(err).split("\n")[:1])[:300]
+
+
+def parse_predictors(items) -> list[tuple[str, int | None]]:
+    """``name[:predict_every]`` items -> ``[(name, every or None)]`` (None: the benchmark's default)."""
+    from xsys_jax.errors import UsageError
+
+    out = []
+    for item in items:
+        name, _, every = item.partition(":")
+        if name not in DEFAULT_EVERY:
+            raise UsageError(f"--predictors {item}: the predictor must be one of {', '.join(DEFAULT_EVERY)}")
+        try:
+            n = int(every) if every else None
+        except ValueError:
+            n = 0
+        if n is not None and n < 1:
+            raise UsageError(f"--predictors {item}: predict_every must be a positive integer "
+                             "(name:N, e.g. attention:10)")
+        out.append((name, n))
+    return out
+
+
+def row_config(base, predictor: str, every: int, **system):
+    """The base config with the row's predictor, predict_every and any other system fields."""
+    return base.replace(learn=dict(predictor=predictor), system=dict(predict_every=every, **system))
+
+
+def segment_for(slots: int, segment: int, align: int) -> int:
+    """The learner's segment (slots) for episodes of ``slots``: ``segment`` if it divides them, else the
+    largest divisor of ``slots`` below it that is a multiple of ``align`` (so that prediction blocks and
+    decisions start every segment afresh, as in training)."""
+    from xsys_jax.errors import UsageError
+
+    if slots % segment == 0:
+        return segment
+    for d in range(segment, 0, -1):
+        if slots % d == 0 and d % align == 0:
+            return d
+    raise UsageError(f"--slots {slots}: no segment of at most {segment} slots that is a multiple of {align} "
+                     "divides it; pick a multiple of the segment")
+
+
+def scaling_segment(base, slots: int, setups) -> int:
+    """The segment (slots) of the scaling benchmark's learners: the preset's where it divides the episode."""
+    return segment_for(slots, base.system.slots(base.learn.segment_ms),
+                       math.lcm(base.system.decide_every, *[e for _, e in setups]))
+
+
+def scaling_config(base, predictor: str, every: int, slots: int, segment: int):
+    """A scaling row's config: episodes of ``slots``, the learner's segments of ``segment`` slots."""
+    cfg = row_config(base, predictor, every, episode_ms=float(slots) * base.system.slot_ms)
+    return cfg.replace(learn=dict(segment_ms=segment * cfg.system.slot_ms))
+
+
+def _batched(fn, batch: int):
+    """``fn(n, offset)`` (n episodes) over ``batch`` in chunks of at most :data:`CHUNK`, concatenated."""
+    parts, done = [], 0
+    while done < batch:
+        n = min(CHUNK, batch - done)
+        parts.append(fn(n, done))
+        done += n
+    return parts[0] if len(parts) == 1 else jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
+
+
+def _episodes(cfg, key: jax.Array, batch: int) -> jax.Array:
+    """``q [batch, T, 7]`` from the config's trajectory source, generated in chunks (peak memory); the same
+    episodes, from one compiled program, whatever the config's predictor and predict_every."""
+    import dataclasses
+
+    from xsys_jax.config import Config
+    from xsys_jax.learn.selection import trajectory_program
+
+    tcfg = Config(system=dataclasses.replace(cfg.system, predict_every=1), trajectory=cfg.trajectory)
+    return _batched(lambda n, off: trajectory_program(tcfg, n)(jax.random.fold_in(key, off)[None])[0], batch)
+
+
+def bench_scaling(base, batches, repeats: int, num_slots: int, setups, attention_max_batch: int) -> list[dict]:
+    """Simulated slots per second against the number of parallel episodes: the baseline framework (hold,
+    every slot; one jitted, vmapped :func:`~xsys_jax.system.pipeline.episode` over precomputed kinematics,
+    as :func:`bench_pipeline`) and the policy scheduler as training runs it (the held preset's learner,
+    its initial policy, the episodes of one run rolled out by :func:`~xsys_jax.learn.cppo.eval_round`
+    with ``E`` = the batch: kinematics per segment inside, no updates). ``setups``: ``[(predictor,
+    predict_every)]`` of the policy rows. Batches in increasing order; an out-of-memory row is recorded as
+    such and ends its setup."""
+    from xsys_jax.learn import cppo
+    from xsys_jax.learn.cppo import Stream, stream_keys
+    from xsys_jax.learn.policy import fit_bounds
+    from xsys_jax.learn.train import run_keys
+    from xsys_jax.system import pipeline as P, scheduling as S
+
+    batches = sorted(set(batches))
+    seg = scaling_segment(base, num_slots, setups)
+    rows = []
+    label0 = "baseline framework (hold, every slot)"
+    plan = [(label0, "hold", 1)] + [(f"policy scheduler ({p}, predict_every {e})", p, e) for p, e in setups]
+    for label, pred, every in plan:
+        policy = label != label0
+        cfg = scaling_config(base, pred, every, num_slots, seg)
+        if policy:
+            learner, pred_params = cppo.make_learner(cfg)
+            key_bounds = jax.random.split(jax.random.key(cfg.seed))[0]
+            bounds = fit_bounds(learner.program, cfg.system, learner.backend, _episodes(cfg, key_bounds, 8))
+            state = cppo.init_state(learner, stream_keys(run_keys(cfg, [0]), Stream.INIT)[0], bounds)
+            eparams = P.EpisodeParams(P.system_params(cfg.system), (), pred_params)
+            fn = jax.jit(functools.partial(cppo.eval_round, learner))
+            hyper = cppo.hyper_of(cfg.learn)
+        else:
+            pipe = P.Pipeline.build(cfg.system, "hold", "every_slot", num_slots=num_slots)
+            ep = P.EpisodeParams(P.system_params(cfg.system), S.fixed_params(1))
+            fn = jax.jit(jax.vmap(lambda k, q, pos, quat: P.episode(
+                pipe, ep, k, q, K.ArmKinematics(pos, quat, None))[0].mean_error))
+            kin_fn = jax.jit(lambda q: K.along_trajectory(q, with_jacobian=False))
+        for batch in batches:
+            if pred == "attention" and batch > attention_max_batch:
+                print(f"scaling {label} batch {batch}: skipped (--attention-max-batch {attention_max_batch})",
+                      flush=True)
+                continue
+            row = dict(setup=label, predictor=pred, predict_every=every, batch=batch, num_slots=num_slots)
+            if policy:
+                row.update(segment_slots=seg, kinematics="in the rollout (per segment)")
+            else:
+                row.update(kinematics="precomputed, outside the timed call")
+            q = args = None
+            try:
+                q = _episodes(cfg, jax.random.key(batch), batch)
+                if policy:
+                    args = (hyper, eparams, state, q, jax.random.key(1))
+                else:
+                    kin = _batched(lambda n, off: kin_fn(q[off:off + n]), batch)
+                    args = (jax.random.split(jax.random.key(1), batch), q, kin.pos, kin.quat)
+                    del kin
+                del q
+                print(f"scaling {label} batch {batch}: compiling the {'rollout' if policy else 'episode'} ...",
+                      flush=True)
+                first, sec, compiled = _first_and_median(fn, args, repeats)
+            except Exception as err:  # noqa: BLE001  out of memory ends the setup; anything else is raised
+                if not _is_oom(err):
+                    raise
+                q = args = None
+                gc.collect()
+                rows.append(dict(row, oom=True, error=_oom_line(err)))
+                print(f"scaling {label} batch {batch}: out of device memory; larger batches skipped", flush=True)
+                break
+            rate = batch * num_slots / sec
+            rows.append(dict(row, seconds_median=sec, slots_per_s=rate, first_call_s=first, compile_s=first - sec,
+                             program_bytes=_program_bytes(compiled), peak_bytes_in_use=_peak_bytes()))
+            print(f"scaling {label} batch {batch:>6d}: {rate:12.4g} slots/s, median {sec:.3f} s, "
+                  f"first call {first:.1f} s", flush=True)
+            del args, compiled
+    return rows
+
+
+def round_counts(learner, e_n: int) -> dict:
+    """What one round of ``e_n`` episodes per run does, per run: slot steps in sequence, updates, the
+    update's transitions, minibatch steps and CVaR threshold iterations (each minibatch step computes
+    its gradients even after target_kl's early stop, which only holds the policy)."""
+    prog = learner.program
+    n = e_n * learner.decisions
+    mb = min(prog.minibatch, n)
+    n_mb = n // mb if prog.minibatches == 0 else min(prog.minibatches, n // mb)
+    updates = learner.num_segments
+    samples = e_n * (learner.decisions - learner.skipped) * max(1, prog.cvar_pool)
+    return dict(sequential_slot_steps=learner.pipe.num_slots, updates=updates, transitions_per_update=n,
+                minibatch_size=mb, minibatch_steps_per_update=prog.update_epochs * n_mb,
+                minibatch_steps=prog.update_epochs * n_mb * updates, cvar_steps_per_update=prog.cvar_steps,
+                cvar_iterations=prog.cvar_steps * updates, cvar_samples_per_iteration=samples)
+
+
+def bench_round(base, setups, repeats: int) -> list[dict]:
+    """One C-PPO round as training runs it (``learn.seeds`` runs vmapped, ``parallel_episodes`` episodes
+    each), split: the round's trajectories; the rollout alone (the same episodes through
+    :func:`~xsys_jax.learn.cppo.eval_round`, vmapped over runs: the slot scan without updates); the whole
+    round (:func:`~xsys_jax.learn.train._round_program`); update = round - rollout; the validation after it
+    (``select_episodes`` fresh episodes per run through :meth:`~xsys_jax.learn.selection.Runs.fresh`, as the
+    last round's is run) and the round that training runs with the output rule, the validation beside it
+    in its slot scan (:func:`~xsys_jax.learn.cppo.run_round_validating`). Each first call (compiling) apart
+    from the median of ``repeats``."""
+    from xsys_jax.learn import cppo, train
+    from xsys_jax.learn.cppo import Stream, stream_keys
+    from xsys_jax.learn.policy import fit_bounds
+    from xsys_jax.learn.selection import Runs, trajectories, trajectory_program
+    from xsys_jax.system import pipeline as P
+
+    rows = []
+    for pred, every in setups:
+        cfg = row_config(base, pred, every)
+        lcfg, what = cfg.learn, f"round {pred} (predict_every {every})"
+        learner, pred_params = cppo.make_learner(cfg)
+        s_n, e_n, t_n = lcfg.seeds, lcfg.parallel_episodes, learner.pipe.num_slots
+        eparams = P.EpisodeParams(P.system_params(cfg.system), (), pred_params)
+        key_bounds = jax.random.split(jax.random.key(cfg.seed))[0]
+        bounds = fit_bounds(learner.program, cfg.system, learner.backend, trajectories(cfg, key_bounds, min(8, e_n)))
+        seed_keys = train.run_keys(cfg, list(range(s_n)))
+        states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(stream_keys(seed_keys, Stream.INIT))
+        hyper = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (s_n,)), cppo.hyper_of(lcfg))
+        row = dict(predictor=pred, predict_every=every, seeds=s_n, parallel_episodes=e_n,
+                   episode_s=t_n * cfg.system.slot_ms / 1000.0, num_slots=t_n, segment_slots=learner.segment,
+                   **round_counts(learner, e_n))
+
+        print(f"{what}: compiling the trajectories of {s_n} x {e_n} episodes of {row['episode_s']:g} s ...", flush=True)
+        traj = trajectory_program(cfg, e_n)
+        t0 = time.perf_counter()
+        q = jax.block_until_ready(traj(stream_keys(seed_keys, Stream.TRAIN, 0)))
+        row["trajectories_first_call_s"] = time.perf_counter() - t0
+        print(f"{what}: trajectories first call {row['trajectories_first_call_s']:.1f} s", flush=True)
+
+        print(f"{what}: compiling the rollout (eval_round vmapped over {s_n} runs) ...", flush=True)
+        rollout = jax.jit(jax.vmap(functools.partial(cppo.eval_round, learner), in_axes=(0, None, 0, 0, 0)))
+        roll_args = (hyper, eparams, states, q, stream_keys(seed_keys, Stream.VALIDATE))
+        row["rollout_first_call_s"], roll_c, _ = _first_call(rollout, roll_args)
+        print(f"{what}: rollout first call {row['rollout_first_call_s']:.1f} s", flush=True)
+
+        print(f"{what}: compiling the round (run_round vmapped over {s_n} runs) ...", flush=True)
+        round_args = (hyper, eparams, states, q)
+        row["round_first_call_s"], round_c, (after, _) = _first_call(train._round_program(learner), round_args)
+        row["updates_run"] = int(np.asarray(after.updates)[0] - np.asarray(states.updates)[0])  # as the state counts
+        del after
+        print(f"{what}: round first call {row['round_first_call_s']:.1f} s", flush=True)
+
+        calls = [lambda: traj(stream_keys(seed_keys, Stream.TRAIN, 1)), lambda: roll_c(*roll_args),
+                 lambda: round_c(*round_args)]
+        n_val = lcfg.select_episodes
+        row["validation_episodes"] = n_val
+        if n_val:
+            budgets = np.full(s_n, lcfg.gamma_c / (1.0 - lcfg.gamma))
+            runs = Runs(learner, cfg, eparams, hyper, seed_keys, budgets)
+            print(f"{what}: compiling the validation ({n_val} fresh episodes per run, Runs.fresh) ...", flush=True)
+            t0 = time.perf_counter()
+            runs.fresh(states, Stream.VALIDATE, 0, n_val)
+            row["validation_first_call_s"] = time.perf_counter() - t0
+            print(f"{what}: validation first call {row['validation_first_call_s']:.1f} s", flush=True)
+            calls.append(lambda: runs.fresh(states, Stream.VALIDATE, 1, n_val))
+            print(f"{what}: compiling the round with the validation beside it (run_round_validating) ...", flush=True)
+            val_args = (hyper, eparams, states, q, *runs.episodes(Stream.VALIDATE, 0, n_val))
+            row["validating_round_first_call_s"], val_c, _ = _first_call(train._validating_round_program(learner),
+                                                                         val_args)
+            calls.append(lambda: val_c(*val_args))
+        print(f"{what}: timing {repeats} calls of each, interleaved ...", flush=True)
+        med = _medians(calls, repeats)
+        row["trajectories_s"], row["rollout_s"], row["round_s"] = med[:3]
+        for part in ("trajectories", "rollout", "round"):
+            row[f"{part}_compile_s"] = row[f"{part}_first_call_s"] - row[f"{part}_s"]
+        if n_val:
+            row["validation_s"] = med[3]
+            row["validation_compile_s"] = row["validation_first_call_s"] - row["validation_s"]
+            row["validating_round_s"] = med[4]  # what training runs per round with the output rule
+            row["validating_round_compile_s"] = row["validating_round_first_call_s"] - row["validating_round_s"]
+            row["validation_beside_s"] = row["validating_round_s"] - row["round_s"]
+        row["rollout_program_bytes"], row["round_program_bytes"] = _program_bytes(roll_c), _program_bytes(round_c)
+        row["update_s"] = row["round_s"] - row["rollout_s"]
+        row["update_s_per_update"] = row["update_s"] / row["updates"]
+        row["samples_per_s_rollout"] = s_n * e_n * t_n / row["rollout_s"]
+        row["samples_per_s_round"] = s_n * e_n * t_n / row["round_s"]
+        val = (f", validation {row['validation_s']:.3f} s on its own, {row['validation_beside_s']:.3f} s beside the "
+               f"round (round with it {row['validating_round_s']:.3f} s)") if n_val else ""
+        print(f"{what}: trajectories {row['trajectories_s']:.3f} s, rollout {row['rollout_s']:.3f} s "
+              f"({row['samples_per_s_rollout']:.4g} slots/s), round {row['round_s']:.3f} s, update = round - rollout "
+              f"{row['update_s']:.3f} s ({row['update_s_per_update'] * 1e3:.2f} ms per update){val}"
+              f"{' (negative: the two timings are within noise)' if row['update_s'] < 0 else ''}", flush=True)
+        del roll_c, round_c, calls
+        if n_val:
+            del val_c
+        row["peak_bytes_in_use"] = _peak_bytes()
+        rows.append(row)
+        del q, states
+    return rows
+
+
+def bench_training(base, setups, time_limit_s: float | None, command: str) -> list[dict]:
+    """Whole training runs (:func:`xsys_jax.learn.train.train`, evaluation included) of the held preset,
+    one per setup: the summary's training time, the per-round times read back from the first run's MCAP
+    (``/train/episodes`` ``wall_s``, cumulative from the first round's start; a round's time there includes
+    the validation and the checkpoint after the round before it), samples per second; outside_training_s:
+    the rest of the command (the bounds and the initial states before, confirmation and evaluation after)."""
+    import tempfile
+
+    from xsys_jax import logs
+    from xsys_jax.learn import train
+
+    rows = []
+    for pred, every in setups:
+        cfg = row_config(base, pred, every)
+        lcfg = cfg.learn
+        slots = cfg.system.episode_slots
+        rounds_asked = lcfg.episodes // lcfg.parallel_episodes
+        print(f"training {pred} (predict_every {every}): compiling and running {lcfg.seeds} seeds x {lcfg.episodes} "
+              f"episodes of {slots * cfg.system.slot_ms / 1000:g} s ({lcfg.parallel_episodes} in parallel)"
+              f"{f', time limit {time_limit_s:g} s' if time_limit_s else ''} ...", flush=True)
+        with tempfile.TemporaryDirectory(prefix="bench-training-") as tmp:
+            t0 = time.perf_counter()
+            res = train.train(cfg, out=tmp, progress=True, command=command, time_limit_s=time_limit_s)
+            whole = time.perf_counter() - t0
+            run = logs.read_run(Path(tmp) / res["variant"] / "seed0.mcap")
+        walls = np.asarray(run.table("/train/episodes")["wall_s"], float)
+        per_round = np.diff(walls)
+        median = float(np.median(per_round)) if per_round.size else None
+        train_s, episodes = float(res["train_wall_s"]), int(res["episodes"])
+        row = dict(predictor=pred, predict_every=every, seeds=int(res["seeds"]), episodes=episodes,
+                   episodes_asked=int(res["episodes_asked"]), parallel_episodes=lcfg.parallel_episodes,
+                   episode_s=slots * cfg.system.slot_ms / 1000.0, num_slots=slots, rounds=int(walls.size),
+                   rounds_asked=rounds_asked, train_s=train_s,
+                   samples_per_s=int(res["seeds"]) * episodes * slots / train_s,
+                   first_round_s=float(walls[0]), round_s_median=median,
+                   compile_s=float(walls[0]) - median if median is not None else None,
+                   round_s=[float(walls[0])] + per_round.tolist(), whole_command_s=whole,
+                   outside_training_s=whole - train_s, peak_bytes_in_use=_peak_bytes())
+        if median is not None:
+            row["samples_per_s_steady"] = int(res["seeds"]) * lcfg.parallel_episodes * slots / median
+        if episodes < int(res["episodes_asked"]):
+            row["stopped_by_time_limit"] = True
+            row["projected_train_s"] = (rounds_asked * median + row["compile_s"]) if median is not None else None
+        rows.append(row)
+        steady = f", round {median:.2f} s" if median is not None else ""
+        print(f"training {pred} (predict_every {every}): {row['samples_per_s']:.4g} samples/s over {train_s:.1f} s "
+              f"of training ({episodes}/{row['episodes_asked']} episodes per seed; first round {walls[0]:.1f} s"
+              f"{steady}); whole command {whole:.1f} s", flush=True)
+    return rows
+
+
+SCALES = {  # the learner's layout for --only round / training; paper: the held preset as it is
+    "paper": dict(round=[], training=[]),
+    "cpu": dict(round=["system.episode_ms=4000", "learn.parallel_episodes=8", "learn.seeds=2"],
+                training=["system.episode_ms=2400", "learn.parallel_episodes=8", "learn.seeds=2",
+                          "learn.episodes=32", "learn.eval_episodes=8"]),
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a usage mistake as one line on stderr and exit code 2 (through :func:`xsys_jax.errors.run`)."""
+
+    def error(self, message: str):
+        from xsys_jax.errors import UsageError
+
+        raise UsageError(f"{message} (see {self.prog} --help)")
+
+
 def _main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from xsys_jax.config import load_config
+    from xsys_jax.errors import UsageError
+
+    parser = _Parser(prog="experiments/bench.py", description=__doc__,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("overrides", nargs="*", metavar="key=value",
+                        help="config overrides of the learner benchmarks (scaling, round, training)")
     parser.add_argument("--out", default="results/bench", help="output folder (default results/bench)")
-    parser.add_argument("--only", choices=["kinematics", "pipeline", "predictor", "floor", "all"], default="all")
-    parser.add_argument("--predict-every", type=int, nargs="+", default=[1, 10, 50])
+    parser.add_argument("--only", choices=["kinematics", "pipeline", "predictor", "floor", "scaling", "round",
+                                           "training", "all"], default="all",
+                        help="one benchmark (default all: floor, scaling, round, training)")
+    parser.add_argument("--predict-every", type=int, nargs="+", default=None,
+                        help="predictor runs every N slots (default 1 10 50; scaling on the CPU: 1 10)")
     parser.add_argument("--slots", type=int, default=None,
-                        help="episode length (default: 50000 for pipeline; 5000 GPU / 2500 CPU for predictor)")
+                        help="episode length (default: 50000 for pipeline; 5000 GPU / 2500 CPU for predictor; "
+                             "5000 GPU / 3000 CPU for scaling)")
     parser.add_argument("--unrolls", type=int, nargs="+", default=None)
     parser.add_argument("--branchless", choices=["auto", "on", "off"], default="auto",
                         help="periodic steps by select (on) or lax.cond (off); auto: select on GPU")
     parser.add_argument("--batches", type=int, nargs="+", default=None)
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--backends", nargs="+", default=list(K.BACKENDS), choices=list(K.BACKENDS))
+    parser.add_argument("--config", default=str(HELD),
+                        help="the learner's preset (default experiments/cppo-held.toml)")
+    parser.add_argument("--predictors", nargs="+", default=None, metavar="NAME[:N]",
+                        help="the learner's predictors, each with its predict_every N (scaling: a bare name runs "
+                             "every --predict-every; default linear attention; round, training: a bare name takes "
+                             "linear 1, attention 10; default linear:1 attention:10)")
+    parser.add_argument("--attention-max-batch", type=int, default=None,
+                        help="scaling: the attention predictor's largest batch (default 16384 GPU, 4 CPU)")
+    parser.add_argument("--scale", choices=list(SCALES), default=None,
+                        help="round, training: paper (the held preset: 10 seeds x 80 parallel episodes of 50 s, "
+                             "800 per seed) or cpu (round: 2 seeds x 8 parallel episodes of 4 s; training: 2 seeds x "
+                             "32 episodes of 2.4 s, 8 parallel, 8 to evaluate); default by platform")
+    parser.add_argument("--time-limit", type=float, default=None, metavar="S",
+                        help="training: stop each run after the first round that ends past S seconds")
     parser.add_argument("--tag", default="", help="suffix of the output file name")
     args = parser.parse_args(argv)
 
     on_gpu = jax.default_backend() == "gpu"
-    out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
     platform_tag = "gpu" if on_gpu else "cpu"
     command = " ".join(["python", "experiments/bench.py"] + (argv if argv is not None else sys.argv[1:]))
+    todo = {"all": ["floor", "scaling", "round", "training"]}.get(args.only, [args.only])
 
-    def save(name: str, rows: list[dict], repeats: int) -> None:
+    # every argument checked before anything runs
+    for name in ("batches", "predict_every", "unrolls"):
+        bad = [v for v in (getattr(args, name) or []) if v < 1]
+        if bad:
+            raise UsageError(f"--{name.replace('_', '-')} {bad[0]}: must be at least 1")
+    for name in ("repeats", "slots", "attention_max_batch"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            raise UsageError(f"--{name.replace('_', '-')} {v}: must be at least 1")
+    if args.time_limit is not None and args.time_limit <= 0:
+        raise UsageError(f"--time-limit {args.time_limit:g}: must be positive")
+    for item in args.overrides:
+        if item.split("=", 1)[0].strip() in ROW_KEYS:
+            raise UsageError(f"override {item}: the predictor and predict_every are set by --predictors")
+    learner_todo = [t for t in todo if t in ("scaling", "round", "training")]
+    if args.overrides and not learner_todo:
+        raise UsageError(f"config overrides apply to the scaling, round and training benchmarks, "
+                         f"not --only {args.only}")
+    scale = args.scale or ("paper" if on_gpu else "cpu")
+    plans = {}
+    if "scaling" in todo:
+        base = load_config(args.config, args.overrides)
+        named = parse_predictors(args.predictors or ["linear", "attention"])
+        every = args.predict_every or ([1, 10, 50] if on_gpu else [1, 10])
+        setups = [(p, e) for p, n in named for e in ([n] if n else every)]
+        slots = args.slots or (5000 if on_gpu else 3000)
+        if slots <= base.system.w_l:
+            raise UsageError(f"--slots {slots}: an episode must be longer than the reconstruction window "
+                             f"({base.system.w_l} slots)")
+        seg = scaling_segment(base, slots, setups)
+        for p, e in setups:  # the learner's own checks (segments, horizon bins) before any row runs
+            scaling_config(base, p, e, slots, seg).check_learner()
+        plans["scaling"] = (base, setups, slots)
+    for name in ("round", "training"):
+        if name in todo:
+            base = load_config(args.config, SCALES[scale][name] + list(args.overrides))
+            named = parse_predictors(args.predictors or ["linear:1", "attention:10"])
+            setups = [(p, n or DEFAULT_EVERY[p]) for p, n in named]
+            for p, e in setups:
+                row_config(base, p, e).check_learner()
+            plans[name] = (base, setups)
+
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    root = Path(__file__).resolve().parents[1]
+    config_name = args.config  # as the repository names it, where it is inside
+    if Path(args.config).resolve().is_relative_to(root):
+        config_name = str(Path(args.config).resolve().relative_to(root))
+
+    def save(name: str, rows: list[dict], repeats: int, **extra) -> None:
         result = dict(benchmark=name, command=command, device=device_name(), jax_version=jax.__version__,
                       date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                      precision="float32", repeats=repeats, rows=rows)
+                      precision="float32", repeats=repeats, **extra, rows=rows)
         path = out_dir / f"{name}-{platform_tag}{('-' + args.tag) if args.tag else ''}.json"
         tmp = path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(result, indent=2) + "\n")
         tmp.replace(path)
         print(f"wrote {path}", flush=True)
 
-    if args.only in ("kinematics", "all"):
+    peak_note = ("peak_bytes_in_use: the device's peak so far in this process (never reset: a row's value covers "
+                 "every earlier row; run one benchmark alone for a clean figure), None where the platform does not "
+                 "report it (the CPU); program_bytes: arguments + outputs + temporaries of the compiled program")
+    if "kinematics" in todo:
         batches = args.batches or ([1, 64, 1024, 16384, 262144, 1048576] if on_gpu else [1, 64, 1024, 16384])
         repeats = args.repeats or (20 if on_gpu else 5)
         save("kinematics", bench_kinematics(batches, repeats, args.backends), repeats)
-    if args.only in ("pipeline", "all"):
+    if "pipeline" in todo:
         batches = args.batches or ([1, 16, 256, 1024, 4096] if on_gpu else [1, 4, 16, 64])
         repeats = args.repeats or 3
         unrolls = args.unrolls or ([1, 8] if on_gpu else [1])
         branchless = {"auto": None, "on": True, "off": False}[args.branchless]
         save("pipeline", bench_pipeline(batches, repeats, args.slots or 50_000, unrolls, ref_slots=3000,
                                         branchless=branchless), repeats)
-    if args.only in ("predictor", "all"):
+    if "predictor" in todo:
         batches = args.batches or ([1, 64, 256] if on_gpu else [1, 4])
         slots = args.slots or (5000 if on_gpu else 2500)
         repeats = args.repeats or 2
-        save("pipeline-predictor", bench_predictor_pipeline(batches, repeats, slots, args.predict_every), repeats)
-    if args.only in ("floor", "all"):
+        every = args.predict_every or [1, 10, 50]
+        save("pipeline-predictor", bench_predictor_pipeline(batches, repeats, slots, every), repeats)
+    if "floor" in todo:
         save("floor", bench_floor((args.batches or [64])[0]), 0)
+    if "scaling" in todo:
+        base, setups, slots = plans["scaling"]
+        batches = args.batches or ([1024, 4096, 16384, 65536] if on_gpu else [4, 16])
+        repeats = args.repeats or (3 if on_gpu else 2)
+        cap = args.attention_max_batch or (16384 if on_gpu else 4)
+        save("pipeline-scaling", bench_scaling(base, batches, repeats, slots, setups, cap), repeats,
+             config=config_name, overrides=list(args.overrides), attention_max_batch=cap, note=peak_note)
+    if "round" in todo:
+        base, setups = plans["round"]
+        repeats = args.repeats or (2 if on_gpu else 1)
+        save("round", bench_round(base, setups, repeats), repeats, scale=scale, config=config_name,
+             overrides=SCALES[scale]["round"] + list(args.overrides), note=peak_note)
+    if "training" in todo:
+        base, setups = plans["training"]
+        save("training", bench_training(base, setups, args.time_limit, command), 1, scale=scale, config=config_name,
+             overrides=SCALES[scale]["training"] + list(args.overrides), time_limit_s=args.time_limit,
+             note="round_s: the first round (compiling), then the time between rounds, which includes the validation "
+                  "and the checkpoint after the round before; samples_per_s: seeds x episodes x slots / train_s "
+                  "(compilation and validation included), samples_per_s_steady: per median round. " + peak_note)
     return 0
 
 

@@ -61,3 +61,64 @@ def test_learned_points_average_the_evaluated_seeds(tmp_path):
     assert p["seeds"] == 2 and p["budget"] == 2.0
     assert p["packet_rate_hz"] == pytest.approx(12.0) and p["packet_rate_hz_sd"] == pytest.approx(2.0)
     assert p["cost_cvar"] == pytest.approx(2.0) and p["mean_error"] == pytest.approx(0.015)
+
+
+# A tiny learner (two 400-slot segments, 2 episodes, 1 seed, few minibatch and CVaR steps), shared by the two
+# bench tests below so that the second reuses the first's compiled round; no validation or evaluation.
+TINY = ["system.episode_ms=800", "system.w_l_ms=200", "system.w_p_ms=200", "system.h_ms=100",
+        "learn.parallel_episodes=2", "learn.seeds=1", "learn.episodes=4", "learn.cvar_steps=5", "learn.minibatch=64",
+        "learn.minibatches=2", "learn.update_epochs=1", "learn.select_episodes=0", "learn.select_confirm=0",
+        "learn.eval_episodes=0"]
+
+
+def test_bench_round_counts_and_split(tmp_path, capsys):
+    import json
+
+    bench = load("bench")
+    args = ["--only", "round", "--predictors", "linear", "--repeats", "1", "--out", str(tmp_path), *TINY]
+    assert bench.main(args) == 0
+    res = json.loads((tmp_path / "round-cpu.json").read_text())
+    assert {"command", "device", "jax_version", "date", "rows"} <= res.keys()
+    (row,) = res["rows"]
+    assert (row["predictor"], row["predict_every"], row["seeds"], row["parallel_episodes"]) == ("linear", 1, 1, 2)
+    # 800 slots in sequence, 2 segments -> 2 updates (as the learner's own counter saw them); each update has
+    # 2 episodes x 400 decisions = 800 transitions: min(2, 800 // 64) = 2 minibatches x 1 epoch; 5 CVaR steps
+    assert row["sequential_slot_steps"] == 800 and row["num_slots"] == 800
+    assert row["updates"] == row["updates_run"] == 2
+    assert row["transitions_per_update"] == 800 and row["minibatch_size"] == 64
+    assert row["minibatch_steps"] == 1 * 2 * 2 and row["cvar_iterations"] == 5 * 2
+    assert row["update_s"] == pytest.approx(row["round_s"] - row["rollout_s"])
+    for part in ("rollout", "round", "trajectories"):
+        assert row[f"{part}_compile_s"] == pytest.approx(row[f"{part}_first_call_s"] - row[f"{part}_s"])
+        assert row[f"{part}_first_call_s"] > row[f"{part}_s"] > 0  # the first call compiles
+    assert "validation_s" not in row and row["peak_bytes_in_use"] is None  # no validation asked; the CPU
+    out = capsys.readouterr().out
+    assert out.index("compiling the rollout") < out.index("rollout first call") < out.index("compiling the round")
+    # a bad argument: one line on stderr, exit code 2, nothing run
+    for args, start in ((["--predictors", "lstm"], "error: --predictors lstm"), (["--bogus"], "error: unrecognized"),
+                        (["learn.predictor=linear"], "error: override learn.predictor")):
+        assert bench.main(["--only", "round", "--out", str(tmp_path / "x"), *args]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(start) and err.count("\n") == 1
+    assert not (tmp_path / "x").exists()
+
+
+def test_bench_training_rates_and_time_limit(tmp_path):
+    import json
+
+    bench = load("bench")
+    assert bench.main(["--only", "training", "--predictors", "linear:1", "--out", str(tmp_path), *TINY]) == 0
+    res = json.loads((tmp_path / "training-cpu.json").read_text())
+    assert {"command", "device", "date", "rows"} <= res.keys()
+    (row,) = res["rows"]
+    assert (row["seeds"], row["episodes"], row["episodes_asked"], row["rounds"]) == (1, 4, 4, 2)
+    assert row["samples_per_s"] == pytest.approx(1 * 4 * 800 / row["train_s"])
+    assert row["compile_s"] == pytest.approx(row["first_round_s"] - row["round_s_median"])
+    assert row["round_s_median"] == pytest.approx(row["round_s"][1])  # the wall time between the two rounds
+    assert row["whole_command_s"] >= row["train_s"] and "stopped_by_time_limit" not in row
+    # a time limit shorter than a round stops after the first round and says so
+    assert bench.main(["--only", "training", "--predictors", "linear", "--time-limit", "1e-6", "--tag", "cut",
+                       "--out", str(tmp_path), *TINY]) == 0
+    (cut,) = json.loads((tmp_path / "training-cpu-cut.json").read_text())["rows"]
+    assert cut["stopped_by_time_limit"] and (cut["episodes"], cut["episodes_asked"]) == (2, 4)
+    assert cut["samples_per_s"] == pytest.approx(1 * 2 * 800 / cut["train_s"])

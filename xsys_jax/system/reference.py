@@ -7,14 +7,17 @@ its own clearly labelled block, in the spec's order (1 delivery, 2 prediction, 3
 ``xsys_jax.system.pipeline`` (it shares nothing with it but the config and the D-H forward kinematics of
 ``xsys_jax.system.model``), so that comparing the two finds bugs in either.
 
-Public functions:
+Public names:
 
 * :func:`rotmat_to_quat` -- Shepperd's method, ``w >= 0``.
 * :func:`queue_capacity` -- the ring size ``C`` per joint.
 * :func:`refresh_slots` -- the display refresh schedule, computed exactly with fractions.
 * :func:`reconstruct` -- eq. (1), the reconstruction of one joint on a window.
 * :func:`pose_error` -- the KPI ``e`` for one pair of poses.
-* :func:`reference_episode` -- a whole episode, per-slot arrays and episode scalars.
+* :class:`Stepper` -- an episode whose decisions an outside agent makes, one call per decision slot
+  (:class:`Observation` in, :class:`StepReport` out).
+* :func:`reference_episode` -- a whole episode with a built-in scheduler, per-slot arrays and episode
+  scalars (the :class:`Stepper` loop).
 * :func:`reference_window` -- what a window-reading predictor sees at slot ``t0``.
 
 Choices made where ``docs/pipeline.md`` leaves room (each also noted where it is applied):
@@ -41,6 +44,7 @@ from __future__ import annotations
 import bisect
 import math
 from fractions import Fraction
+from typing import NamedTuple
 
 import numpy as np
 
@@ -55,6 +59,9 @@ __all__ = [
     "refresh_slots",
     "reconstruct",
     "pose_error",
+    "Observation",
+    "StepReport",
+    "Stepper",
     "reference_episode",
     "reference_window",
 ]
@@ -250,7 +257,35 @@ class _Forecast:
 # ---------------------------------------------------------------------------------------------------
 
 
-def _check_inputs(cfg, q, zeta, u, predictor, scheduler, horizon, period, threshold):
+class Observation(NamedTuple):
+    """What a scheduler sees at a decision slot (step 3 of ``docs/pipeline.md``).
+
+    Attributes:
+      t: the slot (int).
+      q: ``[7]`` the real arm's joint angles at ``t`` (rad), a copy. The Jacobian ``J(q(t))`` is a function
+        of it (:func:`xsys_jax.system.model.dh_jacobian`); a scheduler keeps whatever else it needs itself.
+    """
+
+    t: int
+    q: np.ndarray
+
+
+class StepReport(NamedTuple):
+    """What one :meth:`Stepper.step` ran: the decision slot and the slots before the next one.
+
+    Attributes:
+      first: the decision slot.
+      e: ``[n]`` the KPI ``e`` of slots ``first .. first + n - 1``.
+      packets: the packets sent at the decision slot (``sum send``, lost ones included).
+    """
+
+    first: int
+    e: np.ndarray
+    packets: int
+
+
+def _check_arrays(cfg, q, zeta, u, predictor):
+    """``(q, zeta, u, T)`` as float64 arrays, or ValueError naming the input of the wrong shape or value."""
     q = np.asarray(q, dtype=np.float64)
     zeta = np.asarray(zeta, dtype=np.float64)
     u = np.asarray(u, dtype=np.float64)
@@ -262,6 +297,11 @@ def _check_inputs(cfg, q, zeta, u, predictor, scheduler, horizon, period, thresh
         raise ValueError(f"zeta and u must be [T, I] = [{T}, {I}], got {zeta.shape} and {u.shape}")
     if predictor not in PREDICTORS:
         raise ValueError(f"predictor must be one of {PREDICTORS}, got {predictor!r}")
+    return q, zeta, u, T
+
+
+def _check_scheduler(cfg, scheduler, horizon, period, threshold):
+    """ValueError for a built-in scheduler's name or parameter out of range."""
     if scheduler not in SCHEDULERS:
         raise ValueError(f"scheduler must be one of {SCHEDULERS}, got {scheduler!r}")
     if not 1 <= int(horizon) <= cfg.h:
@@ -270,18 +310,58 @@ def _check_inputs(cfg, q, zeta, u, predictor, scheduler, horizon, period, thresh
         raise ValueError(f"period must be at least 1, got {period}")
     if threshold < 0:
         raise ValueError(f"threshold must be >= 0, got {threshold}")
-    return q, zeta, u, T
 
 
-def _simulate(cfg, q, zeta, u, predictor, scheduler, horizon, period, threshold, capacity, stop_at=None):
-    """The slot loop. With ``stop_at = t0`` it returns the receiver's sample lists right after step 1
-    (delivery) of slot ``t0``; otherwise the dict of :func:`reference_episode`."""
-    q, zeta, u, T = _check_inputs(cfg, q, zeta, u, predictor, scheduler, horizon, period, threshold)
+def _check_action(send, horizon, num_joints: int, h: int, t: int) -> tuple[np.ndarray, np.ndarray]:
+    """One decision as ``(send [I] int64 in {0, 1}, horizon [I] int64 in 1..H)``, fresh arrays, or
+    ValueError saying what is wrong with it (``t`` is the slot, for the message)."""
+    send = np.asarray(send)
+    horizon = np.asarray(horizon)
+    if send.shape != (num_joints,):
+        raise ValueError(f"slot {t}: send must be [I] = [{num_joints}] (one bit per scheduled joint), "
+                         f"got shape {send.shape}")
+    if horizon.shape != (num_joints,):
+        raise ValueError(f"slot {t}: horizon must be [I] = [{num_joints}] (slots, one per scheduled joint), "
+                         f"got shape {horizon.shape}")
+    if not (send.dtype == bool or np.issubdtype(send.dtype, np.integer)) or not np.all((send == 0) | (send == 1)):
+        raise ValueError(f"slot {t}: send must be bools or the integers 0 and 1, got {send.tolist()}")
+    if not np.issubdtype(horizon.dtype, np.integer) or not np.all((1 <= horizon) & (horizon <= h)):
+        raise ValueError(f"slot {t}: horizon must be integers in 1..H = 1..{h}, got {horizon.tolist()}")
+    return send.astype(np.int64), horizon.astype(np.int64)
+
+
+def _outputs(T: int, I: int) -> dict[str, np.ndarray]:
+    """The per-slot outputs the slot loop fills, zeroed, by their names in :func:`reference_episode`."""
+    return {
+        "send": np.zeros((T, I), dtype=np.int64),
+        "z": np.zeros((T, I), dtype=np.int64),
+        "theta": np.zeros((T, I)),
+        "omega": np.zeros((T, I)),
+        "u_ctrl": np.zeros((T, I)),
+        "target": np.zeros((T, I)),
+        "forecast_value": np.zeros((T, I)),
+        "disp_pos": np.zeros((T, 3)),
+        "disp_quat": np.zeros((T, 4)),
+        "e": np.zeros(T),
+        "r": np.zeros(T),
+        "received": np.zeros((T, I), dtype=np.int64),
+        "newest_stamp": np.zeros((T, I), dtype=np.int64),
+        "delay": np.zeros((T, I), dtype=np.int64),
+        "lost": np.zeros((T, I), dtype=bool),
+    }
+
+
+def _slot_loop(cfg, q, zeta, u, predictor, capacity, out, stop_at=None):
+    """The slot loop, a generator. Inputs as checked by :func:`_check_arrays`; ``out`` is :func:`_outputs`,
+    filled slot by slot.
+
+    At every decision slot (``t % decide_every == 0``) it yields the :class:`Observation` and is sent the
+    decision ``(send [I], horizon [I])`` back, as :func:`_check_action` returns it. It returns the dict of
+    :func:`reference_episode`; with ``stop_at = t0``, ``(q(0), the receiver's sample lists)`` right after
+    step 1 (delivery) of slot ``t0`` instead."""
+    T = q.shape[0]
     I = cfg.num_joints
     H = cfg.h
-    horizon = int(horizon)
-    period = int(period)
-    threshold = float(threshold)
     dt = cfg.slot_ms / 1000.0  # s
     n_c = cfg.n_c
     L = cfg.render_latency_frames
@@ -300,13 +380,7 @@ def _simulate(cfg, q, zeta, u, predictor, scheduler, horizon, period, threshold,
     refresh = refresh_slots(cfg, T)
 
     # ---- initial state ------------------------------------------------------------------------
-    # Sender
-    last_sent = q0[:I].copy()  # deadband memory
-    # deadband_linear memory: the two newest samples *sent* (lost ones included: the arm cannot know)
-    sent_s1 = np.full(I, -1, dtype=np.int64)
-    sent_v1 = np.zeros(I)
-    sent_s2 = np.full(I, -1, dtype=np.int64)
-    sent_v2 = np.zeros(I)
+    # Sender: the scheduler keeps its own state; the loop keeps the horizon in force.
     z = np.ones(I, dtype=np.int64)  # 1 before the first decision
     # Network: the packets in flight (stamp, value, arrival) per joint, and the ring it models.
     in_flight: list[list[tuple[int, float, int]]] = [[] for _ in range(I)]
@@ -331,22 +405,11 @@ def _simulate(cfg, q, zeta, u, predictor, scheduler, horizon, period, threshold,
     frames: list[tuple[np.ndarray, np.ndarray]] = []
     p_disp, o_disp = initial_frame
 
-    # ---- outputs ------------------------------------------------------------------------------
-    out_send = np.zeros((T, I), dtype=np.int64)
-    out_z = np.zeros((T, I), dtype=np.int64)
-    out_theta = np.zeros((T, I))
-    out_omega = np.zeros((T, I))
-    out_u = np.zeros((T, I))
-    out_target = np.zeros((T, I))
-    out_forecast = np.zeros((T, I))
-    out_disp_pos = np.zeros((T, 3))
-    out_disp_quat = np.zeros((T, 4))
-    out_e = np.zeros(T)
-    out_r = np.zeros(T)
-    out_received = np.zeros((T, I), dtype=np.int64)
-    out_newest = np.zeros((T, I), dtype=np.int64)
-    out_delay = np.zeros((T, I), dtype=np.int64)
-    out_lost = np.zeros((T, I), dtype=bool)
+    # ---- outputs (views of ``out``) -----------------------------------------------------------
+    out_send, out_z, out_theta, out_omega = out["send"], out["z"], out["theta"], out["omega"]
+    out_u, out_target, out_forecast = out["u_ctrl"], out["target"], out["forecast_value"]
+    out_disp_pos, out_disp_quat, out_e, out_r = out["disp_pos"], out["disp_quat"], out["e"], out["r"]
+    out_received, out_newest, out_delay, out_lost = out["received"], out["newest_stamp"], out["delay"], out["lost"]
     clipped = 0
 
     for t in range(T):
@@ -395,30 +458,7 @@ def _simulate(cfg, q, zeta, u, predictor, scheduler, horizon, period, threshold,
         # ---- 3. Decision ------------------------------------------------------------------------
         send = np.zeros(I, dtype=np.int64)
         if t % cfg.decide_every == 0:
-            if scheduler == "every_slot":
-                send[:] = 1
-            elif scheduler == "periodic":
-                if t % period == 0:
-                    send[:] = 1
-            elif scheduler == "deadband":
-                for i in range(I):
-                    if abs(q[t, i] - last_sent[i]) >= threshold:
-                        send[i] = 1
-                        last_sent[i] = q[t, i]
-            else:  # deadband_linear: send when q leaves the line through the two newest sent samples
-                for i in range(I):
-                    if sent_s1[i] < 0:
-                        guess = q0[i]
-                    elif sent_s2[i] < 0:
-                        guess = sent_v1[i]
-                    else:
-                        slope = (sent_v1[i] - sent_v2[i]) / (sent_s1[i] - sent_s2[i])
-                        guess = sent_v1[i] + slope * (t - sent_s1[i])
-                    if abs(q[t, i] - guess) >= threshold:
-                        send[i] = 1
-                        sent_s2[i], sent_v2[i] = sent_s1[i], sent_v1[i]
-                        sent_s1[i], sent_v1[i] = t, q[t, i]
-            z[:] = horizon
+            send[:], z[:] = yield Observation(t, q[t].copy())
         assert np.all((1 <= z) & (z <= H))
         out_send[t] = send
         out_z[t] = z
@@ -504,6 +544,119 @@ def _simulate(cfg, q, zeta, u, predictor, scheduler, horizon, period, threshold,
     }
 
 
+class Stepper:
+    """One episode of ``docs/pipeline.md`` whose decisions (step 3) come from outside, one call per
+    decision slot::
+
+        stepper = Stepper(cfg, q, zeta, u, "linear")
+        while not stepper.done:
+            obs = stepper.observation            # Observation(t, q [7])
+            stepper.step(send, horizon)          # send [I] in {0, 1}, horizon [I] in 1..H (slots)
+        stepper.result                           # the dict of reference_episode
+
+    The decision slots are ``t % decide_every == 0`` (slot 0 is one); a :meth:`step` runs the rest of
+    the decision slot, every slot before the next decision slot (sending nothing, the horizon kept) and
+    steps 1-2 of that slot. :func:`reference_episode` is this loop with a built-in scheduler.
+
+    Args:
+      cfg, q, zeta, u, predictor, capacity: as :func:`reference_episode`.
+
+    Attributes:
+      observation: the :class:`Observation` of the current decision slot (None once done).
+      result: the dict of :func:`reference_episode` once done (None before).
+      num_slots: ``T``.
+    """
+
+    def __init__(self, cfg: SystemConfig, q, zeta, u, predictor: str, capacity: int | None = None):
+        q, zeta, u, T = _check_arrays(cfg, q, zeta, u, predictor)
+        self.cfg = cfg
+        self.num_slots = T
+        self._out = _outputs(T, cfg.num_joints)
+        self._loop = _slot_loop(cfg, q, zeta, u, predictor, capacity, self._out)
+        self.observation: Observation | None = None
+        self.result: dict | None = None
+        self._resume(None)
+
+    @property
+    def done(self) -> bool:
+        """True once all ``T`` slots ran."""
+        return self.result is not None
+
+    def _resume(self, action) -> None:
+        try:
+            self.observation = next(self._loop) if action is None else self._loop.send(action)
+        except StopIteration as stop:
+            self.observation, self.result = None, stop.value
+
+    def step(self, send, horizon) -> StepReport:
+        """Decide the current decision slot: ``send [I]`` (bools or 0/1), ``horizon [I]`` (integers in
+        1..H, the horizon z of every joint from this slot on). Raises ValueError for an action of the
+        wrong shape or out of range (the episode is left where it was) and RuntimeError once done."""
+        if self.done:
+            raise RuntimeError(f"the episode is over: all {self.num_slots} slots ran")
+        t = self.observation.t
+        action = _check_action(send, horizon, self.cfg.num_joints, self.cfg.h, t)
+        self._resume(action)
+        end = self.num_slots if self.done else self.observation.t
+        return StepReport(t, self._out["e"][t:end].copy(), int(action[0].sum()))
+
+
+def _builtin_scheduler(cfg: SystemConfig, name: str, q0: np.ndarray, horizon, period, threshold):
+    """The scheduler ``name`` of :data:`SCHEDULERS` as a function ``Observation -> (send [I], horizon [I])``
+    (int64), called at every decision slot, with its own memory (step 3 of ``docs/pipeline.md``)."""
+    I = cfg.num_joints
+    horizon = int(horizon)
+    period = int(period)
+    threshold = float(threshold)
+    last_sent = q0[:I].copy()  # deadband memory
+    # deadband_linear memory: the two newest samples *sent* (lost ones included: the arm cannot know)
+    sent_s1 = np.full(I, -1, dtype=np.int64)
+    sent_v1 = np.zeros(I)
+    sent_s2 = np.full(I, -1, dtype=np.int64)
+    sent_v2 = np.zeros(I)
+
+    def act(obs: Observation) -> tuple[np.ndarray, np.ndarray]:
+        t, q_t = obs.t, obs.q
+        send = np.zeros(I, dtype=np.int64)
+        if name == "every_slot":
+            send[:] = 1
+        elif name == "periodic":
+            if t % period == 0:
+                send[:] = 1
+        elif name == "deadband":
+            for i in range(I):
+                if abs(q_t[i] - last_sent[i]) >= threshold:
+                    send[i] = 1
+                    last_sent[i] = q_t[i]
+        else:  # deadband_linear: send when q leaves the line through the two newest sent samples
+            for i in range(I):
+                if sent_s1[i] < 0:
+                    guess = q0[i]
+                elif sent_s2[i] < 0:
+                    guess = sent_v1[i]
+                else:
+                    slope = (sent_v1[i] - sent_v2[i]) / (sent_s1[i] - sent_s2[i])
+                    guess = sent_v1[i] + slope * (t - sent_s1[i])
+                if abs(q_t[i] - guess) >= threshold:
+                    send[i] = 1
+                    sent_s2[i], sent_v2[i] = sent_s1[i], sent_v1[i]
+                    sent_s1[i], sent_v1[i] = t, q_t[i]
+        return send, np.full(I, horizon, dtype=np.int64)
+
+    return act
+
+
+def _drive(loop, act):
+    """Runs the generator ``loop`` of :func:`_slot_loop`, each decision from ``act``, to its end; its
+    return value."""
+    try:
+        obs = next(loop)
+        while True:
+            obs = loop.send(act(obs))
+    except StopIteration as stop:
+        return stop.value
+
+
 def reference_episode(
     cfg: SystemConfig,
     q,
@@ -536,7 +689,13 @@ def reference_episode(
     Scalars: ``packets``, ``packet_rate_hz``, ``mean_error``, ``error_cvar``, ``mean_reward``,
     ``clipped_delays``, ``capacity``.
     """
-    return _simulate(cfg, q, zeta, u, predictor, scheduler, horizon, period, threshold, capacity)
+    q, zeta, u, _ = _check_arrays(cfg, q, zeta, u, predictor)
+    _check_scheduler(cfg, scheduler, horizon, period, threshold)
+    stepper = Stepper(cfg, q, zeta, u, predictor, capacity)
+    act = _builtin_scheduler(cfg, scheduler, q[0], horizon, period, threshold)
+    while not stepper.done:
+        stepper.step(*act(stepper.observation))
+    return stepper.result
 
 
 def reference_window(cfg: SystemConfig, q, zeta, u, predictor: str, scheduler: str, t0: int, **kw) -> np.ndarray:
@@ -546,8 +705,10 @@ def reference_window(cfg: SystemConfig, q, zeta, u, predictor: str, scheduler: s
     threshold, capacity) up to and including the delivery of slot ``t0``.
     """
     kw = {"horizon": 1, "period": 1, "threshold": 0.0, "capacity": None, **kw}
-    q0, samples = _simulate(
-        cfg, q, zeta, u, predictor, scheduler, kw["horizon"], kw["period"], kw["threshold"], kw["capacity"], stop_at=int(t0)
-    )
+    q, zeta, u, T = _check_arrays(cfg, q, zeta, u, predictor)
+    _check_scheduler(cfg, scheduler, kw["horizon"], kw["period"], kw["threshold"])
+    act = _builtin_scheduler(cfg, scheduler, q[0], kw["horizon"], kw["period"], kw["threshold"])
+    loop = _slot_loop(cfg, q, zeta, u, predictor, kw["capacity"], _outputs(T, cfg.num_joints), stop_at=int(t0))
+    q0, samples = _drive(loop, act)
     w_p = cfg.w_p
     return np.stack([reconstruct(samples[i], int(t0), w_p, q0[i]) for i in range(cfg.num_joints)], axis=1)

@@ -248,6 +248,79 @@ def _cost(compiled) -> tuple[float, float]:
     return float(ca.get("flops", float("nan"))), float(ca.get("bytes accessed", float("nan")))
 
 
+def sequential_iterations(jaxpr) -> int:
+    """The loop iterations a program runs one after another: a ``scan`` of length ``L`` (unrolled ``u``
+    times) over a body ``B`` counts ``ceil(L / u) (1 + sequential_iterations(B))``; a ``cond`` its
+    costliest branch; other calls their inner programs. On a latency-bound device each iteration costs at
+    least a kernel launch and the loop's own bookkeeping, whatever the batch."""
+    total = 0
+    for e in jaxpr.eqns:
+        name = e.primitive.name
+        if name == "scan":
+            unroll = e.params.get("unroll", 1)
+            unroll = 1 if isinstance(unroll, bool) or not unroll else int(unroll)
+            total += -(-e.params["length"] // unroll) * (1 + sequential_iterations(e.params["jaxpr"].jaxpr))
+        elif name == "while":  # trip count unknown when tracing: counted once
+            total += 1 + sequential_iterations(e.params["body_jaxpr"].jaxpr)
+        elif name == "cond":
+            total += max(sequential_iterations(b.jaxpr) for b in e.params["branches"])
+        else:
+            for v in e.params.values():
+                for x in (v if isinstance(v, (tuple, list)) else (v,)):
+                    inner = getattr(x, "jaxpr", x)
+                    if hasattr(inner, "eqns"):
+                        total += sequential_iterations(inner)
+    return total
+
+
+def bench_sequential(config: str | Path = None, overrides=()) -> list[dict]:
+    """Per program of a paper-scale run (the held preset: 10 seeds x 80 episodes of 50 s), the loop
+    iterations that run in sequence (:func:`sequential_iterations`, from the traced program; nothing is
+    compiled), and per paper-scale training run: 10 rounds that validate beside them, the last round's
+    validation on its own, the final evaluation."""
+    import functools
+
+    from xsys_jax.config import load_config
+    from xsys_jax.learn import cppo, rl
+    from xsys_jax.system import pipeline as P
+
+    cfg = load_config(config or HELD, overrides)
+    lc = cfg.learn
+    learner, pred = cppo.make_learner(cfg)
+    s_n, e_n, t_n, v_n = lc.seeds, lc.parallel_episodes, learner.pipe.num_slots, max(1, lc.select_episodes)
+    n_base = learner.pcfg.state_dim - (3 * cfg.system.num_joints if lc.send_state else 0)
+    bounds = rl.MinMax(jnp.zeros(n_base), jnp.ones(n_base))
+    spec = lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype) if hasattr(a, "shape") else a  # noqa: E731
+    st = jax.tree_util.tree_map(spec, jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(
+        jax.random.split(jax.random.key(0), s_n)))
+    hyper = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct((s_n,), jnp.float32), cppo.hyper_of(lc))
+    ep = P.EpisodeParams(P.system_params(cfg.system), (), pred)
+    keys = jax.tree_util.tree_map(spec, jax.random.split(jax.random.key(0), s_n))
+    q = lambda n: jax.ShapeDtypeStruct((s_n, n, t_n, 7), jnp.float32)  # noqa: E731
+    programs = {
+        "round": (jax.vmap(functools.partial(cppo.run_round, learner), in_axes=(0, None, 0, 0)), (hyper, ep, st, q(e_n))),
+        "round validating beside it": (jax.vmap(functools.partial(cppo.run_round_validating, learner),
+                                                in_axes=(0, None, 0, 0, 0, 0)), (hyper, ep, st, q(e_n), q(v_n), keys)),
+        "evaluation": (jax.vmap(functools.partial(cppo.eval_round, learner), in_axes=(0, None, 0, 0, 0, 0)),
+                       (hyper, ep, st, q(v_n), keys, jax.ShapeDtypeStruct((s_n,), bool))),
+    }
+    rows, counts = [], {}
+    for name, (fn, args) in programs.items():
+        print(f"sequential: tracing the {name} program ...", flush=True)
+        counts[name] = sequential_iterations(jax.make_jaxpr(fn)(*args).jaxpr)
+        rows.append(dict(op="sequential", program=name, slots=t_n, segments=learner.num_segments,
+                         sequential_iterations=counts[name]))
+        print(f"sequential: {name}: {counts[name]:,} loop iterations in sequence", flush=True)
+    rounds = lc.episodes // e_n
+    run = rounds * counts["round validating beside it"] + 2 * counts["evaluation"]
+    rows.append(dict(op="sequential", program=f"paper-scale training ({rounds} validating rounds, the last round's "
+                     "validation, the final evaluation; confirmation tries not counted)", sequential_iterations=run,
+                     seconds_at_5us=run * 5e-6, seconds_at_50us=run * 50e-6))
+    print(f"sequential: a paper-scale run: {run:,} iterations; {run * 5e-6:.3g} s at 5 us each, "
+          f"{run * 50e-6:.3g} s at 50 us", flush=True)
+    return rows
+
+
 def bench_floor(batch: int, checkpoint=None) -> list[dict]:
     """Per slot, the FLOPs and the bytes accessed of one pipeline step as XLA's cost analysis counts them
     (one compiled, vmapped step over ``batch`` episodes, divided by ``batch``), for the baseline framework
@@ -823,7 +896,7 @@ def _main(argv=None) -> int:
         every = args.predict_every or [1, 10, 50]
         save("pipeline-predictor", bench_predictor_pipeline(batches, repeats, slots, every), repeats)
     if "floor" in todo:
-        save("floor", bench_floor((args.batches or [64])[0]), 0)
+        save("floor", bench_floor((args.batches or [64])[0]) + bench_sequential(), 0)
     if "scaling" in todo:
         base, setups, slots = plans["scaling"]
         batches = args.batches or ([1024, 4096, 16384, 65536] if on_gpu else [4, 16])

@@ -64,13 +64,14 @@ def test_learned_points_average_the_evaluated_seeds(tmp_path):
 
 
 # A tiny learner (two 400-slot segments, 2 episodes, 1 seed, few minibatch and CVaR steps), shared by the two
-# bench tests below so that the second reuses the first's compiled round; no validation or evaluation.
+# bench tests below (the round's is slow); no validation or evaluation.
 TINY = ["system.episode_ms=800", "system.w_l_ms=200", "system.w_p_ms=200", "system.h_ms=100",
         "learn.parallel_episodes=2", "learn.seeds=1", "learn.episodes=4", "learn.cvar_steps=5", "learn.minibatch=64",
         "learn.minibatches=2", "learn.update_epochs=1", "learn.select_episodes=0", "learn.select_confirm=0",
         "learn.eval_episodes=0"]
 
 
+@pytest.mark.slow
 def test_bench_round_counts_and_split(tmp_path, capsys):
     import json
 
@@ -94,6 +95,12 @@ def test_bench_round_counts_and_split(tmp_path, capsys):
     assert "validation_s" not in row and row["peak_bytes_in_use"] is None  # no validation asked; the CPU
     out = capsys.readouterr().out
     assert out.index("compiling the rollout") < out.index("rollout first call") < out.index("compiling the round")
+
+
+def test_bench_training_rates_and_time_limit(tmp_path, capsys):
+    import json
+
+    bench = load("bench")
     # a bad argument: one line on stderr, exit code 2, nothing run
     for args, start in ((["--predictors", "lstm"], "error: --predictors lstm"), (["--bogus"], "error: unrecognized"),
                         (["learn.predictor=linear"], "error: override learn.predictor")):
@@ -101,12 +108,6 @@ def test_bench_round_counts_and_split(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.startswith(start) and err.count("\n") == 1
     assert not (tmp_path / "x").exists()
-
-
-def test_bench_training_rates_and_time_limit(tmp_path):
-    import json
-
-    bench = load("bench")
     assert bench.main(["--only", "training", "--predictors", "linear:1", "--out", str(tmp_path), *TINY]) == 0
     res = json.loads((tmp_path / "training-cpu.json").read_text())
     assert {"command", "device", "date", "rows"} <= res.keys()

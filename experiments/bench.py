@@ -762,20 +762,13 @@ SCALES = {  # the learner's layout for --only round / training; paper: the held 
 }
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse with a usage mistake as one line on stderr and exit code 2 (through :func:`xsys_jax.errors.run`)."""
-
-    def error(self, message: str):
-        from xsys_jax.errors import UsageError
-
-        raise UsageError(f"{message} (see {self.prog} --help)")
-
-
 def _main(argv=None) -> int:
     from xsys_jax.config import load_config
     from xsys_jax.errors import UsageError
 
-    parser = _Parser(prog="experiments/bench.py", description=__doc__,
+    from xsys_jax.errors import ArgumentParser
+
+    parser = ArgumentParser(prog="experiments/bench.py", description=__doc__,
                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("overrides", nargs="*", metavar="key=value",
                         help="config overrides of the learner benchmarks (scaling, round, training)")

@@ -93,7 +93,10 @@ def main(argv=None) -> int:
 
 
 def _main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from xsys_jax.errors import ArgumentParser
+
+    parser = ArgumentParser(prog="experiments/profile_round.py", description=__doc__,
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("overrides", nargs="*", metavar="key=value")
     parser.add_argument("--out", default=None, help="output folder (required unless --summarise)")
     parser.add_argument("--config", default=str(HELD), help="TOML config (default: the held preset)")
@@ -108,8 +111,7 @@ def _main(argv=None) -> int:
         print(json.dumps(summarise_trace(Path(args.summarise)), indent=1))
         return 0
     if not args.out:
-        print("error: --out is required (or --summarise TRACE)", file=sys.stderr)
-        return 2
+        parser.error("--out is required (or --summarise TRACE)")
 
     import jax
     import numpy as np
@@ -193,7 +195,7 @@ def _main(argv=None) -> int:
     (out / "profile.json").write_text(json.dumps(summary, indent=1) + "\n")
     lines = [f"# Profile of one C-PPO round ({summary['device']}, {s_n} seeds x {e_n} episodes of "
              f"{learner.pipe.num_slots} slots, {updates} updates)", ""]
-    lines += [f"- wall: " + ", ".join(f"{k} {v:.3f} s" for k, v in walls.items())]
+    lines += ["- wall: " + ", ".join(f"{k} {v:.3f} s" for k, v in walls.items())]
     for pname, dev in summary["devices"].items():
         lines += ["", f"## {pname}: {dev['kernels']} kernels, busy {dev['busy_us'] / 1e6:.3f} s of a "
                   f"{dev['span_us'] / 1e6:.3f} s span", "", "| module | kernels | device s |", "|---|---|---|"]

@@ -9,10 +9,11 @@ stderr and exit code 2.
 
 from __future__ import annotations
 
+import argparse
 import sys
 from typing import Callable
 
-__all__ = ["UserError", "UsageError", "run"]
+__all__ = ["UserError", "UsageError", "ArgumentParser", "run"]
 
 
 class UserError(ValueError):
@@ -21,6 +22,14 @@ class UserError(ValueError):
 
 class UsageError(UserError):
     """A command-line argument that cannot work, found before any computation."""
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse whose usage mistakes raise :class:`UsageError` (one line on stderr and exit code 2 through
+    :func:`run`), pointing to ``--help``."""
+
+    def error(self, message: str):
+        raise UsageError(f"{message} (see {self.prog} --help)")
 
 
 def message(err: BaseException) -> str:

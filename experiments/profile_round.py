@@ -101,8 +101,10 @@ def _main(argv=None) -> int:
     parser.add_argument("--out", default=None, help="output folder (required unless --summarise)")
     parser.add_argument("--config", default=str(HELD), help="TOML config (default: the held preset)")
     parser.add_argument("--summarise", default=None, metavar="TRACE", help="only summarise this trace (file or folder)")
-    parser.add_argument("--programs", nargs="+", choices=["round", "rollout", "validation"],
-                        default=["round", "rollout", "validation"], help="which programs (default all three)")
+    parser.add_argument("--programs", nargs="+", choices=["round", "rollout", "validation", "validating"],
+                        default=["round", "rollout", "validation"],
+                        help="which programs (default round, rollout, validation; validating: the round with the "
+                             "validation beside it, as training runs it with the output rule)")
     parser.add_argument("--no-trace", action="store_true",
                         help="time --repeats calls of each program without the profiler (writes OUT/timing.json)")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per program with --no-trace (default 3)")
@@ -138,12 +140,17 @@ def _main(argv=None) -> int:
     q_v = trajectory_program(cfg, v_n)(stream_keys(seed_keys, Stream.VALIDATE, 0))
     noise = stream_keys(seed_keys, Stream.EVALUATE, 0)
     round_fn, eval_fn = _round_program(learner), _eval_program(learner)
-    sampled = jax.numpy.zeros((s_n,), bool)
+    sampled = (jax.numpy.zeros((s_n,), bool),)
     programs = {
         "round": (lambda: round_fn(hyper, eparams, states, q), learner.pipe.num_slots),
-        "rollout": (lambda: eval_fn(hyper, eparams, states, q, noise, sampled), learner.pipe.num_slots),
-        "validation": (lambda: eval_fn(hyper, eparams, states, q_v, noise, sampled), learner.pipe.num_slots),
+        "rollout": (lambda: eval_fn(hyper, eparams, states, q, noise, *sampled), learner.pipe.num_slots),
+        "validation": (lambda: eval_fn(hyper, eparams, states, q_v, noise, *sampled), learner.pipe.num_slots),
     }
+    if "validating" in args.programs:
+        from xsys_jax.learn.train import _validating_round_program
+
+        programs["validating"] = (lambda: _validating_round_program(learner)(hyper, eparams, states, q, q_v, noise),
+                                  learner.pipe.num_slots)
     programs = {k: v for k, v in programs.items() if k in args.programs}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -800,7 +800,8 @@ def _main(argv=None) -> int:
                              "800 per seed) or cpu (round: 2 seeds x 8 parallel episodes of 4 s; training: 2 seeds x "
                              "32 episodes of 2.4 s, 8 parallel, 8 to evaluate); default by platform")
     parser.add_argument("--time-limit", type=float, default=None, metavar="S",
-                        help="training: stop each run after the first round that ends past S seconds")
+                        help="training: stop each run after the first round that ends past S seconds (default at "
+                             "paper scale: 300, its full length then projected from the rounds done; else none)")
     parser.add_argument("--tag", default="", help="suffix of the output file name")
     args = parser.parse_args(argv)
 
@@ -904,6 +905,8 @@ def _main(argv=None) -> int:
              overrides=SCALES[scale]["round"] + list(args.overrides), note=peak_note)
     if "training" in todo:
         base, setups = plans["training"]
+        if args.time_limit is None and scale == "paper":
+            args.time_limit = 300.0  # an attention run at paper scale may take far longer: projected instead
         save("training", bench_training(base, setups, args.time_limit, command), 1, scale=scale, config=config_name,
              overrides=SCALES[scale]["training"] + list(args.overrides), time_limit_s=args.time_limit,
              note="round_s: the first round (compiling), then the time between rounds, which includes the validation "

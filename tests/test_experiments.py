@@ -64,7 +64,7 @@ def test_learned_points_average_the_evaluated_seeds(tmp_path):
 
 
 # A tiny learner (two 400-slot segments, 2 episodes, 1 seed, few minibatch and CVaR steps), shared by the two
-# bench tests below (the round's is slow); no validation or evaluation.
+# bench tests below (both slow: make bench runs the same code); no validation or evaluation.
 TINY = ["system.episode_ms=800", "system.w_l_ms=200", "system.w_p_ms=200", "system.h_ms=100",
         "learn.parallel_episodes=2", "learn.seeds=1", "learn.episodes=4", "learn.cvar_steps=5", "learn.minibatch=64",
         "learn.minibatches=2", "learn.update_epochs=1", "learn.select_episodes=0", "learn.select_confirm=0",
@@ -97,6 +97,7 @@ def test_bench_round_counts_and_split(tmp_path, capsys):
     assert out.index("compiling the rollout") < out.index("rollout first call") < out.index("compiling the round")
 
 
+@pytest.mark.slow
 def test_bench_training_rates_and_time_limit(tmp_path, capsys):
     import json
 

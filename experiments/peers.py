@@ -49,6 +49,7 @@ seconds, timesteps (and the setup timed).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import importlib.util
 import json
@@ -310,13 +311,11 @@ def show(r: dict) -> dict:
 def cpu_name() -> str:
     """``"<model name> (<n> cores)"`` from /proc/cpuinfo, else the platform's processor name."""
     name = platform.processor() or platform.machine()
-    try:
+    with contextlib.suppress(OSError):  # no /proc/cpuinfo (not Linux): the platform's name stays
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
                 name = line.split(":", 1)[1].strip()
                 break
-    except OSError:
-        pass
     return f"{name} ({os.cpu_count()} cores)"
 
 

@@ -8,7 +8,6 @@ installed, to reference_episode.
 
 import importlib.util
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

@@ -1,8 +1,6 @@
 """Every user mistake is one line on stderr naming what and where, exit code 2, and no output: a corpus
 of bad command lines and bad files, run through the CLI and the experiment scripts in process."""
 
-import json
-
 import jax
 import numpy as np
 import pytest

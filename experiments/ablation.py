@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
+from xsys_jax.errors import ArgumentParser  # noqa: E402
 from xsys_jax import logs  # noqa: E402
 from xsys_jax.fileio import write_text_atomic  # noqa: E402
 from xsys_jax.config import ConfigError, load_config  # noqa: E402
@@ -188,8 +189,8 @@ def run_in_processes(variants: list[str], args, out: Path) -> list[str]:
     return failed
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> ArgumentParser:
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("overrides", nargs="*", metavar="key=value")
     parser.add_argument("--scale", choices=list(SCALES), default="cpu")
     parser.add_argument("--config", default=None,

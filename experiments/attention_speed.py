@@ -35,6 +35,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from xsys_jax.errors import ArgumentParser  # noqa: E402
 from xsys_jax.predictor import informer as inf  # noqa: E402
 from xsys_jax import nn  # noqa: E402
 
@@ -78,7 +79,7 @@ def main(argv=None) -> int:
 
 
 def _main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="results/bench", help="output folder (default results/bench)")
     parser.add_argument("--token-slots", type=int, nargs="+", default=[10, 2])
     parser.add_argument("--batch", type=int, default=64)

@@ -36,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
+from xsys_jax.errors import ArgumentParser  # noqa: E402
 from xsys_jax import front, logs  # noqa: E402
 from xsys_jax.fileio import write_text_atomic  # noqa: E402
 from xsys_jax.config import ConfigError, apply_overrides, Config, to_dict  # noqa: E402
@@ -179,7 +180,7 @@ def main(argv=None) -> int:
 
 
 def _main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("overrides", nargs="*", metavar="key=value")
     parser.add_argument("--episodes", type=int, default=2, help="episodes per point (default 2)")
     parser.add_argument("--seconds", type=float, default=20.0, help="episode length (default 20 s; paper: 50)")

@@ -20,7 +20,6 @@ SOURCE_DIR defaults to ``../shared/data/human_arm_adl``, relative to the reposit
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import re
 import shutil
@@ -32,6 +31,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from xsys_jax.errors import ArgumentParser  # noqa: E402
 from xsys_jax.trajectories.human import ADL_COLUMNS, ADL_RATE_HZ, load_adl_csv  # noqa: E402
 
 DEFAULT_SOURCE = "../shared/data/human_arm_adl"
@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("source", nargs="?", default=DEFAULT_SOURCE, help="dataset folder, relative to the repository root")
     ap.add_argument("--out", default=DEFAULT_OUT, help="npz to write, relative to the repository root")
     args = ap.parse_args(argv)

@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
+from xsys_jax.errors import ArgumentParser  # noqa: E402
 from xsys_jax.learn import cppo  # noqa: E402
 from xsys_jax.learn.policy import acting, load_policy  # noqa: E402
 from xsys_jax.learn.selection import trajectories  # noqa: E402
@@ -84,7 +85,7 @@ def main(argv=None) -> int:
 
 
 def _main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("overrides", nargs="*", metavar="key=value")
     parser.add_argument("--policy", required=True, help="a policy checkpoint written by train")
     parser.add_argument("--seconds", type=float, default=None, help="episode length (default: the policy's config)")

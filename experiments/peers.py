@@ -68,6 +68,7 @@ sys.path.insert(0, str(_HERE.parent))
 
 import numpy as np  # noqa: E402
 
+from xsys_jax.errors import ArgumentParser  # noqa: E402
 from xsys_jax.config import Config, SystemConfig  # noqa: E402
 from xsys_jax.errors import UsageError  # noqa: E402
 from xsys_jax.system import reference  # noqa: E402
@@ -329,7 +330,7 @@ def versions() -> dict:
 
 
 def parse_args(argv):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="results/bench", help="output folder (default results/bench)")
     parser.add_argument("--timesteps", type=int, default=20480, help="PPO timesteps (default 20480)")
     parser.add_argument("--random-steps", type=int, default=None, help="random-action env steps (default: --timesteps)")

@@ -20,6 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
+from xsys_jax.errors import ArgumentParser  # noqa: E402
 from xsys_jax.config import Config, ConfigError, apply_overrides  # noqa: E402
 from xsys_jax.fileio import write_text_atomic  # noqa: E402
 
@@ -58,7 +59,7 @@ def main(argv=None) -> int:
 
 
 def _main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--grid", action="append", default=[], metavar="learn.FIELD=V1,V2,...",
                     help="a learn field and its values (repeat for a product)")
     ap.add_argument("--seeds", type=int, default=3)

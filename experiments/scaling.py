@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
+from xsys_jax.errors import ArgumentParser  # noqa: E402
 from xsys_jax import logs  # noqa: E402
 from xsys_jax.config import ConfigError, Config, apply_overrides  # noqa: E402
 from xsys_jax.fileio import write_text_atomic  # noqa: E402
@@ -53,7 +54,7 @@ def main(argv=None) -> int:
 
 
 def _main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("overrides", nargs="*", metavar="key=value")
     parser.add_argument("--devices", type=int, nargs="+", default=None, help="device counts (default 1, 2, 4, 8 <= visible)")
     parser.add_argument("--seeds", type=int, default=None, help="runs in the job (default 10 x the largest count)")

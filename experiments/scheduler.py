@@ -34,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
+from xsys_jax.errors import ArgumentParser  # noqa: E402
 from xsys_jax import front, logs  # noqa: E402
 from xsys_jax.config import ConfigError, load_config, to_dict  # noqa: E402
 from xsys_jax.fileio import write_text_atomic  # noqa: E402
@@ -270,7 +271,7 @@ def main(argv=None) -> int:
 
 
 def _main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("overrides", nargs="*", metavar="key=value")
     parser.add_argument("--scale", choices=list(SCALES), default="cpu")
     parser.add_argument("--config", default=str(HELD), help="a TOML config (default: experiments/cppo-held.toml)")
@@ -279,7 +280,9 @@ def _main(argv=None) -> int:
     parser.add_argument("--policies", default=None, metavar="DIR",
                         help="evaluate the output policies in DIR/<variant>/ instead of training")
     parser.add_argument("--families", nargs="+", default=["random", "periodic_linear", *front.FRONT],
-                        choices=list(front.FAMILIES))
+                        choices=list(front.FAMILIES),
+                        help="the families to sweep (default: random, periodic_linear and the front's); it takes "
+                             "every word after it, so put key=value overrides before it")
     parser.add_argument("--front", default=None, metavar="FILE",
                         help="reuse the front.mcap of a run on the same evaluation episodes (same system, "
                              "trajectories, seed, learn.seeds, learn.eval_episodes and statistic) instead of "

@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
+from xsys_jax.errors import ArgumentParser  # noqa: E402
 from xsys_jax import logs  # noqa: E402
 from xsys_jax.fileio import write_text_atomic  # noqa: E402
 from xsys_jax.config import Config, ConfigError, LearnConfig, apply_overrides  # noqa: E402
@@ -222,7 +223,7 @@ def main(argv=None) -> int:
 
 
 def _main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("grid", nargs="?", default=str(Path(__file__).with_name("sweep.toml")))
     parser.add_argument("--out", default="results/sweep")
     parser.add_argument("--fresh", action="store_true")

@@ -123,6 +123,14 @@ def test_the_experiment_scripts_report_user_errors_as_the_cli_does(bad, capsys, 
     assert sched.main(["learn.seedz=1", "--out", str(tmp_path / "s")]) == 2
     assert "did you mean learn.seeds?" in capsys.readouterr().err
     assert not (tmp_path / "bl").exists() and not (tmp_path / "s").exists()
+    # a usage mistake is one line pointing to the help, not argparse's usage block
+    for name, argv, fragment in (("scheduler", ["--families", "learn.seeds=2"], "invalid choice: 'learn.seeds=2'"),
+                                 ("ablation", ["--bogus"], "unrecognized arguments: --bogus"),
+                                 ("sweep", ["--time-limit", "x"], "invalid float value"),
+                                 ("bench", ["--only", "nothing"], "invalid choice: 'nothing'")):
+        assert load_experiment(name).main(argv) == 2, name
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and fragment in err[0] and err[0].endswith(" --help)"), (name, err)
 
 
 def test_read_run_refuses_what_is_not_a_run_log_and_says_where_a_cut_log_ends(bad, tmp_path):

@@ -270,6 +270,20 @@ def main(argv=None) -> int:
     return errors.run(_main, argv)
 
 
+def _overrides_last(argv: list[str]) -> list[str]:
+    """``argv`` with the ``key=value`` words that follow ``--families`` moved to the end, so that the
+    option's list of names stops at the first override (no family name holds a ``=``)."""
+    out, moved, i = [], [], 0
+    while i < len(argv):
+        out.append(argv[i])
+        i += 1
+        if out[-1] == "--families":
+            while i < len(argv) and not argv[i].startswith("-"):
+                (moved if "=" in argv[i] else out).append(argv[i])
+                i += 1
+    return out + moved
+
+
 def _main(argv=None) -> int:
     parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("overrides", nargs="*", metavar="key=value")
@@ -281,13 +295,12 @@ def _main(argv=None) -> int:
                         help="evaluate the output policies in DIR/<variant>/ instead of training")
     parser.add_argument("--families", nargs="+", default=["random", "periodic_linear", *front.FRONT],
                         choices=list(front.FAMILIES),
-                        help="the families to sweep (default: random, periodic_linear and the front's); it takes "
-                             "every word after it, so put key=value overrides before it")
+                        help="the families to sweep (default: random, periodic_linear and the front's)")
     parser.add_argument("--front", default=None, metavar="FILE",
                         help="reuse the front.mcap of a run on the same evaluation episodes (same system, "
                              "trajectories, seed, learn.seeds, learn.eval_episodes and statistic) instead of "
                              "sweeping the families again")
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_overrides_last(list(sys.argv[1:] if argv is None else argv)))
     if "random" not in args.families or not set(front.FRONT) & set(args.families):
         print("error: --families needs random and at least one of " + ", ".join(front.FRONT), file=sys.stderr)
         return 2

@@ -127,6 +127,7 @@ def _main(argv=None) -> int:
         jax_version=jax.__version__,
         date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         precision="float32",
+        matmul_precision=jax.config.jax_default_matmul_precision,
         repeats=args.repeats,
         timed="jit(informer.apply) forward, [B, 2000, 5] -> [B, 500, 5], median of repeats after one "
               "compiling call, block_until_ready",

@@ -862,7 +862,8 @@ def _main(argv=None) -> int:
     def save(name: str, rows: list[dict], repeats: int, **extra) -> None:
         result = dict(benchmark=name, command=command, device=device_name(), jax_version=jax.__version__,
                       date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                      precision="float32", repeats=repeats, **extra, rows=rows)
+                      precision="float32", matmul_precision=jax.config.jax_default_matmul_precision,
+                      repeats=repeats, **extra, rows=rows)
         path = out_dir / f"{name}-{platform_tag}{('-' + args.tag) if args.tag else ''}.json"
         tmp = path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(result, indent=2) + "\n")

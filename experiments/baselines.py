@@ -128,7 +128,7 @@ def figure(rows: list[dict], path: Path, learned: list[dict] = ()) -> None:
     styles = {"baseline_framework": ("k", "*"), "every_slot_linear": ("0.4", "P"), "periodic_hold": ("C0", "s"),
               "periodic_linear": ("C1", "s"), "deadband_hold": ("C2", "o"), "deadband_linear": ("C3", "o"),
               "random": ("0.6", "v"), "predictive_deadband": ("C4", "D"), "per_joint_deadband": ("C5", "."),
-              "task_trigger": ("C6", "^")}
+              "task_trigger": ("C6", "^"), "pose_trigger": ("C7", "<")}
     for fam in styles:
         pts = sorted((r for r in rows if r["family"] == fam), key=lambda r: r["packet_rate_hz"])
         if not pts:

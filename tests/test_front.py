@@ -68,6 +68,47 @@ def test_task_trigger_with_equal_weights_is_the_predictive_deadband():
     assert 20 < a.sum() < 1000 and np.array_equal(a, b)
 
 
+def _sends(sched, params, q, jac):
+    def step(st, x):
+        t, qt = x
+        a, st = sched.act(params, st, S.Observation(t, qt, jnp.asarray(jac)), jax.random.key(0))
+        return st, a.send
+    init = sched.init(params, jnp.asarray(q[0]))
+    return np.asarray(jax.lax.scan(step, init, (jnp.arange(len(q)), jnp.asarray(q)))[1])
+
+
+def test_the_pose_error_estimate_by_hand():
+    """Joint 0 moves the flange along x at 0.6 m/rad and turns it about z at 0.8 rad/rad; joint 1 the
+    opposite; joint 2 along y at 0.3. With omega = (0.5, 0.5): d = (0.01, 0, 0) gives 0.5 * 0.006 +
+    0.25 * 0.008 = 0.005; d = (0.01, 0.01, 0) cancels to 0; d = (0.01, 0, 0.02) gives 0.5 * |(0.006,
+    0.006, 0)| + 0.002."""
+    jac = np.zeros((6, 7), np.float32)
+    jac[0, 0], jac[5, 0], jac[0, 1], jac[5, 1], jac[1, 2] = 0.6, 0.8, -0.6, -0.8, 0.3
+    est = lambda d: float(S.pose_error_estimate(jnp.asarray(jac), jnp.asarray(d, jnp.float32), 0.5, 0.5))  # noqa: E731
+    assert est([0.01, 0, 0, 0, 0]) == pytest.approx(0.005, rel=1e-6)
+    assert est([0.01, 0.01, 0, 0, 0]) == pytest.approx(0.0, abs=1e-9)
+    assert est([0.01, 0, 0.02, 0, 0]) == pytest.approx(0.5 * np.hypot(0.006, 0.006) + 0.002, rel=1e-6)
+
+
+def test_the_pose_trigger_waits_where_the_joints_cancel_and_is_the_task_trigger_for_one_joint():
+    """Joints 0 and 1 turn together with opposite Jacobian columns: the task trigger sends both, the pose
+    trigger neither (their pose error is 0). Joint 0 alone moving: the pose error is its share, and the
+    two triggers send alike, send for send."""
+    rng = np.random.default_rng(1)
+    walk = np.cumsum(rng.normal(0, 2e-3, 400)).astype(np.float32)
+    jac = np.zeros((6, 7), np.float32)
+    jac[0, 0], jac[5, 0], jac[0, 1], jac[5, 1] = 0.6, 0.8, -0.6, -0.8
+    tp = S.trigger_params(2e-3, 10)
+    both = np.zeros((400, 7), np.float32)
+    both[:, 0] = both[:, 1] = walk
+    task, pose = _sends(S.task_trigger(5), tp, both, jac), _sends(S.pose_trigger(5), tp, both, jac)
+    assert task[:, :2].sum() > 20 and pose.sum() == 0
+    one = np.zeros((400, 7), np.float32)
+    one[:, 0] = walk
+    task, pose = _sends(S.task_trigger(5), tp, one, jac), _sends(S.pose_trigger(5), tp, one, jac)
+    assert task.sum() > 20 and np.array_equal(task, pose)
+
+
 @pytest.fixture(scope="module")
 def short():
     cfg = load_config(None, SHORT)

@@ -10,7 +10,8 @@ constraint statistic (the CVaR of the long-term cost Q_c).
   ``predictive_deadband`` sends a joint when the server's linear extrapolation is off by delta;
   ``per_joint_deadband`` the same with one delta per joint (a small search: delta times each of
   :func:`joint_weights`); ``task_trigger`` thresholds each joint's first-order share of the pose error
-  (:func:`xsys_jax.system.scheduling.task_trigger`).
+  (:func:`xsys_jax.system.scheduling.task_trigger`); ``pose_trigger`` the first-order pose error of all
+  joints' deviations together (:func:`xsys_jax.system.scheduling.pose_trigger`).
 * :func:`sweep` runs one family on episodes ``q [S, E, T, 7]`` (``S`` sets of ``E``, e.g. one set per
   seed, each the episodes that seed's policy is evaluated on) in one jitted program, and returns per set,
   parameter and horizon the packet rate, the mean error and the statistic over the set's pooled cost
@@ -70,6 +71,7 @@ def _families(num_joints: int) -> dict[str, Family]:
     deltas = (2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2)
     periods = (2, 5, 10, 20, 50, 100, 200, 500)
     per_joint = tuple(tuple(d * w for w in ws) for ws in joint_weights(num_joints) for d in _DELTAS[2:10])
+    thresholds = (2e-4, 4e-4, 7e-4, 1e-3, 1.4e-3, 2e-3, 2.8e-3, 4e-3, 5.6e-3, 8e-3, 1.1e-2, 1.6e-2, 2.4e-2)
     return {
         "random": Family("random", "linear", "prob", (3e-4, 6e-4, 1e-3, 2e-3, 4e-3, 7e-3, 1e-2, 2e-2, 4e-2, 0.1, 0.3),
                          z),
@@ -81,15 +83,14 @@ def _families(num_joints: int) -> dict[str, Family]:
         "deadband_linear": Family("deadband", "linear", "delta", deltas, z),
         "predictive_deadband": Family("deadband_linear", "linear", "delta", _DELTAS, z),
         "per_joint_deadband": Family("deadband_linear", "linear", "delta", per_joint, (10,)),
-        "task_trigger": Family("task_trigger", "linear", "threshold",
-                               (2e-4, 4e-4, 7e-4, 1e-3, 1.4e-3, 2e-3, 2.8e-3, 4e-3, 5.6e-3, 8e-3, 1.1e-2, 1.6e-2, 2.4e-2),
-                               z),
+        "task_trigger": Family("task_trigger", "linear", "threshold", thresholds, z),
+        "pose_trigger": Family("pose_trigger", "linear", "threshold", thresholds, z),
     }
 
 
 FAMILIES = _families(5)
 """The families for the default five scheduled joints (:func:`families` for others)."""
-FRONT = ("predictive_deadband", "per_joint_deadband", "task_trigger")
+FRONT = ("predictive_deadband", "per_joint_deadband", "task_trigger", "pose_trigger")
 """The hand-made triggers whose best rate at each statistic is the front."""
 
 
@@ -135,7 +136,7 @@ def _program(cfg: Config, name: str, backend: str):
     pipe = P.Pipeline.build(cfg.system, fam.predictor, fam.scheduler, backend=backend)
     sysp = P.system_params(cfg.system)
     lcfg = cfg.learn
-    with_jac = fam.scheduler == "task_trigger"
+    with_jac = fam.scheduler in ("task_trigger", "pose_trigger")
 
     def episode(value, z, key, q):
         kin = kinematics.along_trajectory(q, backend=backend, with_jacobian=with_jac)

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 __all__ = ["Action", "Observation", "Scheduler", "FixedParams", "DeadbandParams", "every_slot", "periodic",
            "deadband", "deadband_linear", "TriggerParams", "trigger_params", "pose_weights", "task_trigger",
-           "RandomParams", "random_params", "random_sampling", "get"]
+           "pose_error_estimate", "pose_trigger", "RandomParams", "random_params", "random_sampling", "get"]
 
 
 class Action(NamedTuple):
@@ -176,6 +176,35 @@ def task_trigger(num_joints: int) -> Scheduler:
     return Scheduler("task_trigger", functools.partial(_sent_init, num_joints=num_joints), act)
 
 
+def pose_error_estimate(jac: jax.Array, d: jax.Array, omega_pos, omega_rot) -> jax.Array:
+    """The pose error, to first order, of the joints' deviations ``d [..., I]`` taken together at the pose
+    whose geometric Jacobian is ``jac [..., 6, 7]``: ``omega_pos ||J_v d|| + omega_rot ||J_w d|| / 2``.
+    At most the sum of the joints' shares ``pose_weights_i |d_i|``, less where their motions cancel."""
+    dx = jnp.einsum("...ki,...i->...k", jac[..., :, : d.shape[-1]], d)
+    return omega_pos * jnp.linalg.norm(dx[..., :3], axis=-1) + 0.5 * omega_rot * jnp.linalg.norm(dx[..., 3:], axis=-1)
+
+
+POSE_TRIGGER_SHARE = 0.5
+"""The pose trigger sends the joints whose own share is at least this fraction of its threshold."""
+
+
+def pose_trigger(num_joints: int) -> Scheduler:
+    """The task trigger on the whole pose: when the first-order pose error of all joints' deviations from
+    the server's linear extrapolation together (:func:`pose_error_estimate`) reaches the threshold, send
+    each joint whose own share ``pose_weights_i |d_i|`` is at least :data:`POSE_TRIGGER_SHARE` of it.
+    Joints whose errors cancel at the end-effector wait. Needs the Jacobian in the observation."""
+
+    def act(params, st: _Sent, obs: Observation, key):
+        q = obs.q[:num_joints]
+        d = q - _sent_guess(st, obs.t)
+        share = pose_weights(obs.jac, num_joints, params.omega_pos, params.omega_rot) * jnp.abs(d)
+        e = pose_error_estimate(obs.jac, d, params.omega_pos, params.omega_rot)
+        send = (e >= params.threshold) & (share >= POSE_TRIGGER_SHARE * params.threshold)
+        return Action(send, _horizon(params, num_joints)), _sent_advance(st, send, obs.t, q)
+
+    return Scheduler("pose_trigger", functools.partial(_sent_init, num_joints=num_joints), act)
+
+
 class RandomParams(NamedTuple):
     """Attributes: horizon (slots); prob, the per-joint, per-slot probability of sending."""
 
@@ -199,7 +228,7 @@ def random_sampling(num_joints: int) -> Scheduler:
 
 def get(name: str, num_joints: int) -> Scheduler:
     table = {"every_slot": every_slot, "periodic": periodic, "deadband": deadband, "deadband_linear": deadband_linear,
-             "task_trigger": task_trigger, "random": random_sampling}
+             "task_trigger": task_trigger, "pose_trigger": pose_trigger, "random": random_sampling}
     if name not in table:
         raise ValueError(f"unknown scheduler {name!r}; known: {', '.join(table)}")
     return table[name](num_joints)

@@ -14,8 +14,9 @@ that the spread over episodes can be given:
 * per-joint send-on-delta (deadband delta) with hold, and with linear extrapolation;
 * the state-blind random sender (each joint with probability p per slot);
 * the predictive deadband (the arm mirrors the server's linear extrapolation), with one delta for all
-  joints or one per joint, and the task trigger (each joint's share of the pose error against a
-  threshold), the families whose best rate at each CVaR of Q_c is the front.
+  joints or one per joint, the task trigger (each joint's share of the pose error against a
+  threshold) and the pose trigger (all joints' first-order pose error together against it), the
+  families whose best rate at each CVaR of Q_c is the front.
 
 Per point the horizon z with the lowest CVaR of Q_c is reported. Each family writes one MCAP
 (``runs/<family>.mcap``: /config, then one /eval message per value, horizon and episode); the table and

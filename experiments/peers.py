@@ -85,6 +85,7 @@ PPO_SETTINGS = dict(n_steps=2048, batch_size=256, n_epochs=2)
 REFERENCE_SETUP = dict(predictor="linear", scheduler="deadband_linear", horizon=10, threshold=0.002)
 _DEVIATION_FLOOR = 1e-6  # rad, as the learner's state
 _SHARE_FLOOR = 1e-7  # units of e(t), as the learner's state
+POSE_TRIGGER_SHARE = 0.5  # as xsys_jax.system.scheduling.POSE_TRIGGER_SHARE
 
 
 def missing_extra() -> list[str]:
@@ -152,17 +153,28 @@ def sent_extrapolation(mem: dict, t: int) -> np.ndarray:
     return mem["last_value"] + slope * (t - np.maximum(mem["last_slot"], 0))
 
 
-def observation(base: np.ndarray, weights: np.ndarray, q: np.ndarray, t: int, mem: dict, h: int,
-                deviation_scale: float, init_threshold: float) -> np.ndarray:
+def pose_error_estimate(jac: np.ndarray, d: np.ndarray, omega_pos: float, omega_rot: float) -> float:
+    """The first-order pose error of the joints' deviations ``d [I]`` together,
+    ``omega_pos ||J_v d|| + omega_rot ||J_w d|| / 2`` (:func:`xsys_jax.system.scheduling.pose_error_estimate`)."""
+    dx = jac[:, : d.shape[0]] @ d
+    return float(omega_pos * np.linalg.norm(dx[:3]) + 0.5 * omega_rot * np.linalg.norm(dx[3:]))
+
+
+def observation(base: np.ndarray, jac: np.ndarray, q: np.ndarray, t: int, mem: dict, h: int,
+                deviation_scale: float, init_threshold: float, omega_pos: float, omega_rot: float) -> np.ndarray:
     """The env's observation ``float32 [10 I]`` at decision slot ``t``: ``base [7 I]`` (the normalised
     angles and Jacobian columns), then the slots since each joint's last packet over ``h`` (1 when none,
-    clipped to [0, 1]), ``log10(|d| / deviation_scale)`` and ``log10(w |d| / init_threshold)``, ``d`` the
-    deviation of ``q [7]`` from :func:`sent_extrapolation`, ``w`` = ``weights [I]``."""
-    n_j = weights.shape[0]
+    clipped to [0, 1]), ``log10(|d| / deviation_scale)`` and ``log10(min(e, w |d| / POSE_TRIGGER_SHARE) /
+    init_threshold)``, ``d`` the deviation of ``q [7]`` from :func:`sent_extrapolation`, ``w`` the
+    :func:`pose_weights` and ``e`` the :func:`pose_error_estimate` at the Jacobian ``jac [6, >= I]``."""
+    n_j = mem["last_slot"].shape[0]
     age = np.where(mem["last_slot"] < 0, 1.0, np.clip((t - mem["last_slot"]) / float(h), 0.0, 1.0))
-    dev = np.abs(q[:n_j] - sent_extrapolation(mem, t))
+    d = q[:n_j] - sent_extrapolation(mem, t)
+    dev = np.abs(d)
+    share = pose_weights(jac, n_j, omega_pos, omega_rot) * dev
+    u = np.minimum(pose_error_estimate(jac, d, omega_pos, omega_rot), share / POSE_TRIGGER_SHARE)
     return np.concatenate([base, age, np.log10((dev + _DEVIATION_FLOOR) / deviation_scale),
-                           np.log10((weights * dev + _SHARE_FLOOR) / init_threshold)]).astype(np.float32)
+                           np.log10((u + _SHARE_FLOOR) / init_threshold)]).astype(np.float32)
 
 
 def decode_action(action: np.ndarray, grid: np.ndarray, held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -212,7 +224,7 @@ class ReferenceEnv(_GymEnv):
         raw = raw_base(self.trajectories, jac, n_j)
         self.lo, self.hi = fit_minmax(raw[:, ::10])
         self.base = apply_minmax(self.lo, self.hi, raw).astype(np.float32)  # [N, T, 7 I]
-        self.weights = pose_weights(jac, n_j, cfg.omega_pos, cfg.omega_rot)  # [N, T, I]
+        self.jac = jac[..., :n_j].astype(np.float32)  # [N, T, 6, I]
         self.grid = np.asarray(rl.bin_to_horizon(np.arange(num_bins), num_bins, cfg.h), dtype=np.int64)
         self.scales = (float(deviation_scale), float(init_threshold))
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(10 * n_j,), dtype=np.float32)
@@ -221,8 +233,8 @@ class ReferenceEnv(_GymEnv):
 
     def _observe(self) -> np.ndarray:
         obs, k = self.stepper.observation, self.trajectory
-        return observation(self.base[k, obs.t], self.weights[k, obs.t], obs.q, obs.t, self.memory, self.cfg.h,
-                           *self.scales)
+        return observation(self.base[k, obs.t], self.jac[k, obs.t], obs.q, obs.t, self.memory, self.cfg.h,
+                           *self.scales, self.cfg.omega_pos, self.cfg.omega_rot)
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)

@@ -118,11 +118,14 @@ def test_state_features_against_numpy():
                      -0.5 + (-0.1 / 10) * 10,   # slope -0.01 per slot, 10 slots on
                      0.2,                       # sent at t itself
                      0.9])
-    d = np.abs(q[:5] - line)
+    signed = q[:5] - line
+    d = np.abs(signed)
     dev = np.log10((d + 1e-6) / 0.1)
     w = 0.5 * np.linalg.norm(jac[:3, :5], axis=0) + 0.25 * np.linalg.norm(jac[3:, :5], axis=0)  # omega 0.5 each
-    share = np.log10((w * d + 1e-7) / prog.init_threshold)
-    np.testing.assert_allclose(got, np.concatenate([base, age, dev, share]), atol=1e-5)
+    pose = 0.5 * np.linalg.norm(jac[:3, :5] @ signed) + 0.25 * np.linalg.norm(jac[3:, :5] @ signed)
+    u = np.log10((np.minimum(pose, 2.0 * w * d) + 1e-7) / prog.init_threshold)  # the pose trigger's input
+    assert np.any(pose < 2.0 * w * d) and np.any(pose > 2.0 * w * d)  # both sides of the min are exercised
+    np.testing.assert_allclose(got, np.concatenate([base, age, dev, u]), atol=1e-5)
     assert pol.state_dim(prog, 5) == got.shape[0] == 50
     assert pol.state_dim(LearnConfig(use_jacobian=False).program(), 5) == 5 + 3 * 5
     assert pol.state_dim(LearnConfig(use_jacobian=False, send_state=False, send_head="logit").program(), 5) == 5
@@ -535,7 +538,7 @@ def test_stream_keys_are_distinct_and_fresh_episodes_ignore_the_training_key(tin
     np.testing.assert_array_equal(m.packet_rate_hz, m2.packet_rate_hz)
     (_, q_c3), (m_g, _) = runs.fresh_many([(states, False), (states, True)], Stream.VALIDATE, 1, 1)
     assert not np.array_equal(q_c, q_c3)
-    # greedy, the untrained trigger head sends where its pose-error share passes init_threshold; sampled,
+    # greedy, the untrained trigger head sends where the pose trigger at init_threshold does; sampled,
     # the sigmoid's tail sends besides: more packets
     assert 0 < float(np.sum(m_g.packet_rate_hz)) < float(np.sum(m.packet_rate_hz))
 

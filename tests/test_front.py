@@ -116,9 +116,9 @@ def short():
     return cfg, q
 
 
-def test_the_untrained_trigger_head_run_greedily_is_the_task_trigger(short):
+def test_the_untrained_trigger_head_run_greedily_is_the_pose_trigger(short):
     """With the send branch's output at zero the trigger head's greedy policy sends exactly where the
-    task trigger at ``init_threshold`` does (the share floor of 1e-7 aside)."""
+    pose trigger at ``init_threshold`` does (the share floor of 1e-7 aside)."""
     cfg, q = short
     learner = cppo.make_learner(cfg)[0]
     st = cppo.init_state(learner, jax.random.key(0), pol.fit_bounds(learner.program, cfg.system, "brax", q))
@@ -128,7 +128,7 @@ def test_the_untrained_trigger_head_run_greedily_is_the_task_trigger(short):
     kin = kinematics.along_trajectory(q[0], backend="brax")
     sysp = P.system_params(cfg.system)
     z = int(rl.bin_to_horizon(jnp.asarray(pol.initial_horizon_bin(learner.program, cfg.system)), 10, cfg.system.h))
-    trig = P.Pipeline.build(cfg.system, "linear", "task_trigger", backend="brax")
+    trig = P.Pipeline.build(cfg.system, "linear", "pose_trigger", backend="brax")
     tp = S.trigger_params(cfg.learn.init_threshold, z, cfg.system.omega_pos, cfg.system.omega_rot)
     _, a = P.episode(learner.pipe, P.EpisodeParams(sysp, pol.acting(policy, True), ()), jax.random.key(2), q[0], kin,
                      trace=True)

@@ -103,10 +103,10 @@ def test_env_observation_is_the_learners_state(peers):
     mem = peers.remember(mem, np.array([1, 0, 0, 1, 1], bool), 95, q[95], np.full(5, 9))
     st = policy.SchedState(*(jnp.asarray(mem[k], jnp.int32 if k.endswith("slot") else jnp.float32)
                              for k in ("last_slot", "last_value", "horizon", "prev_slot", "prev_value")))
-    w = peers.pose_weights(jac, 5, cfg.omega_pos, cfg.omega_rot)
     for t in (95, 130, 300):
         base = peers.apply_minmax(lo, hi, peers.raw_base(q[t], jac[t], 5))
-        got = peers.observation(base, w[t], q[t], t, mem, cfg.h, prog.deviation_scale_rad, prog.init_threshold)
+        got = peers.observation(base, jac[t], q[t], t, mem, cfg.h, prog.deviation_scale_rad, prog.init_threshold,
+                                cfg.omega_pos, cfg.omega_rot)
         want = np.asarray(policy.state_features(prog, cfg, bounds, jnp.asarray(q[t], jnp.float32),
                                                 jnp.asarray(jac[t], jnp.float32), jnp.int32(t), st))
         assert got.dtype == np.float32 and got.shape == want.shape == (50,)

@@ -268,15 +268,16 @@ class LearnConfig(_Validated):
     two_branch: bool = program(True, "the paper's two-branch policy; False: one fully connected network (W2B)")
     use_jacobian: bool = program(True, "the Jacobian in the state; False: joint angles only (WJM)")
     send_state: bool = program(True, "add each joint's send state to the paper's: slots since its last packet, "
-                                     "its deviation from the server's linear extrapolation and that deviation's "
-                                     "first-order share of the pose error, both on log scales")
+                                     "its deviation from the server's linear extrapolation and the pose trigger's "
+                                     "input u_i (the smaller of all joints' first-order pose error together "
+                                     "and twice joint i's share of it), both on log scales")
     send_head: str = program("trigger", '"trigger": joint i sends with probability sigmoid(kappa (u_i - '
-                                        'theta_i(s))), u_i the log10 of its share of the pose error over '
+                                        'theta_i(s))), u_i the log10 of the pose trigger\'s input over '
                                         'init_threshold and theta_i(s) the send branch (needs send_state); '
                                         '"logit": the send branch is the logit itself (the paper)')
-    trigger_sharpness: float = program(30.0, "kappa, per decade of the pose-error share")
-    init_threshold: float = program(5e-3, "the untrained trigger's threshold on a joint's share of the pose "
-                                          "error (units of e(t))")
+    trigger_sharpness: float = program(30.0, "kappa, per decade of u_i")
+    init_threshold: float = program(5e-3, "the untrained trigger's threshold: the pose trigger's (units of "
+                                          "e(t))")
     deviation_scale_rad: float = program(0.01, "the deviation feature is log10(|deviation| / scale)")
     predictor: str = program("attention", 'the server\'s predictor: "linear", "hold" or "attention" (the shipped '
                                           'checkpoint)')

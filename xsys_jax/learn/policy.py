@@ -8,13 +8,15 @@ The state is the paper's ``s_t = {tau(t), J(tau(t))}`` (the angles of joints 1..
 columns of those joints), min-max normalised to (0, 1) with bounds fitted on training trajectories and
 stored with the policy; with ``send_state`` each joint's send state follows: the slots since its last
 packet over H; its deviation d_i from the line through its last two sent values (what a linearly
-extrapolating server shows), as ``log10(|d_i| / deviation_scale_rad)``; and that deviation's first-order
-share of the pose error, ``u_i = log10(w_i(q) |d_i| / init_threshold)`` with ``w_i`` the
-:func:`~xsys_jax.system.scheduling.pose_weights` of the Jacobian (at the nominal pose without it).
+extrapolating server shows), as ``log10(|d_i| / deviation_scale_rad)``; and ``u_i = log10(min(e, w_i(q)
+|d_i| / POSE_TRIGGER_SHARE) / init_threshold)``, with ``w_i`` the
+:func:`~xsys_jax.system.scheduling.pose_weights` of the Jacobian and ``e`` the first-order pose error of
+all joints' deviations together (:func:`~xsys_jax.system.scheduling.pose_error_estimate`), both at the
+nominal pose without the Jacobian: ``u_i >= 0`` is the pose trigger's rule at ``init_threshold``.
 
 With ``send_head = "trigger"`` joint i sends with probability ``sigmoid(kappa (u_i - theta_i(s)))``: the
-send branch outputs a state-dependent threshold theta_i(s), in decades of the pose-error share, and a
-zero output is the task trigger at ``init_threshold``; ``"logit"`` is the paper's head, whose output is the
+send branch outputs a state-dependent threshold theta_i(s), in decades of the pose error, and a zero
+output is the pose trigger at ``init_threshold``; ``"logit"`` is the paper's head, whose output is the
 logit.
 
 A joint's horizon z travels with its packet: a joint that does not send keeps the z it last sent.
@@ -122,6 +124,16 @@ def _nominal_weights(num_joints: int, omega_pos: float, omega_rot: float) -> np.
         return np.asarray(scheduling.pose_weights(jac, num_joints, omega_pos, omega_rot))
 
 
+@functools.lru_cache(maxsize=None)
+def _nominal_jacobian() -> np.ndarray:
+    with jax.ensure_compile_time_eval():
+        return np.asarray(kinematics.jacobian(jnp.asarray(NOMINAL_POSE, jnp.float32)))
+
+
+def _jacobian(prog: LearnProgram, jac: Any) -> jax.Array:
+    return jac if prog.use_jacobian else jnp.asarray(_nominal_jacobian())
+
+
 def pose_weights(prog: LearnProgram, scfg: SystemConfig, jac: Any) -> jax.Array:
     """``[..., I]`` (or ``[I]``): the pose error per radian of each joint's deviation, from the Jacobian
     ``jac [..., 6, 7]`` (``use_jacobian``) or at the nominal pose."""
@@ -147,17 +159,21 @@ def state_features(prog: LearnProgram, scfg: SystemConfig, bounds: rl.MinMax, q:
                    t: jax.Array, st: SchedState) -> jax.Array:
     """The policy's input ``[..., D]``: the min-max normalised base state (in (0, 1)), then (``send_state``)
     the slots since each joint's last packet over ``H`` (1 when none, clipped), ``log10(|d| /
-    deviation_scale_rad)`` and ``u = log10(w |d| / init_threshold)``, ``d`` each joint's deviation from
-    :func:`sent_extrapolation` and ``w`` its :func:`pose_weights` (``u`` last: the trigger head reads it)."""
+    deviation_scale_rad)`` and ``u = log10(min(e, w |d| / POSE_TRIGGER_SHARE) / init_threshold)``, ``d``
+    each joint's deviation from :func:`sent_extrapolation`, ``w`` its :func:`pose_weights` and ``e`` the
+    pose error of all of them together (``u`` last: the trigger head reads it)."""
     n_j = st.last_slot.shape[-1]
     parts = [rl.minmax_apply(bounds, raw_state(q, jac, n_j, prog.use_jacobian))]
     if prog.send_state:
         age = (t[..., None] - st.last_slot).astype(jnp.float32) / float(scfg.h)
         parts.append(jnp.where(st.last_slot < 0, 1.0, jnp.clip(age, 0.0, 1.0)))
-        dev = jnp.abs(q[..., :n_j] - sent_extrapolation(st, t))
+        d = q[..., :n_j] - sent_extrapolation(st, t)
+        dev = jnp.abs(d)
         parts.append(jnp.log10((dev + _DEVIATION_FLOOR) / prog.deviation_scale_rad))
         share = pose_weights(prog, scfg, jac) * dev
-        parts.append(jnp.log10((share + _SHARE_FLOOR) / prog.init_threshold))
+        pose = scheduling.pose_error_estimate(_jacobian(prog, jac), d, scfg.omega_pos, scfg.omega_rot)
+        u = jnp.minimum(pose[..., None], share / scheduling.POSE_TRIGGER_SHARE)
+        parts.append(jnp.log10((u + _SHARE_FLOOR) / prog.init_threshold))
     return jnp.concatenate(parts, axis=-1)
 
 

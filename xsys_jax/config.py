@@ -275,7 +275,7 @@ class LearnConfig(_Validated):
                                         'theta_i(s))), u_i the log10 of the pose trigger\'s input over '
                                         'init_threshold and theta_i(s) the send branch (needs send_state); '
                                         '"logit": the send branch is the logit itself (the paper)')
-    trigger_sharpness: float = program(30.0, "kappa, per decade of u_i")
+    trigger_sharpness: float = program(100.0, "kappa, per decade of u_i")
     init_threshold: float = program(5e-3, "the untrained trigger's threshold: the pose trigger's (units of "
                                           "e(t))")
     deviation_scale_rad: float = program(0.01, "the deviation feature is log10(|deviation| / scale)")

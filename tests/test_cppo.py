@@ -24,7 +24,7 @@ import pytest
 
 from xsys_jax import logs
 from xsys_jax.config import Config, ConfigError, LearnConfig, LearnProgram, SystemConfig, load_config
-from xsys_jax.learn import checkpoint, cppo, policy as pol, probe, rl, train
+from xsys_jax.learn import checkpoint, cppo, policy as pol, probe, rl, selection, train
 from xsys_jax.learn.cppo import Stream
 from xsys_jax.learn.selection import Runs, trajectories
 from xsys_jax.system import pipeline as P
@@ -37,7 +37,7 @@ TINY = ["system.episode_ms=2500", "learn.segment_ms=500", "learn.parallel_episod
         "learn.seeds=2", "learn.predictor=linear", "learn.cvar_steps=20", "learn.eval_episodes=1",
         "learn.horizon_bins=10", "learn.hidden=16", "learn.update_epochs=1", "learn.cvar_pool=2"]
 # the same program with the output rule on: what train() runs when it selects (validation inside the round)
-TRAIN = TINY + ["learn.select_episodes=1", "learn.select_confirm=1", "learn.gamma_c=0.05"]
+TRAIN = TINY + ["learn.select_episodes=1", "learn.select_confirm=1", "learn.calibrate_episodes=1", "learn.gamma_c=0.05"]
 
 
 # --- the configuration ----------------------------------------------------------------------------------
@@ -89,6 +89,8 @@ def test_impossible_learner_configs_are_refused():
                               ("learn.send_state=false", "needs send_state")):
         with pytest.raises(ConfigError, match=message):
             load_config(None, [override])
+    with pytest.raises(ConfigError, match='calibrate_episodes = 8: shifts the trigger head.s threshold'):
+        load_config(None, ["learn.send_head=logit", "learn.calibrate_episodes=8"])
 
 
 # --- the policy's state ---------------------------------------------------------------------------------
@@ -373,6 +375,16 @@ def test_training_is_deterministic_and_logged(tmp_path):
     np.testing.assert_array_equal(ta["within_budget"], ta["statistic"] <= budget)
     back, cfg2 = pol.load_policy(tmp_path / "a/cppo/seed1_policy.npz")
     assert cfg2 == cfg and back.bounds.lo.shape == (35,)
+    # the calibrated offset: the largest of the three largest passing the first set that passed the second
+    run = logs.read_run(tmp_path / "a/cppo/seed1.mcap")
+    cal = run.table("/calibrate")
+    first = cal["set"] == 0
+    np.testing.assert_allclose(cal["offset"][first], selection.CALIBRATION_OFFSETS)
+    np.testing.assert_array_equal(cal["passed"], cal["upper_bound"] <= cal["limit"])
+    top = sorted(cal["offset"][first][cal["passed"][first]], reverse=True)[:3]
+    second = {o: p for o, p in zip(cal["offset"][~first], cal["passed"][~first])}
+    want = max([o for o in top if second[o]], default=0.0)
+    assert run.messages["/summary"][-1]["threshold_offset"] == pytest.approx(want)
     # a time limit already passed stops after the first round, then saves and evaluates: the same first round
     # again (training is deterministic)
     c = train.train(cfg, tmp_path / "c", "cppo", progress=False, time_limit_s=0.0)
@@ -586,3 +598,33 @@ def test_initial_policy_sends_rarely_and_favours_the_configured_horizon(tiny):
     want = math.exp(prog.init_horizon_logit) / (math.exp(prog.init_horizon_logit) + n_b - 1)
     np.testing.assert_allclose(np.asarray(jax.nn.softmax(h_l)[..., b]), want, atol=0.02)
     assert pol.initial_horizon_bin(LearnConfig(init_horizon_ms=0.0).program(), cfg.system) is None
+
+
+@pytest.mark.parametrize("two_branch", [True, False])
+def test_a_shifted_threshold_lowers_every_send_logit_by_kappa_times_the_offset(tiny, two_branch):
+    """shift_threshold raises theta_i(s) by the offset for each run of a batch: the trigger head's logit
+    kappa (u - theta - offset), the horizon logits unchanged, with two branches and with one network."""
+    cfg, _, _ = tiny
+    cfg = cfg.replace(learn=dataclasses.replace(cfg.learn, two_branch=two_branch))
+    learner = cppo.make_learner(cfg)[0]
+    d, n_j = pol.state_dim(learner.program, cfg.system.num_joints), cfg.system.num_joints
+    keys = jax.random.split(jax.random.key(3), 2)
+    runs = jax.vmap(lambda k: cppo.init_state(learner, k, rl.MinMax(jnp.zeros(35), jnp.ones(35))).policy)(keys)
+    offset = jnp.asarray([0.0, 0.25])
+    shifted = pol.shift_threshold(runs, offset, n_j)
+    states = jax.random.uniform(jax.random.key(1), (16, d), minval=-1.0, maxval=1.0)
+    for s in range(2):
+        one = lambda p, s=s: jax.tree_util.tree_map(lambda a: a[s], p.net)  # noqa: E731
+        s0, h0 = rl.policy_apply(one(runs), learner.pcfg, states)
+        s1, h1 = rl.policy_apply(one(shifted), learner.pcfg, states)
+        np.testing.assert_allclose(np.asarray(s1), np.asarray(s0) - learner.program.trigger_sharpness * float(offset[s]),
+                                   rtol=1e-6, atol=1e-4)
+        np.testing.assert_array_equal(np.asarray(h1), np.asarray(h0))
+
+
+def test_calibration_tries_the_three_largest_offsets_that_passed_the_first_set():
+    """Per run, the three largest offsets passing the first set, largest first (-1 past the last)."""
+    from xsys_jax.learn.selection import _largest_passing
+
+    passed = np.array([[1, 1, 0, 0], [1, 0, 0, 1], [0, 1, 0, 1], [1, 1, 0, 0], [0, 0, 0, 1]], bool)  # [K=5, S=4]
+    np.testing.assert_array_equal(_largest_passing(passed, 3), [[3, 3, -1, 4], [1, 2, -1, 2], [0, 0, -1, 1]])

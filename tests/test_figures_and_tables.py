@@ -219,4 +219,5 @@ def test_every_shipped_grid_and_config_file_is_valid():
             load_config(path)
     assert grids >= 3
     held = load_config(ROOT / "experiments" / "cppo-held.toml").learn
-    assert (held.cvar_pool, held.target_kl, held.select_episodes, held.select_confirm) == (25, 0.001, 8, 8)
+    assert (held.cvar_pool, held.target_kl, held.select_episodes, held.select_confirm, held.calibrate_episodes) == (
+        25, 0.001, 8, 8, 8)

@@ -325,6 +325,10 @@ class LearnConfig(_Validated):
                                         "this quantile is within the budget (0: the statistic alone)")
     select_confirm: int = run(0, "the qualifying snapshots, cheapest first, are validated again on this many "
                                  "independent episodes; the first that passes is the output (0: no second test)")
+    calibrate_episodes: int = run(0, "the output's trigger threshold is raised by the largest offset of "
+                                     "selection.CALIBRATION_OFFSETS (decades) that holds, with every smaller one, "
+                                     "on this many fresh episodes and then on as many others (0: not "
+                                     "calibrated; needs send_head = \"trigger\")")
     devices: int = run(0, "visible devices the runs are split over (0: all)")
 
     def _validate(self) -> None:
@@ -339,6 +343,7 @@ class LearnConfig(_Validated):
             if getattr(self, name) < 1:
                 self._fail(name, "must be at least 1")
         for name in ("minibatches", "cvar_steps", "eval_episodes", "select_episodes", "select_confirm", "devices",
+                     "calibrate_episodes",
                      "entropy_coef", "target_kl", "lagrange_lr", "cvar_skip_end", "init_horizon_ms"):
             if getattr(self, name) < 0:
                 self._fail(name, "must be 0 or more")
@@ -356,6 +361,8 @@ class LearnConfig(_Validated):
             self._fail("gae_lambda", "must be in [0, 1]")
         if self.send_head == "trigger" and not self.send_state:
             self._fail("send_head", '"trigger" reads the send state: needs send_state = true (or send_head = "logit")')
+        if self.calibrate_episodes and self.send_head != "trigger":
+            self._fail("calibrate_episodes", 'shifts the trigger head\'s threshold: needs send_head = "trigger"')
         if self.select_confirm and not self.select_episodes:
             self._fail("select_confirm", "confirms validated snapshots: needs select_episodes > 0")
         if self.episodes % self.parallel_episodes:

@@ -86,6 +86,7 @@ class Stream(enum.IntEnum):
     VALIDATE = 2  # the episodes validating the policy after a round, folded with the round
     CONFIRM = 3  # the confirmation tries, folded with the try
     EVALUATE = 4  # the final evaluation (the output and its last iterate on the same episodes)
+    CALIBRATE = 5  # the output's threshold calibration, folded with the set
 
 
 def stream_keys(seed_keys: jax.Array, stream: Stream, index: int = 0) -> jax.Array:

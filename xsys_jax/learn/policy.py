@@ -56,6 +56,7 @@ __all__ = [
     "policy_scheduler",
     "init_policy",
     "initial_horizon_bin",
+    "shift_threshold",
     "fit_bounds",
     "save_policy",
     "load_policy",
@@ -242,6 +243,22 @@ def init_policy(key: jax.Array, pcfg: rl.PolicyConfig, bounds: rl.MinMax, send_p
     else:
         net["mlp"][-1]["b"] = jnp.concatenate([send_b, hor_b.reshape(-1)])
     return PolicyParams(net, bounds)
+
+
+def shift_threshold(policy: PolicyParams, offset: Any, num_joints: int) -> PolicyParams:
+    """The trigger head's policy with every joint's threshold raised by ``offset`` decades of u_i (a scalar,
+    or ``[S]`` for policies with a leading run axis): the send branch's output bias plus ``offset``, so
+    that it sends with probability ``sigmoid(kappa (u_i - theta_i(s) - offset))``."""
+    net = dict(policy.net)
+    name = "send" if "send" in net else "mlp"
+    layers = list(net[name])
+    last = dict(layers[-1])
+    b = jnp.asarray(last["b"])
+    off = jnp.asarray(offset, b.dtype)[..., None]
+    last["b"] = b.at[..., :num_joints].add(jnp.broadcast_to(off, b.shape[:-1] + (num_joints,)))
+    layers[-1] = last
+    net[name] = layers
+    return policy._replace(net=net)
 
 
 def initial_horizon_bin(prog: LearnProgram, scfg: SystemConfig) -> int | None:

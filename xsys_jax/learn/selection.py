@@ -8,6 +8,10 @@ with ``select_confirm > 0`` every qualifying snapshot is kept and, after trainin
 again, cheapest first, on independent episodes until one passes (the guard against the cheapest of many
 noisy validations being a lucky draw). A run with no such snapshot outputs its last iterate.
 
+With ``learn.calibrate_episodes > 0`` the output's trigger threshold is then calibrated
+(:func:`calibrate`): CRPO approaches the budget slowly, so an output that holds it often holds it with room
+to spare, and raising every joint's threshold by one offset moves it along its own curve towards the budget.
+
 :class:`Runs` runs a program's policies on fresh episodes: validation, confirmation and the final
 evaluation each draw their episodes and their noise from a :class:`~xsys_jax.learn.cppo.Stream` of their own.
 """
@@ -26,10 +30,11 @@ import numpy as np
 from xsys_jax.config import Config, LearnProgram
 from xsys_jax.learn import rl
 from xsys_jax.learn.cppo import Learner, Stream, TrainState, eval_round, stream_keys
+from xsys_jax.learn.policy import shift_threshold
 from xsys_jax.system import pipeline as P
 from xsys_jax.trajectories import sources
 
-__all__ = ["Runs", "episode_keys", "statistic_spread", "Selection", "host"]
+__all__ = ["Runs", "episode_keys", "statistic_spread", "Selection", "CALIBRATION_OFFSETS", "calibrate", "host"]
 
 
 def host(tree):
@@ -235,3 +240,67 @@ class Selection:
     def output(self, states: TrainState) -> TrainState:
         """The states with each run's chosen policy (its last iterate where no snapshot qualified)."""
         return states._replace(policy=_where_runs(self.episode >= 0, self.policy, states.policy))
+
+
+CALIBRATION_OFFSETS = tuple(round(0.05 * k, 2) for k in range(12))
+"""The threshold offsets :func:`calibrate` tries, in decades of the trigger head's input u_i (0 to 0.55)."""
+_PER_CALL = 3  # offsets run side by side per program call (as many as the final evaluation's tries)
+
+
+def _largest_passing(passed: np.ndarray, k: int) -> np.ndarray:
+    """``passed [K, S]`` (offsets ascending) -> ``[k, S]``: per run the indices of its ``k`` largest offsets
+    that passed, largest first, padded with -1."""
+    passed = np.asarray(passed, bool)
+    order = np.arange(passed.shape[0])[::-1]
+    out = np.full((k, passed.shape[1]), -1)
+    for s in range(passed.shape[1]):
+        got = [int(i) for i in order if passed[i, s]][:k]
+        out[: len(got), s] = got
+    return out
+
+
+def calibrate(runs: Runs, states: TrainState, writers, n: int, confidence: float) -> tuple[TrainState, np.ndarray]:
+    """Raise each run's trigger threshold by the largest offset of :data:`CALIBRATION_OFFSETS` whose
+    statistic, plus its bootstrap spread to ``confidence``, is within the budget on ``n`` fresh episodes and
+    again on ``n`` other fresh episodes: every offset runs on the first set; the three largest that pass
+    it run on the second, and the largest of them that passes again is the run's offset (none passes: no
+    offset). The second set guards against the largest of many noisy passes being a lucky draw, as the
+    snapshots' confirmation does. ``/calibrate`` logs every try (``set`` 0 or 1). Returns the states with the
+    calibrated policies and each run's offset ``[S]``."""
+    n_s = len(runs.budgets)
+    limits = np.asarray(runs.budgets, float)
+    prog, n_j = runs.learner.program, runs.learner.pcfg.num_joints
+    offsets = np.asarray(CALIBRATION_OFFSETS, float)
+
+    def run_tries(offs: list[np.ndarray], stream_set: int, index: int):
+        """Each ``[S]`` offset of ``offs`` (at most ``_PER_CALL``, padded) on set ``stream_set``'s episodes
+        (``index``: the call's place among the set's calls, for the bootstrap's draws)."""
+        pad = offs + [offs[-1]] * (_PER_CALL - len(offs))
+        tries = [(states._replace(policy=shift_threshold(states.policy, jnp.asarray(o, jnp.float32), n_j)), False)
+                 for o in pad]
+        out = runs.fresh_many(tries, Stream.CALIBRATE, stream_set, n)[: len(offs)]
+        rows = []
+        for o, (m, q_c) in zip(offs, out):
+            res = [runs.result(m, q_c, s) for s in range(n_s)]
+            stat = np.array([r["constraint_statistic"] for r in res])
+            spread = np.array([statistic_spread(prog, q_c[s].reshape(n, -1), confidence,
+                                                np.random.default_rng([int(Stream.CALIBRATE), stream_set, index, s]))
+                               for s in range(n_s)])
+            ok = stat + spread <= limits
+            for s, w in enumerate(writers):
+                w.write("/calibrate", dict(offset=float(o[s]), set=stream_set, packet_rate_hz=res[s]["packet_rate_hz"],
+                                           mean_error=res[s]["mean_error"], statistic=float(stat[s]),
+                                           upper_bound=float(stat[s] + spread[s]), limit=float(limits[s]),
+                                           passed=bool(ok[s])))
+            rows.append(ok)
+        return rows
+
+    passed = []
+    for c, lo in enumerate(range(0, len(offsets), _PER_CALL)):  # every offset on the first set
+        passed += run_tries([np.full(n_s, b) for b in offsets[lo: lo + _PER_CALL]], 0, c)
+    best = _largest_passing(np.stack(passed), _PER_CALL)  # [PER_CALL, S], largest first
+    second = run_tries([offsets[np.maximum(i, 0)] for i in best], 1, 0)
+    chosen = np.zeros(n_s)
+    for i, ok in zip(best[::-1], second[::-1]):  # the largest that passed both sets wins
+        chosen = np.where(ok & (i >= 0), offsets[np.maximum(i, 0)], chosen)
+    return states._replace(policy=shift_threshold(states.policy, jnp.asarray(chosen, jnp.float32), n_j)), chosen

@@ -24,7 +24,7 @@ from xsys_jax.config import Config, apply_overrides, to_dict
 from xsys_jax.learn import checkpoint, cppo
 from xsys_jax.learn.cppo import Hyper, Learner, Stream, hyper_of, make_learner, stream_keys
 from xsys_jax.learn.policy import acting, check_policy, fit_bounds, load_policy, save_policy
-from xsys_jax.learn.selection import Runs, Selection, host, trajectories, trajectory_program
+from xsys_jax.learn.selection import Runs, Selection, calibrate, host, trajectories, trajectory_program
 from xsys_jax.learn.variants import variant_config
 from xsys_jax.system import kinematics, pipeline as P
 
@@ -263,12 +263,19 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                       "each run's cheapest first", file=sys.stderr)
             select.confirm(last, writers)
             states = select.output(last)
+        offsets = np.zeros(n_runs)
+        if lcfg.calibrate_episodes:
+            if progress:
+                print(f"calibrating the output policies' thresholds on {lcfg.calibrate_episodes} fresh episodes per "
+                      "try", file=sys.stderr)
+            states, offsets = calibrate(runs, states, writers, lcfg.calibrate_episodes, lcfg.select_confidence)
         for s in range(n_runs):  # the policies first: an evaluation cut short leaves them
             meta = {"command": command, "variant": variant, "seed": seeds_of[s], "run": names[s]}
             if select is not None:
                 save_policy(out / f"{names[s]}_last_policy.npz", jax.tree_util.tree_map(lambda a: a[s], last.policy),
                             cfg, meta)
                 meta["selected_episode"] = int(select.episode[s])
+            meta["threshold_offset"] = float(offsets[s])
             save_policy(out / f"{names[s]}_policy.npz", jax.tree_util.tree_map(lambda a: a[s], states.policy), cfg, meta)
         if progress:
             print(f"evaluating the output policies on {lcfg.eval_episodes} fresh episodes per run", file=sys.stderr)
@@ -282,8 +289,9 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                 for s in range(n_runs):
                     results[s].update({f"{prefix}{k}": v for k, v in runs.result(m, q_c, s).items()
                                        if k != "constraint_budget"})
-            if select is not None:
-                for s in range(n_runs):
+            for s in range(n_runs):
+                results[s]["threshold_offset"] = float(offsets[s])
+                if select is not None:
                     results[s]["selected_episode"] = int(select.episode[s])
         for s, w in enumerate(writers):
             w.write("/summary", dict(train_wall_s=train_s, device=device, episodes=episodes_done, **results[s]))

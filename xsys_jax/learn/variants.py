@@ -17,14 +17,15 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "wdk": {"two_branch": False, "use_jacobian": False, "constraint": "mean"},
     "ppo_lagrangian": {"algorithm": "lagrangian"},
     "ppo": {"algorithm": "ppo"},
-    "cppo_logit": {"send_head": "logit"},
-    "cppo_paper": {"send_state": False, "send_head": "logit"},
+    "cppo_logit": {"send_head": "logit", "calibrate_episodes": 0},
+    "cppo_paper": {"send_state": False, "send_head": "logit", "calibrate_episodes": 0},
 }
 """C-PPO; W2B (one fully connected network), WJM (no Jacobian in the state), WCVaR (the mean of Q_c
 constrained instead of its CVaR), WDK (all three); the peers PPO-Lagrangian and unconstrained PPO; C-PPO
 with the paper's send head (the branch's output is the logit, not a threshold on the pose-error share);
 and the paper's policy exactly: that head on the paper's state alone (angles and Jacobian, without the
-send state every other variant has)."""
+send state every other variant has). The logit head has no threshold, so those two leave the output
+uncalibrated (``calibrate_episodes = 0``)."""
 
 
 def variant_config(cfg: Config, name: str) -> Config:

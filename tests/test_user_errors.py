@@ -1,6 +1,8 @@
 """Every user mistake is one line on stderr naming what and where, exit code 2, and no output: a corpus
 of bad command lines and bad files, run through the CLI and the experiment scripts in process."""
 
+import time
+
 import jax
 import numpy as np
 import pytest
@@ -213,6 +215,23 @@ def test_progress_says_compiling_and_measures_rate_from_the_first_step(monkeypat
     assert lines[0].startswith("train: compiling and running the first step")
     assert "<--:--, -- ep/s]" in lines[1]  # no rate yet after the first step
     assert "[01:41<00:08, 1 ep/s]" in lines[2]  # 8 episodes left at 1 ep/s (not 101 s / 2 episodes)
+
+
+def test_progress_in_a_log_says_it_is_still_compiling_until_the_first_step():
+    import io
+
+    from xsys_jax import progress
+
+    stream = io.StringIO()
+    bar = progress.Progress(4, "train", unit="ep", stream=stream, heartbeat_s=0.05)
+    time.sleep(0.3)
+    bar.update(1)
+    before = stream.getvalue().count("compiling and running the first step")
+    time.sleep(0.2)
+    text = stream.getvalue()
+    assert before >= 3  # the first line and at least two heartbeats
+    assert text.count("compiling and running the first step") == before  # none after the first step
+    assert all(line.startswith("train") for line in text.splitlines())
 
 
 def test_the_demo_says_whether_the_constraint_held():

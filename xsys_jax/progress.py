@@ -2,8 +2,9 @@
 
 On a terminal it redraws one line; in a log (not a TTY) it prints a line every ``log_every`` fraction.
 Until the first step is done (XLA compiles it) the line says ``compiling and running the first step``
-with the seconds elapsed (on a terminal, counted every second); rate and ETA are measured from the
-end of the first step on, so that the compilation does not skew them.
+with the seconds elapsed (on a terminal counted every second; in a log a new line every ``heartbeat_s``),
+so that a long compile is never silent; rate and ETA are measured from the end of the first step on, so
+that the compilation does not skew them.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+import weakref
 from typing import TextIO
 
 __all__ = ["Progress", "format_duration"]
@@ -29,7 +31,7 @@ class Progress:
     """``with Progress(total, "training", unit="ep") as bar: bar.update(n, rate=..., cvar=...)``."""
 
     def __init__(self, total: float, desc: str = "", unit: str = "it", stream: TextIO | None = None,
-                 width: int = 24, log_every: float = 0.1):
+                 width: int = 24, log_every: float = 0.1, heartbeat_s: float = 30.0):
         self.total = float(total)
         self.desc = desc
         self.unit = unit
@@ -43,22 +45,27 @@ class Progress:
         self.metrics: dict[str, float] = {}
         self._first: tuple[float, float] | None = None  # (time, done) at the end of the first step
         self._lock = threading.Lock()
-        self._waiting = threading.Event()
+        self._started = threading.Event()  # the first step is done (or the bar closed): the ticker stops
         self._write(self.compiling_line(), final=not self._tty)
-        if self._tty:
-            self._waiting.set()
-            threading.Thread(target=self._tick, daemon=True).start()
+        threading.Thread(target=Progress._tick, args=(weakref.ref(self), self._started,
+                                                      1.0 if self._tty else float(heartbeat_s)), daemon=True).start()
 
     def compiling_line(self) -> str:
         return f"{self.desc}: compiling and running the first step ... {time.perf_counter() - self.start:.0f} s"
 
-    def _tick(self) -> None:
-        while self._waiting.is_set():
-            time.sleep(1.0)
-            with self._lock:
-                if self._waiting.is_set():
-                    self.stream.write("\r" + self.compiling_line() + "\x1b[K")
-                    self.stream.flush()
+    @staticmethod
+    def _tick(ref: "weakref.ref[Progress]", started: threading.Event, period: float) -> None:
+        """The compiling line every ``period`` s until the first step (or until the bar is gone)."""
+        while not started.wait(period):
+            bar = ref()
+            if bar is None:
+                return
+            with bar._lock:
+                if not started.is_set():
+                    line = bar.compiling_line()
+                    bar.stream.write(("\r" + line + "\x1b[K") if bar._tty else line + "\n")
+                    bar.stream.flush()
+            del bar
 
     def _write(self, text: str, final: bool) -> None:
         with self._lock:
@@ -81,7 +88,7 @@ class Progress:
                 f"[{format_duration(elapsed)}<{format_duration(eta)}, {rate_text} {self.unit}/s] {extra}").rstrip()
 
     def update(self, n: float = 1, **metrics) -> None:
-        self._waiting.clear()
+        self._started.set()
         self.done += n
         if self._first is None:
             self._first = (time.perf_counter(), self.done)
@@ -94,7 +101,7 @@ class Progress:
             self._next_log = frac + self.log_every
 
     def close(self) -> None:
-        self._waiting.clear()
+        self._started.set()
         if self._tty:
             with self._lock:
                 self.stream.write("\n")

@@ -296,6 +296,9 @@ def _main(argv=None) -> int:
     parser.add_argument("--families", nargs="+", default=["random", "periodic_linear", *front.FRONT],
                         choices=list(front.FAMILIES),
                         help="the families to sweep (default: random, periodic_linear and the front's)")
+    parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                        help="stop training after the first round that ends past this many seconds; the "
+                             "policies as they are then are the output (the episodes done are in summary.json)")
     parser.add_argument("--front", default=None, metavar="FILE",
                         help="reuse the front.mcap of a run on the same evaluation episodes (same system, "
                              "trajectories, seed, learn.seeds, learn.eval_episodes and statistic) instead of "
@@ -303,6 +306,10 @@ def _main(argv=None) -> int:
     args = parser.parse_args(_overrides_last(list(sys.argv[1:] if argv is None else argv)))
     if "random" not in args.families or not set(front.FRONT) & set(args.families):
         print("error: --families needs random and at least one of " + ", ".join(front.FRONT), file=sys.stderr)
+        return 2
+    if args.time_limit is not None and (args.time_limit < 0 or args.policies):
+        print("error: --time-limit " + ("must be 0 or more seconds" if args.time_limit < 0 else
+                                        "stops training: not with --policies"), file=sys.stderr)
         return 2
     try:
         base = load_config(args.config, SCALES[args.scale] + list(args.overrides))
@@ -321,9 +328,11 @@ def _main(argv=None) -> int:
           f"{cfg.system.episode_ms / 1000:g} s each, JAX on {jax.default_backend()}", flush=True)
     folder = Path(args.policies) / args.variant if args.policies else out / args.variant
     if args.policies is None:
-        res = train(base, out, args.variant, command=command)
+        res = train(base, out, args.variant, command=command, time_limit_s=args.time_limit)
         train_s = res["train_wall_s"]
+        episodes = res["episodes"]
     else:
+        episodes = None
         train_s = float("nan")
     try:
         rows, runs = evaluate_outputs(cfg, args.variant, folder, seeds)
@@ -340,7 +349,8 @@ def _main(argv=None) -> int:
     seeds_out = compare(rows, points)
     device = jax.devices()[0].device_kind
     summary = dict(device=device, platform=jax.default_backend(), command=command, date=time.strftime("%Y-%m-%d"),
-                   variant=args.variant, budget=budget, train_wall_s=train_s, trajectory_source=cfg.trajectory.source,
+                   variant=args.variant, budget=budget, train_wall_s=train_s, train_episodes=episodes,
+                   trajectory_source=cfg.trajectory.source,
                    eval_episodes=cfg.learn.eval_episodes, episode_s=cfg.system.episode_ms / 1000,
                    statistic="cvar" if cfg.learn.constraint == "cvar" else "mean", seeds=seeds_out)
     write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")

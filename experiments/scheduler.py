@@ -40,8 +40,8 @@ from xsys_jax.config import ConfigError, load_config, to_dict  # noqa: E402
 from xsys_jax.fileio import write_text_atomic  # noqa: E402
 from xsys_jax.learn import cppo  # noqa: E402
 from xsys_jax.learn.cppo import Stream, hyper_of, make_learner  # noqa: E402
-from xsys_jax.learn.policy import PolicyError, check_policy, load_policy  # noqa: E402
-from xsys_jax.learn.selection import Runs, episode_keys  # noqa: E402
+from xsys_jax.learn.policy import PolicyError, check_policy, load_policy, policy_meta, shift_threshold  # noqa: E402
+from xsys_jax.learn.selection import Runs, calibrate, episode_keys  # noqa: E402
 from xsys_jax.learn.train import run_keys, train  # noqa: E402
 from xsys_jax.learn.variants import variant_config  # noqa: E402
 from xsys_jax.progress import Progress  # noqa: E402
@@ -80,17 +80,36 @@ def output_states(cfg, learner, folder: Path, seeds: int):
     return states._replace(policy=_stack(policies))
 
 
-def evaluate_outputs(cfg, variant: str, folder: Path, seeds: int) -> tuple[list[dict], Runs]:
-    """Each seed's saved output on its evaluation episodes, sampled and greedy (``greedy_*`` keys)."""
+class _Discard:
+    """A log writer that keeps nothing (the calibration's tries are summarised by their offsets)."""
+
+    def write(self, topic: str, message: dict) -> None:
+        pass
+
+
+def evaluate_outputs(cfg, variant: str, folder: Path, seeds: int, recalibrate: bool = False) -> tuple[list[dict], Runs]:
+    """Each seed's saved output on its evaluation episodes, sampled and greedy (``greedy_*`` keys).
+    ``recalibrate``: first undo each output's ``threshold_offset`` and calibrate it again
+    (:func:`xsys_jax.learn.selection.calibrate`, ``learn.calibrate_episodes`` per set) on this config's
+    trajectories; each row's ``threshold_offset`` is the one it was evaluated with."""
     learner, pred = make_learner(cfg)
     eparams = P.EpisodeParams(P.system_params(cfg.system), (), pred)
     hyper = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (seeds,)), hyper_of(cfg.learn))
     budgets = np.asarray(hyper.gamma_c, float) / (1.0 - cfg.learn.gamma)
     runs = Runs(learner, cfg, eparams, hyper, run_keys(cfg, list(range(seeds))), budgets)
     states = output_states(cfg, learner, folder, seeds)
+    offsets = np.array([float(policy_meta(folder / f"seed{s}_policy.npz").get("threshold_offset", 0.0))
+                        for s in range(seeds)])
+    if recalibrate:
+        states = states._replace(policy=shift_threshold(states.policy, -offsets.astype(np.float32),
+                                                        cfg.system.num_joints))
+        print(f"calibrating the policies' thresholds again on {cfg.learn.calibrate_episodes} fresh episodes per "
+              f"try ({cfg.trajectory.source} trajectories)", flush=True)
+        states, offsets = calibrate(runs, states, [_Discard()] * seeds, cfg.learn.calibrate_episodes,
+                                    cfg.learn.select_confidence)
     n = cfg.learn.eval_episodes
     (m, q_c), (m_g, q_c_g) = runs.fresh_many([(states, False), (states, True)], Stream.EVALUATE, 0, n)
-    rows = [runs.result(m, q_c, s) for s in range(seeds)]
+    rows = [dict(runs.result(m, q_c, s), threshold_offset=float(offsets[s])) for s in range(seeds)]
     for s in range(seeds):
         rows[s].update({f"greedy_{k}": v for k, v in runs.result(m_g, q_c_g, s).items() if k != "constraint_budget"})
     return rows, runs
@@ -177,7 +196,7 @@ def compare(rows: list[dict], points: dict[str, front.Points]) -> list[dict]:
     """Per seed: the output (sampled and greedy) beside random and the front at its own CVaR of Q_c."""
     seeds = []
     for s, r in enumerate(rows):
-        one = {"seed": s}
+        one = {"seed": s, "threshold_offset": r.get("threshold_offset", 0.0)}
         for mode, pre in (("sampled", ""), ("greedy", "greedy_")):
             c = r[pre + "constraint_statistic"]
             fr, who = front.front_rate(points, s, c)
@@ -296,6 +315,9 @@ def _main(argv=None) -> int:
     parser.add_argument("--families", nargs="+", default=["random", "periodic_linear", *front.FRONT],
                         choices=list(front.FAMILIES),
                         help="the families to sweep (default: random, periodic_linear and the front's)")
+    parser.add_argument("--recalibrate", action="store_true",
+                        help="with --policies: undo each output's threshold offset and calibrate it again on this "
+                             "config's trajectories (learn.calibrate_episodes per set) before evaluating")
     parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                         help="stop training after the first round that ends past this many seconds; the "
                              "policies as they are then are the output (the episodes done are in summary.json)")
@@ -307,6 +329,9 @@ def _main(argv=None) -> int:
     if "random" not in args.families or not set(front.FRONT) & set(args.families):
         print("error: --families needs random and at least one of " + ", ".join(front.FRONT), file=sys.stderr)
         return 2
+    if args.recalibrate and not args.policies:
+        print("error: --recalibrate calibrates saved outputs: needs --policies", file=sys.stderr)
+        return 2
     if args.time_limit is not None and (args.time_limit < 0 or args.policies):
         print("error: --time-limit " + ("must be 0 or more seconds" if args.time_limit < 0 else
                                         "stops training: not with --policies"), file=sys.stderr)
@@ -316,6 +341,8 @@ def _main(argv=None) -> int:
         cfg = variant_config(base, args.variant)
         if cfg.learn.eval_episodes < 1:
             raise ConfigError("learn.eval_episodes: the comparison needs at least one evaluation episode per seed")
+        if args.recalibrate and cfg.learn.calibrate_episodes < 1:
+            raise ConfigError("--recalibrate: needs learn.calibrate_episodes > 0 (the trigger head's calibration)")
     except (ConfigError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -335,7 +362,7 @@ def _main(argv=None) -> int:
         episodes = None
         train_s = float("nan")
     try:
-        rows, runs = evaluate_outputs(cfg, args.variant, folder, seeds)
+        rows, runs = evaluate_outputs(cfg, args.variant, folder, seeds, recalibrate=args.recalibrate)
     except (PolicyError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -559,9 +559,9 @@ def test_policy_checkpoint_round_trip(tiny, tmp_path):
     cfg, learner, _ = tiny
     bounds = rl.MinMax(jnp.arange(35.0), jnp.arange(35.0) + 2.0)
     p = pol.init_policy(jax.random.key(7), learner.pcfg, bounds, 0.3)
-    path = pol.save_policy(tmp_path / "p.npz", p, cfg, {"note": "x"})
+    path = pol.save_policy(tmp_path / "p.npz", p, cfg, {"note": "x", "threshold_offset": 0.25})
     back, cfg2 = pol.load_policy(path)
-    assert cfg2 == cfg
+    assert cfg2 == cfg and pol.policy_meta(path) == {"note": "x", "threshold_offset": 0.25}
     for x, y in zip(jax.tree_util.tree_leaves(p), jax.tree_util.tree_leaves(back)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     d = pol.state_dim(cfg.learn.program(), cfg.system.num_joints)
@@ -620,6 +620,10 @@ def test_a_shifted_threshold_lowers_every_send_logit_by_kappa_times_the_offset(t
         np.testing.assert_allclose(np.asarray(s1), np.asarray(s0) - learner.program.trigger_sharpness * float(offset[s]),
                                    rtol=1e-6, atol=1e-4)
         np.testing.assert_array_equal(np.asarray(h1), np.asarray(h0))
+    # undone by the opposite offset (what scheduler.py --recalibrate does first)
+    back = pol.shift_threshold(shifted, -offset, n_j)
+    for x, y in zip(jax.tree_util.tree_leaves(back.net), jax.tree_util.tree_leaves(runs.net), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-7)
 
 
 def test_calibration_tries_the_three_largest_offsets_that_passed_the_first_set():

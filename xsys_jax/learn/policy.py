@@ -60,6 +60,7 @@ __all__ = [
     "fit_bounds",
     "save_policy",
     "load_policy",
+    "policy_meta",
 ]
 
 
@@ -320,3 +321,15 @@ def load_policy(path: str | Path) -> tuple[PolicyParams, Config]:
     except (ValueError, TypeError) as e:
         raise PolicyError(f"{path}: its config is not one this version reads ({e})") from None
     return tree_from_arrays(arrays, _template(cfg), "leaf", str(path), PolicyError), cfg
+
+
+def policy_meta(path: str | Path) -> dict:
+    """The ``meta`` a :func:`save_policy` file was written with (``{}`` if none); raises as :func:`load_policy`."""
+    path = Path(path)
+    with open_npz(path, "policy checkpoint", PolicyError) as data:
+        if "meta" not in data.files:
+            return {}
+        try:
+            return json.loads(str(data["meta"]))
+        except ValueError:
+            raise PolicyError(f"{path}: its meta is not JSON") from None

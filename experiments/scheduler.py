@@ -2,7 +2,8 @@
 
     python experiments/scheduler.py                          # CPU protocol: 4 seeds x 64 episodes of 10 s
     python experiments/scheduler.py --scale paper            # GPU: 10 seeds x 800 episodes of 50 s, 16 to evaluate
-    python experiments/scheduler.py --scale paper --policies results/scheduler trajectory.source=human
+    python experiments/scheduler.py --scale paper --policies results/scheduler --out runs/scheduler-human \
+        trajectory.source=human                               # the same outputs on the human recordings
 
 Trains each variant (``python -m xsys_jax train``, one program vmapped over seeds) on ``--config`` (default:
 the held preset), or with ``--policies DIR`` loads the output policies a previous run left in
@@ -328,6 +329,10 @@ def _main(argv=None) -> int:
     args = parser.parse_args(_overrides_last(list(sys.argv[1:] if argv is None else argv)))
     if "random" not in args.families or not set(front.FRONT) & set(args.families):
         print("error: --families needs random and at least one of " + ", ".join(front.FRONT), file=sys.stderr)
+        return 2
+    if args.policies and Path(args.out).resolve() == Path(args.policies).resolve():
+        print(f"error: --out {args.out} is the --policies folder, whose summary and front would be overwritten: "
+              "give another --out", file=sys.stderr)
         return 2
     if args.recalibrate and not args.policies:
         print("error: --recalibrate calibrates saved outputs: needs --policies", file=sys.stderr)

@@ -132,6 +132,8 @@ def test_the_experiment_scripts_report_user_errors_as_the_cli_does(bad, capsys, 
     assert capsys.readouterr().err.strip() == "error: --time-limit must be 0 or more seconds"
     assert sched.main(["--recalibrate", "--out", str(tmp_path / "s")]) == 2
     assert capsys.readouterr().err.strip() == "error: --recalibrate calibrates saved outputs: needs --policies"
+    assert sched.main(["--policies", str(tmp_path / "s"), "--out", str(tmp_path / "s" / ".")]) == 2
+    assert "is the --policies folder" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
     # a usage mistake is one line pointing to the help, not argparse's usage block
     for name, argv, fragment in (("scheduler", ["--families", "nothing"], "invalid choice: 'nothing'"),

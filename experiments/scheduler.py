@@ -81,18 +81,22 @@ def output_states(cfg, learner, folder: Path, seeds: int):
     return states._replace(policy=_stack(policies))
 
 
-class _Discard:
-    """A log writer that keeps nothing (the calibration's tries are summarised by their offsets)."""
+class _Tries:
+    """A log writer that keeps one seed's ``/calibrate`` messages, for its ``calibration`` in summary.json."""
+
+    def __init__(self):
+        self.messages: list[dict] = []
 
     def write(self, topic: str, message: dict) -> None:
-        pass
+        self.messages.append(dict(message))
 
 
 def evaluate_outputs(cfg, variant: str, folder: Path, seeds: int, recalibrate: bool = False) -> tuple[list[dict], Runs]:
     """Each seed's saved output on its evaluation episodes, sampled and greedy (``greedy_*`` keys).
     ``recalibrate``: first undo each output's ``threshold_offset`` and calibrate it again
     (:func:`xsys_jax.learn.selection.calibrate`, ``learn.calibrate_episodes`` per set) on this config's
-    trajectories; each row's ``threshold_offset`` is the one it was evaluated with."""
+    trajectories; each row's ``threshold_offset`` is the one it was evaluated with, and its ``calibration``
+    the tries that chose it (the ``/calibrate`` messages; empty without ``recalibrate``)."""
     learner, pred = make_learner(cfg)
     eparams = P.EpisodeParams(P.system_params(cfg.system), (), pred)
     hyper = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (seeds,)), hyper_of(cfg.learn))
@@ -101,16 +105,17 @@ def evaluate_outputs(cfg, variant: str, folder: Path, seeds: int, recalibrate: b
     states = output_states(cfg, learner, folder, seeds)
     offsets = np.array([float(policy_meta(folder / f"seed{s}_policy.npz").get("threshold_offset", 0.0))
                         for s in range(seeds)])
+    tries = [_Tries() for _ in range(seeds)]
     if recalibrate:
         states = states._replace(policy=shift_threshold(states.policy, -offsets.astype(np.float32),
                                                         cfg.system.num_joints))
         print(f"calibrating the policies' thresholds again on {cfg.learn.calibrate_episodes} fresh episodes per "
               f"try ({cfg.trajectory.source} trajectories)", flush=True)
-        states, offsets = calibrate(runs, states, [_Discard()] * seeds, cfg.learn.calibrate_episodes,
-                                    cfg.learn.select_confidence)
+        states, offsets = calibrate(runs, states, tries, cfg.learn.calibrate_episodes, cfg.learn.select_confidence)
     n = cfg.learn.eval_episodes
     (m, q_c), (m_g, q_c_g) = runs.fresh_many([(states, False), (states, True)], Stream.EVALUATE, 0, n)
-    rows = [dict(runs.result(m, q_c, s), threshold_offset=float(offsets[s])) for s in range(seeds)]
+    rows = [dict(runs.result(m, q_c, s), threshold_offset=float(offsets[s]), calibration=tries[s].messages)
+            for s in range(seeds)]
     for s in range(seeds):
         rows[s].update({f"greedy_{k}": v for k, v in runs.result(m_g, q_c_g, s).items() if k != "constraint_budget"})
     return rows, runs
@@ -197,7 +202,7 @@ def compare(rows: list[dict], points: dict[str, front.Points]) -> list[dict]:
     """Per seed: the output (sampled and greedy) beside random and the front at its own CVaR of Q_c."""
     seeds = []
     for s, r in enumerate(rows):
-        one = {"seed": s, "threshold_offset": r.get("threshold_offset", 0.0)}
+        one = {"seed": s, "threshold_offset": r.get("threshold_offset", 0.0), "calibration": r.get("calibration", [])}
         for mode, pre in (("sampled", ""), ("greedy", "greedy_")):
             c = r[pre + "constraint_statistic"]
             fr, who = front.front_rate(points, s, c)

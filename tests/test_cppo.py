@@ -385,6 +385,17 @@ def test_training_is_deterministic_and_logged(tmp_path):
     second = {o: p for o, p in zip(cal["offset"][~first], cal["passed"][~first])}
     want = max([o for o in top if second[o]], default=0.0)
     assert run.messages["/summary"][-1]["threshold_offset"] == pytest.approx(want)
+    # scheduler.py --recalibrate on the trajectories training calibrated on: it undoes the saved offsets and
+    # repeats training's calibration try for try, so it chooses the same offsets and evaluates the same outputs
+    rows, _ = load_experiment("scheduler").evaluate_outputs(cfg, "cppo", tmp_path / "a/cppo", 2, recalibrate=True)
+    for s in range(2):
+        logged = logs.read_run(tmp_path / f"a/cppo/seed{s}.mcap")
+        summary = logged.messages["/summary"][-1]
+        assert rows[s]["threshold_offset"] == pytest.approx(summary["threshold_offset"])
+        tries = [(m["offset"], m["set"], m["passed"]) for m in logged.messages["/calibrate"]]
+        assert [(m["offset"], m["set"], m["passed"]) for m in rows[s]["calibration"]] == tries
+        np.testing.assert_allclose([m["packet_rate_hz"] for m in rows[s]["calibration"]],
+                                   [m["packet_rate_hz"] for m in logged.messages["/calibrate"]], rtol=1e-6)
     # a time limit already passed stops after the first round, then saves and evaluates: the same first round
     # again (training is deterministic)
     c = train.train(cfg, tmp_path / "c", "cppo", progress=False, time_limit_s=0.0)

@@ -377,6 +377,9 @@ def test_training_is_deterministic_and_logged(tmp_path):
     assert cfg2 == cfg and back.bounds.lo.shape == (35,)
     # the calibrated offset: the largest of the three largest passing the first set that passed the second
     run = logs.read_run(tmp_path / "a/cppo/seed1.mcap")
+    # the output rule validated the initial policy (episode 0) and the policy after each round
+    np.testing.assert_array_equal(run.table("/select")["episode"],
+                                  cfg.learn.parallel_episodes * np.arange(cfg.learn.episodes // cfg.learn.parallel_episodes + 1))
     cal = run.table("/calibrate")
     first = cal["set"] == 0
     np.testing.assert_allclose(cal["offset"][first], selection.CALIBRATION_OFFSETS)

@@ -4,6 +4,7 @@ confirmed outputs against their logs. (Fresh episodes from streams of their own:
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -61,12 +62,12 @@ def test_validated_output_is_the_cheapest_snapshot_within_the_budget(tmp_path):
     for s in range(lc.seeds):
         run = logs.read_run(tmp_path / f"sel/cppo/seed{s}.mcap")
         v = run.table("/select")
-        np.testing.assert_array_equal(v["episode"], lc.parallel_episodes * np.arange(1, 5))
+        np.testing.assert_array_equal(v["episode"], lc.parallel_episodes * np.arange(0, 5))  # 0: the start
         np.testing.assert_allclose(v["limit"], budget, rtol=1e-6)
         np.testing.assert_array_equal(v["upper_bound"], v["statistic"])  # one validation episode: no spread
         ok = v["upper_bound"] <= v["limit"]
         best, chosen, picked = np.inf, [], -1  # the running choice, by hand
-        for k in range(4):
+        for k in range(5):
             better = bool(ok[k] and v["packet_rate_hz"][k] < best)
             chosen.append(better)
             if better:
@@ -122,3 +123,66 @@ def test_confirmed_output_is_the_cheapest_snapshot_passing_a_second_validation(t
         last_pol = _policy_leaves(tmp_path / f"conf/cppo/seed{s}_last_policy.npz")
         same = all(np.array_equal(a, b) for a, b in zip(sel_pol, last_pol))
         assert same == (picked < 0 or picked == 4 * lc.parallel_episodes)
+
+
+class _Stub:
+    """A stand-in for :class:`~xsys_jax.learn.selection.Runs`: each policy is one number per run, its id,
+    and a policy's cost returns are a table's entry for that id (every episode alike: no bootstrap spread)."""
+
+    def __init__(self, cost: dict[float, list[float]], rate: dict[float, float], confirm: int):
+        self.cfg = load_config(None, ["learn.select_episodes=2", f"learn.select_confirm={confirm}"])
+        self.learner = type("L", (), {"program": self.cfg.learn.program()})()
+        self.budgets = np.array([2.0, 2.0])
+        self.cost, self.rate = cost, rate
+
+    def fresh(self, states, stream, index, n):
+        ids = np.asarray(states.policy)
+        q_c = np.stack([np.full(n * 20, self.cost[float(i)][s]) for s, i in enumerate(ids)])
+        return np.array([self.rate[float(i)] for i in ids]), q_c
+
+    def result(self, m, q_c, s):
+        return dict(packet_rate_hz=float(m[s]), mean_error=0.0,
+                    constraint_statistic=float(np.mean(q_c[s])))
+
+
+class _States(NamedTuple):
+    policy: np.ndarray
+
+
+class _Log:
+    def __init__(self):
+        self.messages = []
+
+    def write(self, topic, message):
+        self.messages.append((topic, message))
+
+
+def test_the_initial_policy_is_the_snapshot_of_episode_0():
+    """The initial policies are validated as the snapshot of episode 0: a run whose trained snapshots all
+    fail (confirmation, or validation) outputs its start where the start held; one whose trained snapshot
+    holds and is cheaper outputs that. Against a stub whose policies are ids with hand-set cost returns."""
+    from xsys_jax.learn.selection import Selection
+
+    # ids: 0 the initial policies, 1 after round 0, 2 after round 1; cost returns per run (budget 2.0)
+    for confirm in (0, 1):
+        # on validation; without confirmation run 0's round-0 snapshot misses there (2.5)
+        valid = {0.0: [1.5, 1.5], 1.0: [1.8 if confirm else 2.5, 1.0], 2.0: [9.0, 9.0]}
+        rate = {0.0: 20.0, 1.0: 15.0, 2.0: 10.0}
+        runs = _Stub(valid, rate, confirm)
+        sel = Selection(runs, np.array([2.0, 2.0]), e_n=8)
+        logs_ = [_Log(), _Log()]
+        for r, pid in ((-1, 0.0), (0, 1.0), (1, 2.0)):
+            st = _States(np.array([pid, pid]))
+            sel.validate(r, st, logs_, runs.fresh(st, None, r, 2))
+        eps = [m["episode"] for t, m in logs_[0].messages if t == "/select"]
+        assert eps == [0, 8, 16]
+        if confirm:  # on confirmation run 0's round-0 snapshot misses (3.0); its start holds again (1.5)
+            runs.cost = {0.0: [1.5, 1.5], 1.0: [3.0, 1.0], 2.0: [9.0, 9.0]}
+            sel.confirm(_States(np.array([2.0, 2.0])), logs_)
+            tried = [m["episode"] for t, m in logs_[0].messages if t == "/confirm"]
+            assert tried == [8, 0]  # the cheapest first, then the start
+            np.testing.assert_array_equal(sel.episode, [0, 8])
+            np.testing.assert_array_equal(sel.output(_States(np.array([2.0, 2.0]))).policy, [0.0, 1.0])
+        else:  # without confirmation the cheapest qualifying validation: the start in run 0
+            np.testing.assert_array_equal(sel.episode, [0, 8])
+            np.testing.assert_array_equal(sel.output(_States(np.array([2.0, 2.0]))).policy, [0.0, 1.0])

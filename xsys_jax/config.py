@@ -319,8 +319,8 @@ class LearnConfig(_Validated):
     episodes: int = run(800, "episodes of experience per run; a multiple of parallel_episodes")
     seeds: int = run(10, "independent training runs, vmapped in one program")
     eval_episodes: int = run(16, "fresh episodes on which each run's output is evaluated")
-    select_episodes: int = run(0, "the output rule: after every round each run's policy is validated on this "
-                                  "many fresh episodes (0: the output is the last iterate)")
+    select_episodes: int = run(0, "the output rule: each run's initial policy and its policy after every round "
+                                  "are validated on this many fresh episodes (0: the output is the last iterate)")
     select_confidence: float = run(0.9, "a snapshot qualifies when its statistic plus its bootstrap spread to "
                                         "this quantile is within the budget (0: the statistic alone)")
     select_confirm: int = run(0, "the qualifying snapshots, cheapest first, are validated again on this many "

@@ -1,12 +1,14 @@
 """CRPO's output rule (docs/design.md section 4): which of a run's policies is its output.
 
 Xu et al. (2021) return an iterate drawn from those that met the constraint, not the last one. With
-``learn.select_episodes > 0``, after every round each run's policy is validated on that many fresh
-episodes, and a snapshot qualifies when its statistic plus its bootstrap spread (to
+``learn.select_episodes > 0``, each run's initial policy and its policy after every round are validated
+on that many fresh episodes, and a snapshot qualifies when its statistic plus its bootstrap spread (to
 ``select_confidence``) is within the budget. The output is the qualifying snapshot of lowest packet rate;
 with ``select_confirm > 0`` every qualifying snapshot is kept and, after training, they are validated
 again, cheapest first, on independent episodes until one passes (the guard against the cheapest of many
-noisy validations being a lucky draw). A run with no such snapshot outputs its last iterate.
+noisy validations being a lucky draw). The initial policy is the snapshot of episode 0, so a run whose
+training wanders off its start's budget keeps its start. A run with no such snapshot outputs its last
+iterate.
 
 With ``learn.calibrate_episodes > 0`` the output's trigger threshold is then calibrated
 (:func:`calibrate`): CRPO approaches the budget slowly, so an output that holds it often holds it with room
@@ -175,12 +177,13 @@ class Selection:
         res = [self.runs.result(m, q_c, s) for s in range(len(self.limits))]
         stat = np.array([x["constraint_statistic"] for x in res])
         spread = np.array([statistic_spread(self.runs.learner.program, q_c[s].reshape(n, -1), self.confidence,
-                                            np.random.default_rng([int(stream), index, s])) for s in range(len(res))])
+                                            np.random.default_rng([int(stream), index % 2**32, s]))
+                           for s in range(len(res))])  # index -1 (the initial policies) draws as 2**32 - 1
         return res, stat, stat + spread
 
     def validate(self, r: int, states: TrainState, writers, done=None) -> None:
-        """Validate the policies after round ``r`` (``(r + 1) e_n`` episodes of experience); keep the better
-        (with ``select_confirm``: keep every qualifying snapshot). ``done``: the ``(metrics, cost
+        """Validate the policies after round ``r`` (``(r + 1) e_n`` episodes of experience; ``r = -1``: the
+        initial policies); keep the better (with ``select_confirm``: keep every qualifying snapshot). ``done``: the ``(metrics, cost
         returns)`` of those policies on :meth:`validation_episodes` ``(r)``, if already run."""
         res, stat, bound = self._bounds(states, Stream.VALIDATE, r, self.episodes, done)
         rate = np.array([x["packet_rate_hz"] for x in res])

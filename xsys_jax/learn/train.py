@@ -204,7 +204,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     try:
         for r in range(start, rounds):
             q = traj_fn(stream_keys(seed_keys, Stream.TRAIN, r))
-            if select is not None:  # round 0 runs the initial policies beside it: same program, result unused
+            if select is not None:  # the policies the round starts from, validated in the same program
                 before = states
                 states, m, checked = round_fn(hyper_s, eparams, states, q, *select.validation_episodes(max(r - 1, 0)))
             else:
@@ -235,7 +235,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                            budget=float(budgets[0]))
             episodes_done = (r + 1) * e_n
             stop = time_limit_s is not None and r + 1 < rounds and time.perf_counter() - t0 > time_limit_s
-            if select is not None and r > 0:
+            if select is not None:  # the policies this round started from: round 0's are the initial ones
                 select.validate(r - 1, before, writers, host(checked))
                 for w in writers:
                     w.flush()

@@ -91,8 +91,6 @@ def test_impossible_learner_configs_are_refused():
             load_config(None, [override])
     with pytest.raises(ConfigError, match='calibrate_episodes = 8: shifts the trigger head.s threshold'):
         load_config(None, ["learn.send_head=logit", "learn.calibrate_episodes=8"])
-    with pytest.raises(ConfigError, match="threshold_inputs = 'bounded': bounds the trigger head.s threshold"):
-        load_config(None, ["learn.send_head=logit", "learn.threshold_inputs=bounded"])
 
 
 # --- the policy's state ---------------------------------------------------------------------------------
@@ -640,31 +638,6 @@ def test_a_shifted_threshold_lowers_every_send_logit_by_kappa_times_the_offset(t
     back = pol.shift_threshold(shifted, -offset, n_j)
     for x, y in zip(jax.tree_util.tree_leaves(back.net), jax.tree_util.tree_leaves(runs.net), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-7)
-
-
-@pytest.mark.parametrize("two_branch", [True, False])
-def test_a_bounded_threshold_reads_neither_the_deviations_nor_the_trigger_input(tiny, two_branch):
-    """threshold_inputs = "bounded": the send logits move with u_i only through kappa u_i (d logit_i / d u_j
-    = kappa [i = j]) and not with the deviation features; the horizon logits with neither. With the whole
-    state as input ("state") theta_i(s) moves with them."""
-    cfg, _, _ = tiny
-    n_j = cfg.system.num_joints
-    for inputs in ("bounded", "state"):
-        c = cfg.replace(learn=dataclasses.replace(cfg.learn, two_branch=two_branch, threshold_inputs=inputs))
-        learner = cppo.make_learner(c)[0]
-        d = pol.state_dim(learner.program, n_j)
-        net = pol.init_policy(jax.random.key(4), learner.pcfg, rl.MinMax(jnp.zeros(35), jnp.ones(35)), 0.05).net
-        net = jax.tree_util.tree_map(lambda a: a + 0.3 * jax.random.normal(jax.random.key(9), a.shape), net)  # not flat
-        state = jax.random.uniform(jax.random.key(1), (d,), minval=-1.0, maxval=1.0)
-        j_send, j_hor = jax.jacobian(lambda s: rl.policy_apply(net, learner.pcfg, s))(state)
-        dev_u = slice(d - 2 * n_j, d)
-        kappa_u = np.concatenate([np.zeros((n_j, n_j)), learner.program.trigger_sharpness * np.eye(n_j)], axis=1)
-        if inputs == "bounded":
-            assert learner.pcfg.input_dim == d - 2 * n_j
-            np.testing.assert_allclose(np.asarray(j_send)[:, dev_u], kappa_u, atol=1e-6)
-            np.testing.assert_array_equal(np.asarray(j_hor)[..., dev_u], 0.0)
-        else:
-            assert np.abs(np.asarray(j_send)[:, dev_u] - kappa_u).max() > 1e-2
 
 
 def test_calibration_tries_the_three_largest_offsets_that_passed_the_first_set():

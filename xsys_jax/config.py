@@ -275,10 +275,6 @@ class LearnConfig(_Validated):
                                         'theta_i(s))), u_i the log10 of the pose trigger\'s input over '
                                         'init_threshold and theta_i(s) the send branch (needs send_state); '
                                         '"logit": the send branch is the logit itself (the paper)')
-    threshold_inputs: str = program("state", '"state": the policy\'s networks read the whole state; "bounded": '
-                                             'they read it without the deviation and trigger features (the '
-                                             'unbounded ones), so that theta_i(s) cannot rise with the u_i it '
-                                             'thresholds (trigger head only; the critics read the whole state)')
     trigger_sharpness: float = program(100.0, "kappa, per decade of u_i")
     init_threshold: float = program(5e-3, "the untrained trigger's threshold: the pose trigger's (units of "
                                           "e(t))")
@@ -338,7 +334,7 @@ class LearnConfig(_Validated):
     def _validate(self) -> None:
         choices = {"algorithm": ("cppo", "lagrangian", "ppo"), "constraint": ("cvar", "mean"),
                    "predictor": ("linear", "hold", "attention"),
-                   "send_head": ("trigger", "logit"), "threshold_inputs": ("state", "bounded")}
+                   "send_head": ("trigger", "logit")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 self._fail(name, "must be " + " or ".join(f'"{a}"' for a in allowed))
@@ -365,8 +361,6 @@ class LearnConfig(_Validated):
             self._fail("gae_lambda", "must be in [0, 1]")
         if self.send_head == "trigger" and not self.send_state:
             self._fail("send_head", '"trigger" reads the send state: needs send_state = true (or send_head = "logit")')
-        if self.threshold_inputs == "bounded" and self.send_head != "trigger":
-            self._fail("threshold_inputs", 'bounds the trigger head\'s threshold: needs send_head = "trigger"')
         if self.calibrate_episodes and self.send_head != "trigger":
             self._fail("calibrate_episodes", 'shifts the trigger head\'s threshold: needs send_head = "trigger"')
         if self.select_confirm and not self.select_episodes:

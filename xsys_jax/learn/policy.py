@@ -114,11 +114,9 @@ def state_dim(prog: LearnProgram, num_joints: int) -> int:
 def policy_config(prog: LearnProgram, scfg: SystemConfig) -> rl.PolicyConfig:
     h, d = prog.hidden, state_dim(prog, scfg.num_joints)
     trigger = d - scfg.num_joints if prog.send_head == "trigger" else -1  # u is the state's last block
-    # "bounded": the networks stop before the deviation and trigger blocks (the state's last 2 I entries)
-    net_inputs = d - 2 * scfg.num_joints if prog.threshold_inputs == "bounded" else 0
     return rl.PolicyConfig(state_dim=d, num_joints=scfg.num_joints, num_bins=prog.horizon_bins, hidden=(h, h),
                            branch_hidden=h, two_branch=prog.two_branch, trigger_index=trigger,
-                           sharpness=prog.trigger_sharpness, net_inputs=net_inputs)
+                           sharpness=prog.trigger_sharpness)
 
 
 @functools.lru_cache(maxsize=None)

@@ -472,8 +472,6 @@ class PolicyConfig:
         logits are ``sharpness (state[..., k : k + I] - out)`` with ``k = trigger_index``: a soft
         threshold ``out`` (the send outputs, state-dependent) on those ``I`` state features.
       sharpness: the soft threshold's slope.
-      net_inputs: the networks read the state's first ``net_inputs`` entries (0: all of it); the rest
-        enter only through the trigger comparison.
     """
 
     state_dim: int
@@ -484,7 +482,6 @@ class PolicyConfig:
     two_branch: bool = True
     trigger_index: int = -1
     sharpness: float = 1.0
-    net_inputs: int = 0
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", tuple(int(w) for w in self.hidden))
@@ -493,16 +490,9 @@ class PolicyConfig:
                 raise ValueError(f"PolicyConfig.{name} must be at least 1, got {getattr(self, name)}")
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"PolicyConfig.hidden needs at least one positive width, got {self.hidden}")
-        if not 0 <= self.net_inputs <= self.state_dim:
-            raise ValueError(f"PolicyConfig.net_inputs={self.net_inputs}: must be in [0, {self.state_dim}]")
         if self.trigger_index >= 0 and self.trigger_index + self.num_joints > self.state_dim:
             raise ValueError(f"PolicyConfig.trigger_index={self.trigger_index}: the trigger features need "
                              f"{self.num_joints} entries of the state ({self.state_dim})")
-
-    @property
-    def input_dim(self) -> int:
-        """The networks' input width: ``net_inputs``, or the whole state."""
-        return self.net_inputs or self.state_dim
 
     @property
     def num_logits(self) -> int:
@@ -520,7 +510,7 @@ def policy_init(key: jax.Array, cfg: PolicyConfig) -> NetParams:
     """
     hidden_init = nn.orthogonal(_HIDDEN_SCALE)
     head_init = nn.orthogonal(_POLICY_HEAD_SCALE)
-    trunk_sizes = (cfg.input_dim, *cfg.hidden)
+    trunk_sizes = (cfg.state_dim, *cfg.hidden)
     if not cfg.two_branch:
         sizes = (*trunk_sizes, cfg.branch_hidden, cfg.num_logits)
         return {"mlp": nn.mlp_init(key, sizes, w_init=hidden_init, final_w_init=head_init)}
@@ -547,13 +537,12 @@ def policy_apply(
     every hidden layer, linear output layers; with ``cfg.trigger_index >= 0`` the send outputs are
     thresholds on the trigger features (see :class:`PolicyConfig`)."""
     lead = state.shape[:-1]
-    x = state[..., : cfg.input_dim]
     if cfg.two_branch:
-        features = nn.mlp_apply(params["trunk"], x, final_activation=jnp.tanh)
+        features = nn.mlp_apply(params["trunk"], state, final_activation=jnp.tanh)
         send_logits = nn.mlp_apply(params["send"], features)
         horizon_flat = nn.mlp_apply(params["horizon"], features)
     else:
-        logits = nn.mlp_apply(params["mlp"], x)
+        logits = nn.mlp_apply(params["mlp"], state)
         send_logits = logits[..., : cfg.num_joints]
         horizon_flat = logits[..., cfg.num_joints :]
     if cfg.trigger_index >= 0:

@@ -43,7 +43,9 @@ def speed_pose_trigger():
         return S.Action(send, jnp.full((N,), params.horizon, jnp.int32)), S._sent_advance(st, send, obs.t, q)
     return S.Scheduler("speed_pose_trigger", functools.partial(S._sent_init, num_joints=N), act)
 
-def main(seeds=8, vref=float(sys.argv[1]) if len(sys.argv) > 1 else 1e-5):
+def compare(scheduler, vref, alphas, label="alpha", seeds=8):
+    """Packets/s at the budget per seed for each ``alphas`` value of ``scheduler`` (params :class:`AP`),
+    thresholds swept; then each value against the first (the pose trigger)."""
     base = load_config(str(SCH.HELD), SCH.SCALES["cpu"] + [f"learn.seeds={seeds}"])
     cfg = variant_config(base, "cppo")
     learner, pred = make_learner(cfg)
@@ -54,7 +56,7 @@ def main(seeds=8, vref=float(sys.argv[1]) if len(sys.argv) > 1 else 1e-5):
     n = cfg.learn.eval_episodes
     q, noise = runs.episodes(Stream.EVALUATE, 0, n)
     keys = episode_keys(noise, n)
-    pipe = P.Pipeline.build(cfg.system, "linear", speed_pose_trigger(), backend=kinematics.default_backend())
+    pipe = P.Pipeline.build(cfg.system, "linear", scheduler, backend=kinematics.default_backend())
     sysp = P.system_params(cfg.system)
     lcfg = cfg.learn
     drop = front.eval_drop(cfg, pipe.num_slots)
@@ -74,7 +76,6 @@ def main(seeds=8, vref=float(sys.argv[1]) if len(sys.argv) > 1 else 1e-5):
         return jnp.mean(rate), rl.cvar_sorted(q_c, lcfg.cvar_tail)
     prog = jax.jit(jax.vmap(jax.vmap(one_set, in_axes=(None, None, 0, 0)), in_axes=(0, 0, None, None)))
     thresholds = np.array([2e-3, 2.8e-3, 4e-3, 5.6e-3, 8e-3, 1.1e-2, 1.6e-2, 2.4e-2], np.float32)
-    alphas = [0.0, -0.5, -0.25, 0.25, 0.5]
     res = {}
     t0 = time.time()
     for a in alphas:
@@ -82,9 +83,11 @@ def main(seeds=8, vref=float(sys.argv[1]) if len(sys.argv) > 1 else 1e-5):
         r, c = np.asarray(r).T, np.asarray(c).T  # [S, V]
         at = [front.rate_at(r[s], c[s], 2.0) for s in range(seeds)]
         res[a] = np.array(at)
-        print(f"alpha={a:+.2f} rate at budget per seed {np.round(at, 2)} mean {np.nanmean(at):.2f}  ({time.time()-t0:.0f} s)", flush=True)
+        print(f"{label}={a:+.2f} rate at budget per seed {np.round(at, 2)} mean {np.nanmean(at):.2f}  ({time.time()-t0:.0f} s)", flush=True)
     for a in alphas[1:]:
-        ratio = res[a] / res[0.0]
-        print(f"alpha={a:+.2f} / pose trigger: mean {np.nanmean(ratio):.3f} per seed {np.round(ratio, 3)}")
+        ratio = res[a] / res[alphas[0]]
+        print(f"{label}={a:+.2f} / pose trigger: mean {np.nanmean(ratio):.3f} per seed {np.round(ratio, 3)}")
 
-main()
+
+if __name__ == "__main__":
+    compare(speed_pose_trigger(), float(sys.argv[1]) if len(sys.argv) > 1 else 1e-5, [0.0, -0.5, -0.25, 0.25, 0.5])

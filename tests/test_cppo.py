@@ -85,7 +85,7 @@ def test_impossible_learner_configs_are_refused():
                               ("learn.select_episodes=-1", "learn.select_episodes = -1"),
                               ("learn.select_confirm=2", "needs select_episodes"),
                               ("learn.select_confirm=-1", "learn.select_confirm = -1"),
-                              ("learn.threshold_inputs=bounded", "no such config field"),
+                              ("learn.joint_credit=true", "no such config field"),
                               ("learn.send_state=false", "needs send_state")):
         with pytest.raises(ConfigError, match=message):
             load_config(None, [override])

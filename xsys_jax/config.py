@@ -288,9 +288,6 @@ class LearnConfig(_Validated):
     init_horizon_ms: float = program(10.0, "the untrained horizon branch favours the bin nearest this (0: uniform)")
     init_horizon_logit: float = program(10.0, "by this logit (10: probability 0.998 of 50 bins)")
     # PPO
-    joint_credit: bool = program(False, "credit each joint with its own reward, (1 - x_i) / I, and its own share "
-                                        "of e(t) (by its first-order pose error, pose_weights(J)_i |q_i - "
-                                        "theta_i|): per-joint critics, GAE and PPO ratios")
     gamma: float = program(0.99, "the discount factor")
     gae_lambda: float = program(0.95, "GAE's lambda, for reward and cost alike")
     clip_eps: float = program(0.2, "PPO's clip ratio epsilon")

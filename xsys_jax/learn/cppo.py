@@ -38,7 +38,7 @@ from xsys_jax import optim
 from xsys_jax.config import Config, ConfigError, LearnConfig, LearnProgram, SystemConfig
 from xsys_jax.learn import rl
 from xsys_jax.learn.policy import PolicyParams, acting, initial_horizon_bin, init_policy, policy_config, \
-    policy_scheduler, pose_weights, state_features
+    policy_scheduler, state_features
 from xsys_jax.system import kinematics, kpi, pipeline as P
 
 __all__ = [
@@ -116,8 +116,7 @@ class TrainState(NamedTuple):
 class Segment(NamedTuple):
     """One segment's transitions of ``E`` episodes and ``L`` decisions. Attributes: states ``[E, L, D]``;
     send ``[E, L, I]`` bool; bins ``[E, L, I]`` int32; reward, cost ``[E, L]``; boot ``[E, D]`` (the
-    state after the segment); reward_joint, cost_joint ``[E, L, I]``: their parts per joint, which sum to
-    them (``joint_credit``; None without it)."""
+    state after the segment)."""
 
     states: jax.Array
     send: jax.Array
@@ -125,15 +124,12 @@ class Segment(NamedTuple):
     reward: jax.Array
     cost: jax.Array
     boot: jax.Array
-    reward_joint: Any = None
-    cost_joint: Any = None
 
 
 class Batch(NamedTuple):
     """An update's transitions, flat ``[N, ...]``. Attributes: states ``[N, D]``; send, bins ``[N, I]``;
     adv_r, adv_c (GAE advantages); logp_old (the behaviour policy's log-probability of the action) and
-    logp_send_old (of the sends alone); target_r, target_c (the critics' regression targets, per slot).
-    With ``joint_credit`` all but the first three carry a trailing ``[I]``: each joint's own."""
+    logp_send_old (of the sends alone); target_r, target_c (the critics' regression targets, per slot)."""
 
     states: jax.Array
     send: jax.Array
@@ -268,9 +264,7 @@ def init_state(learner: Learner, key: jax.Array, bounds: rl.MinMax) -> TrainStat
     hidden = (prog.hidden, prog.hidden)
     # The critics' outputs are scaled by 1 / (1 - gamma): start them near zero, or an untrained critic's
     # O(1) outputs would become O(100) values and swamp the GAE returns (and the CVaR of Q_c) at first.
-    outputs = learner.system.num_joints if prog.joint_credit else 1  # one value per joint
-    critic_r, critic_c = (_small_head(rl.value_init(k, learner.pcfg.state_dim, hidden, outputs))
-                          for k in (key_r, key_c))
+    critic_r, critic_c = (_small_head(rl.value_init(k, learner.pcfg.state_dim, hidden)) for k in (key_r, key_c))
     opt = _optimiser(1.0, prog.max_grad_norm)  # the state does not depend on the learning rate
     pool = None
     if prog.cvar_pool > 1:
@@ -299,19 +293,6 @@ def _block_mean(learner: Learner, x: jax.Array) -> jax.Array:
     """``[E, L_slots, ...]`` -> per-decision means ``[E, L, ...]``."""
     d = learner.system.decide_every
     return x.reshape((x.shape[0], -1, d) + x.shape[2:]).mean(axis=2)
-
-
-def joint_shares(prog: LearnProgram, scfg: SystemConfig, e: jax.Array, q: jax.Array, theta: jax.Array,
-                 jac: Any) -> jax.Array:
-    """The pose error ``e [...]`` apportioned to the joints, ``[..., I]``, summing to ``e``: in proportion to
-    their first-order pose errors ``pose_weights(J)_i |q_i - theta_i|`` (``q [..., 7]`` the arm, ``theta
-    [..., I]`` the twin, ``jac [..., 6, 7]`` the arm's Jacobian, or the nominal pose's without
-    ``use_jacobian``); equal parts where all of those are 0."""
-    n_j = theta.shape[-1]
-    w = pose_weights(prog, scfg, jac) * jnp.abs(q[..., :n_j] - theta)
-    total = jnp.sum(w, axis=-1, keepdims=True)
-    part = jnp.where(total > 0, w / jnp.where(total > 0, total, 1.0), 1.0 / n_j)
-    return e[..., None] * part
 
 
 class Group(NamedTuple):
@@ -373,10 +354,6 @@ def collect_groups(learner: Learner, eparams: P.EpisodeParams, start: jax.Array,
                               jnp.broadcast_to(start + learner.segment, q_next.shape[:1]), c.sched)
         bins = rl.horizon_to_bin(z, learner.pcfg.num_bins, h)
         seg = Segment(states, send, bins, _block_mean(learner, out.r), _block_mean(learner, out.e), boot)
-        if prog.joint_credit:
-            seg = seg._replace(reward_joint=_block_mean(learner, (1.0 - out.send.astype(jnp.float32)) / scfg.num_joints),
-                               cost_joint=_block_mean(learner, joint_shares(prog, scfg, out.e, inputs.q, out.theta,
-                                                                            inputs.jac)))
         results.append((c, seg, out))
     return tuple(results)
 
@@ -391,7 +368,8 @@ def policy_loss(net: Any, batch: Batch, learner: Learner, hyper: Hyper, statisti
     less the entropy bonus. Metrics: entropy, approx_kl, clip_frac."""
     prog = learner.program
     send_logits, horizon_logits = rl.policy_apply(net, learner.pcfg, batch.states)
-    logp, logp_send = _log_probs(prog, send_logits, horizon_logits, batch.send, batch.bins)
+    logp = rl.action_log_prob(send_logits, horizon_logits, batch.send, batch.bins, True)
+    logp_send = rl.send_log_prob(send_logits, batch.send)
     adv_r, adv_c = rl.normalise(batch.adv_r), rl.normalise(batch.adv_c)
     if prog.algorithm == "cppo":
         loss, m = rl.crpo_policy_loss(logp, batch.logp_old, adv_r, adv_c, statistic, target, prog.clip_eps,
@@ -405,23 +383,10 @@ def policy_loss(net: Any, batch: Batch, learner: Learner, hyper: Hyper, statisti
         loss = -rl.ppo_surrogate(logp_send, batch.logp_send_old, adv_r, prog.clip_eps)
         m = rl.ratio_metrics(logp, batch.logp_old, prog.clip_eps)
         horizon_weight = 1.0
-    if prog.joint_credit:  # the surrogates are means over the joints' factors: summed over them instead, as
-        # the whole action's log-probability sums them; the diagnostics (and target_kl) are the whole action's
-        loss = loss * learner.system.num_joints
-        m = {**m, **rl.ratio_metrics(jnp.sum(logp, -1), jnp.sum(batch.logp_old, -1), prog.clip_eps)}
     entropy = jnp.mean(rl.action_entropy(send_logits, horizon_logits, True))
     entropy_send = jnp.mean(rl.send_entropy(send_logits))
     bonus = hyper.entropy_coef * (entropy_send + horizon_weight * (entropy - entropy_send))
     return loss - bonus, dict(entropy=entropy, approx_kl=m["approx_kl"], clip_frac=m["clip_frac"])
-
-
-def _log_probs(prog: LearnProgram, send_logits, horizon_logits, send, bins) -> tuple[jax.Array, jax.Array]:
-    """The log-probabilities of the actions and of their sends alone: ``[N]``, or per joint ``[N, I]`` with
-    ``joint_credit``."""
-    if prog.joint_credit:
-        return (rl.joint_log_probs(send_logits, horizon_logits, send, bins, True),
-                rl.send_log_probs(send_logits, send))
-    return rl.action_log_prob(send_logits, horizon_logits, send, bins, True), rl.send_log_prob(send_logits, send)
 
 
 def critic_loss(net: Any, states: jax.Array, target: jax.Array) -> jax.Array:
@@ -438,8 +403,6 @@ def _constraint(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment,
     left out), pooled with the last updates'; the new ``v``, the CVaR and the constrained statistic."""
     prog = learner.program
     l = seg.reward.shape[1]
-    if prog.joint_credit:  # the whole cost's value is the sum of the joints'
-        values_c, boot_c = jnp.sum(values_c, axis=-1), jnp.sum(boot_c, axis=-1)
     _, q_c = rl.gae(seg.cost.T, values_c.T, boot_c, prog.gamma, 1.0)  # [L, E]
     q_c = q_c[: l - learner.skipped].reshape(-1)
     pool, samples = state.pool, q_c
@@ -456,14 +419,13 @@ def _batch(learner: Learner, state: TrainState, seg: Segment, values_r, values_c
     prog = learner.program
     scale = 1.0 / (1.0 - prog.gamma)
     swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  episode-major [E, L, ...] <-> time-major [L, E, ...]
-    reward, cost = (seg.reward_joint, seg.cost_joint) if prog.joint_credit else (seg.reward, seg.cost)
-    adv_r, ret_r = rl.gae(swap(reward), swap(values_r), boot_r, prog.gamma, prog.gae_lambda)  # [L, E(, I)]
-    adv_c, ret_c = rl.gae(swap(cost), swap(values_c), boot_c, prog.gamma, prog.gae_lambda)
+    adv_r, ret_r = rl.gae(swap(seg.reward), swap(values_r), boot_r, prog.gamma, prog.gae_lambda)  # [L, E]
+    adv_c, ret_c = rl.gae(swap(seg.cost), swap(values_c), boot_c, prog.gamma, prog.gae_lambda)
     flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731  episode-major [E, L, ...] -> [N, ...]
     states, send, bins = flat(seg.states), flat(seg.send), flat(seg.bins)
     send_logits, horizon_logits = rl.policy_apply(state.policy.net, learner.pcfg, states)
     return Batch(states, send, bins, flat(swap(adv_r)), flat(swap(adv_c)),
-                 *_log_probs(prog, send_logits, horizon_logits, send, bins),
+                 rl.action_log_prob(send_logits, horizon_logits, send, bins, True), rl.send_log_prob(send_logits, send),
                  flat(swap(ret_r)) / scale, flat(swap(ret_c)) / scale)
 
 

@@ -70,8 +70,6 @@ __all__ = [
     "value_loss",
     "sample_action",
     "action_log_prob",
-    "joint_log_probs",
-    "send_log_probs",
     "send_log_prob",
     "send_entropy",
     "action_entropy",
@@ -395,25 +393,15 @@ def action_log_prob(
     ``horizon_when_sent`` a joint's horizon is drawn only when it sends (it travels with the packet), so
     its term counts only there: ``sum_i [log Bernoulli(send_i) + send_i log Categorical(bin_i)]``.
     """
-    return jnp.sum(joint_log_probs(send_logits, horizon_logits, send, bins, horizon_when_sent), axis=-1)
-
-
-def joint_log_probs(
-    send_logits: jax.Array, horizon_logits: jax.Array, send: jax.Array, bins: jax.Array,
-    horizon_when_sent: bool = False,
-) -> jax.Array:
-    """The terms of :func:`action_log_prob` per joint, ``[..., I]``: ``log Bernoulli(send_i) + log
-    Categorical(bin_i)`` (the second times ``send_i`` with ``horizon_when_sent``). The joints' factors are
-    independent given the state, so each term is joint ``i``'s own policy."""
     log_p_bins = jax.nn.log_softmax(horizon_logits, axis=-1)
     index = jnp.asarray(bins, jnp.int32)[..., None]
     log_p_bin = jnp.take_along_axis(log_p_bins, index, axis=-1)[..., 0]
     if horizon_when_sent:
         log_p_bin = jnp.where(jnp.asarray(send, bool), log_p_bin, 0.0)
-    return send_log_probs(send_logits, send) + log_p_bin
+    return jnp.sum(_send_log_probs(send_logits, send) + log_p_bin, axis=-1)
 
 
-def send_log_probs(send_logits: jax.Array, send: jax.Array) -> jax.Array:
+def _send_log_probs(send_logits: jax.Array, send: jax.Array) -> jax.Array:
     """``log Bernoulli(send_i)`` per joint, ``[..., I]``."""
     return jnp.where(jnp.asarray(send, bool), jax.nn.log_sigmoid(send_logits), jax.nn.log_sigmoid(-send_logits))
 
@@ -421,7 +409,7 @@ def send_log_probs(send_logits: jax.Array, send: jax.Array) -> jax.Array:
 def send_log_prob(send_logits: jax.Array, send: jax.Array) -> jax.Array:
     """``sum_i log Bernoulli(send_i)``, ``[...]``: the scheduling branch's part of :func:`action_log_prob`
     (``send_logits [..., I]``, ``send [..., I]`` bool), without the horizons' terms."""
-    return jnp.sum(send_log_probs(send_logits, send), axis=-1)
+    return jnp.sum(_send_log_probs(send_logits, send), axis=-1)
 
 
 def send_entropy(send_logits: jax.Array) -> jax.Array:

@@ -380,7 +380,11 @@ def test_training_is_deterministic_and_logged(tmp_path):
     # the output rule validated the initial policy (episode 0) and the policy after each round
     np.testing.assert_array_equal(run.table("/select")["episode"],
                                   cfg.learn.parallel_episodes * np.arange(cfg.learn.episodes // cfg.learn.parallel_episodes + 1))
-    cal = run.table("/calibrate")
+    # the output's tries, or the initial policy's where its calibration won (on the same episodes)
+    won = run.messages["/summary"][-1]["calibrated_start"]
+    start = run.table("/calibrate/start")
+    np.testing.assert_allclose(start["offset"][start["set"] == 0], selection.CALIBRATION_OFFSETS)
+    cal = start if won else run.table("/calibrate")
     first = cal["set"] == 0
     np.testing.assert_allclose(cal["offset"][first], selection.CALIBRATION_OFFSETS)
     np.testing.assert_array_equal(cal["passed"], cal["upper_bound"] <= cal["limit"])
@@ -395,10 +399,11 @@ def test_training_is_deterministic_and_logged(tmp_path):
         logged = logs.read_run(tmp_path / f"a/cppo/seed{s}.mcap")
         summary = logged.messages["/summary"][-1]
         assert rows[s]["threshold_offset"] == pytest.approx(summary["threshold_offset"])
-        tries = [(m["offset"], m["set"], m["passed"]) for m in logged.messages["/calibrate"]]
+        chose = logged.messages["/calibrate/start" if summary["calibrated_start"] else "/calibrate"]
+        tries = [(m["offset"], m["set"], m["passed"]) for m in chose]
         assert [(m["offset"], m["set"], m["passed"]) for m in rows[s]["calibration"]] == tries
         np.testing.assert_allclose([m["packet_rate_hz"] for m in rows[s]["calibration"]],
-                                   [m["packet_rate_hz"] for m in logged.messages["/calibrate"]], rtol=1e-6)
+                                   [m["packet_rate_hz"] for m in chose], rtol=1e-6)
     # a time limit already passed stops after the first round, then saves and evaluates: the same first round
     # again (training is deterministic)
     c = train.train(cfg, tmp_path / "c", "cppo", progress=False, time_limit_s=0.0)

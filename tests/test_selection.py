@@ -7,6 +7,7 @@ import dataclasses
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -186,3 +187,51 @@ def test_the_initial_policy_is_the_snapshot_of_episode_0():
         else:  # without confirmation the cheapest qualifying validation: the start in run 0
             np.testing.assert_array_equal(sel.episode, [0, 8])
             np.testing.assert_array_equal(sel.output(_States(np.array([2.0, 2.0]))).policy, [0.0, 1.0])
+
+
+class _CalStub:
+    """A stand-in for :class:`~xsys_jax.learn.selection.Runs` for calibration: a policy is an id per run
+    (``net["id"]``) and its threshold offset is its send bias; its cost returns (every episode alike) and
+    its rate are linear in the offset, from hand-set tables per id and run."""
+
+    def __init__(self, cost, rate):
+        self.learner = type("L", (), {"program": load_config(None, []).learn.program(),
+                                      "pcfg": type("P", (), {"num_joints": 2})()})()
+        self.budgets = np.array([2.0, 2.0, 2.0])
+        self.cost, self.rate = cost, rate  # {id: [(at 0, per decade) per run]}
+
+    def fresh_many(self, tries, stream, index, n):
+        out = []
+        for st, _ in tries:
+            ids, offs = np.asarray(st.policy.net["id"]), np.asarray(st.policy.net["send"][-1]["b"])[:, 0]
+            line = lambda table, s: table[float(ids[s])][s][0] + table[float(ids[s])][s][1] * offs[s]  # noqa: E731
+            rates = np.array([line(self.rate, s) for s in range(3)])
+            out.append((rates, np.stack([np.full(n * 20, line(self.cost, s)) for s in range(3)])))
+        return out
+
+    def result(self, m, q_c, s):
+        return dict(packet_rate_hz=float(m[s]), mean_error=0.0, constraint_statistic=float(np.mean(q_c[s])))
+
+
+def test_the_calibrated_start_replaces_an_output_it_beats_on_the_same_episodes():
+    """calibrate_with_start calibrates the outputs (id 1) and the starts (id 0) on the same episodes and keeps
+    the start where it passed and sends less at its own offset, or where the output passed nothing. Run 0:
+    the output reaches 0.45 decades (cost 1.05 + 2 o) at 10.5 packets/s, the start 0.55 at 14.5: the output
+    stays. Run 1: the output passes at 0 only (15.0), the start reaches 0.55 at 9.0: the start. Run 2: the
+    output passes nothing (offset 0), the start passes: the start."""
+    from xsys_jax.learn.policy import PolicyParams
+    from xsys_jax.learn.selection import calibrate_with_start
+
+    cost = {1.0: [(1.05, 2.0), (1.95, 2.0), (2.5, 1.0)], 0.0: [(0.5, 2.0), (0.5, 2.0), (0.5, 2.0)]}
+    rate = {1.0: [(15.0, -10.0), (15.0, -10.0), (15.0, -10.0)], 0.0: [(20.0, -10.0), (20.0, -20.0), (20.0, -10.0)]}
+    runs = _CalStub(cost, rate)
+    policy = lambda pid: PolicyParams({"send": [{"b": jnp.zeros((3, 2))}], "id": jnp.full(3, pid)}, None)  # noqa: E731
+    logs_ = [_Log() for _ in range(3)]
+    states, offsets, won = calibrate_with_start(runs, _States(policy(1.0)), policy(0.0), logs_, 2, 0.9)
+    np.testing.assert_allclose(offsets, [0.45, 0.55, 0.55], atol=1e-6)
+    np.testing.assert_array_equal(won, [False, True, True])
+    np.testing.assert_array_equal(np.asarray(states.policy.net["id"]), [1.0, 0.0, 0.0])
+    np.testing.assert_allclose(np.asarray(states.policy.net["send"][-1]["b"])[:, 0], offsets, atol=1e-6)
+    # each run's log: the output's tries under /calibrate, then the start's under /calibrate/start (12 + 3 each)
+    topics = [t for t, _ in logs_[0].messages]
+    assert topics == ["/calibrate"] * 15 + ["/calibrate/start"] * 15

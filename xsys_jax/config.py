@@ -327,8 +327,9 @@ class LearnConfig(_Validated):
                                  "independent episodes; the first that passes is the output (0: no second test)")
     calibrate_episodes: int = run(0, "the output's trigger threshold is raised by the largest offset of "
                                      "selection.CALIBRATION_OFFSETS (decades) that holds the budget on this many "
-                                     "fresh episodes and again on as many others (0: not calibrated; needs "
-                                     "send_head = \"trigger\")")
+                                     "fresh episodes and again on as many others; with select_episodes the initial "
+                                     "policy, calibrated alike, replaces it where it sends less (0: not calibrated; "
+                                     "needs send_head = \"trigger\")")
     devices: int = run(0, "visible devices the runs are split over (0: all)")
 
     def _validate(self) -> None:

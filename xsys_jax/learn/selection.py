@@ -13,6 +13,8 @@ iterate.
 With ``learn.calibrate_episodes > 0`` the output's trigger threshold is then calibrated
 (:func:`calibrate`): CRPO approaches the budget slowly, so an output that holds it often holds it with room
 to spare, and raising every joint's threshold by one offset moves it along its own curve towards the budget.
+With the output rule on, the initial policy is calibrated beside the output on the same episodes and
+replaces it where it sends less (:func:`calibrate_with_start`).
 
 :class:`Runs` runs a program's policies on fresh episodes: validation, confirmation and the final
 evaluation each draw their episodes and their noise from a :class:`~xsys_jax.learn.cppo.Stream` of their own.
@@ -23,7 +25,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -36,7 +38,8 @@ from xsys_jax.learn.policy import shift_threshold
 from xsys_jax.system import pipeline as P
 from xsys_jax.trajectories import sources
 
-__all__ = ["Runs", "episode_keys", "statistic_spread", "Selection", "CALIBRATION_OFFSETS", "calibrate", "host"]
+__all__ = ["Runs", "episode_keys", "statistic_spread", "Selection", "CALIBRATION_OFFSETS", "Calibrated", "calibrate",
+           "calibrate_with_start", "host"]
 
 
 def host(tree):
@@ -270,6 +273,37 @@ def calibrate(runs: Runs, states: TrainState, writers, n: int, confidence: float
     offset). The second set guards against the largest of many noisy passes being a lucky draw, as the
     snapshots' confirmation does. ``/calibrate`` logs every try (``set`` 0 or 1). Returns the states with the
     calibrated policies and each run's offset ``[S]``."""
+    cal = _calibrate(runs, states, writers, n, confidence, "/calibrate")
+    return cal.states, cal.offsets
+
+
+class Calibrated(NamedTuple):
+    """:func:`calibrate`'s outcome. Attributes: states (the calibrated policies); offsets ``[S]``; rate ``[S]``
+    (packets/s at the chosen offset on the second set of episodes); passed ``[S]`` bool (the chosen offset
+    passed both sets; False where none did and the offset is 0)."""
+
+    states: TrainState
+    offsets: np.ndarray
+    rate: np.ndarray
+    passed: np.ndarray
+
+
+def calibrate_with_start(runs: Runs, states: TrainState, start: Any, writers, n: int,
+                         confidence: float) -> tuple[TrainState, np.ndarray, np.ndarray]:
+    """:func:`calibrate` the output policies, and the runs' initial policies ``start`` on the same episodes
+    (``/calibrate/start`` logs their tries); a run whose calibrated start passed both sets and sends less
+    on the second set than its calibrated output (or whose output passed neither) outputs its calibrated
+    start instead. The learner begins at a hand-made trigger that calibration alone tunes to the budget, so
+    an output is never one that its own start beats on the same episodes. Returns the states, each run's
+    offset ``[S]`` and where the start won ``[S]`` bool."""
+    out = _calibrate(runs, states, writers, n, confidence, "/calibrate")
+    begin = _calibrate(runs, states._replace(policy=start), writers, n, confidence, "/calibrate/start")
+    won = begin.passed & (~out.passed | (begin.rate < out.rate))
+    policy = _where_runs(won, begin.states.policy, out.states.policy)
+    return states._replace(policy=policy), np.where(won, begin.offsets, out.offsets), won
+
+
+def _calibrate(runs: Runs, states: TrainState, writers, n: int, confidence: float, topic: str) -> Calibrated:
     n_s = len(runs.budgets)
     limits = np.asarray(runs.budgets, float)
     prog, n_j = runs.learner.program, runs.learner.pcfg.num_joints
@@ -291,19 +325,21 @@ def calibrate(runs: Runs, states: TrainState, writers, n: int, confidence: float
                                for s in range(n_s)])
             ok = stat + spread <= limits
             for s, w in enumerate(writers):
-                w.write("/calibrate", dict(offset=float(o[s]), set=stream_set, packet_rate_hz=res[s]["packet_rate_hz"],
+                w.write(topic, dict(offset=float(o[s]), set=stream_set, packet_rate_hz=res[s]["packet_rate_hz"],
                                            mean_error=res[s]["mean_error"], statistic=float(stat[s]),
                                            upper_bound=float(stat[s] + spread[s]), limit=float(limits[s]),
                                            passed=bool(ok[s])))
-            rows.append(ok)
+            rows.append((ok, np.array([r["packet_rate_hz"] for r in res])))
         return rows
 
     passed = []
     for c, lo in enumerate(range(0, len(offsets), _PER_CALL)):  # every offset on the first set
-        passed += run_tries([np.full(n_s, b) for b in offsets[lo: lo + _PER_CALL]], 0, c)
+        passed += [ok for ok, _ in run_tries([np.full(n_s, b) for b in offsets[lo: lo + _PER_CALL]], 0, c)]
     best = _largest_passing(np.stack(passed), _PER_CALL)  # [PER_CALL, S], largest first
     second = run_tries([offsets[np.maximum(i, 0)] for i in best], 1, 0)
-    chosen = np.zeros(n_s)
-    for i, ok in zip(best[::-1], second[::-1]):  # the largest that passed both sets wins
-        chosen = np.where(ok & (i >= 0), offsets[np.maximum(i, 0)], chosen)
-    return states._replace(policy=shift_threshold(states.policy, jnp.asarray(chosen, jnp.float32), n_j)), chosen
+    chosen, rate, won = np.zeros(n_s), second[0][1], np.zeros(n_s, bool)  # none passed: offset 0, its rate
+    for i, (ok, r) in zip(best[::-1], second[::-1]):  # the largest that passed both sets wins
+        hit = ok & (i >= 0)
+        chosen, rate, won = np.where(hit, offsets[np.maximum(i, 0)], chosen), np.where(hit, r, rate), won | hit
+    policy = shift_threshold(states.policy, jnp.asarray(chosen, jnp.float32), n_j)
+    return Calibrated(states._replace(policy=policy), chosen, rate, won)

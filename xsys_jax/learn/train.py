@@ -24,7 +24,8 @@ from xsys_jax.config import Config, apply_overrides, to_dict
 from xsys_jax.learn import checkpoint, cppo
 from xsys_jax.learn.cppo import Hyper, Learner, Stream, hyper_of, make_learner, stream_keys
 from xsys_jax.learn.policy import acting, check_policy, fit_bounds, load_policy, save_policy
-from xsys_jax.learn.selection import Runs, Selection, calibrate, host, trajectories, trajectory_program
+from xsys_jax.learn.selection import Runs, Selection, calibrate, calibrate_with_start, host, trajectories, \
+    trajectory_program
 from xsys_jax.learn.variants import variant_config
 from xsys_jax.system import kinematics, pipeline as P
 
@@ -154,6 +155,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     bounds = fit_bounds(learner.program, cfg.system, learner.backend, trajectories(cfg, key_bounds, min(8, e_n)))
     seed_keys = run_keys(cfg, seeds_of)
     states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(stream_keys(seed_keys, Stream.INIT))
+    initial = states.policy  # (a resumed run rebuilds them here too: they compete with the output after calibration)
 
     mesh = sharding.run_mesh(n_runs, lcfg.devices)
     if mesh.devices.size > 1:  # the runs split over the devices; jit partitions the vmapped program
@@ -263,12 +265,18 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                       "each run's cheapest first", file=sys.stderr)
             select.confirm(last, writers)
             states = select.output(last)
-        offsets = np.zeros(n_runs)
+        offsets, won = np.zeros(n_runs), np.zeros(n_runs, bool)
         if lcfg.calibrate_episodes:
             if progress:
-                print(f"calibrating the output policies' thresholds on {lcfg.calibrate_episodes} fresh episodes per "
-                      "try", file=sys.stderr)
-            states, offsets = calibrate(runs, states, writers, lcfg.calibrate_episodes, lcfg.select_confidence)
+                start = "" if select is None else ", and the initial policies' beside them,"
+                print(f"calibrating the output policies' thresholds{start} on {lcfg.calibrate_episodes} fresh episodes "
+                      "per try", file=sys.stderr)
+            if select is None:
+                states, offsets = calibrate(runs, states, writers, lcfg.calibrate_episodes, lcfg.select_confidence)
+            else:  # the calibrated initial policy competes with the calibrated output
+                states, offsets, won = calibrate_with_start(runs, states, initial, writers, lcfg.calibrate_episodes,
+                                                            lcfg.select_confidence)
+                select.episode = np.where(won, 0, select.episode)
         for s in range(n_runs):  # the policies first: an evaluation cut short leaves them
             meta = {"command": command, "variant": variant, "seed": seeds_of[s], "run": names[s]}
             if select is not None:
@@ -276,6 +284,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                             cfg, meta)
                 meta["selected_episode"] = int(select.episode[s])
             meta["threshold_offset"] = float(offsets[s])
+            meta["calibrated_start"] = bool(won[s])
             save_policy(out / f"{names[s]}_policy.npz", jax.tree_util.tree_map(lambda a: a[s], states.policy), cfg, meta)
         if progress:
             print(f"evaluating the output policies on {lcfg.eval_episodes} fresh episodes per run", file=sys.stderr)
@@ -293,6 +302,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                 results[s]["threshold_offset"] = float(offsets[s])
                 if select is not None:
                     results[s]["selected_episode"] = int(select.episode[s])
+                    results[s]["calibrated_start"] = bool(won[s])
         for s, w in enumerate(writers):
             w.write("/summary", dict(train_wall_s=train_s, device=device, episodes=episodes_done, **results[s]))
     finally:

@@ -63,14 +63,16 @@ def end_values(runs: dict, prefix: str = "") -> dict:
     """Per variant: the evaluation of the final policy of each seed (``/summary``) -> means and CIs. Runs
     stopped before their evaluation fall back to the last training round (``/train/episodes``; marked
     ``source = "training"``: the episodes the policy was trained on, its CVaR the update's estimate).
-    ``prefix="last_"``: the last iterates of runs whose output was a validated snapshot (``{}`` if none)."""
+    ``prefix="last_"``: the last iterates of runs whose output was a validated snapshot (``{}`` if none);
+    ``"trained_"``: their calibrated trained snapshots, where the calibrated start competed."""
     rows = [r.messages["/summary"][-1] for r in runs.values() if r.messages.get("/summary")]
     source = "evaluation"
     if prefix:
         if not rows or not all(prefix + "packet_rate_hz" in r for r in rows):
             return {}
         rows = [dict(r, **{k[len(prefix):]: v for k, v in r.items() if k.startswith(prefix)}) for r in rows]
-        source = "evaluation, last iterate"
+        source = {"last_": "evaluation, last iterate",
+                  "trained_": "evaluation, trained snapshot (calibrated; before the start competed)"}[prefix]
     elif rows and all("last_packet_rate_hz" in r for r in rows):
         source = "evaluation, validated output"
     if not rows:
@@ -126,7 +128,7 @@ def table(groups: dict, path: Path, note: str) -> None:
              "training (s) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     fmt = lambda mc, f: f"{mc[0]:{f}} +- {mc[1]:{f}}"  # noqa: E731
-    for (name, runs), prefix in ((g, p) for g in groups.items() for p in ("", "last_")):
+    for (name, runs), prefix in ((g, p) for g in groups.items() for p in ("", "trained_", "last_")):
         e = end_values(runs, prefix)
         if not e:
             continue

@@ -382,6 +382,12 @@ def test_training_is_deterministic_and_logged(tmp_path):
                                   cfg.learn.parallel_episodes * np.arange(cfg.learn.episodes // cfg.learn.parallel_episodes + 1))
     # the output's tries, or the initial policy's where its calibration won (on the same episodes)
     won = run.messages["/summary"][-1]["calibrated_start"]
+    # the calibrated trained snapshot is evaluated beside the output on the same episodes: the output itself
+    # (to the bit) where the start did not win
+    for s in range(2):
+        summ = logs.read_run(tmp_path / f"a/cppo/seed{s}.mcap").messages["/summary"][-1]
+        same = [summ[k] == summ["trained_" + k] for k in ("packet_rate_hz", "mean_error", "constraint_statistic")]
+        assert all(same) if not summ["calibrated_start"] else not all(same), summ
     start = run.table("/calibrate/start")
     np.testing.assert_allclose(start["offset"][start["set"] == 0], selection.CALIBRATION_OFFSETS)
     cal = start if won else run.table("/calibrate")

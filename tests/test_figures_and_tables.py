@@ -44,7 +44,11 @@ def _fake_training_run(path, seed, n=5, budget=2.0, summary=True, last=False):
                                      p_cost_return_within_budget=0.97,
                                      **(dict(last_packet_rate_hz=80.0 + 2 * seed, last_mean_error=0.02, last_error_cvar=0.06,
                                              last_constraint_statistic=2.5, last_constraint_ok=seed == 0,
-                                             last_p_cost_return_within_budget=0.9, selected_episode=8) if last else {})))
+                                             last_p_cost_return_within_budget=0.9, selected_episode=8,
+                                             trained_packet_rate_hz=60.0 + seed, trained_mean_error=0.015,
+                                             trained_error_cvar=0.05, trained_constraint_statistic=1.95,
+                                             trained_constraint_ok=True, trained_p_cost_return_within_budget=0.95)
+                                        if last else {})))
 
 
 def test_training_curves_and_seed_curves_from_logs(tmp_path):
@@ -97,6 +101,11 @@ def test_ablation_end_values_confidence_intervals_and_resume(tmp_path, capsys):
     md = (tmp_path / "sel.md").read_text()
     assert "| sel | 2 | 20 | evaluation, validated output | 50.5 +- " in md
     assert "| sel | 2 | 20 | evaluation, last iterate | 81.0 +- " in md and "| 1/2 |" in md
+    # and the calibrated trained snapshot (where the calibrated start competed), between them
+    e4 = ab.end_values(logs.read_runs(tmp_path / "sel", "seed*.mcap"), "trained_")
+    assert e4["packet_rate_hz"][0] == pytest.approx(60.5) and e4["constraint_ok"] == 2
+    assert md.index("| sel | 2 | 20 | evaluation, trained snapshot (calibrated; before the start competed) | 60.5 +- ") \
+        < md.index("| sel | 2 | 20 | evaluation, last iterate |")
 
 
 def test_ablation_config_file_applies_to_every_variant_and_child(tmp_path, capsys):

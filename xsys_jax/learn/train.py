@@ -265,7 +265,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                       "each run's cheapest first", file=sys.stderr)
             select.confirm(last, writers)
             states = select.output(last)
-        offsets, won = np.zeros(n_runs), np.zeros(n_runs, bool)
+        offsets, won, trained = np.zeros(n_runs), np.zeros(n_runs, bool), None
         if lcfg.calibrate_episodes:
             if progress:
                 start = "" if select is None else ", and the initial policies' beside them,"
@@ -274,8 +274,8 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
             if select is None:
                 states, offsets = calibrate(runs, states, writers, lcfg.calibrate_episodes, lcfg.select_confidence)
             else:  # the calibrated initial policy competes with the calibrated output
-                states, offsets, won = calibrate_with_start(runs, states, initial, writers, lcfg.calibrate_episodes,
-                                                            lcfg.select_confidence)
+                states, offsets, won, trained = calibrate_with_start(runs, states, initial, writers,
+                                                                     lcfg.calibrate_episodes, lcfg.select_confidence)
                 select.episode = np.where(won, 0, select.episode)
         for s in range(n_runs):  # the policies first: an evaluation cut short leaves them
             meta = {"command": command, "variant": variant, "seed": seeds_of[s], "run": names[s]}
@@ -289,12 +289,14 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
         if progress:
             print(f"evaluating the output policies on {lcfg.eval_episodes} fresh episodes per run", file=sys.stderr)
         n_ev = lcfg.eval_episodes
-        # the output policies sampled and greedily, and the last iterates, on the same episodes, in one call
-        tries = [(states, False), (states, True)] + ([(last, False)] if select is not None else [])
+        # the output policies sampled and greedily, the last iterates and (where the calibrated start competed)
+        # the calibrated trained snapshots, on the same episodes, in one call
+        tries = [(states, False), (states, True)] + ([(last, False)] if select is not None else []) \
+            + ([(trained, False)] if trained is not None else [])
         done = runs.fresh_many(tries, Stream.EVALUATE, 0, n_ev) if n_ev else None
         results = evaluate(runs, states, writers, done[0] if done else None)
         if n_ev:
-            for prefix, (m, q_c) in zip(["greedy_", "last_"], done[1:]):
+            for prefix, (m, q_c) in zip(["greedy_", "last_", "trained_"], done[1:]):
                 for s in range(n_runs):
                     results[s].update({f"{prefix}{k}": v for k, v in runs.result(m, q_c, s).items()
                                        if k != "constraint_budget"})

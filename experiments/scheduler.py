@@ -199,13 +199,11 @@ def check_front(path: Path, cfg) -> None:
 
 
 def compare(rows: list[dict], points: dict[str, front.Points]) -> list[dict]:
-    """Per seed: the output (sampled and greedy; and, where training's calibrated start competed, the calibrated
-    trained snapshot, sampled, as ``trained``) beside random and the front at its own CVaR of Q_c."""
+    """Per seed: the output (sampled and greedy) beside random and the front at its own CVaR of Q_c."""
     seeds = []
     for s, r in enumerate(rows):
         one = {"seed": s, "threshold_offset": r.get("threshold_offset", 0.0), "calibration": r.get("calibration", [])}
-        modes = (("sampled", ""), ("greedy", "greedy_")) + ((("trained", "trained_"),) if "trained_packet_rate_hz" in r else ())
-        for mode, pre in modes:
+        for mode, pre in (("sampled", ""), ("greedy", "greedy_")):
             c = r[pre + "constraint_statistic"]
             fr, who = front.front_rate(points, s, c)
             one[mode] = dict(packet_rate_hz=r[pre + "packet_rate_hz"], mean_error=r[pre + "mean_error"], cvar_qc=c,
@@ -230,7 +228,7 @@ def report(seeds: list[dict], points: dict[str, front.Points], budget: float, ou
     lines = [note, "",
              f"| output | seeds held | packet rate (1/s) | {statistic} | random at the same {short} (1/s) | front at the "
              f"same {short} (1/s) | random / policy | policy / front |", "|---|---|---|---|---|---|---|---|"]
-    for mode in ("sampled", "greedy") + (("trained",) if seeds and all("trained" in s for s in seeds) else ()):
+    for mode in ("sampled", "greedy"):
         rs = [s[mode] for s in seeds]
         rate, cv = mean_ci([r["packet_rate_hz"] for r in rs]), mean_ci([r["cvar_qc"] for r in rs])
         rnd, fr = mean_ci([r["random_rate_at_same_cvar_hz"] for r in rs]), mean_ci([r["front_rate_at_same_cvar_hz"] for r in rs])

@@ -178,18 +178,9 @@ def test_scheduler_compares_each_seed_with_random_and_the_front_at_its_own_cvar(
     # per joint, the same log-log weights (halfway from CVaR 1 to 4): joint 0 from 20 to 2.5, joint 1 from 20 to 7.5
     np.testing.assert_allclose(s["front_joint_rate_hz"], [np.sqrt(20 * 2.5), np.sqrt(20 * 7.5)], rtol=1e-9)
     assert s["greedy"]["front_joint_rate_hz"] == []
-    assert "trained" not in s
     sched.report([s], points, 2.0, tmp_path, "note")
     text = (tmp_path / "scheduler.md").read_text()
     assert f"| sampled | output - front | {4 - np.sqrt(50):.2f} | {6 - np.sqrt(150):.2f} |" in text
-    assert "| trained |" not in text
-    # a run whose calibrated start competed also gives its calibrated trained snapshot, as a third row
-    trained = dict(row, trained_packet_rate_hz=15.0, trained_mean_error=0.01, trained_constraint_statistic=1.0,
-                   trained_constraint_ok=True)
-    (t,) = sched.compare([trained], points)
-    assert t["trained"]["front_rate_at_same_cvar_hz"] == pytest.approx(40.0) and t["trained"]["held"]
-    sched.report([t], points, 2.0, tmp_path, "note")
-    assert "| trained | 1/1 | 15.00 +- nan |" in (tmp_path / "scheduler.md").read_text()
     assert sched.main(["--families", "predictive_deadband", "--out", str(tmp_path / "a")]) == 2
     assert sched.main(["--policies", str(tmp_path / "none"), "--out", str(tmp_path / "b")]) == 2
     from xsys_jax import logs

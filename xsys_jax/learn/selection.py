@@ -38,7 +38,7 @@ from xsys_jax.learn.policy import shift_threshold
 from xsys_jax.system import pipeline as P
 from xsys_jax.trajectories import sources
 
-__all__ = ["Runs", "episode_keys", "statistic_spread", "Selection", "CALIBRATION_OFFSETS", "Calibrated", "calibrate",
+__all__ = ["Runs", "episode_keys", "statistic_spread", "Selection", "CALIBRATION_OFFSETS", "calibrate",
            "calibrate_with_start", "host"]
 
 
@@ -277,8 +277,8 @@ def calibrate(runs: Runs, states: TrainState, writers, n: int, confidence: float
     return cal.states, cal.offsets
 
 
-class Calibrated(NamedTuple):
-    """:func:`calibrate`'s outcome. Attributes: states (the calibrated policies); offsets ``[S]``; rate ``[S]``
+class _Calibrated(NamedTuple):
+    """One calibration's outcome (:func:`_calibrate`). Attributes: states (the calibrated policies); offsets ``[S]``; rate ``[S]``
     (packets/s at the chosen offset on the second set of episodes); passed ``[S]`` bool (the chosen offset
     passed both sets; False where none did and the offset is 0)."""
 
@@ -304,7 +304,7 @@ def calibrate_with_start(runs: Runs, states: TrainState, start: Any, writers, n:
     return states._replace(policy=policy), np.where(won, begin.offsets, out.offsets), won, out.states
 
 
-def _calibrate(runs: Runs, states: TrainState, writers, n: int, confidence: float, topic: str) -> Calibrated:
+def _calibrate(runs: Runs, states: TrainState, writers, n: int, confidence: float, topic: str) -> _Calibrated:
     n_s = len(runs.budgets)
     limits = np.asarray(runs.budgets, float)
     prog, n_j = runs.learner.program, runs.learner.pcfg.num_joints
@@ -343,4 +343,4 @@ def _calibrate(runs: Runs, states: TrainState, writers, n: int, confidence: floa
         hit = ok & (i >= 0)
         chosen, rate, won = np.where(hit, offsets[np.maximum(i, 0)], chosen), np.where(hit, r, rate), won | hit
     policy = shift_threshold(states.policy, jnp.asarray(chosen, jnp.float32), n_j)
-    return Calibrated(states._replace(policy=policy), chosen, rate, won)
+    return _Calibrated(states._replace(policy=policy), chosen, rate, won)

@@ -11,7 +11,8 @@ the held preset), or with ``--policies DIR`` loads the output policies a previou
 ``learn.eval_episodes`` fresh episodes; the random sender, periodic sampling and the front's triggers
 (``--families``, any of :mod:`xsys_jax.front`'s) run on those same episodes, with the same network noise. Per seed the summary gives the policy's packet rate and
 CVaR of Q_c, the state-blind random sender's rate at that CVaR and the front's (the best hand-made
-trigger's), in all and per joint (for the variants that constrain the mean of Q_c, ``wcvar`` and ``wdk``,
+trigger's), in all and per joint, and, where it trained here and the calibrated start competed with the
+trained snapshot for the output, the same for that trained snapshot (``trained``, sampled) (for the variants that constrain the mean of Q_c, ``wcvar`` and ``wdk``,
 the statistic and the front are the mean's: ``summary.json`` says which in ``statistic``, and its
 per-seed ``cvar_qc`` then holds the mean). Writes ``OUT/front.mcap`` (every family point per seed), ``OUT/summary.json``,
 ``OUT/scheduler.md`` and ``OUT/scheduler.png``; the table and the figure are made from the MCAP files.
@@ -198,12 +199,20 @@ def check_front(path: Path, cfg) -> None:
                              "another statistic; leave --front out to sweep the families")
 
 
+MODES = (("sampled", ""), ("greedy", "greedy_"), ("trained", "trained_"))
+"""The rows of the comparison and their result keys' prefix: the output sampled and greedily, and (where training
+ran here and the calibrated start competed with it) the calibrated trained snapshot, sampled."""
+
+
 def compare(rows: list[dict], points: dict[str, front.Points]) -> list[dict]:
-    """Per seed: the output (sampled and greedy) beside random and the front at its own CVaR of Q_c."""
+    """Per seed: the output (sampled and greedy) beside random and the front at its own CVaR of Q_c, and the
+    trained snapshot where ``rows`` have its ``trained_*`` results."""
     seeds = []
     for s, r in enumerate(rows):
         one = {"seed": s, "threshold_offset": r.get("threshold_offset", 0.0), "calibration": r.get("calibration", [])}
-        for mode, pre in (("sampled", ""), ("greedy", "greedy_")):
+        for mode, pre in MODES:
+            if pre + "constraint_statistic" not in r:
+                continue
             c = r[pre + "constraint_statistic"]
             fr, who = front.front_rate(points, s, c)
             one[mode] = dict(packet_rate_hz=r[pre + "packet_rate_hz"], mean_error=r[pre + "mean_error"], cvar_qc=c,
@@ -228,29 +237,32 @@ def report(seeds: list[dict], points: dict[str, front.Points], budget: float, ou
     lines = [note, "",
              f"| output | seeds held | packet rate (1/s) | {statistic} | random at the same {short} (1/s) | front at the "
              f"same {short} (1/s) | random / policy | policy / front |", "|---|---|---|---|---|---|---|---|"]
-    for mode in ("sampled", "greedy"):
+    for mode in [m for m, _ in MODES if all(m in s for s in seeds)]:
         rs = [s[mode] for s in seeds]
         rate, cv = mean_ci([r["packet_rate_hz"] for r in rs]), mean_ci([r["cvar_qc"] for r in rs])
         rnd, fr = mean_ci([r["random_rate_at_same_cvar_hz"] for r in rs]), mean_ci([r["front_rate_at_same_cvar_hz"] for r in rs])
         ratio_r = mean_ci([_ratio(r["random_rate_at_same_cvar_hz"], r["packet_rate_hz"]) for r in rs])
         ratio_f = mean_ci([_ratio(r["packet_rate_hz"], r["front_rate_at_same_cvar_hz"]) for r in rs])
         f = lambda m: f"{m[0]:.2f} +- {m[1]:.2f}"  # noqa: E731
-        lines.append(f"| {mode} | {sum(r['held'] for r in rs)}/{len(rs)} | {f(rate)} | {f(cv)} | {f(rnd)} | {f(fr)} | "
+        label = "trained snapshot (sampled)" if mode == "trained" else mode
+        lines.append(f"| {label} | {sum(r['held'] for r in rs)}/{len(rs)} | {f(rate)} | {f(cv)} | {f(rnd)} | {f(fr)} | "
                      f"{f(ratio_r)} | {f(ratio_f)} |")
     lines += ["", f"At the budget ({statistic} = {budget:.2f}), the rate each family needs (mean over seeds' episode sets):",
               "", "| family | packet rate at the budget (1/s) |", "|---|---|"]
     for name, pts in points.items():
         v = [front.rate_at(*front.curve(pts, s)[:2], budget) for s in range(pts.statistic.shape[0])]
         lines.append(f"| {name} | {mean_ci(v)[0]:.2f} +- {mean_ci(v)[1]:.2f} |")
+    trained = all("trained" in s for s in seeds)
     lines += ["", f"Per seed (sampled output): packet rate, {statistic}, random and front at that {short} (1/s), the "
               "front's family:", "", f"| seed | rate | {statistic} | held | random | front | family | greedy rate | "
-              f"greedy {short} |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              f"greedy {short} |" + (f" trained rate | trained {short} |" if trained else ""),
+              "|---|---|---|---|---|---|---|---|---|" + ("---|---|" if trained else "")]
     for s in seeds:
         g = s["greedy"]
         lines.append(f"| {s['seed']} | {s['packet_rate_hz']:.2f} | {s['cvar_qc']:.3f} | {s['held']} | "
                      f"{s['random_rate_at_same_cvar_hz']:.1f} | {s['front_rate_at_same_cvar_hz']:.2f} | {s['front_family']} | "
-                     f"{g['packet_rate_hz']:.2f} | {g['cvar_qc']:.3f} |")
+                     f"{g['packet_rate_hz']:.2f} | {g['cvar_qc']:.3f} |"
+                     + (f" {s['trained']['packet_rate_hz']:.2f} | {s['trained']['cvar_qc']:.3f} |" if trained else ""))
     n_joints = len(seeds[0]["joint_rate_hz"])
     if n_joints:
         lines += ["", "Per joint (1/s; mean over seeds): the output's packets against the front family's at the output's "
@@ -275,10 +287,13 @@ def figure(seeds: list[dict], points: dict[str, front.Points], budget: float, pa
             r, st, _ = front.curve(pts, s)
             h = front.hull(r, st)  # the per-joint search is a cloud of delta vectors: its hull is the curve
             ax.plot(st[h], r[h], color=f"C{k}", lw=1, alpha=0.6, marker=".", label=name if s == 0 else None)
-    for mode, marker in (("sampled", "X"), ("greedy", "P")):
+    for mode, marker in (("sampled", "X"), ("greedy", "P"), ("trained", "o")):
+        if not all(mode in s for s in seeds):
+            continue
         ax.plot([s[mode]["cvar_qc"] for s in seeds], [s[mode]["packet_rate_hz"] for s in seeds], ls="none",
-                marker=marker, ms=10, mec="k", color="C9" if mode == "sampled" else "C8",
-                label=f"learned output, {mode} ({len(seeds)} seeds)")
+                marker=marker, ms=10, mec="k", color={"sampled": "C9", "greedy": "C8", "trained": "C7"}[mode],
+                label=(f"trained snapshot, sampled ({len(seeds)} seeds)" if mode == "trained"
+                       else f"learned output, {mode} ({len(seeds)} seeds)"))
     ax.axvline(budget, color="k", ls="--", lw=1, label="budget")
     ax.set(xscale="log", yscale="log", xlabel="CVaR$_{0.95}$ of Q$_c$ on the evaluation episodes",
            ylabel="packet rate (packets/s, all joints)", title="the learned scheduler against the non-learning ones")
@@ -376,6 +391,9 @@ def _main(argv=None) -> int:
     except (PolicyError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if args.policies is None:  # training's own evaluation of its trained snapshots, on the same episodes
+        for row, ev in zip(rows, res["eval"]):
+            row.update({k: v for k, v in ev.items() if k.startswith("trained_")})
     out.mkdir(parents=True, exist_ok=True)
     if args.front is None:
         run_front(cfg, runs, out, args.families)

@@ -178,9 +178,22 @@ def test_scheduler_compares_each_seed_with_random_and_the_front_at_its_own_cvar(
     # per joint, the same log-log weights (halfway from CVaR 1 to 4): joint 0 from 20 to 2.5, joint 1 from 20 to 7.5
     np.testing.assert_allclose(s["front_joint_rate_hz"], [np.sqrt(20 * 2.5), np.sqrt(20 * 7.5)], rtol=1e-9)
     assert s["greedy"]["front_joint_rate_hz"] == []
+    assert "trained" not in s  # no trained_* results: no trained row
     sched.report([s], points, 2.0, tmp_path, "note")
     text = (tmp_path / "scheduler.md").read_text()
     assert f"| sampled | output - front | {4 - np.sqrt(50):.2f} | {6 - np.sqrt(150):.2f} |" in text
+    assert "trained" not in text
+    # the trained snapshot, at CVaR 1 (the sweep's first point): random 400, the front 40, 50 packets/s sent
+    row.update(trained_packet_rate_hz=50.0, trained_mean_error=0.01, trained_constraint_statistic=1.0,
+               trained_constraint_ok=True, trained_joint_rate_hz=[25.0, 25.0])
+    (s,) = sched.compare([row], points)
+    assert s["trained"]["random_rate_at_same_cvar_hz"] == pytest.approx(400.0)
+    assert s["trained"]["front_rate_at_same_cvar_hz"] == pytest.approx(40.0) and s["packet_rate_hz"] == 10.0
+    sched.report([s], points, 2.0, tmp_path, "note")
+    text = (tmp_path / "scheduler.md").read_text()
+    assert "| trained snapshot (sampled) | 1/1 | 50.00 +- nan | 1.00 +- nan | 400.00 +- nan | 40.00 +- nan | " \
+           "8.00 +- nan | 1.25 +- nan |" in text
+    assert "| 0 | 10.00 | 2.000 | True | 200.0 | 20.00 | predictive_deadband | 30.00 | 8.000 | 50.00 | 1.000 |" in text
     assert sched.main(["--families", "predictive_deadband", "--out", str(tmp_path / "a")]) == 2
     assert sched.main(["--policies", str(tmp_path / "none"), "--out", str(tmp_path / "b")]) == 2
     from xsys_jax import logs

@@ -71,7 +71,8 @@ def _families(num_joints: int) -> dict[str, Family]:
     deltas = (2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2)
     periods = (2, 5, 10, 20, 50, 100, 200, 500)
     per_joint = tuple(tuple(d * w for w in ws) for ws in joint_weights(num_joints) for d in _DELTAS[2:10])
-    thresholds = (2e-4, 4e-4, 7e-4, 1e-3, 1.4e-3, 2e-3, 2.8e-3, 4e-3, 5.6e-3, 8e-3, 1.1e-2, 1.6e-2, 2.4e-2)
+    # up to 0.048, where the mean of Q_c (WCVaR, WDK) passes its default budget
+    thresholds = (2e-4, 4e-4, 7e-4, 1e-3, 1.4e-3, 2e-3, 2.8e-3, 4e-3, 5.6e-3, 8e-3, 1.1e-2, 1.6e-2, 2.4e-2, 3.4e-2, 4.8e-2)
     return {
         "random": Family("random", "linear", "prob", (3e-4, 6e-4, 1e-3, 2e-3, 4e-3, 7e-3, 1e-2, 2e-2, 4e-2, 0.1, 0.3),
                          z),

@@ -261,10 +261,16 @@ def _main(argv=None) -> int:
     if not groups:
         print("error: no runs to report", file=sys.stderr)
         return 2
-    first = next(iter(next(iter(groups.values())).values()))
-    device = (first.messages.get("/summary", [{}])[-1].get("device")
-              or first.messages.get("/train/episodes", [{}])[-1].get("device")
-              or first.metadata.get("run", {}).get("device") or "a device not recorded in the log")
+    def device_of(run):
+        return (run.messages.get("/summary", [{}])[-1].get("device")
+                or run.messages.get("/train/episodes", [{}])[-1].get("device")
+                or run.metadata.get("run", {}).get("device") or "a device not recorded in the log")
+
+    by_device = {}
+    for v, g in groups.items():
+        by_device.setdefault(device_of(next(iter(g.values()))), []).append(v)
+    device = by_device.popitem()[0] if len(by_device) == 1 else "; ".join(
+        f"{', '.join(vs)} on {d}" for d, vs in by_device.items())
     meta_note = (f"Made by `{command}` from the MCAP files in {out}/<variant>/ (trained on {device}), "
                  f"{time.strftime('%Y-%m-%d')}. End values: the final policy of each seed evaluated on fresh episodes "
                  f"(or, for runs stopped before their evaluation, the last training round); "

@@ -216,25 +216,31 @@ class _CalStub:
 def test_the_calibrated_start_replaces_an_output_it_beats_on_the_same_episodes():
     """calibrate_with_start calibrates the outputs (id 1) and the starts (id 0) on the same episodes and keeps
     the start where it passed and sends less at its own offset, or where the output passed nothing. Run 0:
-    the output reaches 0.45 decades (cost 1.05 + 2 o) at 10.5 packets/s, the start 0.55 at 14.5: the output
-    stays. Run 1: the output passes at 0 only (15.0), the start reaches 0.55 at 9.0: the start. Run 2: the
-    output passes nothing (offset 0), the start passes: the start."""
+    the output reaches 0.45 decades (cost 1.05 + 2 o) at 10.5 packets/s, the start (cost 0.45 + 2 o) 0.75
+    at 12.5: the output stays. Run 1: the output passes at 0 only (15.0), the start reaches 0.75 at 5.0:
+    the start. Run 2: the output passes nothing (offset 0), the start passes: the start. The starts pass
+    the grid's first twelve offsets (to 0.55), so their calibration goes on past them, three at a time,
+    until the largest tried (0.85) fails in every run."""
     from xsys_jax.learn.policy import PolicyParams
     from xsys_jax.learn.selection import calibrate_with_start
 
-    cost = {1.0: [(1.05, 2.0), (1.95, 2.0), (2.5, 1.0)], 0.0: [(0.5, 2.0), (0.5, 2.0), (0.5, 2.0)]}
+    cost = {1.0: [(1.05, 2.0), (1.95, 2.0), (2.5, 1.0)], 0.0: [(0.45, 2.0), (0.45, 2.0), (0.45, 2.0)]}
     rate = {1.0: [(15.0, -10.0), (15.0, -10.0), (15.0, -10.0)], 0.0: [(20.0, -10.0), (20.0, -20.0), (20.0, -10.0)]}
     runs = _CalStub(cost, rate)
     policy = lambda pid: PolicyParams({"send": [{"b": jnp.zeros((3, 2))}], "id": jnp.full(3, pid)}, None)  # noqa: E731
     logs_ = [_Log() for _ in range(3)]
     states, offsets, won, trained = calibrate_with_start(runs, _States(policy(1.0)), policy(0.0), logs_, 2, 0.9)
-    np.testing.assert_allclose(offsets, [0.45, 0.55, 0.55], atol=1e-6)
+    np.testing.assert_allclose(offsets, [0.45, 0.75, 0.75], atol=1e-6)
     np.testing.assert_array_equal(won, [False, True, True])
     np.testing.assert_array_equal(np.asarray(states.policy.net["id"]), [1.0, 0.0, 0.0])
     np.testing.assert_allclose(np.asarray(states.policy.net["send"][-1]["b"])[:, 0], offsets, atol=1e-6)
     # the calibrated outputs as they were before the start competed: every run's own snapshot at its offset
     np.testing.assert_array_equal(np.asarray(trained.policy.net["id"]), [1.0, 1.0, 1.0])
     np.testing.assert_allclose(np.asarray(trained.policy.net["send"][-1]["b"])[:, 0], [0.45, 0.0, 0.0], atol=1e-6)
-    # each run's log: the output's tries under /calibrate, then the start's under /calibrate/start (12 + 3 each)
+    # each run's log: the output's tries under /calibrate (12 + 3), then the start's under /calibrate/start
+    # (12 + 6 on the first set, to 0.85, + 3)
     topics = [t for t, _ in logs_[0].messages]
-    assert topics == ["/calibrate"] * 15 + ["/calibrate/start"] * 15
+    assert topics == ["/calibrate"] * 15 + ["/calibrate/start"] * 21
+    start = [m for t, m in logs_[0].messages if t == "/calibrate/start"]
+    assert [m["offset"] for m in start[:18]] == pytest.approx([0.05 * k for k in range(18)])
+    assert [m["passed"] for m in start[:18]] == [True] * 16 + [False] * 2

@@ -248,8 +248,10 @@ class Selection:
         return states._replace(policy=_where_runs(self.episode >= 0, self.policy, states.policy))
 
 
-CALIBRATION_OFFSETS = tuple(round(0.05 * k, 2) for k in range(12))
-"""The threshold offsets :func:`calibrate` tries, in decades of the trigger head's input u_i (0 to 0.55)."""
+CALIBRATION_OFFSETS = tuple(round(0.05 * k, 2) for k in range(24))
+"""The threshold offsets :func:`calibrate` may try, in decades of the trigger head's input u_i (0 to 1.15):
+the first :data:`_ALWAYS` always, the larger ones only while some run passed the largest tried."""
+_ALWAYS = 12  # 0 to 0.55 decades
 _PER_CALL = 3  # offsets run side by side per program call (as many as the final evaluation's tries)
 
 
@@ -268,8 +270,9 @@ def _largest_passing(passed: np.ndarray, k: int) -> np.ndarray:
 def calibrate(runs: Runs, states: TrainState, writers, n: int, confidence: float) -> tuple[TrainState, np.ndarray]:
     """Raise each run's trigger threshold by the largest offset of :data:`CALIBRATION_OFFSETS` whose
     statistic, plus its bootstrap spread to ``confidence``, is within the budget on ``n`` fresh episodes and
-    again on ``n`` other fresh episodes: every offset runs on the first set; the three largest that pass
-    it run on the second, and the largest of them that passes again is the run's offset (none passes: no
+    again on ``n`` other fresh episodes: the offsets run on the first set from 0 up, to 0.55 decades and
+    then on while some run passed the largest tried (a policy far inside the budget, as under a constraint
+    on the mean of Q_c); the three largest that pass it run on the second, and the largest of them that passes again is the run's offset (none passes: no
     offset). The second set guards against the largest of many noisy passes being a lucky draw, as the
     snapshots' confirmation does. ``/calibrate`` logs every try (``set`` 0 or 1). Returns the states with the
     calibrated policies and each run's offset ``[S]``."""
@@ -334,7 +337,9 @@ def _calibrate(runs: Runs, states: TrainState, writers, n: int, confidence: floa
         return rows
 
     passed = []
-    for c, lo in enumerate(range(0, len(offsets), _PER_CALL)):  # every offset on the first set
+    for c, lo in enumerate(range(0, len(offsets), _PER_CALL)):  # the first set, from offset 0 up
+        if lo >= _ALWAYS and not passed[-1].any():
+            break
         passed += [ok for ok, _ in run_tries([np.full(n_s, b) for b in offsets[lo: lo + _PER_CALL]], 0, c)]
     best = _largest_passing(np.stack(passed), _PER_CALL)  # [PER_CALL, S], largest first
     second = run_tries([offsets[np.maximum(i, 0)] for i in best], 1, 0)

@@ -277,7 +277,8 @@ def report(seeds: list[dict], points: dict[str, front.Points], budget: float, ou
     write_text_atomic(out / "scheduler.md", "\n".join(lines) + "\n")
 
 
-def figure(seeds: list[dict], points: dict[str, front.Points], budget: float, path: Path) -> None:
+def figure(seeds: list[dict], points: dict[str, front.Points], budget: float, path: Path,
+           statistic: str = "CVaR of Q_c") -> None:
     from xsys_jax.plotting import _pyplot
 
     plt = _pyplot()
@@ -287,7 +288,7 @@ def figure(seeds: list[dict], points: dict[str, front.Points], budget: float, pa
             r, st, _ = front.curve(pts, s)
             h = front.hull(r, st)  # the per-joint search is a cloud of delta vectors: its hull is the curve
             ax.plot(st[h], r[h], color=f"C{k}", lw=1, alpha=0.6, marker=".", label=name if s == 0 else None)
-    for mode, marker in (("sampled", "X"), ("greedy", "P"), ("trained", "o")):
+    for mode, marker in (("trained", "o"), ("sampled", "X"), ("greedy", "P")):  # the trained snapshot beneath
         if not all(mode in s for s in seeds):
             continue
         ax.plot([s[mode]["cvar_qc"] for s in seeds], [s[mode]["packet_rate_hz"] for s in seeds], ls="none",
@@ -295,7 +296,8 @@ def figure(seeds: list[dict], points: dict[str, front.Points], budget: float, pa
                 label=(f"trained snapshot, sampled ({len(seeds)} seeds)" if mode == "trained"
                        else f"learned output, {mode} ({len(seeds)} seeds)"))
     ax.axvline(budget, color="k", ls="--", lw=1, label="budget")
-    ax.set(xscale="log", yscale="log", xlabel="CVaR$_{0.95}$ of Q$_c$ on the evaluation episodes",
+    stat = "mean of Q$_c$" if statistic.startswith("mean") else "CVaR$_{0.95}$ of Q$_c$"
+    ax.set(xscale="log", yscale="log", xlabel=f"{stat} on the evaluation episodes",
            ylabel="packet rate (packets/s, all joints)", title="the learned scheduler against the non-learning ones")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
@@ -415,7 +417,7 @@ def _main(argv=None) -> int:
             f"JAX on {jax.default_backend()} ({device}), {summary['date']}.")
     statistic = "CVaR of Q_c" if cfg.learn.constraint == "cvar" else "mean of Q_c"
     report(seeds_out, points, budget, out, note, statistic)
-    figure(seeds_out, points, budget, out / "scheduler.png")
+    figure(seeds_out, points, budget, out / "scheduler.png", statistic)
     for line in (out / "scheduler.md").read_text().splitlines()[2:6]:
         print(line)
     print(f"wrote {out / 'summary.json'}\nwrote {out / 'scheduler.md'}\nwrote {out / 'scheduler.png'}")

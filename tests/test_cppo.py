@@ -388,11 +388,22 @@ def test_training_is_deterministic_and_logged(tmp_path):
         summ = logs.read_run(tmp_path / f"a/cppo/seed{s}.mcap").messages["/summary"][-1]
         same = [summ[k] == summ["trained_" + k] for k in ("packet_rate_hz", "mean_error", "constraint_statistic")]
         assert all(same) if not summ["calibrated_start"] else not all(same), summ
+    # the first set: the offsets from 0 up, the first twelve always, three more while some run passed the
+    # largest tried
+    grid = np.asarray(selection.CALIBRATION_OFFSETS)
+    for topic in ("/calibrate", "/calibrate/start"):
+        tables = [logs.read_run(tmp_path / f"a/cppo/seed{s}.mcap").table(topic) for s in range(2)]
+        tried = [t["offset"][t["set"] == 0] for t in tables]
+        n = len(tried[0])
+        np.testing.assert_allclose(tried[1], tried[0])
+        np.testing.assert_allclose(tried[0], grid[:n])
+        assert n >= 12 and n % 3 == 0
+        passed = np.stack([t["passed"][t["set"] == 0] for t in tables])  # [run, offset]
+        assert n == len(grid) or not passed[:, -1].any()
+        assert all(passed[:, lo - 1].any() for lo in range(12, n, 3))  # each chunk past the twelfth
     start = run.table("/calibrate/start")
-    np.testing.assert_allclose(start["offset"][start["set"] == 0], selection.CALIBRATION_OFFSETS)
     cal = start if won else run.table("/calibrate")
     first = cal["set"] == 0
-    np.testing.assert_allclose(cal["offset"][first], selection.CALIBRATION_OFFSETS)
     np.testing.assert_array_equal(cal["passed"], cal["upper_bound"] <= cal["limit"])
     top = sorted(cal["offset"][first][cal["passed"][first]], reverse=True)[:3]
     second = {o: p for o, p in zip(cal["offset"][~first], cal["passed"][~first])}

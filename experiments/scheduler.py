@@ -9,12 +9,13 @@ Trains each variant (``python -m xsys_jax train``, one program vmapped over seed
 the held preset), or with ``--policies DIR`` loads the output policies a previous run left in
 ``DIR/<variant>/seed<k>_policy.npz``. Each seed's output is evaluated sampled and greedy on its
 ``learn.eval_episodes`` fresh episodes; the random sender, periodic sampling and the front's triggers
-(``--families``, any of :mod:`xsys_jax.front`'s) run on those same episodes, with the same network noise. Per seed the summary gives the policy's packet rate and
-CVaR of Q_c, the state-blind random sender's rate at that CVaR and the front's (the best hand-made
-trigger's), in all and per joint, and, where it trained here and the calibrated start competed with the
-trained snapshot for the output, the same for that trained snapshot (``trained``, sampled) (for the variants that constrain the mean of Q_c, ``wcvar`` and ``wdk``,
-the statistic and the front are the mean's: ``summary.json`` says which in ``statistic``, and its
-per-seed ``cvar_qc`` then holds the mean). Writes ``OUT/front.mcap`` (every family point per seed), ``OUT/summary.json``,
+(``--families``, any of :mod:`xsys_jax.front`'s) run on those same episodes, with the same network noise.
+Per seed the summary gives the policy's packet rate and CVaR of Q_c, the state-blind random sender's
+rate at that CVaR and the front's (the best hand-made trigger's), in all and per joint. Where the run
+trained here and the calibrated start competed with the trained snapshot for the output, the same
+comparison is made for that trained snapshot too (``trained``, sampled, from training's own evaluation).
+For the variants that constrain the mean of Q_c (``wcvar``, ``wdk``) the statistic and the front are the
+mean's: ``summary.json`` says which in ``statistic``, and its per-seed ``cvar_qc`` then holds the mean. Writes ``OUT/front.mcap`` (every family point per seed), ``OUT/summary.json``,
 ``OUT/scheduler.md`` and ``OUT/scheduler.png``; the table and the figure are made from the MCAP files.
 """
 

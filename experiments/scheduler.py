@@ -11,9 +11,10 @@ the held preset), or with ``--policies DIR`` loads the output policies a previou
 ``learn.eval_episodes`` fresh episodes; the random sender, periodic sampling and the front's triggers
 (``--families``, any of :mod:`xsys_jax.front`'s) run on those same episodes, with the same network noise.
 Per seed the summary gives the policy's packet rate and CVaR of Q_c, the state-blind random sender's
-rate at that CVaR and the front's (the best hand-made trigger's), in all and per joint. Where the run
-trained here and the calibrated start competed with the trained snapshot for the output, the same
-comparison is made for that trained snapshot too (``trained``, sampled, from training's own evaluation).
+rate at that CVaR and the front's (the best hand-made trigger's), in all and per joint. Where the
+calibrated start competed with the trained snapshot for the output (training saved the snapshot as
+``seed<k>_trained_policy.npz``), the same comparison is made for that trained snapshot too (``trained``,
+sampled; with ``--recalibrate`` it is calibrated again too).
 For the variants that constrain the mean of Q_c (``wcvar``, ``wdk``) the statistic and the front are the
 mean's: ``summary.json`` says which in ``statistic``, and its per-seed ``cvar_qc`` then holds the mean. Writes ``OUT/front.mcap`` (every family point per seed), ``OUT/summary.json``,
 ``OUT/scheduler.md`` and ``OUT/scheduler.png``; the table and the figure are made from the MCAP files.
@@ -71,12 +72,13 @@ def _stack(trees):
     return jax.tree_util.tree_map(lambda *a: np.stack(a), *trees)
 
 
-def output_states(cfg, learner, folder: Path, seeds: int):
-    """A batch ``[S]`` of training states whose policies are those saved in ``folder/seed<k>_policy.npz``."""
+def output_states(cfg, learner, folder: Path, seeds: int, kind: str = "policy"):
+    """A batch ``[S]`` of training states whose policies are those saved in ``folder/seed<k>_<kind>.npz``
+    (``kind``: ``policy``, the outputs, or ``trained_policy``, the calibrated trained snapshots)."""
     policies = []
     for s in range(seeds):
-        policy, pcfg = load_policy(folder / f"seed{s}_policy.npz")
-        check_policy(folder / f"seed{s}_policy.npz", pcfg, cfg)
+        policy, pcfg = load_policy(folder / f"seed{s}_{kind}.npz")
+        check_policy(folder / f"seed{s}_{kind}.npz", pcfg, cfg)
         policies.append(policy)
     bounds = jax.tree_util.tree_map(lambda a: a[0], _stack([p.bounds for p in policies]))
     states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(jax.random.split(jax.random.key(0), seeds))
@@ -94,7 +96,9 @@ class _Tries:
 
 
 def evaluate_outputs(cfg, variant: str, folder: Path, seeds: int, recalibrate: bool = False) -> tuple[list[dict], Runs]:
-    """Each seed's saved output on its evaluation episodes, sampled and greedy (``greedy_*`` keys).
+    """Each seed's saved output on its evaluation episodes, sampled and greedy (``greedy_*`` keys), and the
+    calibrated trained snapshots sampled where ``folder`` has them (``trained_*``, from
+    ``seed<k>_trained_policy.npz``).
     ``recalibrate``: first undo each output's ``threshold_offset`` and calibrate it again
     (:func:`xsys_jax.learn.selection.calibrate`, ``learn.calibrate_episodes`` per set) on this config's
     trajectories; each row's ``threshold_offset`` is the one it was evaluated with, and its ``calibration``
@@ -104,22 +108,34 @@ def evaluate_outputs(cfg, variant: str, folder: Path, seeds: int, recalibrate: b
     hyper = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (seeds,)), hyper_of(cfg.learn))
     budgets = np.asarray(hyper.gamma_c, float) / (1.0 - cfg.learn.gamma)
     runs = Runs(learner, cfg, eparams, hyper, run_keys(cfg, list(range(seeds))), budgets)
-    states = output_states(cfg, learner, folder, seeds)
-    offsets = np.array([float(policy_meta(folder / f"seed{s}_policy.npz").get("threshold_offset", 0.0))
-                        for s in range(seeds)])
-    tries = [_Tries() for _ in range(seeds)]
-    if recalibrate:
-        states = states._replace(policy=shift_threshold(states.policy, -offsets.astype(np.float32),
-                                                        cfg.system.num_joints))
-        print(f"calibrating the policies' thresholds again on {cfg.learn.calibrate_episodes} fresh episodes per "
-              f"try ({cfg.trajectory.source} trajectories)", flush=True)
-        states, offsets = calibrate(runs, states, tries, cfg.learn.calibrate_episodes, cfg.learn.select_confidence)
+    kinds = ["policy"] + (["trained_policy"] if all((folder / f"seed{s}_trained_policy.npz").exists()
+                                                     for s in range(seeds)) else [])
+    loaded = []
+    for kind in kinds:
+        states = output_states(cfg, learner, folder, seeds, kind)
+        offsets = np.array([float(policy_meta(folder / f"seed{s}_{kind}.npz").get("threshold_offset", 0.0))
+                            for s in range(seeds)])
+        tries = [_Tries() for _ in range(seeds)]
+        if recalibrate:
+            states = states._replace(policy=shift_threshold(states.policy, -offsets.astype(np.float32),
+                                                            cfg.system.num_joints))
+            what = "policies'" if kind == "policy" else "trained snapshots'"
+            print(f"calibrating the {what} thresholds again on {cfg.learn.calibrate_episodes} fresh episodes per "
+                  f"try ({cfg.trajectory.source} trajectories)", flush=True)
+            states, offsets = calibrate(runs, states, tries, cfg.learn.calibrate_episodes, cfg.learn.select_confidence)
+        loaded.append((states, offsets, tries))
+    (states, offsets, tries) = loaded[0]
     n = cfg.learn.eval_episodes
-    (m, q_c), (m_g, q_c_g) = runs.fresh_many([(states, False), (states, True)], Stream.EVALUATE, 0, n)
+    done = runs.fresh_many([(states, False), (states, True)] + [(st, False) for st, _, _ in loaded[1:]],
+                           Stream.EVALUATE, 0, n)
+    (m, q_c), (m_g, q_c_g) = done[:2]
     rows = [dict(runs.result(m, q_c, s), threshold_offset=float(offsets[s]), calibration=tries[s].messages)
             for s in range(seeds)]
     for s in range(seeds):
         rows[s].update({f"greedy_{k}": v for k, v in runs.result(m_g, q_c_g, s).items() if k != "constraint_budget"})
+        if len(loaded) > 1:
+            rows[s].update({f"trained_{k}": v for k, v in runs.result(*done[2], s).items() if k != "constraint_budget"})
+            rows[s]["trained_threshold_offset"] = float(loaded[1][1][s])
     return rows, runs
 
 
@@ -394,9 +410,6 @@ def _main(argv=None) -> int:
     except (PolicyError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    if args.policies is None:  # training's own evaluation of its trained snapshots, on the same episodes
-        for row, ev in zip(rows, res["eval"]):
-            row.update({k: v for k, v in ev.items() if k.startswith("trained_")})
     out.mkdir(parents=True, exist_ok=True)
     if args.front is None:
         run_front(cfg, runs, out, args.families)

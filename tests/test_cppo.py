@@ -421,6 +421,13 @@ def test_training_is_deterministic_and_logged(tmp_path):
         assert [(m["offset"], m["set"], m["passed"]) for m in rows[s]["calibration"]] == tries
         np.testing.assert_allclose([m["packet_rate_hz"] for m in rows[s]["calibration"]],
                                    [m["packet_rate_hz"] for m in chose], rtol=1e-6)
+        # the saved trained snapshot, calibrated again as training calibrated it, evaluates as training's
+        # own trained_* on the same episodes
+        meta = pol.policy_meta(tmp_path / f"a/cppo/seed{s}_trained_policy.npz")
+        assert meta["threshold_offset"] == pytest.approx(rows[s]["trained_threshold_offset"])
+        assert not meta["calibrated_start"]
+        for k in ("packet_rate_hz", "mean_error", "constraint_statistic"):
+            assert rows[s]["trained_" + k] == pytest.approx(summary["trained_" + k], rel=1e-6)
     # a time limit already passed stops after the first round, then saves and evaluates: the same first round
     # again (training is deterministic)
     c = train.train(cfg, tmp_path / "c", "cppo", progress=False, time_limit_s=0.0)

@@ -229,7 +229,8 @@ def test_the_calibrated_start_replaces_an_output_it_beats_on_the_same_episodes()
     runs = _CalStub(cost, rate)
     policy = lambda pid: PolicyParams({"send": [{"b": jnp.zeros((3, 2))}], "id": jnp.full(3, pid)}, None)  # noqa: E731
     logs_ = [_Log() for _ in range(3)]
-    states, offsets, won, trained = calibrate_with_start(runs, _States(policy(1.0)), policy(0.0), logs_, 2, 0.9)
+    states, offsets, won, trained, trained_offsets = calibrate_with_start(runs, _States(policy(1.0)), policy(0.0),
+                                                                          logs_, 2, 0.9)
     np.testing.assert_allclose(offsets, [0.45, 0.75, 0.75], atol=1e-6)
     np.testing.assert_array_equal(won, [False, True, True])
     np.testing.assert_array_equal(np.asarray(states.policy.net["id"]), [1.0, 0.0, 0.0])
@@ -237,6 +238,7 @@ def test_the_calibrated_start_replaces_an_output_it_beats_on_the_same_episodes()
     # the calibrated outputs as they were before the start competed: every run's own snapshot at its offset
     np.testing.assert_array_equal(np.asarray(trained.policy.net["id"]), [1.0, 1.0, 1.0])
     np.testing.assert_allclose(np.asarray(trained.policy.net["send"][-1]["b"])[:, 0], [0.45, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(trained_offsets, [0.45, 0.0, 0.0], atol=1e-6)
     # each run's log: the output's tries under /calibrate (12 + 3), then the start's under /calibrate/start
     # (12 + 6 on the first set, to 0.85, + 3)
     topics = [t for t, _ in logs_[0].messages]

@@ -292,19 +292,19 @@ class _Calibrated(NamedTuple):
 
 
 def calibrate_with_start(runs: Runs, states: TrainState, start: Any, writers, n: int,
-                         confidence: float) -> tuple[TrainState, np.ndarray, np.ndarray, TrainState]:
+                         confidence: float) -> tuple[TrainState, np.ndarray, np.ndarray, TrainState, np.ndarray]:
     """:func:`calibrate` the output policies, and the runs' initial policies ``start`` on the same episodes
     (``/calibrate/start`` logs their tries); a run whose calibrated start passed both sets and sends less
     on the second set than its calibrated output (or whose output passed neither) outputs its calibrated
     start instead. The learner begins at a hand-made trigger that calibration alone tunes to the budget, so
     an output is never one that its own start beats on the same episodes. Returns the states, each run's
     offset ``[S]``, where the start won ``[S]`` bool, and the calibrated outputs as they were before the
-    start competed (the trained policies, to be evaluated beside the output)."""
+    start competed (the trained policies, to be evaluated beside the output) with their offsets ``[S]``."""
     out = _calibrate(runs, states, writers, n, confidence, "/calibrate")
     begin = _calibrate(runs, states._replace(policy=start), writers, n, confidence, "/calibrate/start")
     won = begin.passed & (~out.passed | (begin.rate < out.rate))
     policy = _where_runs(won, begin.states.policy, out.states.policy)
-    return states._replace(policy=policy), np.where(won, begin.offsets, out.offsets), won, out.states
+    return states._replace(policy=policy), np.where(won, begin.offsets, out.offsets), won, out.states, out.offsets
 
 
 def _calibrate(runs: Runs, states: TrainState, writers, n: int, confidence: float, topic: str) -> _Calibrated:

@@ -265,7 +265,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                       "each run's cheapest first", file=sys.stderr)
             select.confirm(last, writers)
             states = select.output(last)
-        offsets, won, trained = np.zeros(n_runs), np.zeros(n_runs, bool), None
+        offsets, won, trained, trained_at = np.zeros(n_runs), np.zeros(n_runs, bool), None, None
         if lcfg.calibrate_episodes:
             if progress:
                 start = "" if select is None else ", and the initial policies' beside them,"
@@ -274,8 +274,9 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
             if select is None:
                 states, offsets = calibrate(runs, states, writers, lcfg.calibrate_episodes, lcfg.select_confidence)
             else:  # the calibrated initial policy competes with the calibrated output
-                states, offsets, won, trained = calibrate_with_start(runs, states, initial, writers,
-                                                                     lcfg.calibrate_episodes, lcfg.select_confidence)
+                states, offsets, won, trained, trained_offsets = calibrate_with_start(
+                    runs, states, initial, writers, lcfg.calibrate_episodes, lcfg.select_confidence)
+                trained_at = select.episode.copy()
                 select.episode = np.where(won, 0, select.episode)
         for s in range(n_runs):  # the policies first: an evaluation cut short leaves them
             meta = {"command": command, "variant": variant, "seed": seeds_of[s], "run": names[s]}
@@ -286,6 +287,11 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
             meta["threshold_offset"] = float(offsets[s])
             meta["calibrated_start"] = bool(won[s])
             save_policy(out / f"{names[s]}_policy.npz", jax.tree_util.tree_map(lambda a: a[s], states.policy), cfg, meta)
+            if trained is not None:  # the calibrated trained snapshot, as it was before the start competed
+                save_policy(out / f"{names[s]}_trained_policy.npz",
+                            jax.tree_util.tree_map(lambda a: a[s], trained.policy), cfg,
+                            dict(meta, selected_episode=int(trained_at[s]), threshold_offset=float(trained_offsets[s]),
+                                 calibrated_start=False))
         if progress:
             print(f"evaluating the output policies on {lcfg.eval_episodes} fresh episodes per run", file=sys.stderr)
         n_ev = lcfg.eval_episodes

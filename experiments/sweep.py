@@ -8,7 +8,8 @@ combination of the vmapped values times every seed is one run of a single compil
 value is its own program; the runs of that program are split over all visible devices. A grid larger than
 one host runs as independent processes, one per slice (``--slice K/N`` takes every N-th run from the
 K-th, on whatever devices that process sees). One MCAP per run (``OUT/<loop>/<variant>/<point>_seed<k>.mcap``); a loop
-value whose runs all finished is skipped on a rerun. Then ``OUT/sweep.md`` (per grid point: mean over
+value whose runs all finished is skipped on a rerun, and with ``--resume`` an unfinished one goes on
+from its last round's checkpoint. Then ``OUT/sweep.md`` (per grid point: mean over
 seeds of packet rate, mean error, CVaR of the cost returns against the budget) and ``OUT/sweep.png``
 (packet rate against CVaR across the grid), both read from the MCAP files.
 """
@@ -81,8 +82,17 @@ def parse_slice(text: str) -> tuple[int, int]:
     return k, n
 
 
+def checkpoint_name(part: tuple[int, int]) -> str:
+    """The per-round checkpoint of slice ``part`` (``K/N``): its own file, since slices train other runs
+    into the same folders."""
+    return "checkpoint.npz" if part == (0, 1) else f"checkpoint-slice{part[0]}of{part[1]}.npz"
+
+
 def run_grid(grid: dict, out: Path, command: str, fresh: bool = False, part: tuple[int, int] = (0, 1),
-             time_limit_s: float | None = None) -> list[Path]:
+             time_limit_s: float | None = None, resume: bool = False, train_fn=None) -> list[Path]:
+    """Train every looped value's runs of slice ``part`` (one program each); a loop value whose runs all
+    finished is skipped unless ``fresh``; with ``resume`` an unfinished one goes on from the checkpoint
+    its last round left (:func:`checkpoint_name`). ``train_fn``: :func:`xsys_jax.learn.train.train`."""
     import jax.numpy as jnp
 
     from xsys_jax.learn import cppo, train
@@ -113,8 +123,9 @@ def run_grid(grid: dict, out: Path, command: str, fresh: bool = False, part: tup
                               for k in hyper0})
         where = f" (slice {part[0]}/{part[1]})" if part[1] > 1 else ""
         print(f"{lp_dir.name}: {len(names)} runs of {len(points)} grid points x {seeds} seeds{where} in one program")
-        train.train(cfg, lp_dir, variant, command=command, hyper=hyper, run_names=names,
-                   run_seeds=[s for _, s in runs], time_limit_s=time_limit_s)
+        (train_fn or train.train)(cfg, lp_dir, variant, command=command, hyper=hyper, run_names=names,
+                                  run_seeds=[s for _, s in runs], time_limit_s=time_limit_s, resume=resume,
+                                  checkpoint_name=checkpoint_name(part))
     return dirs
 
 
@@ -231,12 +242,19 @@ def _main(argv=None) -> int:
                         help="run only every N-th run from the K-th (one process per slice; default all)")
     parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                         help="stop each program's training after this many seconds, then save and evaluate")
+    parser.add_argument("--resume", action="store_true",
+                        help="go on with an unfinished loop value from the checkpoint of its last round "
+                             "(OUT/<loop>/<variant>/checkpoint*.npz, one per slice); finished ones are skipped")
     args = parser.parse_args(argv)
+    if args.fresh and args.resume:
+        print("error: --fresh retrains every run and --resume goes on from checkpoints: give one of them",
+              file=sys.stderr)
+        return 2
     out = Path(args.out)
     command = "python experiments/sweep.py " + " ".join(argv if argv is not None else sys.argv[1:])
     try:
         grid = read_grid(Path(args.grid))
-        run_grid(grid, out, command, args.fresh, parse_slice(args.slice), args.time_limit)
+        run_grid(grid, out, command, args.fresh, parse_slice(args.slice), args.time_limit, args.resume)
     except (GridError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -467,10 +467,12 @@ def test_a_run_stopped_after_each_round_and_resumed_ends_as_an_uninterrupted_one
     cfg = load_config(None, TRAIN + ["learn.episodes=6"])
     whole = train.train(cfg, tmp_path / "whole", "cppo", progress=False)
     for k in (1, 2):  # stop after round 1, resume and stop after round 2, resume to the end
-        part = train.train(cfg, tmp_path / "parts", "cppo", progress=False, resume=k > 1, stop_after=k)
+        part = train.train(cfg, tmp_path / "parts", "cppo", progress=False, resume=k > 1, stop_after=k,
+                           checkpoint_name="ck.npz")
         assert part["stopped_after"] == k
         assert logs.read_run(tmp_path / "parts/cppo/seed0.mcap").table("/train")["update"][-1] == 5 * k
-    rest = train.train(cfg, tmp_path / "parts", "cppo", progress=False, resume=True)
+        assert (tmp_path / "parts/cppo/ck.npz").exists() and not (tmp_path / "parts/cppo/checkpoint.npz").exists()
+    rest = train.train(cfg, tmp_path / "parts", "cppo", progress=False, resume=True, checkpoint_name="ck.npz")
     assert [r["constraint_statistic"] for r in rest["eval"]] == [r["constraint_statistic"] for r in whole["eval"]]
     _same_run(tmp_path / "whole/cppo", tmp_path / "parts/cppo", cfg.learn.seeds)
     # one name per quantity: no bare "cvar" anywhere in a run's log (error_cvar, cost_cvar, statistic)
@@ -480,7 +482,7 @@ def test_a_run_stopped_after_each_round_and_resumed_ends_as_an_uninterrupted_one
     # another config cannot resume from this checkpoint
     other = cfg.replace(learn=dataclasses.replace(cfg.learn, lr_actor=1e-3))
     with pytest.raises(checkpoint.CheckpointMismatch, match="learn.lr_actor: 0.0003 in the checkpoint, 0.001 now"):
-        train.train(other, tmp_path / "parts", "cppo", progress=False, resume=True)
+        train.train(other, tmp_path / "parts", "cppo", progress=False, resume=True, checkpoint_name="ck.npz")
 
 
 def test_a_non_finite_value_stops_training_in_its_round_naming_it(tmp_path):

@@ -108,7 +108,7 @@ def _replay(path: Path, writer, upto_update: int, upto_episode: int, upto_valida
 def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None = None, progress: bool = True,
           command: str = "", hyper: Hyper | None = None, run_names: list[str] | None = None,
           run_seeds: list[int] | None = None, time_limit_s: float | None = None, resume: bool = False,
-          stop_after: int | None = None) -> dict:
+          stop_after: int | None = None, checkpoint_name: str = "checkpoint.npz") -> dict:
     """Train runs of ``variant`` in one program, vmapped over runs, and evaluate each; one MCAP per run,
     ``OUT/<variant>/<run name>.mcap`` (default names ``seed<k>``), and the output policies beside them.
 
@@ -119,7 +119,8 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     seconds; the policies are then saved and evaluated as at the end (the summary's ``episodes`` says how
     far it got).
 
-    After every round the state goes to ``OUT/<variant>/checkpoint.npz`` (:mod:`xsys_jax.learn.checkpoint`);
+    After every round the state goes to ``OUT/<variant>/<checkpoint_name>`` (:mod:`xsys_jax.learn.checkpoint`;
+    processes that train other runs into one folder, as a sweep's slices, name theirs apart);
     with ``resume`` a run started with the same arguments goes on from it, its logs rewritten up to the
     checkpoint, and ends as an uninterrupted run would. ``stop_after`` (rounds) returns after that many
     rounds with nothing evaluated, as a kill would leave it. A non-finite loss, step, parameter or metric
@@ -171,7 +172,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     # With the output rule, each round also runs the policies it starts from (the last round's) on that
     # round's validation episodes, in the same slot scan; the last round's are validated after the loop.
     round_fn = _validating_round_program(learner) if select is not None else _round_program(learner)
-    ckpt = out / "checkpoint.npz"
+    ckpt = out / checkpoint_name
     print_ = checkpoint.fingerprint(to_dict(cfg), variant, names, seeds_of,
                                     {k: np.asarray(v).tolist() for k, v in hyper_host.items()})
     start, before_s = 0, 0.0

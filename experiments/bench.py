@@ -511,7 +511,20 @@ def _episodes(cfg, key: jax.Array, batch: int) -> jax.Array:
     return _batched(lambda n, off: trajectory_program(tcfg, n)(jax.random.fold_in(key, off)[None])[0], batch)
 
 
-def bench_scaling(base, batches, repeats: int, num_slots: int, setups, attention_max_batch: int) -> list[dict]:
+class _SavedRows(list):
+    """A list of benchmark rows that hands itself to ``write`` after every row appended."""
+
+    def __init__(self, write):
+        super().__init__()
+        self._write = write
+
+    def append(self, row) -> None:
+        super().append(row)
+        self._write(self)
+
+
+def bench_scaling(base, batches, repeats: int, num_slots: int, setups, attention_max_batch: int,
+                  rows: list | None = None) -> list[dict]:
     """Simulated slots per second against the number of parallel episodes: the baseline framework (hold,
     every slot; one jitted, vmapped :func:`~xsys_jax.system.pipeline.episode` over precomputed kinematics,
     as :func:`bench_pipeline`) and the policy scheduler as training runs it (the held preset's learner,
@@ -527,7 +540,7 @@ def bench_scaling(base, batches, repeats: int, num_slots: int, setups, attention
 
     batches = sorted(set(batches))
     seg = scaling_segment(base, num_slots, setups)
-    rows = []
+    rows = [] if rows is None else rows
     label0 = "baseline framework (hold, every slot)"
     plan = [(label0, "hold", 1)] + [(f"policy scheduler ({p}, predict_every {e})", p, e) for p, e in setups]
     for label, pred, every in plan:
@@ -703,7 +716,7 @@ def bench_round(base, setups, repeats: int) -> list[dict]:
     return rows
 
 
-def bench_training(base, setups, time_limit_s: float | None, command: str) -> list[dict]:
+def bench_training(base, setups, time_limit_s: float | None, command: str, rows: list | None = None) -> list[dict]:
     """Whole training runs (:func:`xsys_jax.learn.train.train`, evaluation included) of the held preset,
     one per setup: the summary's training time, the per-round times read back from the first run's MCAP
     (``/train/episodes`` ``wall_s``, cumulative from the first round's start; a round's time there includes
@@ -714,7 +727,7 @@ def bench_training(base, setups, time_limit_s: float | None, command: str) -> li
     from xsys_jax import logs
     from xsys_jax.learn import train
 
-    rows = []
+    rows = [] if rows is None else rows
     for pred, every in setups:
         cfg = row_config(base, pred, every)
         lcfg = cfg.learn
@@ -859,16 +872,23 @@ def _main(argv=None) -> int:
     if Path(args.config).resolve().is_relative_to(root):
         config_name = str(Path(args.config).resolve().relative_to(root))
 
-    def save(name: str, rows: list[dict], repeats: int, **extra) -> None:
+    def save(name: str, rows: list[dict], repeats: int, complete: bool = True, **extra) -> None:
+        """``OUT/<name>-<platform>.json``; ``complete`` False: the rows so far of a benchmark still running
+        (a call cut short by its time limit keeps them)."""
         result = dict(benchmark=name, command=command, device=device_name(), jax_version=jax.__version__,
                       date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                       precision="float32", matmul_precision=jax.config.jax_default_matmul_precision,
-                      repeats=repeats, **extra, rows=rows)
+                      repeats=repeats, **extra, complete=complete, rows=list(rows))
         path = out_dir / f"{name}-{platform_tag}{('-' + args.tag) if args.tag else ''}.json"
         tmp = path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(result, indent=2) + "\n")
         tmp.replace(path)
-        print(f"wrote {path}", flush=True)
+        if complete:
+            print(f"wrote {path}", flush=True)
+
+    def saved_rows(name: str, repeats: int, **extra) -> list:
+        """A row list that writes the benchmark's file, marked incomplete, at every row appended."""
+        return _SavedRows(lambda rows: save(name, rows, repeats, complete=False, **extra))
 
     peak_note = ("peak_bytes_in_use: the device's peak so far in this process (never reset: a row's value covers "
                  "every earlier row; run one benchmark alone for a clean figure), None where the platform does not "
@@ -897,8 +917,9 @@ def _main(argv=None) -> int:
         batches = args.batches or ([1024, 4096, 16384, 65536] if on_gpu else [4, 16])
         repeats = args.repeats or (3 if on_gpu else 2)
         cap = args.attention_max_batch or (16384 if on_gpu else 4)
-        save("pipeline-scaling", bench_scaling(base, batches, repeats, slots, setups, cap), repeats,
-             config=config_name, overrides=list(args.overrides), attention_max_batch=cap, note=peak_note)
+        extra = dict(config=config_name, overrides=list(args.overrides), attention_max_batch=cap, note=peak_note)
+        save("pipeline-scaling", bench_scaling(base, batches, repeats, slots, setups, cap,
+                                               rows=saved_rows("pipeline-scaling", repeats, **extra)), repeats, **extra)
     if "round" in todo:
         base, setups = plans["round"]
         repeats = args.repeats or (2 if on_gpu else 1)
@@ -908,11 +929,14 @@ def _main(argv=None) -> int:
         base, setups = plans["training"]
         if args.time_limit is None and scale == "paper":
             args.time_limit = 300.0  # an attention run at paper scale may take far longer: projected instead
-        save("training", bench_training(base, setups, args.time_limit, command), 1, scale=scale, config=config_name,
-             overrides=SCALES[scale]["training"] + list(args.overrides), time_limit_s=args.time_limit,
-             note="round_s: the first round (compiling), then the time between rounds, which includes the validation "
-                  "and the checkpoint after the round before; samples_per_s: seeds x episodes x slots / train_s "
-                  "(compilation and validation included), samples_per_s_steady: per median round. " + peak_note)
+        extra = dict(scale=scale, config=config_name, overrides=SCALES[scale]["training"] + list(args.overrides),
+                     time_limit_s=args.time_limit,
+                     note="round_s: the first round (compiling), then the time between rounds, which includes the "
+                          "validation and the checkpoint after the round before; samples_per_s: seeds x episodes x "
+                          "slots / train_s (compilation and validation included), samples_per_s_steady: per median "
+                          "round. " + peak_note)
+        save("training", bench_training(base, setups, args.time_limit, command,
+                                        rows=saved_rows("training", 1, **extra)), 1, **extra)
     return 0
 
 

@@ -97,6 +97,15 @@ def test_bench_round_counts_and_split(tmp_path, capsys):
     assert out.index("compiling the rollout") < out.index("rollout first call") < out.index("compiling the round")
 
 
+def test_bench_rows_are_written_as_each_one_comes():
+    """A benchmark's file is rewritten at every row appended, so that a call cut short keeps its rows."""
+    seen = []
+    rows = load("bench")._SavedRows(lambda r: seen.append(list(r)))
+    rows.append({"batch": 1})
+    rows.append({"batch": 2})
+    assert seen == [[{"batch": 1}], [{"batch": 1}, {"batch": 2}]] and rows == [{"batch": 1}, {"batch": 2}]
+
+
 @pytest.mark.slow
 def test_bench_training_rates_and_time_limit(tmp_path, capsys):
     import json
@@ -111,7 +120,7 @@ def test_bench_training_rates_and_time_limit(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
     assert bench.main(["--only", "training", "--predictors", "linear:1", "--out", str(tmp_path), *TINY]) == 0
     res = json.loads((tmp_path / "training-cpu.json").read_text())
-    assert {"command", "device", "date", "rows"} <= res.keys()
+    assert {"command", "device", "date", "rows"} <= res.keys() and res["complete"]
     (row,) = res["rows"]
     assert (row["seeds"], row["episodes"], row["episodes_asked"], row["rounds"]) == (1, 4, 4, 2)
     assert row["samples_per_s"] == pytest.approx(1 * 4 * 800 / row["train_s"])

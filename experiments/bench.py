@@ -1,4 +1,5 @@
-"""Benchmarks, written to results/bench/ as JSON with the command, the device and the date.
+"""Benchmarks, written to results/bench/ as JSON with the command, the device and the date (the scaling and
+training files at every row, ``complete`` false until their benchmark ends).
 
     python experiments/bench.py                 # floor, scaling, round and training on the default JAX device
     python experiments/bench.py --only scaling --batches 1024 4096 --predict-every 1 10 --slots 5000

@@ -16,7 +16,8 @@ calibrated start competed with the trained snapshot for the output (training sav
 ``seed<k>_trained_policy.npz``), the same comparison is made for that trained snapshot too (``trained``,
 sampled; with ``--recalibrate`` it is calibrated again too).
 For the variants that constrain the mean of Q_c (``wcvar``, ``wdk``) the statistic and the front are the
-mean's: ``summary.json`` says which in ``statistic``, and its per-seed ``cvar_qc`` then holds the mean. Writes ``OUT/front.mcap`` (every family point per seed), ``OUT/summary.json``,
+mean's: ``summary.json`` says which in ``statistic``, and its per-seed ``cvar_qc`` then holds the mean.
+Writes ``OUT/front.mcap`` (every family point per seed), ``OUT/summary.json``,
 ``OUT/scheduler.md`` and ``OUT/scheduler.png``; the table and the figure are made from the MCAP files.
 """
 
@@ -217,8 +218,8 @@ def check_front(path: Path, cfg) -> None:
 
 
 MODES = (("sampled", ""), ("greedy", "greedy_"), ("trained", "trained_"))
-"""The rows of the comparison and their result keys' prefix: the output sampled and greedily, and (where training
-ran here and the calibrated start competed with it) the calibrated trained snapshot, sampled."""
+"""The rows of the comparison and their result keys' prefix: the output sampled and greedily, and (where
+the calibrated trained snapshots were saved beside the outputs) the trained snapshot, sampled."""
 
 
 def compare(rows: list[dict], points: dict[str, front.Points]) -> list[dict]:

@@ -89,10 +89,10 @@ def checkpoint_name(part: tuple[int, int]) -> str:
 
 
 def run_grid(grid: dict, out: Path, command: str, fresh: bool = False, part: tuple[int, int] = (0, 1),
-             time_limit_s: float | None = None, resume: bool = False, train_fn=None) -> list[Path]:
+             time_limit_s: float | None = None, resume: bool = False) -> list[Path]:
     """Train every looped value's runs of slice ``part`` (one program each); a loop value whose runs all
     finished is skipped unless ``fresh``; with ``resume`` an unfinished one goes on from the checkpoint
-    its last round left (:func:`checkpoint_name`). ``train_fn``: :func:`xsys_jax.learn.train.train`."""
+    its last round left (:func:`checkpoint_name`)."""
     import jax.numpy as jnp
 
     from xsys_jax.learn import cppo, train
@@ -123,9 +123,9 @@ def run_grid(grid: dict, out: Path, command: str, fresh: bool = False, part: tup
                               for k in hyper0})
         where = f" (slice {part[0]}/{part[1]})" if part[1] > 1 else ""
         print(f"{lp_dir.name}: {len(names)} runs of {len(points)} grid points x {seeds} seeds{where} in one program")
-        (train_fn or train.train)(cfg, lp_dir, variant, command=command, hyper=hyper, run_names=names,
-                                  run_seeds=[s for _, s in runs], time_limit_s=time_limit_s, resume=resume,
-                                  checkpoint_name=checkpoint_name(part))
+        train.train(cfg, lp_dir, variant, command=command, hyper=hyper, run_names=names,
+                    run_seeds=[s for _, s in runs], time_limit_s=time_limit_s, resume=resume,
+                    checkpoint_name=checkpoint_name(part))
     return dirs
 
 

@@ -159,24 +159,26 @@ def test_sweep_grid_validation_and_summary(tmp_path):
     assert (tmp_path / "sweep.png").stat().st_size > 10_000
 
 
-def test_a_sweep_slice_resumes_from_its_own_checkpoint(tmp_path, capsys):
+def test_a_sweep_slice_resumes_from_its_own_checkpoint(tmp_path, capsys, monkeypatch):
     """Slices train other runs into the same folder, so each keeps its own checkpoint; --resume passes
     it on, and a loop value whose runs all finished is not trained again."""
     sw = load("sweep")
     grid = tmp_path / "g.toml"
     grid.write_text('seeds = 2\n[vmapped]\ngamma_c = [0.01, 0.02]\n')
     calls = []
-    fake = lambda cfg, out, variant, **kw: calls.append(kw)  # noqa: E731
-    sw.run_grid(sw.read_grid(grid), tmp_path, "cmd", part=(1, 2), resume=True, train_fn=fake)
+    from xsys_jax.learn import train
+
+    monkeypatch.setattr(train, "train", lambda cfg, out, variant, **kw: calls.append(kw))
+    sw.run_grid(sw.read_grid(grid), tmp_path, "cmd", part=(1, 2), resume=True)
     (kw,) = calls
     assert kw["resume"] and kw["checkpoint_name"] == "checkpoint-slice1of2.npz"
     assert kw["run_names"] == ["gamma_c0.01_seed1", "gamma_c0.02_seed1"] and kw["run_seeds"] == [1, 1]
     np.testing.assert_allclose(np.asarray(kw["hyper"].gamma_c), [0.01, 0.02])
-    sw.run_grid(sw.read_grid(grid), tmp_path, "cmd", train_fn=fake)
+    sw.run_grid(sw.read_grid(grid), tmp_path, "cmd")
     assert calls[-1]["checkpoint_name"] == "checkpoint.npz" and not calls[-1]["resume"]
     for name in calls[-1]["run_names"]:
         _fake_training_run(tmp_path / "default" / "cppo" / f"{name}.mcap", 0)
-    sw.run_grid(sw.read_grid(grid), tmp_path, "cmd", resume=True, train_fn=fake)
+    sw.run_grid(sw.read_grid(grid), tmp_path, "cmd", resume=True)
     assert len(calls) == 2 and "4 runs finished, skipped" in capsys.readouterr().out
     assert sw.main([str(grid), "--out", str(tmp_path / "x"), "--fresh", "--resume"]) == 2
     assert not (tmp_path / "x").exists()

@@ -272,8 +272,8 @@ def calibrate(runs: Runs, states: TrainState, writers, n: int, confidence: float
     statistic, plus its bootstrap spread to ``confidence``, is within the budget on ``n`` fresh episodes and
     again on ``n`` other fresh episodes: the offsets run on the first set from 0 up, to 0.55 decades and
     then on while some run passed the largest tried (a policy far inside the budget, as under a constraint
-    on the mean of Q_c); the three largest that pass it run on the second, and the largest of them that passes again is the run's offset (none passes: no
-    offset). The second set guards against the largest of many noisy passes being a lucky draw, as the
+    on the mean of Q_c); the three largest that pass it run on the second, and the largest of them that
+    passes again is the run's offset (none passes: no offset). The second set guards against the largest of many noisy passes being a lucky draw, as the
     snapshots' confirmation does. ``/calibrate`` logs every try (``set`` 0 or 1). Returns the states with the
     calibrated policies and each run's offset ``[S]``."""
     cal = _calibrate(runs, states, writers, n, confidence, "/calibrate")

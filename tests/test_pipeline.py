@@ -82,6 +82,29 @@ def test_received_keeps_the_two_newest_by_stamp():
     np.testing.assert_allclose([v[0], g[0]], [1.0, 0.1], atol=1e-6)
 
 
+def test_received_matches_a_sort_on_random_packets():
+    """The two newest by stamp against a plain sort, joints with none, one and many packets arriving."""
+    rng = np.random.default_rng(3)
+    rec = R.init_received(5)
+    every = rng.permutation(1000).astype(np.int32)  # stamps distinct per joint, arriving out of order
+    for k in range(20):
+        stamps = every[20 * k: 20 * (k + 1)].reshape(5, 4)
+        mask = rng.random((5, 4)) < 0.4
+        values = rng.normal(size=(5, 4)).astype(np.float32)
+        want = []
+        for i in range(5):
+            pool = [(int(st), float(v)) for st, v, m in zip(stamps[i], values[i], mask[i]) if m]
+            pool += [(int(rec.s1[i]), float(rec.v1[i])), (int(rec.s2[i]), float(rec.v2[i]))]
+            pool = sorted((p for p in pool if p[0] >= 0), reverse=True)
+            want.append(pool + [(-1, None)] * (2 - len(pool)))
+        rec = R.receive(rec, jnp.asarray(stamps), jnp.asarray(values), jnp.asarray(mask))
+        for i in range(5):
+            assert (int(rec.s1[i]), int(rec.s2[i])) == (want[i][0][0], want[i][1][0])
+            for s_k, v_k, (ws, wv) in ((rec.s1, rec.v1, want[i][0]), (rec.s2, rec.v2, want[i][1])):
+                if ws >= 0:
+                    assert float(v_k[i]) == pytest.approx(wv)
+
+
 def test_window_by_hand():
     """W_l = 10 at t0 = 20 (grid 10..19): anchor at stamp 8 (value 0.8), samples at 12 (1.2), 15 (1.5).
     Grid 10, 11 interpolate 8 -> 12; 12..15 interpolate; 16..19 extrapolate with slope 0.1."""

@@ -50,9 +50,14 @@ def receive(rec: Received, stamps: jax.Array, values: jax.Array, mask: jax.Array
     """Merge the packets just received (``[I, C]`` stamps, values, mask) into the two newest per joint."""
     cand_s = jnp.concatenate([jnp.where(mask, stamps, -1), rec.s1[:, None], rec.s2[:, None]], axis=1)
     cand_v = jnp.concatenate([values, rec.v1[:, None], rec.v2[:, None]], axis=1)
-    top, idx = jax.lax.top_k(cand_s, 2)  # stamps are distinct per joint, -1 entries are empty
-    v = jnp.take_along_axis(cand_v, idx, axis=1)
-    return Received(top[:, 0], v[:, 0], top[:, 1], v[:, 1], rec.count + jnp.sum(mask, axis=1).astype(jnp.int32))
+    # the two largest stamps (distinct per joint; -1 entries are empty) by two arg-max reductions: a
+    # top_k here compiles to a sort on the GPU, one kernel launch dearer per slot
+    i1 = jnp.argmax(cand_s, axis=1)
+    first = jnp.arange(cand_s.shape[1])[None, :] == i1[:, None]
+    i2 = jnp.argmax(jnp.where(first, -2, cand_s), axis=1)
+    pick = lambda a, i: jnp.take_along_axis(a, i[:, None], axis=1)[:, 0]  # noqa: E731
+    return Received(pick(cand_s, i1), pick(cand_v, i1), pick(cand_s, i2), pick(cand_v, i2),
+                    rec.count + jnp.sum(mask, axis=1).astype(jnp.int32))
 
 
 def extrapolate(rec: Received, t_abs: jax.Array, init: jax.Array) -> tuple[jax.Array, jax.Array]:

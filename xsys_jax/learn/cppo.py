@@ -37,7 +37,7 @@ import jax.numpy as jnp
 from xsys_jax import optim
 from xsys_jax.config import Config, ConfigError, LearnConfig, LearnProgram, SystemConfig
 from xsys_jax.learn import rl
-from xsys_jax.learn.policy import PolicyParams, acting, initial_horizon_bin, init_policy, policy_config, \
+from xsys_jax.learn.policy import PolicyParams, acting, acting_stacked, initial_horizon_bin, init_policy, policy_config, \
     policy_scheduler, state_features
 from xsys_jax.system import kinematics, kpi, pipeline as P
 
@@ -186,7 +186,12 @@ class Learner:
     """Everything static of a training run (hashable): two learners that compare equal share their
     compiled programs. Attributes: system; program (the learner's ``program`` fields); backend
     (kinematics); pipe (:class:`~xsys_jax.system.pipeline.Pipeline`, the policy as its scheduler); pcfg
-    (:class:`~xsys_jax.learn.rl.PolicyConfig`); segment (slots per segment)."""
+    (:class:`~xsys_jax.learn.rl.PolicyConfig`); segment (slots per segment); merge_groups: episodes of
+    several policies stepped side by side (a round and its validation) run as one batch, every policy
+    applied to every episode (:func:`collect_groups`), rather than one batch per policy. Chosen by
+    platform: on a GPU, where a slot step is bound by its kernels' latency, one batch costs about what
+    its largest group would alone; on the CPU, bound by arithmetic, the extra policy products cost more
+    than they save."""
 
     system: SystemConfig
     program: LearnProgram
@@ -194,6 +199,7 @@ class Learner:
     pipe: P.Pipeline
     pcfg: rl.PolicyConfig
     segment: int
+    merge_groups: bool = False
 
     @property
     def num_segments(self) -> int:
@@ -231,7 +237,8 @@ def make_learner(cfg: Config) -> tuple[Learner, Any]:
     backend = kinematics.default_backend() if cfg.kinematics_backend == "auto" else cfg.kinematics_backend
     pipe = P.Pipeline.build(scfg, predictor=predictor, scheduler=policy_scheduler(prog, scfg),
                            backend=backend)
-    return Learner(scfg, prog, backend, pipe, policy_config(prog, scfg), seg), pred_params
+    return Learner(scfg, prog, backend, pipe, policy_config(prog, scfg), seg,
+                   merge_groups=jax.default_backend() != "cpu"), pred_params
 
 
 def _optimiser(lr, max_norm: float) -> optim.GradientTransformation:
@@ -327,22 +334,38 @@ def collect_groups(learner: Learner, eparams: P.EpisodeParams, start: jax.Array,
     swap = lambda a: jnp.swapaxes(a, 0, 1)  # noqa: E731  [E, L, ...] <-> [L, E, ...]
     tree = jax.tree_util.tree_map
     prepared = [jax.vmap(lambda qe: _segment_inputs(learner, qe, start))(g.q) for g in groups]
-    params = [eparams._replace(scheduler=acting(g.policy, g.greedy)) for g in groups]
+    if learner.merge_groups and len(groups) > 1:
+        cat = lambda *a: jnp.concatenate(a)  # noqa: E731
+        sizes = [g.q.shape[0] for g in groups]
+        which = jnp.concatenate([jnp.full((n,), k, jnp.int32) for k, n in enumerate(sizes)])
+        steps = [(eparams._replace(scheduler=acting_stacked([g.policy for g in groups], [g.greedy for g in groups])),
+                  jnp.concatenate([g.keys for g in groups]), jnp.concatenate([g.q[:, 0] for g in groups]), which)]
+        carry0 = (tree(cat, *[g.carry for g in groups]),)
+        inputs = (tree(swap, tree(cat, *[x for x, _, _ in prepared])),)  # [L, sum E, ...]
+    else:
+        steps = [(eparams._replace(scheduler=acting(g.policy, g.greedy)), g.keys, g.q[:, 0], None) for g in groups]
+        carry0 = tuple(g.carry for g in groups)
+        inputs = tuple(tree(swap, x) for x, _, _ in prepared)
 
-    def body(cs, xs, predict_now):  # a slot of every group, and the scheduler's state each decision read
+    def body(cs, xs, predict_now):  # a slot of every batch, and the scheduler's state each decision read
         new, ys = [], []
-        for g, ep, c, x in zip(groups, params, cs, xs):
-            def one(key, q0, ce, xe, ep=ep):
+        for (ep, keys, q0s, which), c, x in zip(steps, cs, xs):
+            def one(key, q0, ce, xe, w, ep=ep):
+                if w is not None:
+                    ep = ep._replace(scheduler=ep.scheduler._replace(which=w))
                 c_next, out = P.step(learner.pipe, ep, key, q0, ce, xe, predict_now)
                 return c_next, (out, ce.sched)
 
-            c_next, y = jax.vmap(one)(g.keys, g.q[:, 0], c, x)
+            c_next, y = jax.vmap(one)(keys, q0s, c, x, which)
             new.append(c_next)
             ys.append(y)
         return tuple(new), tuple(ys)
 
-    carries, ys = P.scan_slots(learner.pipe, body, tuple(g.carry for g in groups),
-                               tuple(tree(swap, inputs) for inputs, _, _ in prepared), aligned)
+    carries, ys = P.scan_slots(learner.pipe, body, carry0, inputs, aligned)
+    if len(carries) < len(groups):  # one merged batch: split it back into the groups
+        edges = [sum(sizes[:k]) for k in range(len(sizes) + 1)]
+        carries = tuple(tree(lambda a, i=i: a[edges[i]:edges[i + 1]], carries[0]) for i in range(len(groups)))
+        ys = tuple(tree(lambda a, i=i: a[:, edges[i]:edges[i + 1]], ys[0]) for i in range(len(groups)))
     results = []
     for g, (inputs, q_next, jac_next), c, y in zip(groups, prepared, carries, ys):
         out, scheds = tree(swap, y)  # [E, L, ...]

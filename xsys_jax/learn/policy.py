@@ -28,7 +28,7 @@ import functools
 import json
 import math
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +44,7 @@ from xsys_jax.system.model import NOMINAL_POSE
 __all__ = [
     "PolicyParams",
     "Acting",
+    "acting_stacked",
     "SchedState",
     "PolicyError",
     "state_dim",
@@ -75,15 +76,34 @@ class PolicyParams(NamedTuple):
 class Acting(NamedTuple):
     """The policy scheduler's params (the pipeline's ``EpisodeParams.scheduler``). Attributes: policy
     (:class:`PolicyParams`); greedy ``[]`` bool: send where ``p > 0.5`` and take the most likely horizon
-    bin instead of sampling. A traced flag, so that sampled and greedy runs share one compiled program."""
+    bin instead of sampling. A traced flag, so that sampled and greedy runs share one compiled program.
+    which: None, or an int ``[]`` (per episode under ``vmap``): then ``policy`` and ``greedy`` are
+    stacked ``[P, ...]`` and the episode runs policy ``which`` of them (:func:`acting_stacked`)."""
 
     policy: PolicyParams
     greedy: jax.Array
+    which: Any = None
 
 
 def acting(policy: PolicyParams, greedy: bool | jax.Array = False) -> Acting:
     """The scheduler params that run ``policy``, greedily or not."""
     return Acting(policy, jnp.asarray(greedy, bool))
+
+
+def acting_stacked(policies: Sequence[PolicyParams], greedy: Sequence[bool | jax.Array]) -> Acting:
+    """The scheduler params of several policies stacked, for episodes that each run one of them in one
+    batch: set ``which`` per episode. Every policy is applied to every episode's state (one matrix product
+    per layer for all of them) and each episode keeps its own policy's outputs."""
+    stack = lambda *a: jnp.stack(a)  # noqa: E731
+    return Acting(jax.tree_util.tree_map(stack, *policies), jnp.stack([jnp.asarray(g, bool) for g in greedy]))
+
+
+def _pick(a: jax.Array, which: jax.Array) -> jax.Array:
+    """``a [P, ...]`` -> ``a[which]``, as a select (elementwise, so that it fuses with its neighbours)."""
+    out = a[0]
+    for k in range(1, a.shape[0]):
+        out = jnp.where(which == k, a[k], out)
+    return out
 
 
 class SchedState(NamedTuple):
@@ -215,11 +235,19 @@ def policy_scheduler(prog: LearnProgram, scfg: SystemConfig) -> scheduling.Sched
         return SchedState(none, q0, jnp.full((n_j,), z0, jnp.int32), none, q0)
 
     def act(params: Acting, st: SchedState, obs: scheduling.Observation, key):
-        s = state_features(prog, scfg, params.policy.bounds, obs.q, obs.jac, obs.t, st)
-        send_logits, horizon_logits = rl.policy_apply(params.policy.net, pcfg, s)
+        greedy, bounds = params.greedy, params.policy.bounds
+        if params.which is not None:
+            greedy = _pick(greedy, params.which)
+            bounds = jax.tree_util.tree_map(lambda a: _pick(a, params.which), bounds)
+        s = state_features(prog, scfg, bounds, obs.q, obs.jac, obs.t, st)
+        if params.which is None:
+            send_logits, horizon_logits = rl.policy_apply(params.policy.net, pcfg, s)
+        else:
+            every = jax.vmap(lambda net: rl.policy_apply(net, pcfg, s))(params.policy.net)
+            send_logits, horizon_logits = (_pick(a, params.which) for a in every)
         send, b = rl.sample_action(key, send_logits, horizon_logits)
-        send = jnp.where(params.greedy, send_logits > 0, send)
-        b = jnp.where(params.greedy, jnp.argmax(horizon_logits, axis=-1).astype(b.dtype), b)
+        send = jnp.where(greedy, send_logits > 0, send)
+        b = jnp.where(greedy, jnp.argmax(horizon_logits, axis=-1).astype(b.dtype), b)
         z = jnp.where(send, rl.bin_to_horizon(b, pcfg.num_bins, h), st.horizon)
         return scheduling.Action(send, z), advance(st, send, obs.t, obs.q, z)
 

@@ -1,12 +1,12 @@
 """Where a C-PPO round's device time goes: a ``jax.profiler`` trace of the compiled programs, summarised.
 
-    python experiments/profile_round.py --out OUT                          # the held preset, 5 s episodes
+    python experiments/profile_round.py --out OUT                          # the held preset, 4 s episodes
     python experiments/profile_round.py --out OUT system.episode_ms=50000  # a whole paper-scale round
     python experiments/profile_round.py --summarise OUT/trace              # summarise a trace again
 
 Builds the training program of ``--config`` (default: the held preset, ``experiments/cppo-held.toml``,
 at its paper layout of 10 seeds x 80 parallel episodes, 400 ms segments; the episodes shortened to
-``system.episode_ms`` = 5 s by default so that the trace stays small), runs each program once to compile
+``system.episode_ms`` = 4 s by default, ten of the preset's 400 ms segments, so that the trace stays small), runs each program once to compile
 it, then traces one call of each: the training round (rollout and updates, ``cppo.run_round``), the same
 round's rollout alone (``cppo.eval_round``) and a validation round (``learn.select_episodes`` episodes per
 seed). The summary (``OUT/profile.json`` and ``OUT/profile.md``) gives per program: wall-clock, the
@@ -30,6 +30,7 @@ os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 HELD = Path(__file__).resolve().parent / "cppo-held.toml"
+SHORT = "system.episode_ms=4000"  # the default episode: a whole number of the preset's segments
 
 
 def _busy(intervals: list[tuple[float, float]]) -> float:
@@ -45,7 +46,7 @@ def _busy(intervals: list[tuple[float, float]]) -> float:
     return total
 
 
-def summarise_trace(path: Path, top: int = 25) -> dict:
+def summarise_trace(path: Path, top: int = 60) -> dict:
     """The device events of a perfetto trace (``*.trace.json.gz`` or ``perfetto_trace.json.gz``): per
     device process, the busy time, the kernel count and the ``top`` kernels by total time; ``path`` is the
     file or a folder searched for it."""
@@ -126,7 +127,7 @@ def _main(argv=None) -> int:
     from xsys_jax.learn.train import _round_program, run_keys
     from xsys_jax.system import pipeline as P
 
-    cfg = load_config(args.config, ["system.episode_ms=5000", *args.overrides])
+    cfg = load_config(args.config, [SHORT, *args.overrides])
     lcfg = cfg.learn
     learner, pred_params = make_learner(cfg)
     s_n, e_n, v_n = lcfg.seeds, lcfg.parallel_episodes, max(1, lcfg.select_episodes)
@@ -172,7 +173,7 @@ def _main(argv=None) -> int:
             rows[name] = dict(median_s=float(np.median(times)), times_s=times)
             print(f"timed {name}: median {rows[name]['median_s']:.3f} s of {args.repeats}", flush=True)
         (out / "timing.json").write_text(json.dumps(dict(
-            config=args.config, overrides=["system.episode_ms=5000", *args.overrides],
+            config=args.config, overrides=[SHORT, *args.overrides],
             xla_flags=os.environ.get("XLA_FLAGS", ""), device=jax.devices()[0].device_kind, seeds=s_n,
             parallel_episodes=e_n, slots=learner.pipe.num_slots, programs=rows), indent=1) + "\n")
         return 0
@@ -189,7 +190,7 @@ def _main(argv=None) -> int:
     prog = learner.program
     n_mb = prog.minibatches or max(1, (e_n * learner.decisions) // prog.minibatch)
     summary.update(
-        config=args.config, overrides=["system.episode_ms=5000", *args.overrides], device=jax.devices()[0].device_kind,
+        config=args.config, overrides=[SHORT, *args.overrides], device=jax.devices()[0].device_kind,
         wall_s=walls, seeds=s_n, parallel_episodes=e_n, validation_episodes=v_n, slots=learner.pipe.num_slots,
         updates_per_round=updates, minibatch_steps_per_update=prog.update_epochs * n_mb,
         cvar_steps_per_update=prog.cvar_steps)
@@ -197,8 +198,11 @@ def _main(argv=None) -> int:
         mods = dev["modules"]
         for name, (_, steps) in programs.items():
             match = [m for m in mods if ("eval_round" in m if name != "round" else "run_round" in m)]
-            if match:
-                dev.setdefault("per_program", {})[name] = dict(module=match[0], wall_s=walls[name])
+            if match:  # the rollout and the validation compile one function: traced together, they share a module
+                mod = mods[match[0]]
+                dev.setdefault("per_program", {})[name] = dict(
+                    module=match[0], wall_s=walls[name], steps=steps, kernels_per_step=mod["kernels"] / steps,
+                    device_us_per_step=mod["us"] / steps)
     (out / "profile.json").write_text(json.dumps(summary, indent=1) + "\n")
     lines = [f"# Profile of one C-PPO round ({summary['device']}, {s_n} seeds x {e_n} episodes of "
              f"{learner.pipe.num_slots} slots, {updates} updates)", ""]
@@ -207,6 +211,9 @@ def _main(argv=None) -> int:
         lines += ["", f"## {pname}: {dev['kernels']} kernels, busy {dev['busy_us'] / 1e6:.3f} s of a "
                   f"{dev['span_us'] / 1e6:.3f} s span", "", "| module | kernels | device s |", "|---|---|---|"]
         lines += [f"| {m} | {v['kernels']} | {v['us'] / 1e6:.4f} |" for m, v in list(dev["modules"].items())[:12]]
+        lines += ["", "| program | module | slot steps | kernels per step | device us per step |", "|---|---|---|---|---|"]
+        lines += [f"| {k} | {v['module']} | {v['steps']} | {v['kernels_per_step']:.1f} | {v['device_us_per_step']:.1f} |"
+                  for k, v in dev.get("per_program", {}).items()]
         lines += ["", "| kernel | count | device s | us each |", "|---|---|---|---|"]
         lines += [f"| `{k['name'][:90]}` | {k['count']} | {k['us'] / 1e6:.4f} | {k['us'] / max(1, k['count']):.2f} |"
                   for k in dev["top"]]

@@ -133,3 +133,38 @@ def test_bench_training_rates_and_time_limit(tmp_path, capsys):
     (cut,) = json.loads((tmp_path / "training-cpu-cut.json").read_text())["rows"]
     assert cut["stopped_by_time_limit"] and (cut["episodes"], cut["episodes_asked"]) == (2, 4)
     assert cut["samples_per_s"] == pytest.approx(1 * 2 * 800 / cut["train_s"])
+
+
+def test_profile_round_default_episode_fits_the_preset():
+    """profile_round.py shortens the preset's episodes by default; the short episode must still be a whole
+    number of the preset's segments, or the command stops before it profiles anything."""
+    from xsys_jax.config import load_config
+
+    prof = load("profile_round")
+    cfg = load_config(prof.HELD, [prof.SHORT])
+    cfg.check_learner()  # raises ConfigError where the episode is not a whole number of segments
+    assert cfg.system.episode_slots % cfg.system.slots(cfg.learn.segment_ms) == 0
+
+
+def test_profile_summary_of_a_hand_made_trace(tmp_path):
+    """summarise_trace on a two-process trace written by hand: the host's events are left out; on the
+    device, the busy time is the union of the kernels' intervals (overlaps counted once)."""
+    import gzip
+    import json
+
+    prof = load("profile_round")
+    events = [dict(ph="M", name="process_name", pid=1, args=dict(name="/device:GPU:0")),
+              dict(ph="M", name="process_name", pid=2, args=dict(name="/host:CPU")),
+              dict(ph="X", pid=1, name="fusion_a", ts=0.0, dur=10.0, args=dict(hlo_module="jit_eval_round")),
+              dict(ph="X", pid=1, name="fusion_a", ts=5.0, dur=10.0, args=dict(hlo_module="jit_eval_round")),
+              dict(ph="X", pid=1, name="gemm_b", ts=30.0, dur=4.0, args=dict(hlo_module="jit_run_round")),
+              dict(ph="X", pid=2, name="host_thing", ts=0.0, dur=100.0)]
+    path = tmp_path / "perfetto_trace.json.gz"
+    with gzip.open(path, "wt") as f:
+        json.dump(dict(traceEvents=events), f)
+    out = prof.summarise_trace(tmp_path)
+    assert list(out["devices"]) == ["/device:GPU:0"]
+    dev = out["devices"]["/device:GPU:0"]
+    assert dev["kernels"] == 3 and dev["busy_us"] == pytest.approx(15.0 + 4.0) and dev["span_us"] == pytest.approx(34.0)
+    assert dev["top"][0] == dict(name="fusion_a", us=20.0, count=2)
+    assert dev["modules"]["jit_eval_round"] == dict(us=20.0, kernels=2)

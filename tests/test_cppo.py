@@ -573,32 +573,6 @@ def test_a_validating_round_is_a_round_and_an_evaluation_in_one_scan(tiny):
     assert not np.allclose(st_b.policy.net["send"][0]["w"], st.policy.net["send"][0]["w"])  # it learned
 
 
-def test_episodes_of_two_policies_in_one_batch_run_as_in_two(tiny):
-    """collect_groups with the groups' episodes merged into one batch (``Learner.merge_groups``, the GPU's
-    way: every policy applied to every episode, each episode keeping its own policy's outputs) gives what
-    one batch per policy gives: two different policies, one sampled and one greedy, 2 and 1 episodes."""
-    cfg, learner, pred = tiny
-    q = trajectories(cfg, jax.random.key(21), 3)
-    bounds = pol.fit_bounds(learner.program, cfg.system, learner.backend, q)
-    policy = cppo.init_state(learner, jax.random.key(22), bounds).policy
-    other = pol.shift_threshold(policy, -0.3, cfg.system.num_joints)  # sends more
-    ep = P.EpisodeParams(P.system_params(cfg.system), (), pred)
-    keys = jax.random.split(jax.random.key(23), 3)
-    carry = jax.vmap(lambda qe: P.init_carry(learner.pipe, ep._replace(scheduler=pol.acting(policy)), qe[0]))(q)
-    part = lambda a, lo, hi: jax.tree_util.tree_map(lambda x: x[lo:hi], a)  # noqa: E731
-    groups = (cppo.Group(policy, jnp.asarray(False), keys[:2], q[:2], part(carry, 0, 2)),
-              cppo.Group(other, jnp.asarray(True), keys[2:], q[2:], part(carry, 2, 3)))
-    start = jnp.asarray(learner.segment, jnp.int32)
-    fns = {m: jax.jit(lambda gs, lm=dataclasses.replace(learner, merge_groups=m): cppo.collect_groups(lm, ep, start, gs))
-           for m in (False, True)}
-    out = {m: fn(groups) for m, fn in fns.items()}
-    for a, b in zip(jax.tree_util.tree_leaves(out[False]), jax.tree_util.tree_leaves(out[True])):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
-    # the second group's episodes did run its own policy: with the first's, greedy, they send less
-    same = fns[True]((groups[0], groups[1]._replace(policy=policy)))
-    assert np.asarray(out[True][1][1].send).sum() > np.asarray(same[1][1].send).sum() > 0
-
-
 def test_stream_keys_are_distinct_and_fresh_episodes_ignore_the_training_key(tiny):
     """(After the validating-round test: the same evaluation program.) Validation, confirmation and evaluation draw their episodes and noise from streams of their own: the
     result does not depend on the training state's key (which the next training round splits), and two

@@ -186,12 +186,7 @@ class Learner:
     """Everything static of a training run (hashable): two learners that compare equal share their
     compiled programs. Attributes: system; program (the learner's ``program`` fields); backend
     (kinematics); pipe (:class:`~xsys_jax.system.pipeline.Pipeline`, the policy as its scheduler); pcfg
-    (:class:`~xsys_jax.learn.rl.PolicyConfig`); segment (slots per segment); merge_groups: episodes of
-    several policies stepped side by side (a round and its validation) run as one batch, every policy
-    applied to every episode (:func:`collect_groups`), rather than one batch per policy. Chosen by
-    platform: on a GPU, where a slot step is bound by its kernels' latency, one batch costs about what
-    its largest group would alone; on the CPU, bound by arithmetic, the extra policy products cost more
-    than they save."""
+    (:class:`~xsys_jax.learn.rl.PolicyConfig`); segment (slots per segment)."""
 
     system: SystemConfig
     program: LearnProgram
@@ -199,7 +194,6 @@ class Learner:
     pipe: P.Pipeline
     pcfg: rl.PolicyConfig
     segment: int
-    merge_groups: bool = False
 
     @property
     def num_segments(self) -> int:
@@ -237,8 +231,7 @@ def make_learner(cfg: Config) -> tuple[Learner, Any]:
     backend = kinematics.default_backend() if cfg.kinematics_backend == "auto" else cfg.kinematics_backend
     pipe = P.Pipeline.build(scfg, predictor=predictor, scheduler=policy_scheduler(prog, scfg),
                            backend=backend)
-    return Learner(scfg, prog, backend, pipe, policy_config(prog, scfg), seg,
-                   merge_groups=jax.default_backend() != "cpu"), pred_params
+    return Learner(scfg, prog, backend, pipe, policy_config(prog, scfg), seg), pred_params
 
 
 def _optimiser(lr, max_norm: float) -> optim.GradientTransformation:
@@ -325,47 +318,42 @@ def collect(learner: Learner, policy: PolicyParams, eparams: P.EpisodeParams, ke
 
 def collect_groups(learner: Learner, eparams: P.EpisodeParams, start: jax.Array,
                    groups: tuple[Group, ...]) -> tuple[tuple[P.Carry, Segment, P.SlotOutput], ...]:
-    """:func:`collect` for several :class:`Group` at once, in one scan over the segment's slots (each slot
-    steps every group's episodes), so that episodes of other policies (a validation's) add no slots to
-    run one after another. One ``(carry, Segment, outputs)`` per group."""
+    """:func:`collect` for several :class:`Group` at once, in one scan over the segment's slots, so that
+    episodes of other policies (a validation's) add no slots to run one after another. The groups'
+    episodes are one batch, each running its own group's policy: the policies are stacked and every one
+    is applied to every episode's state (one matrix product per layer for all), so that on a GPU, where a
+    slot step is bound by its kernels' latency, the extra episodes add few kernels. One ``(carry,
+    Segment, outputs)`` per group."""
     prog, scfg = learner.program, learner.system
     h, d = scfg.h, scfg.decide_every
     aligned = learner.segment % scfg.predict_every == 0  # segments start at multiples of their length
     swap = lambda a: jnp.swapaxes(a, 0, 1)  # noqa: E731  [E, L, ...] <-> [L, E, ...]
     tree = jax.tree_util.tree_map
     prepared = [jax.vmap(lambda qe: _segment_inputs(learner, qe, start))(g.q) for g in groups]
-    if learner.merge_groups and len(groups) > 1:
-        cat = lambda *a: jnp.concatenate(a)  # noqa: E731
-        sizes = [g.q.shape[0] for g in groups]
-        which = jnp.concatenate([jnp.full((n,), k, jnp.int32) for k, n in enumerate(sizes)])
-        steps = [(eparams._replace(scheduler=acting_stacked([g.policy for g in groups], [g.greedy for g in groups])),
-                  jnp.concatenate([g.keys for g in groups]), jnp.concatenate([g.q[:, 0] for g in groups]), which)]
-        carry0 = (tree(cat, *[g.carry for g in groups]),)
-        inputs = (tree(swap, tree(cat, *[x for x, _, _ in prepared])),)  # [L, sum E, ...]
+    # every group's episodes in one batch, each running its own group's policy (with one group: its policy)
+    cat = lambda *a: jnp.concatenate(a)  # noqa: E731
+    sizes = [g.q.shape[0] for g in groups]
+    if len(groups) == 1:
+        acts, which = acting(groups[0].policy, groups[0].greedy), None
     else:
-        steps = [(eparams._replace(scheduler=acting(g.policy, g.greedy)), g.keys, g.q[:, 0], None) for g in groups]
-        carry0 = tuple(g.carry for g in groups)
-        inputs = tuple(tree(swap, x) for x, _, _ in prepared)
+        acts = acting_stacked([g.policy for g in groups], [g.greedy for g in groups])
+        which = jnp.concatenate([jnp.full((n,), k, jnp.int32) for k, n in enumerate(sizes)])
+    ep = eparams._replace(scheduler=acts)
+    keys, q0s = cat(*[g.keys for g in groups]), cat(*[g.q[:, 0] for g in groups])
 
-    def body(cs, xs, predict_now):  # a slot of every batch, and the scheduler's state each decision read
-        new, ys = [], []
-        for (ep, keys, q0s, which), c, x in zip(steps, cs, xs):
-            def one(key, q0, ce, xe, w, ep=ep):
-                if w is not None:
-                    ep = ep._replace(scheduler=ep.scheduler._replace(which=w))
-                c_next, out = P.step(learner.pipe, ep, key, q0, ce, xe, predict_now)
-                return c_next, (out, ce.sched)
+    def one(key, q0, ce, xe, w, predict_now):
+        ep_w = ep if w is None else ep._replace(scheduler=acts._replace(which=w))
+        c_next, out = P.step(learner.pipe, ep_w, key, q0, ce, xe, predict_now)
+        return c_next, (out, ce.sched)
 
-            c_next, y = jax.vmap(one)(keys, q0s, c, x, which)
-            new.append(c_next)
-            ys.append(y)
-        return tuple(new), tuple(ys)
+    def body(c, x, predict_now):  # a slot of every episode, and the scheduler's state each decision read
+        return jax.vmap(lambda *a: one(*a, predict_now))(keys, q0s, c, x, which)
 
-    carries, ys = P.scan_slots(learner.pipe, body, carry0, inputs, aligned)
-    if len(carries) < len(groups):  # one merged batch: split it back into the groups
-        edges = [sum(sizes[:k]) for k in range(len(sizes) + 1)]
-        carries = tuple(tree(lambda a, i=i: a[edges[i]:edges[i + 1]], carries[0]) for i in range(len(groups)))
-        ys = tuple(tree(lambda a, i=i: a[:, edges[i]:edges[i + 1]], ys[0]) for i in range(len(groups)))
+    carry, y = P.scan_slots(learner.pipe, body, tree(cat, *[g.carry for g in groups]),
+                            tree(swap, tree(cat, *[x for x, _, _ in prepared])), aligned)  # inputs [L, sum E, ...]
+    edges = [sum(sizes[:k]) for k in range(len(sizes) + 1)]
+    carries = [tree(lambda a, i=i: a[edges[i]:edges[i + 1]], carry) for i in range(len(groups))]
+    ys = [tree(lambda a, i=i: a[:, edges[i]:edges[i + 1]], y) for i in range(len(groups))]
     results = []
     for g, (inputs, q_next, jac_next), c, y in zip(groups, prepared, carries, ys):
         out, scheds = tree(swap, y)  # [E, L, ...]

@@ -600,27 +600,6 @@ def test_stream_keys_are_distinct_and_fresh_episodes_ignore_the_training_key(tin
     assert 0 < float(np.sum(m_g.packet_rate_hz)) < float(np.sum(m.packet_rate_hz))
 
 
-def test_a_fresh_program_compiled_ahead_is_not_compiled_again(tiny, caplog):
-    """Runs.compile_fresh (which training runs in a thread while its rounds run) compiles the evaluation
-    program for its episode count, and the later Runs.fresh call of that count finds it compiled."""
-    import logging
-
-    cfg, learner, pred = tiny
-    seed_keys = jax.random.split(jax.random.key(0), 2)
-    bounds = pol.fit_bounds(learner.program, cfg.system, learner.backend, trajectories(cfg, jax.random.key(1), 2))
-    states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(cppo.stream_keys(seed_keys, Stream.INIT))
-    hyper = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (2,)), cppo.hyper_of(cfg.learn))
-    runs = Runs(learner, cfg, P.EpisodeParams(P.system_params(cfg.system), (), pred), hyper, seed_keys,
-                np.full(2, 2.0))
-    compiled = lambda: [r.message for r in caplog.records if "Compiling" in r.message and "eval_round" in r.message]  # noqa: E731
-    with caplog.at_level(logging.WARNING), jax.log_compiles():
-        runs.compile_fresh(states, 3)  # 3 episodes per run: a count no other test uses
-        assert len(compiled()) == 1
-        m, q_c = runs.fresh(states, Stream.VALIDATE, 2, 3)
-        assert len(compiled()) == 1
-    assert m.packet_rate_hz.shape == (2, 3) and np.isfinite(q_c).all()
-
-
 def test_policy_checkpoint_round_trip(tiny, tmp_path):
     cfg, learner, _ = tiny
     bounds = rl.MinMax(jnp.arange(35.0), jnp.arange(35.0) + 2.0)

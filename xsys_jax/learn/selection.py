@@ -96,14 +96,6 @@ class Runs:
         s_n = len(self.budgets)
         return [jax.tree_util.tree_map(lambda a, j=j: a[j * s_n:(j + 1) * s_n], out) for j in range(k)]
 
-    def compile_fresh(self, states: TrainState, n: int) -> None:
-        """Compile the program :meth:`fresh` runs for ``n`` episodes per run (one try), without running it,
-        so that a later call finds it compiled (training compiles the last round's validation this way in
-        a thread of its own while the rounds run)."""
-        q, key_noise = self.episodes(Stream.VALIDATE, 0, n)
-        _eval_program(self.learner).lower(self.hyper, self.eparams, states, q, key_noise,
-                                          jnp.zeros(self.budgets.shape, bool)).compile()
-
     def episodes(self, stream: Stream, index: int, n: int) -> tuple[jax.Array, jax.Array]:
         """The episodes :meth:`fresh` runs: trajectories ``[S, n, T, 7]`` and each run's noise key ``[S]``
         (:func:`episode_keys` gives the per-episode keys)."""

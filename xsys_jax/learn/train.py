@@ -11,7 +11,6 @@ from __future__ import annotations
 import functools
 import json
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -205,11 +204,6 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     bar = Progress(lcfg.episodes, f"train {variant}", unit="ep") if progress else None
     if bar is not None and start:
         bar.done = float(start * e_n)
-    ahead = None  # the last validation's program (and the confirmation's, where its episodes are as many),
-    # compiled in a thread while the rounds run, so that its compilation does not follow the last round
-    if select is not None and rounds - start > 1:
-        ahead = threading.Thread(target=runs.compile_fresh, args=(states, lcfg.select_episodes), daemon=True)
-        ahead.start()
     try:
         for r in range(start, rounds):
             q = traj_fn(stream_keys(seed_keys, Stream.TRAIN, r))
@@ -252,8 +246,6 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
             if stop_after is not None and r + 1 >= stop_after and r + 1 < rounds:
                 if bar is not None:
                     bar.close()
-                if ahead is not None:
-                    ahead.join()
                 return dict(variant=variant, seeds=n_runs, episodes=episodes_done, stopped_after=r + 1)
             if stop:
                 if bar is not None:
@@ -264,8 +256,6 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                 break
         if bar is not None:
             bar.close()
-        if ahead is not None:
-            ahead.join()
         if select is not None and episodes_done >= e_n:  # the last round's policies, validated on their own
             select.validate(episodes_done // e_n - 1, states, writers)
         train_s = time.perf_counter() - t0

@@ -324,7 +324,8 @@ def bench_sequential(config: str | Path = None, overrides=()) -> list[dict]:
 
 def bench_floor(batch: int, checkpoint=None) -> list[dict]:
     """Per slot, the FLOPs and the bytes accessed of one pipeline step as XLA's cost analysis counts them
-    (one compiled, vmapped step over ``batch`` episodes, divided by ``batch``), for the baseline framework
+    (one compiled, vmapped step and its observation over ``batch`` episodes, divided by ``batch``; the
+    observation, the display's kinematics and e(t), runs after the slot scan), for the baseline framework
     and the predictive deadband with the linear and the attention predictor (a predicting slot and a
     slot between predictions); from them the floor of a paper-scale run's rollouts on each device of
     :data:`PEAKS`, against the floor set by the slots that must run one after another."""
@@ -350,7 +351,11 @@ def bench_floor(batch: int, checkpoint=None) -> list[dict]:
             pipe, q, K.ArmKinematics(pos, quat, None)))(traj.q, kin.pos, kin.quat))
         keys = jax.random.split(jax.random.key(1), batch)
         for mode in modes:
-            fn = jax.jit(jax.vmap(lambda k, q, c, xi, m=mode: P.step(pipe, ep, k, q[0], c, xi, m)[0]))
+            def slot(k, q, c, xi, m=mode):  # a slot step and its observation (the display's kinematics, e)
+                c, out = P.step(pipe, ep, k, q[0], c, xi, m)
+                return c, P.observe(pipe, ep, xi, out).e
+
+            fn = jax.jit(jax.vmap(slot))
             compiled = fn.lower(keys, traj.q, carry, x).compile()
             flops, nbytes = _cost(compiled)
             loops = "while" in compiled.as_text()

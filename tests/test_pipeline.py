@@ -344,7 +344,9 @@ def test_block_scan_over_prediction_slots_equals_the_per_slot_scan(arm, branchle
     def per_slot():
         carry = P.init_carry(pipe, ep, arm[0])
         body = lambda c, x, p: P.step(pipe, ep, key, arm[0], c, x, p)  # noqa: E731
-        return P.scan_slots(pipe, body, carry, P.slot_inputs(pipe, arm, kin), aligned=False)
+        inputs = P.slot_inputs(pipe, arm, kin)
+        carry, out = P.scan_slots(pipe, body, carry, inputs, aligned=False)
+        return carry, P.observe(pipe, ep, inputs, out)
 
     carry, ref = jax.jit(per_slot)()
     np.testing.assert_array_equal(np.asarray(tr.send), np.asarray(ref.send))

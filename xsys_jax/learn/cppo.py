@@ -349,8 +349,9 @@ def collect_groups(learner: Learner, eparams: P.EpisodeParams, start: jax.Array,
     def body(c, x, predict_now):  # a slot of every episode, and the scheduler's state each decision read
         return jax.vmap(lambda *a: one(*a, predict_now))(keys, q0s, c, x, which)
 
-    carry, y = P.scan_slots(learner.pipe, body, tree(cat, *[g.carry for g in groups]),
-                            tree(swap, tree(cat, *[x for x, _, _ in prepared])), aligned)  # inputs [L, sum E, ...]
+    inputs = tree(swap, tree(cat, *[x for x, _, _ in prepared]))  # [L, sum E, ...]
+    carry, (out, scheds) = P.scan_slots(learner.pipe, body, tree(cat, *[g.carry for g in groups]), inputs, aligned)
+    y = (P.observe(learner.pipe, eparams, inputs, out), scheds)
     edges = [sum(sizes[:k]) for k in range(len(sizes) + 1)]
     carries = [tree(lambda a, i=i: a[edges[i]:edges[i + 1]], carry) for i in range(len(groups))]
     ys = [tree(lambda a, i=i: a[:, edges[i]:edges[i + 1]], y) for i in range(len(groups))]

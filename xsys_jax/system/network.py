@@ -84,14 +84,15 @@ def enqueue(queue: Queue, t: jax.Array, send: jax.Array, values: jax.Array, dela
 
     Returns the queue and the number of still-valid entries overwritten (always 0; see module docs)."""
     cap = queue.valid.shape[1]
-    slot = t % cap
-    put = send & ~lost
-    overwrites = jnp.sum(put & queue.valid[:, slot])
+    # a select over the ring rather than a scatter into it: elementwise, so it fuses with the slot's other
+    # queue work (a scatter per field is a kernel of its own on a GPU)
+    put = (jnp.arange(cap) == t % cap)[None, :] & (send & ~lost)[:, None]  # [I, C]
+    overwrites = jnp.sum(put & queue.valid)
     queue = Queue(
-        valid=queue.valid.at[:, slot].set(jnp.where(put, True, queue.valid[:, slot])),
-        stamp=queue.stamp.at[:, slot].set(jnp.where(put, t, queue.stamp[:, slot])),
-        value=queue.value.at[:, slot].set(jnp.where(put, values, queue.value[:, slot])),
-        arrival=queue.arrival.at[:, slot].set(jnp.where(put, t + delay, queue.arrival[:, slot])),
+        valid=queue.valid | put,
+        stamp=jnp.where(put, t, queue.stamp),
+        value=jnp.where(put, values[:, None], queue.value),
+        arrival=jnp.where(put, (t + delay)[:, None], queue.arrival),
     )
     return queue, overwrites
 

@@ -15,6 +15,10 @@ Entry points, all pure and un-jitted (jit and vmap them at the top)::
     summary, trace = episode(pipe, eparams, key, q, kin)               # one episode
     jax.jit(jax.vmap(lambda k, q, kin: episode(pipe, eparams, k, q, kin)))(keys, qs, kins)
     carry, out = rollout(pipe, eparams, key, q0, carry, segment)       # RL: a segment of slots
+
+The slot scan carries what the screen shows as a joint configuration; the displayed pose and the pose
+error ``e(t)`` (steps 6 and 7's kinematics) depend on nothing later in the slot, so :func:`observe`
+computes them after the scan, for all its slots at once, instead of one slot at a time inside it.
 """
 
 from __future__ import annotations
@@ -40,6 +44,8 @@ __all__ = [
     "init_carry",
     "slot_inputs",
     "step",
+    "observe",
+    "scan_observed",
     "rollout",
     "episode",
     "summarise",
@@ -192,18 +198,21 @@ class SlotInput(NamedTuple):
 class SlotOutput(NamedTuple):
     """Per-slot trace (on request). Attributes: e (pose error), r (reward), send ``[I]``, horizon
     ``[I]``, theta ``[I]`` (twin at the start of the slot), target ``[I]`` (held theta*), forecast
-    ``[I]`` (tau_hat(t1 + z)), disp_pos ``[3]``, disp_quat ``[4]``, received ``[I]`` (count so far)."""
+    ``[I]`` (tau_hat(t1 + z)), disp_pos ``[3]``, disp_quat ``[4]``, received ``[I]`` (count so far),
+    shown ``[7]`` (the configuration on screen). :func:`step` leaves e, disp_pos and disp_quat None;
+    :func:`observe` fills them from shown."""
 
-    e: jax.Array
+    e: Any
     r: jax.Array
     send: jax.Array
     horizon: jax.Array
     theta: jax.Array
     target: jax.Array
     forecast: jax.Array
-    disp_pos: jax.Array
-    disp_quat: jax.Array
+    disp_pos: Any
+    disp_quat: Any
     received: jax.Array
+    shown: jax.Array
 
 
 class Summary(NamedTuple):
@@ -220,15 +229,10 @@ class Summary(NamedTuple):
     overwrites: jax.Array
 
 
-def _pose_fn(backend: str):
-    return kinematics.single_pose_fn(backend)
-
-
 def init_carry(pipe: Pipeline, eparams: EpisodeParams, q0: jax.Array) -> Carry:
-    """The state before slot 0: twin at ``q0``, nothing received, the initial pose on screen."""
+    """The state before slot 0: twin at ``q0``, nothing received, the initial configuration on screen."""
     n_j = pipe.num_joints
     q0 = q0.astype(jnp.float32)
-    pose0 = _pose_fn(pipe.backend)(q0)
     hist = reconstruction.init_history(n_j, pipe.cfg.w_l) if pipe.predictor.needs_window else ()
     return Carry(
         queue=network.init(n_j, pipe.capacity),
@@ -238,7 +242,7 @@ def init_carry(pipe: Pipeline, eparams: EpisodeParams, q0: jax.Array) -> Carry:
         t1=jnp.zeros((), jnp.int32),
         twin=pipe.twin.init(q0, n_j),
         target=q0[:n_j],
-        display=twin.init_display(pose0.pos, pose0.quat, pipe.cfg.render_latency_frames),
+        display=twin.init_display(q0, pipe.cfg.render_latency_frames),
         horizon=jnp.ones((n_j,), jnp.int32),
         sched=pipe.scheduler.init(eparams.scheduler, q0),
         packets=jnp.zeros((n_j,), jnp.int32),
@@ -262,8 +266,10 @@ def _maybe(pipe: "Pipeline", always: bool, pred, true_fn, false_fn):
 
 def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, carry: Carry,
          inp: SlotInput, predict_now: bool | None = None) -> tuple[Carry, SlotOutput]:
-    """One slot of docs/pipeline.md, steps 1-8. ``predict_now``: whether this slot runs the predictor,
-    if known when tracing (:func:`scan_slots`); None: decided from ``t`` and ``predict_every``."""
+    """One slot of docs/pipeline.md, steps 1-8, but for the kinematics of steps 6 and 7: the display
+    captures a configuration, and ``e``, ``disp_pos`` and ``disp_quat`` of the output are None until
+    :func:`observe`. ``predict_now``: whether this slot runs the predictor, if known when tracing
+    (:func:`scan_slots`); None: decided from ``t`` and ``predict_every``."""
     cfg, sp = pipe.cfg, eparams.system
     n_j = pipe.num_joints
     t = inp.t
@@ -316,20 +322,17 @@ def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, 
 
     tw, target = _maybe(pipe, cfg.n_c == 1, _every(t, cfg.n_c), control, lambda: (carry.twin, carry.target))
 
-    # 6. Rendering.
+    # 6. Rendering (the configuration; its pose in observe).
     def render():
-        shown = jnp.concatenate([tw.theta, inp.q[n_j:].astype(jnp.float32)])
-        pose = _pose_fn(pipe.backend)(shown)
-        return twin.capture(carry.display, pose.pos, pose.quat)
+        return twin.capture(carry.display, jnp.concatenate([tw.theta, inp.q[n_j:].astype(jnp.float32)]))
 
     display = _maybe(pipe, False, inp.refresh, render, lambda: carry.display)
 
-    # 7. KPI.
-    e = kpi.pose_error(inp.pos, inp.quat, display.pos, display.quat, sp.omega_pos, sp.omega_rot)
+    # 7. KPI (the reward; the pose error in observe).
     r = kpi.reward(send)
 
     # 8. Twin.
-    out = SlotOutput(e, r, send, horizon, tw.theta, target, value, display.pos, display.quat, received.count)
+    out = SlotOutput(None, r, send, horizon, tw.theta, target, value, None, None, received.count, display.shown)
     new = Carry(
         queue=queue, received=received, history=history, forecast=forecast, t1=t1,
         twin=pipe.twin.advance(tw, pipe.slot_s),
@@ -339,6 +342,46 @@ def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, 
         overwrites=carry.overwrites + overwrites.astype(jnp.int32),
     )
     return new, out
+
+
+def observe(pipe: Pipeline, eparams: EpisodeParams, inputs: SlotInput, out: SlotOutput) -> SlotOutput:
+    """Steps 6 and 7's kinematics for outputs of :func:`step` with any leading axes (slots, episodes), the
+    ``inputs`` they came from leading with the same: the displayed pose, the forward kinematics of the
+    configuration shown, and the pose error against the real flange's."""
+    sp = eparams.system
+    pose = kinematics.ee_pose(out.shown, backend=pipe.backend)
+    e = kpi.pose_error(inputs.pos, inputs.quat, pose.pos, pose.quat, sp.omega_pos, sp.omega_rot)
+    return out._replace(e=e, disp_pos=pose.pos, disp_quat=pose.quat)
+
+
+def _chunk(length: int, multiple: int, most: int) -> int:
+    """The largest divisor of ``length`` that is a multiple of ``multiple`` and at most ``most``; else
+    ``length``."""
+    for c in range(min(length, most), 0, -1):
+        if length % c == 0 and c % multiple == 0:
+            return c
+    return length
+
+
+def scan_observed(pipe: Pipeline, eparams: EpisodeParams, body, carry, inputs: SlotInput, aligned: bool,
+                  keep=lambda out: out, chunk: int = 1000):
+    """:func:`scan_slots` of ``body(carry, slot_input, predict_now) -> (carry, SlotOutput)`` (a
+    :func:`step`) over the slots of ``inputs``, in chunks of at most ``chunk`` slots (a divisor of their
+    count, whole blocks of ``predict_every`` when ``aligned``): each chunk's outputs are observed
+    (:func:`observe`) once its slots have run, and only ``keep(outputs)`` is kept, so that memory grows
+    with what is kept, not with the configurations shown."""
+    length = jax.tree_util.tree_leaves(inputs)[0].shape[0]
+    c = _chunk(length, pipe.cfg.predict_every if aligned else 1, chunk)
+
+    def part(cr, xs):
+        cr, out = scan_slots(pipe, body, cr, xs, aligned)
+        return cr, keep(observe(pipe, eparams, xs, out))
+
+    if c == length:
+        return part(carry, inputs)
+    tree = jax.tree_util.tree_map
+    carry, ys = jax.lax.scan(part, carry, tree(lambda a: a.reshape((length // c, c) + a.shape[1:]), inputs))
+    return carry, tree(lambda a: a.reshape((length,) + a.shape[2:]), ys)
 
 
 def slot_inputs(pipe: Pipeline, q: jax.Array, kin: kinematics.ArmKinematics, start: int | jax.Array = 0) -> SlotInput:
@@ -377,9 +420,11 @@ def scan_slots(pipe: Pipeline, body, carry, inputs, aligned: bool):
 
 def rollout(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, carry: Carry,
             inputs: SlotInput, aligned: bool = False) -> tuple[Carry, SlotOutput]:
-    """Run the slots of ``inputs`` from ``carry`` (a segment, for RL). ``aligned``: the segment's first slot
-    is a multiple of ``predict_every`` (see :func:`scan_slots`)."""
-    return scan_slots(pipe, lambda c, x, p: step(pipe, eparams, key, q0, c, x, p), carry, inputs, aligned)
+    """Run the slots of ``inputs`` from ``carry`` (a segment, for RL), observed (:func:`observe`).
+    ``aligned``: the segment's first slot is a multiple of ``predict_every`` (see :func:`scan_slots`)."""
+    body = lambda c, x, p: step(pipe, eparams, key, q0, c, x, p)  # noqa: E731
+    carry, out = scan_slots(pipe, body, carry, inputs, aligned)
+    return carry, observe(pipe, eparams, inputs, out)
 
 
 def summarise(pipe: Pipeline, carry: Carry, errors: jax.Array, rewards: jax.Array) -> Summary:
@@ -406,10 +451,8 @@ def episode(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q: jax.Array
     carry = init_carry(pipe, eparams, q[0])
     inputs = slot_inputs(pipe, q, kin)
 
-    def body(c, x, predict_now):
-        c, out = step(pipe, eparams, key, q[0], c, x, predict_now)
-        return c, (out if trace else (out.e, out.r))
-
-    carry, ys = scan_slots(pipe, body, carry, inputs, aligned=True)
+    body = lambda c, x, p: step(pipe, eparams, key, q[0], c, x, p)  # noqa: E731
+    keep = (lambda out: out) if trace else (lambda out: (out.e, out.r))
+    carry, ys = scan_observed(pipe, eparams, body, carry, inputs, True, keep)
     errors, rewards = (ys.e, ys.r) if trace else ys
     return summarise(pipe, carry, errors, rewards), (ys if trace else None)

@@ -22,7 +22,9 @@ name to one. Their functions are module-level, so two calls of one factory give 
 :class:`~xsys_jax.system.pipeline.Pipeline`, a static argument of compiled programs, is compared by them).
 
 Rendering (step 6). Refresh ``k`` is at slot ``ceil(k * 1000 / (render_hz * slot_ms))``, computed with
-exact fractions (1000 / 60 is not an integer); a captured frame is displayed ``L`` refreshes later.
+exact fractions (1000 / 60 is not an integer); a captured frame is displayed ``L`` refreshes later. A frame
+is the configuration rendered (the twin's angles, the real arm's for the unscheduled joints); its pose is
+computed after the slot scan, for all slots at once.
 """
 
 from __future__ import annotations
@@ -109,25 +111,25 @@ def refresh_mask(cfg: SystemConfig, num_slots: int) -> np.ndarray:
 
 
 class Display(NamedTuple):
-    """Attributes: frames_pos ``[L+1, 3]``, frames_quat ``[L+1, 4]`` (oldest first); pos ``[3]``,
-    quat ``[4]``, the pose on screen."""
+    """What the screen holds, as joint configurations: the pose on screen is their forward kinematics,
+    taken after the slot scan (:func:`xsys_jax.system.pipeline.observe`), not inside it.
 
-    frames_pos: jax.Array
-    frames_quat: jax.Array
-    pos: jax.Array
-    quat: jax.Array
+    Attributes: frames ``[L+1, 7]``, the captured configurations (oldest first); shown ``[7]``, the one
+    on screen."""
 
-
-def init_display(pos: jax.Array, quat: jax.Array, latency_frames: int) -> Display:
-    n = latency_frames + 1
-    return Display(jnp.broadcast_to(pos, (n, 3)), jnp.broadcast_to(quat, (n, 4)), pos, quat)
+    frames: jax.Array
+    shown: jax.Array
 
 
-def capture(disp: Display, pos: jax.Array, quat: jax.Array) -> Display:
-    """A refresh: push the new frame; show the one captured L refreshes ago."""
-    fp = jnp.concatenate([disp.frames_pos[1:], pos[None, :]], axis=0)
-    fq = jnp.concatenate([disp.frames_quat[1:], quat[None, :]], axis=0)
-    return Display(fp, fq, fp[0], fq[0])
+def init_display(q0: jax.Array, latency_frames: int) -> Display:
+    """Every frame, and the screen, at the initial configuration ``q0 [7]``."""
+    return Display(jnp.broadcast_to(q0, (latency_frames + 1, q0.shape[-1])), q0)
+
+
+def capture(disp: Display, shown: jax.Array) -> Display:
+    """A refresh: push the configuration ``shown [7]``; show the one captured L refreshes ago."""
+    frames = jnp.concatenate([disp.frames[1:], shown[None, :]], axis=0)
+    return Display(frames, frames[0])
 
 
 # --- the rigid-body twin (config system.twin_model = "mjx") ------------------------------------------

@@ -4,6 +4,9 @@ import os
 
 os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+# the commands' persistent compilation cache stays off in tests (tests/test_compile_cache.py turns it on in
+# a folder of its own), so that a test's first compile is a compile and nothing is written to the home
+os.environ.setdefault("XSYS_JAX_CACHE", "off")
 # The suite's programs are small and compiled once each, so LLVM's time dominates: optimisation level 1
 # halves it (a tiny C-PPO training: 92 s of compilation -> 45 s); every test passes as at the default level
 # and the whole suite takes about a third less time. Level 0 is not used: MJX's kinematics then runs for minutes.

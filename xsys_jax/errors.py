@@ -41,7 +41,11 @@ def message(err: BaseException) -> str:
 
 def run(main: Callable[..., int], *args, **kwargs) -> int:
     """``main(*args, **kwargs)``, with a user error or a missing/unreadable file reported as one line
-    (exit code 2) and Ctrl-C as ``interrupted`` (130)."""
+    (exit code 2) and Ctrl-C as ``interrupted`` (130). Turns on the persistent compilation cache
+    (:mod:`xsys_jax.compile_cache`) first."""
+    from xsys_jax import compile_cache
+
+    compile_cache.enable()
     try:
         return main(*args, **kwargs)
     except (UserError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as err:

@@ -1,0 +1,40 @@
+"""JAX's persistent compilation cache for the commands: a program compiled once is read from disk by every
+later process that builds the same one (same computation, shapes, device and JAX version).
+
+Every command turns it on through :func:`xsys_jax.errors.run`. The folder is ``$XSYS_JAX_CACHE``, by
+default ``~/.cache/xsys_jax/xla``; ``XSYS_JAX_CACHE=off`` leaves the cache off. Programs that compile in
+under a second are not stored.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+__all__ = ["ENV", "folder", "enable"]
+
+ENV = "XSYS_JAX_CACHE"
+
+
+def folder() -> Path | None:
+    """The cache folder the environment asks for, or None when it is off."""
+    value = os.environ.get(ENV, "").strip()
+    if value.lower() in ("off", "0", "none", "false"):
+        return None
+    return Path(value).expanduser() if value else Path.home() / ".cache" / "xsys_jax" / "xla"
+
+
+def enable() -> Path | None:
+    """Point JAX's persistent cache at :func:`folder` (if it is on and can be created); returns it."""
+    path = folder()
+    if path is None:
+        return None
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None  # a read-only home: compile as without the cache
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path

@@ -65,10 +65,8 @@ def compare(scheduler, vref, alphas, label="alpha", seeds=8):
         ep = P.EpisodeParams(sysp, AP(jnp.int32(10), thr, alpha, jnp.float32(vref), sysp.omega_pos, sysp.omega_rot), ())
         carry = P.init_carry(pipe, ep, qq[0])
         inputs = P.slot_inputs(pipe, qq, kin)
-        def body(c, x, predict_now):
-            c, out = P.step(pipe, ep, key, qq[0], c, x, predict_now)
-            return c, out.e
-        carry, e = P.scan_slots(pipe, body, carry, inputs, aligned=True)
+        body = lambda c, x, p: P.step(pipe, ep, key, qq[0], c, x, p)  # noqa: E731
+        carry, e = P.scan_observed(pipe, ep, body, carry, inputs, True, lambda out: out.e)
         return jnp.sum(carry.packets.astype(jnp.float32)) / (pipe.num_slots * pipe.slot_s), e
     def one_set(thr, alpha, k, qq):
         rate, e = jax.vmap(episode, in_axes=(None, None, 0, 0))(thr, alpha, k, qq)

@@ -329,7 +329,7 @@ def bench_floor(batch: int, checkpoint=None) -> list[dict]:
     and the predictive deadband with the linear and the attention predictor (a predicting slot and a
     slot between predictions); from them the floor of a paper-scale run's rollouts on each device of
     :data:`PEAKS`, against the floor set by the slots that must run one after another."""
-    from xsys_jax.system import pipeline as P, scheduling as S
+    from xsys_jax.system import network, pipeline as P, scheduling as S
     from xsys_jax.config import SystemConfig
     from xsys_jax.predictor.load import load_predictor
     from xsys_jax.trajectories import synthetic
@@ -347,12 +347,13 @@ def bench_floor(batch: int, checkpoint=None) -> list[dict]:
         pipe = P.Pipeline.build(cfg, pred, sched, num_slots=4000)
         ep = P.EpisodeParams(P.system_params(cfg), sp, pp)
         carry = jax.vmap(lambda q: P.init_carry(pipe, ep, q[0]))(traj.q)
-        x = jax.tree_util.tree_map(lambda a: a[:, 2500], jax.vmap(lambda q, pos, quat: P.slot_inputs(
-            pipe, q, K.ArmKinematics(pos, quat, None)))(traj.q, kin.pos, kin.quat))
         keys = jax.random.split(jax.random.key(1), batch)
+        x = jax.tree_util.tree_map(lambda a: a[:, 2500], jax.vmap(lambda q, pos, quat, k: P.slot_inputs(
+            pipe, q, K.ArmKinematics(pos, quat, None), k))(traj.q, kin.pos, kin.quat, keys))
         for mode in modes:
-            def slot(k, q, c, xi, m=mode):  # a slot step and its observation (the display's kinematics, e)
-                c, out = P.step(pipe, ep, k, q[0], c, xi, m)
+            def slot(k, q, c, xi, m=mode):  # a slot's draws, its step and its observation (display kinematics, e)
+                xi = xi._replace(noise=network.noise(k, xi.t, pipe.num_joints))
+                c, out = P.step(pipe, ep, q[0], c, xi, m)
                 return c, P.observe(pipe, ep, xi, out).e
 
             fn = jax.jit(jax.vmap(slot))

@@ -319,12 +319,12 @@ def test_rollout_in_segments_equals_the_whole_episode(arm):
 
 def _in_three_segments(pipe, ep, key, arm, kin, aligned=False):
     """Roll ``arm`` out in segments of 400, 700 and 400 slots, carried over: (final carry, e(t) [T])."""
-    seg = jax.jit(lambda c, x: P.rollout(pipe, ep, key, arm[0], c, x, aligned))
+    seg = jax.jit(lambda c, x: P.rollout(pipe, ep, arm[0], c, x, aligned))
     carry = P.init_carry(pipe, ep, arm[0])
     errors = []
     for start, length in ((0, 400), (400, 700), (1100, 400)):
         window = jax.tree_util.tree_map(lambda a: a[start : start + length], (arm, kin))
-        carry, out = seg(carry, P.slot_inputs(pipe, *window, start))
+        carry, out = seg(carry, P.slot_inputs(pipe, *window, key, start))
         errors.append(np.asarray(out.e))
     return carry, np.concatenate(errors)
 
@@ -343,8 +343,8 @@ def test_block_scan_over_prediction_slots_equals_the_per_slot_scan(arm, branchle
 
     def per_slot():
         carry = P.init_carry(pipe, ep, arm[0])
-        body = lambda c, x, p: P.step(pipe, ep, key, arm[0], c, x, p)  # noqa: E731
-        inputs = P.slot_inputs(pipe, arm, kin)
+        body = lambda c, x, p: P.step(pipe, ep, arm[0], c, x, p)  # noqa: E731
+        inputs = P.slot_inputs(pipe, arm, kin, key)
         carry, out = P.scan_slots(pipe, body, carry, inputs, aligned=False)
         return carry, P.observe(pipe, ep, inputs, out)
 

@@ -143,9 +143,9 @@ def _program(cfg: Config, name: str, backend: str):
         kin = kinematics.along_trajectory(q, backend=backend, with_jacobian=with_jac)
         eparams = P.EpisodeParams(sysp, _params(fam, value, z, sysp), ())
         carry = P.init_carry(pipe, eparams, q[0])
-        inputs = P.slot_inputs(pipe, q, kin)
+        inputs = P.slot_inputs(pipe, q, kin, key)
 
-        body = lambda c, x, p: P.step(pipe, eparams, key, q[0], c, x, p)  # noqa: E731
+        body = lambda c, x, p: P.step(pipe, eparams, q[0], c, x, p)  # noqa: E731
         carry, e = P.scan_observed(pipe, eparams, body, carry, inputs, True, lambda out: out.e)
         seconds = pipe.num_slots * pipe.slot_s
         per_joint = carry.packets.astype(jnp.float32) / seconds

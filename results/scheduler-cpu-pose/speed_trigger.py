@@ -64,8 +64,8 @@ def compare(scheduler, vref, alphas, label="alpha", seeds=8):
         kin = kinematics.along_trajectory(qq, backend=kinematics.default_backend(), with_jacobian=True)
         ep = P.EpisodeParams(sysp, AP(jnp.int32(10), thr, alpha, jnp.float32(vref), sysp.omega_pos, sysp.omega_rot), ())
         carry = P.init_carry(pipe, ep, qq[0])
-        inputs = P.slot_inputs(pipe, qq, kin)
-        body = lambda c, x, p: P.step(pipe, ep, key, qq[0], c, x, p)  # noqa: E731
+        inputs = P.slot_inputs(pipe, qq, kin, key)
+        body = lambda c, x, p: P.step(pipe, ep, qq[0], c, x, p)  # noqa: E731
         carry, e = P.scan_observed(pipe, ep, body, carry, inputs, True, lambda out: out.e)
         return jnp.sum(carry.packets.astype(jnp.float32)) / (pipe.num_slots * pipe.slot_s), e
     def one_set(thr, alpha, k, qq):

@@ -279,13 +279,13 @@ def init_state(learner: Learner, key: jax.Array, bounds: rl.MinMax) -> TrainStat
 # ------------------------------------------------------------------------------------------ collection
 
 
-def _segment_inputs(learner: Learner, q: jax.Array, start: jax.Array) -> tuple[P.SlotInput, jax.Array, Any]:
-    """Slot inputs of one segment of one episode ``q [T, 7]`` from slot ``start`` (traced), and the state
+def _segment_inputs(learner: Learner, q: jax.Array, key: jax.Array, start: jax.Array) -> tuple[P.SlotInput, jax.Array, Any]:
+    """Slot inputs of one segment of one episode ``q [T, 7]`` with noise ``key`` from slot ``start`` (traced), and the state
     inputs of the slot after it (``q [7]``, ``jac [6, 7]`` or ``()``; the last slot for the last segment)."""
     pipe, n = learner.pipe, learner.segment
     qs = q[jnp.minimum(start + jnp.arange(n + 1), pipe.num_slots - 1)]
     kin = kinematics.along_trajectory(qs, backend=learner.backend, with_jacobian=learner.program.use_jacobian)
-    inputs = P.slot_inputs(pipe, qs[:n], jax.tree_util.tree_map(lambda a: a[:n], kin), start)
+    inputs = P.slot_inputs(pipe, qs[:n], jax.tree_util.tree_map(lambda a: a[:n], kin), key, start)
     return inputs, qs[n], (kin.jac[n] if kin.jac is not None else ())
 
 
@@ -329,7 +329,7 @@ def collect_groups(learner: Learner, eparams: P.EpisodeParams, start: jax.Array,
     aligned = learner.segment % scfg.predict_every == 0  # segments start at multiples of their length
     swap = lambda a: jnp.swapaxes(a, 0, 1)  # noqa: E731  [E, L, ...] <-> [L, E, ...]
     tree = jax.tree_util.tree_map
-    prepared = [jax.vmap(lambda qe: _segment_inputs(learner, qe, start))(g.q) for g in groups]
+    prepared = [jax.vmap(lambda qe, ke: _segment_inputs(learner, qe, ke, start))(g.q, g.keys) for g in groups]
     # every group's episodes in one batch, each running its own group's policy (with one group: its policy)
     cat = lambda *a: jnp.concatenate(a)  # noqa: E731
     sizes = [g.q.shape[0] for g in groups]
@@ -339,15 +339,15 @@ def collect_groups(learner: Learner, eparams: P.EpisodeParams, start: jax.Array,
         acts = acting_stacked([g.policy for g in groups], [g.greedy for g in groups])
         which = jnp.concatenate([jnp.full((n,), k, jnp.int32) for k, n in enumerate(sizes)])
     ep = eparams._replace(scheduler=acts)
-    keys, q0s = cat(*[g.keys for g in groups]), cat(*[g.q[:, 0] for g in groups])
+    q0s = cat(*[g.q[:, 0] for g in groups])
 
-    def one(key, q0, ce, xe, w, predict_now):
+    def one(q0, ce, xe, w, predict_now):
         ep_w = ep if w is None else ep._replace(scheduler=acts._replace(which=w))
-        c_next, out = P.step(learner.pipe, ep_w, key, q0, ce, xe, predict_now)
+        c_next, out = P.step(learner.pipe, ep_w, q0, ce, xe, predict_now)
         return c_next, (out, ce.sched)
 
     def body(c, x, predict_now):  # a slot of every episode, and the scheduler's state each decision read
-        return jax.vmap(lambda *a: one(*a, predict_now))(keys, q0s, c, x, which)
+        return jax.vmap(lambda *a: one(*a, predict_now))(q0s, c, x, which)
 
     inputs = tree(swap, tree(cat, *[x for x, _, _ in prepared]))  # [L, sum E, ...]
     carry, (out, scheds) = P.scan_slots(learner.pipe, body, tree(cat, *[g.carry for g in groups]), inputs, aligned)

@@ -14,7 +14,7 @@ Entry points, all pure and un-jitted (jit and vmap them at the top)::
     pipe = Pipeline.build(cfg.system, predictor="linear", scheduler="deadband", num_slots=T)  # twin: from cfg
     summary, trace = episode(pipe, eparams, key, q, kin)               # one episode
     jax.jit(jax.vmap(lambda k, q, kin: episode(pipe, eparams, k, q, kin)))(keys, qs, kins)
-    carry, out = rollout(pipe, eparams, key, q0, carry, segment)       # RL: a segment of slots
+    carry, out = rollout(pipe, eparams, q0, carry, slot_inputs(pipe, q, kin, key, start))  # RL: a segment
 
 The slot scan carries what the screen shows as a joint configuration; the displayed pose and the pose
 error ``e(t)`` (steps 6 and 7's kinematics) depend on nothing later in the slot, so :func:`observe`
@@ -185,7 +185,9 @@ class Carry(NamedTuple):
 
 class SlotInput(NamedTuple):
     """The per-slot inputs, scanned over. Attributes: t (slot); refresh (bool, a display refresh);
-    q ``[7]`` (rad); pos ``[3]`` (m), quat ``[4]``: the real flange pose; jac ``[6, 7]`` or ``()``."""
+    q ``[7]`` (rad); pos ``[3]`` (m), quat ``[4]``: the real flange pose; jac ``[6, 7]`` or ``()``;
+    noise: the slot's draws (:func:`network.noise` of the episode's key and ``t``), drawn for all the
+    slots before the scan rather than one slot at a time inside it."""
 
     t: jax.Array
     refresh: jax.Array
@@ -193,6 +195,7 @@ class SlotInput(NamedTuple):
     pos: jax.Array
     quat: jax.Array
     jac: Any
+    noise: network.SlotNoise
 
 
 class SlotOutput(NamedTuple):
@@ -264,8 +267,8 @@ def _maybe(pipe: "Pipeline", always: bool, pred, true_fn, false_fn):
     return jax.lax.cond(pred, true_fn, false_fn)
 
 
-def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, carry: Carry,
-         inp: SlotInput, predict_now: bool | None = None) -> tuple[Carry, SlotOutput]:
+def step(pipe: Pipeline, eparams: EpisodeParams, q0: jax.Array, carry: Carry, inp: SlotInput,
+         predict_now: bool | None = None) -> tuple[Carry, SlotOutput]:
     """One slot of docs/pipeline.md, steps 1-8, but for the kinematics of steps 6 and 7: the display
     captures a configuration, and ``e``, ``disp_pos`` and ``disp_quat`` of the output are None until
     :func:`observe`. ``predict_now``: whether this slot runs the predictor, if known when tracing
@@ -274,7 +277,7 @@ def step(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, 
     n_j = pipe.num_joints
     t = inp.t
     init_q = q0[:n_j].astype(jnp.float32)
-    noise = network.noise(key, t, n_j)
+    noise = inp.noise
 
     # 1. Delivery.
     queue, arrived = network.deliver(carry.queue, t)
@@ -384,13 +387,16 @@ def scan_observed(pipe: Pipeline, eparams: EpisodeParams, body, carry, inputs: S
     return carry, tree(lambda a: a.reshape((length,) + a.shape[2:]), ys)
 
 
-def slot_inputs(pipe: Pipeline, q: jax.Array, kin: kinematics.ArmKinematics, start: int | jax.Array = 0) -> SlotInput:
+def slot_inputs(pipe: Pipeline, q: jax.Array, kin: kinematics.ArmKinematics, key: jax.Array,
+                start: int | jax.Array = 0) -> SlotInput:
     """The scanned inputs of the slots of ``q [L, 7]`` and the real arm's kinematics along it, the first of
-    them slot ``start`` of the episode (an int, or traced: a segment's place is not known when tracing);
-    the refresh schedule is a constant of the pipeline."""
+    them slot ``start`` of the episode (an int, or traced: a segment's place is not known when tracing),
+    with the draws of the episode's PRNG ``key`` at those slots; the refresh schedule is a constant of
+    the pipeline."""
     t = start + jnp.arange(q.shape[0], dtype=jnp.int32)
     mask = jnp.asarray(twin.refresh_mask(pipe.cfg, pipe.num_slots))[jnp.minimum(t, pipe.num_slots - 1)]
-    return SlotInput(t, mask, q, kin.pos, kin.quat, kin.jac if kin.jac is not None else ())
+    noise = jax.vmap(lambda s: network.noise(key, s, pipe.num_joints))(t)
+    return SlotInput(t, mask, q, kin.pos, kin.quat, kin.jac if kin.jac is not None else (), noise)
 
 
 def scan_slots(pipe: Pipeline, body, carry, inputs, aligned: bool):
@@ -418,11 +424,11 @@ def scan_slots(pipe: Pipeline, body, carry, inputs, aligned: bool):
     return carry, tree(lambda a: a.reshape((length,) + a.shape[2:]), ys)
 
 
-def rollout(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q0: jax.Array, carry: Carry,
-            inputs: SlotInput, aligned: bool = False) -> tuple[Carry, SlotOutput]:
+def rollout(pipe: Pipeline, eparams: EpisodeParams, q0: jax.Array, carry: Carry, inputs: SlotInput,
+            aligned: bool = False) -> tuple[Carry, SlotOutput]:
     """Run the slots of ``inputs`` from ``carry`` (a segment, for RL), observed (:func:`observe`).
     ``aligned``: the segment's first slot is a multiple of ``predict_every`` (see :func:`scan_slots`)."""
-    body = lambda c, x, p: step(pipe, eparams, key, q0, c, x, p)  # noqa: E731
+    body = lambda c, x, p: step(pipe, eparams, q0, c, x, p)  # noqa: E731
     carry, out = scan_slots(pipe, body, carry, inputs, aligned)
     return carry, observe(pipe, eparams, inputs, out)
 
@@ -449,9 +455,9 @@ def episode(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q: jax.Array
     With ``trace=False`` only e(t) and r(t) are kept between slots (for the CVaR), not the full trace."""
     q = q.astype(jnp.float32)
     carry = init_carry(pipe, eparams, q[0])
-    inputs = slot_inputs(pipe, q, kin)
+    inputs = slot_inputs(pipe, q, kin, key)
 
-    body = lambda c, x, p: step(pipe, eparams, key, q[0], c, x, p)  # noqa: E731
+    body = lambda c, x, p: step(pipe, eparams, q[0], c, x, p)  # noqa: E731
     keep = (lambda out: out) if trace else (lambda out: (out.e, out.r))
     carry, ys = scan_observed(pipe, eparams, body, carry, inputs, True, keep)
     errors, rewards = (ys.e, ys.r) if trace else ys

@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 from xsys_jax import compile_cache
 from conftest import ROOT
@@ -14,8 +15,7 @@ def test_the_folder_follows_the_environment(monkeypatch, tmp_path):
     monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "c"))
     assert compile_cache.folder() == tmp_path / "c"
     monkeypatch.delenv(compile_cache.ENV)
-    monkeypatch.setenv("HOME", str(tmp_path / "home"))
-    assert compile_cache.folder() == tmp_path / "home" / ".cache" / "xsys_jax" / "xla"
+    assert compile_cache.folder() == Path(sys.prefix) / "xsys_jax-cache"  # .venv's own, gone with it
 
 
 CHILD = """

@@ -2,13 +2,15 @@
 later process that builds the same one (same computation, shapes, device and JAX version).
 
 Every command turns it on through :func:`xsys_jax.errors.run`. The folder is ``$XSYS_JAX_CACHE``, by
-default ``~/.cache/xsys_jax/xla``; ``XSYS_JAX_CACHE=off`` leaves the cache off. Programs that compile in
-under a second are not stored.
+default ``xsys_jax-cache`` in the Python environment's prefix (``.venv/xsys_jax-cache`` for the Makefile's
+environment, so that ``make clean`` removes it); ``XSYS_JAX_CACHE=off`` leaves the cache off, and so does a
+folder that cannot be created. Programs that compile in under a second are not stored.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 __all__ = ["ENV", "folder", "enable"]
@@ -21,7 +23,7 @@ def folder() -> Path | None:
     value = os.environ.get(ENV, "").strip()
     if value.lower() in ("off", "0", "none", "false"):
         return None
-    return Path(value).expanduser() if value else Path.home() / ".cache" / "xsys_jax" / "xla"
+    return Path(value).expanduser() if value else Path(sys.prefix) / "xsys_jax-cache"
 
 
 def enable() -> Path | None:
@@ -32,7 +34,7 @@ def enable() -> Path | None:
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError:
-        return None  # a read-only home: compile as without the cache
+        return None  # a read-only prefix: compile as without the cache
     import jax
 
     jax.config.update("jax_compilation_cache_dir", str(path))

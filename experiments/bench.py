@@ -728,10 +728,12 @@ def bench_training(base, setups, time_limit_s: float | None, command: str, rows:
     one per setup: the summary's training time, the per-round times read back from the first run's MCAP
     (``/train/episodes`` ``wall_s``, cumulative from the first round's start; a round's time there includes
     the validation and the checkpoint after the round before it), samples per second; outside_training_s:
-    the rest of the command (the bounds and the initial states before, confirmation and evaluation after)."""
+    the rest of the command (the bounds and the initial states before, confirmation and evaluation after);
+    compilation_cache: the persistent cache's folder (or "off") and the programs it held before the run,
+    so that a run that read its programs from it is told from one that compiled them."""
     import tempfile
 
-    from xsys_jax import logs
+    from xsys_jax import compile_cache, logs
     from xsys_jax.learn import train
 
     rows = [] if rows is None else rows
@@ -743,6 +745,8 @@ def bench_training(base, setups, time_limit_s: float | None, command: str, rows:
         print(f"training {pred} (predict_every {every}): compiling and running {lcfg.seeds} seeds x {lcfg.episodes} "
               f"episodes of {slots * cfg.system.slot_ms / 1000:g} s ({lcfg.parallel_episodes} in parallel)"
               f"{f', time limit {time_limit_s:g} s' if time_limit_s else ''} ...", flush=True)
+        folder = compile_cache.folder()
+        cached = len(list(folder.iterdir())) if folder is not None and folder.is_dir() else 0
         with tempfile.TemporaryDirectory(prefix="bench-training-") as tmp:
             t0 = time.perf_counter()
             res = train.train(cfg, out=tmp, progress=True, command=command, time_limit_s=time_limit_s)
@@ -760,7 +764,8 @@ def bench_training(base, setups, time_limit_s: float | None, command: str, rows:
                    first_round_s=float(walls[0]), round_s_median=median,
                    compile_s=float(walls[0]) - median if median is not None else None,
                    round_s=[float(walls[0])] + per_round.tolist(), whole_command_s=whole,
-                   outside_training_s=whole - train_s, peak_bytes_in_use=_peak_bytes())
+                   outside_training_s=whole - train_s, peak_bytes_in_use=_peak_bytes(),
+                   compilation_cache=dict(folder=str(folder) if folder is not None else "off", programs_before=cached))
         if median is not None:
             row["samples_per_s_steady"] = int(res["seeds"]) * lcfg.parallel_episodes * slots / median
         if episodes < int(res["episodes_asked"]):

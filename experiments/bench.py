@@ -33,7 +33,8 @@ samples per second, the first (compiling) and the median round from the run's MC
 
 Floor: per slot, the FLOPs and bytes of one pipeline step as XLA counts them, and the time a
 paper-scale run's rollouts would take at the device's peak rates, beside the count of slot steps that
-must run in sequence.
+must run in sequence and what each costs at least: one step of a device loop, and each dependent kernel
+in it (a chain of small matrix products over the paper's 800 episodes side by side, timed).
 
 Pipeline: simulated slots per second (batch x episode slots / median seconds) of whole jitted, vmapped
 episodes, for the baseline framework and for linear prediction with predictive deadband, against the
@@ -241,6 +242,7 @@ PEAKS = {  # dense float32 (non-tensor-core) FLOP/s and HBM bytes/s, from the ve
 }
 PAPER_SLOTS = 10 * 800 * 50_000  # slot steps of the training rollouts of a paper-scale run (10 seeds x 800 x 50 s)
 PAPER_SEQUENTIAL = 800 // 80 * 50_000  # of them in sequence: 10 rounds of 50,000 slots (80 episodes side by side)
+PAPER_SIDE_BY_SIDE = 10 * 80  # episodes in one slot step of a paper-scale round (10 seeds x 80)
 
 
 def _cost(compiled) -> tuple[float, float]:
@@ -369,11 +371,52 @@ def bench_floor(batch: int, checkpoint=None) -> list[dict]:
             print(f"floor {label:34s} predict {row['predict_now']:10s}: {flops / batch:10.4g} FLOP/slot, "
                   f"{nbytes / batch:10.4g} B/slot{' (inner loops counted once)' if loops else ''}; paper-scale "
                   f"rollouts at peak: H100 {row['H100_floor_s']:.3g} s, H200 {row['H200_floor_s']:.3g} s", flush=True)
-    print(f"floor: {PAPER_SEQUENTIAL} slot steps of a paper-scale run's rollouts run one after another: "
-          f"{PAPER_SEQUENTIAL * 5e-6:.3g} s at 5 us per step, {PAPER_SEQUENTIAL * 50e-6:.3g} s at 50 us", flush=True)
-    rows.append(dict(op="sequential floor", sequential_slot_steps=PAPER_SEQUENTIAL,
-                     seconds_at_5us=PAPER_SEQUENTIAL * 5e-6, seconds_at_50us=PAPER_SEQUENTIAL * 50e-6))
-    return rows
+    return rows + bench_latency(PAPER_SIDE_BY_SIDE)
+
+
+def dependent_chain(k: int):
+    """``(x [B, 64], w [k, 64, 64], n) -> x``: a scan of ``n`` iterations (``n`` static), each ``k``
+    products ``x <- tanh(x @ w_j)`` that depend one on the next, so that the device runs at least ``k``
+    kernels one after another per iteration (``k = 0``: the loop with one elementwise step)."""
+    def body(x, _, w):
+        if w.shape[0] == 0:
+            return x * 0.999 + 0.001, None
+        for j in range(w.shape[0]):
+            x = jnp.tanh(x @ w[j])
+        return x, None
+
+    return jax.jit(lambda x, w, n: jax.lax.scan(lambda c, i: body(c, i, w), x, None, length=n)[0],
+                   static_argnums=2)
+
+
+def bench_latency(batch: int, steps: int = 20_000, k: int = 16, repeats: int = 5) -> list[dict]:
+    """What one step of a device loop costs however little it does, and what each dependent kernel adds
+    (:func:`dependent_chain` with 0 and ``k`` products per iteration, ``batch`` rows, the median of
+    ``repeats`` timed calls after a compiling one): the floor of the slot steps that run one after another
+    in a paper-scale run (``batch``: its episodes side by side), beside the FLOP and byte floors of
+    :func:`bench_floor`, measured rather than assumed."""
+    x = jnp.full((batch, 64), 0.1, jnp.float32)
+    per = {}
+    for kk in (0, k):
+        w = jax.random.normal(jax.random.key(kk), (kk, 64, 64), jnp.float32) / 8.0
+        n = steps if kk == 0 else max(1, steps // k)
+        fn = dependent_chain(kk)
+        fn(x, w, n).block_until_ready()
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn(x, w, n).block_until_ready()
+            times.append(time.perf_counter() - t0)
+        per[kk] = float(np.median(times)) / n
+    step, kernel = per[0], max(0.0, (per[k] - per[0]) / k)
+    row = dict(op="sequential floor", batch=batch, loop_step_s=step, dependent_kernel_s=kernel, kernels_timed=k,
+               sequential_slot_steps=PAPER_SEQUENTIAL, seconds_at_loop_step=PAPER_SEQUENTIAL * step,
+               seconds_per_kernel_per_slot=PAPER_SEQUENTIAL * kernel)
+    print(f"floor: a device loop's step {step * 1e6:.2f} us, each dependent kernel {kernel * 1e6:.2f} us more "
+          f"(batch {batch}); a paper-scale run's {PAPER_SEQUENTIAL:,} slot steps in sequence: "
+          f"{row['seconds_at_loop_step']:.3g} s of loop steps + {row['seconds_per_kernel_per_slot']:.3g} s per "
+          f"dependent kernel in a slot", flush=True)
+    return [row]
 
 
 # ------------------------------------------------------------------------------ the learner's speed

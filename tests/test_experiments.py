@@ -2,6 +2,7 @@
 
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -169,3 +170,21 @@ def test_profile_summary_of_a_hand_made_trace(tmp_path):
     assert dev["kernels"] == 3 and dev["busy_us"] == pytest.approx(15.0 + 4.0) and dev["span_us"] == pytest.approx(34.0)
     assert dev["top"][0] == dict(name="fusion_a", us=20.0, count=2)
     assert dev["modules"]["jit_eval_round"] == dict(us=20.0, kernels=2)
+
+
+def test_latency_chain_runs_its_kernels_one_after_another():
+    """The floor's latency probe (bench.dependent_chain) keeps its k products apart: k dots in the loop of
+    the compiled program, each on the one before, and the result is the k-fold map applied n times."""
+    bench = load("bench")
+    x = jnp.full((4, 64), 0.1, jnp.float32)
+    w = jax.random.normal(jax.random.key(0), (3, 64, 64), jnp.float32) / 8.0
+    fn = bench.dependent_chain(3)
+    text = fn.lower(x, w, 5).compile().as_text()
+    assert text.count(" dot(") == 3 and "while" in text
+    want = np.asarray(x, np.float64)
+    for _ in range(5):
+        for j in range(3):
+            want = np.tanh(want @ np.asarray(w[j], np.float64))
+    np.testing.assert_allclose(np.asarray(fn(x, w, 5)), want, rtol=1e-4, atol=1e-6)
+    zero = bench.dependent_chain(0)(x, jnp.zeros((0, 64, 64)), 3)
+    np.testing.assert_allclose(np.asarray(zero), ((0.1 * 0.999 + 0.001) * 0.999 + 0.001) * 0.999 + 0.001, rtol=1e-6)

@@ -357,9 +357,14 @@ def test_recomputed_states_are_those_the_policy_acted_on(tiny):
     np.testing.assert_allclose(np.asarray(seg.cost), np.asarray(out.e), rtol=1e-6)
 
 
-def test_training_is_deterministic_and_logged(tmp_path):
+def test_training_is_deterministic_and_logged(tmp_path, monkeypatch):
     cfg = load_config(None, TRAIN)
+    shapes, fresh_many = [], Runs.fresh_many
+    monkeypatch.setattr(Runs, "fresh_many", lambda self, tries, stream, index, n: shapes.append((n, len(tries)))
+                        or fresh_many(self, tries, stream, index, n))
     train.train(cfg, tmp_path / "a", "cppo", progress=False)
+    # every evaluation program run after the last round is one that training compiles ahead on a GPU
+    assert sorted(set(shapes)) == sorted(train.shapes_after_training(cfg.learn, True)) == [(1, 1), (1, 3), (1, 4)]
     ta = logs.read_run(tmp_path / "a/cppo/seed1.mcap").table("/train")
     assert len(ta["episode"]) == cfg.learn.episodes // cfg.learn.parallel_episodes * 5  # updates
     # the two seeds differ
@@ -598,6 +603,27 @@ def test_stream_keys_are_distinct_and_fresh_episodes_ignore_the_training_key(tin
     # greedy, the untrained trigger head sends where the pose trigger at init_threshold does; sampled,
     # the sigmoid's tail sends besides: more packets
     assert 0 < float(np.sum(m_g.packet_rate_hz)) < float(np.sum(m.packet_rate_hz))
+
+
+def test_a_fresh_program_compiled_ahead_is_not_compiled_again(tiny, caplog):
+    """Runs.compile_fresh (which training runs in a thread while its rounds run on a GPU) compiles the
+    evaluation program of k tries of n episodes, and a later Runs.fresh_many of that shape finds it compiled."""
+    import logging
+
+    cfg, learner, pred = tiny
+    seed_keys = jax.random.split(jax.random.key(0), 2)
+    bounds = pol.fit_bounds(learner.program, cfg.system, learner.backend, trajectories(cfg, jax.random.key(1), 2))
+    states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(cppo.stream_keys(seed_keys, Stream.INIT))
+    hyper = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (2,)), cppo.hyper_of(cfg.learn))
+    runs = Runs(learner, cfg, P.EpisodeParams(P.system_params(cfg.system), (), pred), hyper, seed_keys,
+                np.full(2, 2.0))
+    compiled = lambda: [r.message for r in caplog.records if "Compiling" in r.message and "eval_round" in r.message]  # noqa: E731
+    with caplog.at_level(logging.WARNING), jax.log_compiles():
+        runs.compile_fresh(states, 3, 2)  # 2 tries of 3 episodes per run: a shape no other test uses
+        assert len(compiled()) == 1
+        (m, q_c), _ = runs.fresh_many([(states, False), (states, True)], Stream.VALIDATE, 2, 3)
+        assert len(compiled()) == 1
+    assert m.packet_rate_hz.shape == (2, 3) and np.isfinite(q_c).all()
 
 
 def test_policy_checkpoint_round_trip(tiny, tmp_path):

@@ -38,7 +38,7 @@ from xsys_jax.learn.policy import shift_threshold
 from xsys_jax.system import pipeline as P
 from xsys_jax.trajectories import sources
 
-__all__ = ["Runs", "episode_keys", "statistic_spread", "Selection", "CALIBRATION_OFFSETS", "calibrate",
+__all__ = ["Runs", "episode_keys", "statistic_spread", "Selection", "CALIBRATION_OFFSETS", "CALIBRATION_TRIES", "calibrate",
            "calibrate_with_start", "host"]
 
 
@@ -85,6 +85,19 @@ class Runs:
     def fresh_many(self, tries: list[tuple[TrainState, bool]], stream: Stream, index: int, n: int) -> list:
         """:meth:`fresh` for several ``(states, greedy)`` on the same episodes, in one program call (the runs
         of all of them side by side): one result per try, in order."""
+        out = host(_eval_program(self.learner)(*self._fresh_args(tries, stream, index, n)))
+        s_n = len(self.budgets)
+        return [jax.tree_util.tree_map(lambda a, j=j: a[j * s_n:(j + 1) * s_n], out) for j in range(len(tries))]
+
+    def compile_fresh(self, states: TrainState, n: int, k: int = 1) -> None:
+        """Compile the program :meth:`fresh_many` runs for ``k`` tries of ``n`` episodes per run, without
+        running it, so that a later call of that shape finds it compiled (training compiles its programs
+        after the last round this way, in a thread of its own, while the rounds run on a GPU)."""
+        args = self._fresh_args([(states, False)] * k, Stream.VALIDATE, 0, n)
+        _eval_program(self.learner).lower(*args).compile()
+
+    def _fresh_args(self, tries: list[tuple[TrainState, bool]], stream: Stream, index: int, n: int) -> tuple:
+        """The evaluation program's arguments for :meth:`fresh_many`: the runs of every try side by side."""
         k = len(tries)
         q, key_noise = self.episodes(stream, index, n)
         tile = lambda a: jnp.concatenate([a] * k) if k > 1 else a  # noqa: E731
@@ -92,9 +105,7 @@ class Runs:
         states = jax.tree_util.tree_map(cat, *[st for st, _ in tries])
         greedy = jnp.concatenate([jnp.full(self.budgets.shape, bool(g)) for _, g in tries])
         hyper = jax.tree_util.tree_map(tile, self.hyper)
-        out = host(_eval_program(self.learner)(hyper, self.eparams, states, tile(q), tile(key_noise), greedy))
-        s_n = len(self.budgets)
-        return [jax.tree_util.tree_map(lambda a, j=j: a[j * s_n:(j + 1) * s_n], out) for j in range(k)]
+        return hyper, self.eparams, states, tile(q), tile(key_noise), greedy
 
     def episodes(self, stream: Stream, index: int, n: int) -> tuple[jax.Array, jax.Array]:
         """The episodes :meth:`fresh` runs: trajectories ``[S, n, T, 7]`` and each run's noise key ``[S]``
@@ -252,7 +263,7 @@ CALIBRATION_OFFSETS = tuple(round(0.05 * k, 2) for k in range(24))
 """The threshold offsets :func:`calibrate` may try, in decades of the trigger head's input u_i (0 to 1.15):
 the first :data:`_ALWAYS` always, the larger ones only while some run passed the largest tried."""
 _ALWAYS = 12  # 0 to 0.55 decades
-_PER_CALL = 3  # offsets run side by side per program call (as many as the final evaluation's tries)
+CALIBRATION_TRIES = 3  # offsets run side by side per program call
 
 
 def _largest_passing(passed: np.ndarray, k: int) -> np.ndarray:
@@ -314,9 +325,9 @@ def _calibrate(runs: Runs, states: TrainState, writers, n: int, confidence: floa
     offsets = np.asarray(CALIBRATION_OFFSETS, float)
 
     def run_tries(offs: list[np.ndarray], stream_set: int, index: int):
-        """Each ``[S]`` offset of ``offs`` (at most ``_PER_CALL``, padded) on set ``stream_set``'s episodes
+        """Each ``[S]`` offset of ``offs`` (at most ``CALIBRATION_TRIES``, padded) on set ``stream_set``'s episodes
         (``index``: the call's place among the set's calls, for the bootstrap's draws)."""
-        pad = offs + [offs[-1]] * (_PER_CALL - len(offs))
+        pad = offs + [offs[-1]] * (CALIBRATION_TRIES - len(offs))
         tries = [(states._replace(policy=shift_threshold(states.policy, jnp.asarray(o, jnp.float32), n_j)), False)
                  for o in pad]
         out = runs.fresh_many(tries, Stream.CALIBRATE, stream_set, n)[: len(offs)]
@@ -337,11 +348,11 @@ def _calibrate(runs: Runs, states: TrainState, writers, n: int, confidence: floa
         return rows
 
     passed = []
-    for c, lo in enumerate(range(0, len(offsets), _PER_CALL)):  # the first set, from offset 0 up
+    for c, lo in enumerate(range(0, len(offsets), CALIBRATION_TRIES)):  # the first set, from offset 0 up
         if lo >= _ALWAYS and not passed[-1].any():
             break
-        passed += [ok for ok, _ in run_tries([np.full(n_s, b) for b in offsets[lo: lo + _PER_CALL]], 0, c)]
-    best = _largest_passing(np.stack(passed), _PER_CALL)  # [PER_CALL, S], largest first
+        passed += [ok for ok, _ in run_tries([np.full(n_s, b) for b in offsets[lo: lo + CALIBRATION_TRIES]], 0, c)]
+    best = _largest_passing(np.stack(passed), CALIBRATION_TRIES)  # [CALIBRATION_TRIES, S], largest first
     second = run_tries([offsets[np.maximum(i, 0)] for i in best], 1, 0)
     chosen, rate, won = np.zeros(n_s), second[0][1], np.zeros(n_s, bool)  # none passed: offset 0, its rate
     for i, (ok, r) in zip(best[::-1], second[::-1]):  # the largest that passed both sets wins

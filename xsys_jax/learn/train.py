@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import json
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -24,12 +25,13 @@ from xsys_jax.config import Config, apply_overrides, to_dict
 from xsys_jax.learn import checkpoint, cppo
 from xsys_jax.learn.cppo import Hyper, Learner, Stream, hyper_of, make_learner, stream_keys
 from xsys_jax.learn.policy import acting, check_policy, fit_bounds, load_policy, save_policy
-from xsys_jax.learn.selection import Runs, Selection, calibrate, calibrate_with_start, host, trajectories, \
-    trajectory_program
+from xsys_jax.learn.selection import CALIBRATION_TRIES, Runs, Selection, calibrate, calibrate_with_start, host, \
+    trajectories, trajectory_program
 from xsys_jax.learn.variants import variant_config
 from xsys_jax.system import kinematics, pipeline as P
 
-__all__ = ["run_keys", "train", "evaluate", "report", "main_train", "main_evaluate", "NonFiniteError"]
+__all__ = ["run_keys", "train", "shapes_after_training", "compile_after_training", "evaluate", "report", "main_train",
+           "main_evaluate", "NonFiniteError"]
 
 
 def run_keys(cfg: Config, seeds: list[int]) -> jax.Array:
@@ -200,6 +202,12 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
             tmp.replace(path)
         writers.append(w)
     t0 = time.perf_counter() - before_s
+    ahead = None  # on a GPU, whose host's cores idle while the device runs the rounds, the programs run after
+    # the last round are compiled in a thread meanwhile, so that their compilation does not follow it
+    if jax.default_backend() != "cpu" and rounds - start > 1:
+        ahead = threading.Thread(target=compile_after_training, args=(runs, states, lcfg, select is not None),
+                                 daemon=True)
+        ahead.start()
     episodes_done = start * e_n
     bar = Progress(lcfg.episodes, f"train {variant}", unit="ep") if progress else None
     if bar is not None and start:
@@ -246,6 +254,8 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
             if stop_after is not None and r + 1 >= stop_after and r + 1 < rounds:
                 if bar is not None:
                     bar.close()
+                if ahead is not None:
+                    ahead.join()
                 return dict(variant=variant, seeds=n_runs, episodes=episodes_done, stopped_after=r + 1)
             if stop:
                 if bar is not None:
@@ -256,6 +266,8 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                 break
         if bar is not None:
             bar.close()
+        if ahead is not None:
+            ahead.join()
         if select is not None and episodes_done >= e_n:  # the last round's policies, validated on their own
             select.validate(episodes_done // e_n - 1, states, writers)
         train_s = time.perf_counter() - t0
@@ -319,6 +331,27 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
             w.close()
     return dict(variant=variant, seeds=n_runs, episodes=episodes_done, episodes_asked=rounds * e_n,
                 train_wall_s=train_s, eval=results, out=str(out), device=device)
+
+
+def shapes_after_training(lcfg, selecting: bool) -> list[tuple[int, int]]:
+    """``(episodes per run, tries)`` of each evaluation program :func:`train` runs after its last round (the
+    last validation, the confirmation, the calibration, the final evaluation), without repeats."""
+    shapes = []
+    if selecting:
+        shapes.append((lcfg.select_episodes, 1))
+        if lcfg.select_confirm:
+            shapes.append((lcfg.select_confirm, 1))
+    if lcfg.calibrate_episodes:
+        shapes.append((lcfg.calibrate_episodes, CALIBRATION_TRIES))
+    if lcfg.eval_episodes:
+        shapes.append((lcfg.eval_episodes, 2 + int(selecting) + int(selecting and lcfg.calibrate_episodes > 0)))
+    return list(dict.fromkeys(shapes))
+
+
+def compile_after_training(runs: Runs, states: cppo.TrainState, lcfg, selecting: bool) -> None:
+    """Compile every program of :func:`shapes_after_training` (:meth:`Runs.compile_fresh`)."""
+    for n, k in shapes_after_training(lcfg, selecting):
+        runs.compile_fresh(states, n, k)
 
 
 def evaluate(runs: Runs, states: cppo.TrainState, writers, done=None) -> list[dict]:

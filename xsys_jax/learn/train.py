@@ -203,11 +203,8 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
         writers.append(w)
     t0 = time.perf_counter() - before_s
     ahead = None  # on a GPU, whose host's cores idle while the device runs the rounds, the programs run after
-    # the last round are compiled in a thread meanwhile, so that their compilation does not follow it
-    if jax.default_backend() != "cpu" and rounds - start > 1:
-        ahead = threading.Thread(target=compile_after_training, args=(runs, states, lcfg, select is not None),
-                                 daemon=True)
-        ahead.start()
+    # the last round are compiled in a thread from the second round on (not beside the first round's own
+    # compilation), so that their compilation does not follow the last round
     episodes_done = start * e_n
     bar = Progress(lcfg.episodes, f"train {variant}", unit="ep") if progress else None
     if bar is not None and start:
@@ -221,6 +218,10 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
             else:
                 states, m = round_fn(hyper_s, eparams, states, q)
             m = host(m)
+            if r == start and r + 1 < rounds and jax.default_backend() != "cpu":
+                ahead = threading.Thread(target=compile_after_training, args=(runs, states, lcfg, select is not None),
+                                         daemon=True)
+                ahead.start()
             bad = _first_non_finite(m, host((states.policy, states.critic_r, states.critic_c)), names, r,
                                     learner.num_segments)
             for s, w in enumerate(writers):

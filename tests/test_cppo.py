@@ -359,12 +359,15 @@ def test_recomputed_states_are_those_the_policy_acted_on(tiny):
 
 def test_training_is_deterministic_and_logged(tmp_path, monkeypatch):
     cfg = load_config(None, TRAIN)
-    shapes, fresh_many = [], Runs.fresh_many
-    monkeypatch.setattr(Runs, "fresh_many", lambda self, tries, stream, index, n: shapes.append((n, len(tries)))
-                        or fresh_many(self, tries, stream, index, n))
+    shapes, run_tries = [], Runs.run_tries
+    monkeypatch.setattr(Runs, "run_tries", lambda self, tries, stream, index, n: shapes.append((n, len(tries)))
+                        or run_tries(self, tries, stream, index, n))
     train.train(cfg, tmp_path / "a", "cppo", progress=False)
-    # every evaluation program run after the last round is one that training compiles ahead on a GPU
-    assert sorted(set(shapes)) == sorted(train.shapes_after_training(cfg.learn, True)) == [(1, 1), (1, 3), (1, 4)]
+    # every evaluation program run after the last round is one that training compiles ahead on a GPU: on the
+    # CPU one try per call; side by side, the validation and confirmation's, the calibration's three offsets
+    # and the final evaluation's four tries (output sampled and greedy, last iterate, trained snapshot)
+    assert sorted(set(shapes)) == train.shapes_after_training(cfg.learn, True, False) == [(1, 1)]
+    assert train.shapes_after_training(cfg.learn, True) == [(1, 1), (1, 3), (1, 4)]
     ta = logs.read_run(tmp_path / "a/cppo/seed1.mcap").table("/train")
     assert len(ta["episode"]) == cfg.learn.episodes // cfg.learn.parallel_episodes * 5  # updates
     # the two seeds differ
@@ -594,11 +597,17 @@ def test_stream_keys_are_distinct_and_fresh_episodes_ignore_the_training_key(tin
     runs = Runs(learner, cfg, P.EpisodeParams(P.system_params(cfg.system), (), pred), hyper, seed_keys,
                 np.full(2, 2.0))
     other_key = states._replace(key=jax.random.split(jax.random.key(9), 2))
-    # two tries per call, as the final evaluation makes them (sampled and greedy): one compiled program
-    (m, q_c), (m2, q_c2) = runs.fresh_many([(states, False), (other_key, False)], Stream.VALIDATE, 0, 1)
+    # two tries per call, as the final evaluation makes them (sampled and greedy), side by side in one
+    # program as on a GPU, and one call per try as on the CPU: the same results
+    assert not runs.batch_tries  # the CPU's default
+    side = dataclasses.replace(runs, batch_tries=True)
+    (m, q_c), (m2, q_c2) = side.fresh_many([(states, False), (other_key, False)], Stream.VALIDATE, 0, 1)
     np.testing.assert_array_equal(q_c, q_c2)
     np.testing.assert_array_equal(m.packet_rate_hz, m2.packet_rate_hz)
-    (_, q_c3), (m_g, _) = runs.fresh_many([(states, False), (states, True)], Stream.VALIDATE, 1, 1)
+    (m1, q_c1), _ = runs.fresh_many([(states, False), (other_key, False)], Stream.VALIDATE, 0, 1)
+    np.testing.assert_array_equal(m1.packet_rate_hz, m.packet_rate_hz)  # the same sends
+    np.testing.assert_allclose(q_c1, q_c, rtol=2e-5)  # to float rounding: XLA's arithmetic for 2 runs, not 4
+    (_, q_c3), (m_g, _) = side.fresh_many([(states, False), (states, True)], Stream.VALIDATE, 1, 1)
     assert not np.array_equal(q_c, q_c3)
     # greedy, the untrained trigger head sends where the pose trigger at init_threshold does; sampled,
     # the sigmoid's tail sends besides: more packets
@@ -617,7 +626,7 @@ def test_a_fresh_program_compiled_ahead_is_not_compiled_again(tiny, caplog):
     states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(cppo.stream_keys(seed_keys, Stream.INIT))
     hyper = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (2,)), cppo.hyper_of(cfg.learn))
     runs = Runs(learner, cfg, P.EpisodeParams(P.system_params(cfg.system), (), pred), hyper, seed_keys,
-                np.full(2, 2.0))
+                np.full(2, 2.0), batch_tries=True)  # as on a GPU
     compiled = lambda: [r.message for r in caplog.records if "Compiling" in r.message and "eval_round" in r.message]  # noqa: E731
     with caplog.at_level(logging.WARNING), jax.log_compiles():
         runs.compile_fresh(states, 3, 2)  # 2 tries of 3 episodes per run: a shape no other test uses

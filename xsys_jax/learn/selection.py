@@ -67,7 +67,11 @@ def _eval_program(learner: Learner):
 class Runs:
     """The runs of one training program as the host sees them. Attributes: learner; cfg (the trajectory
     source); eparams; hyper (:data:`~xsys_jax.learn.cppo.Hyper` with a leading run axis ``[S]``);
-    seed_keys ``[S]``; budgets ``[S]`` (each run's ``Gamma_c / (1 - gamma)``)."""
+    seed_keys ``[S]``; budgets ``[S]`` (each run's ``Gamma_c / (1 - gamma)``); batch_tries (whether
+    :meth:`fresh_many` runs its tries side by side in one program call, or one call per try; default: side
+    by side but on the CPU. A GPU is bound by the slot steps in sequence, whatever the batch, so there one
+    call for all tries costs about what one try does; the CPU is bound by the arithmetic, so there one
+    call per try costs about the same in all and needs one compiled program for every count of tries)."""
 
     learner: Learner
     cfg: Config
@@ -75,6 +79,11 @@ class Runs:
     hyper: Any
     seed_keys: jax.Array
     budgets: np.ndarray
+    batch_tries: bool | None = None
+
+    def __post_init__(self):
+        if self.batch_tries is None:
+            self.batch_tries = jax.default_backend() != "cpu"
 
     def fresh(self, states: TrainState, stream: Stream, index: int, n: int, greedy: bool = False):
         """``n`` fresh episodes per run from ``stream`` (folded with ``index``), run by ``states``'
@@ -83,8 +92,16 @@ class Runs:
         return self.fresh_many([(states, greedy)], stream, index, n)[0]
 
     def fresh_many(self, tries: list[tuple[TrainState, bool]], stream: Stream, index: int, n: int) -> list:
-        """:meth:`fresh` for several ``(states, greedy)`` on the same episodes, in one program call (the runs
-        of all of them side by side): one result per try, in order."""
+        """:meth:`fresh` for several ``(states, greedy)`` on the same episodes and noise, in one program call
+        (the runs of all of them side by side) or, without ``batch_tries``, one call per try: one result per
+        try, in order."""
+        if not self.batch_tries and len(tries) > 1:
+            return [self.run_tries([t], stream, index, n)[0] for t in tries]
+        return self.run_tries(tries, stream, index, n)
+
+    def run_tries(self, tries: list[tuple[TrainState, bool]], stream: Stream, index: int, n: int) -> list:
+        """One call of the evaluation program for all of ``tries`` (``len(tries)`` x S runs of ``n``
+        episodes): one result per try, in order."""
         out = host(_eval_program(self.learner)(*self._fresh_args(tries, stream, index, n)))
         s_n = len(self.budgets)
         return [jax.tree_util.tree_map(lambda a, j=j: a[j * s_n:(j + 1) * s_n], out) for j in range(len(tries))]
@@ -325,9 +342,9 @@ def _calibrate(runs: Runs, states: TrainState, writers, n: int, confidence: floa
     offsets = np.asarray(CALIBRATION_OFFSETS, float)
 
     def run_tries(offs: list[np.ndarray], stream_set: int, index: int):
-        """Each ``[S]`` offset of ``offs`` (at most ``CALIBRATION_TRIES``, padded) on set ``stream_set``'s episodes
+        """Each ``[S]`` offset of ``offs`` (at most ``CALIBRATION_TRIES``, padded where the tries run side by side) on set ``stream_set``'s episodes
         (``index``: the call's place among the set's calls, for the bootstrap's draws)."""
-        pad = offs + [offs[-1]] * (CALIBRATION_TRIES - len(offs))
+        pad = offs + [offs[-1]] * (CALIBRATION_TRIES - len(offs)) if getattr(runs, "batch_tries", True) else offs
         tries = [(states._replace(policy=shift_threshold(states.policy, jnp.asarray(o, jnp.float32), n_j)), False)
                  for o in pad]
         out = runs.fresh_many(tries, Stream.CALIBRATE, stream_set, n)[: len(offs)]

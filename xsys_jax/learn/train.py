@@ -334,9 +334,12 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
                 train_wall_s=train_s, eval=results, out=str(out), device=device)
 
 
-def shapes_after_training(lcfg, selecting: bool) -> list[tuple[int, int]]:
-    """``(episodes per run, tries)`` of each evaluation program :func:`train` runs after its last round (the
-    last validation, the confirmation, the calibration, the final evaluation), without repeats."""
+def shapes_after_training(lcfg, selecting: bool, batch_tries: bool = True) -> list[tuple[int, int]]:
+    """``(episodes per run, tries per call)`` of each evaluation program :func:`train` runs after its last
+    round (the last validation, the confirmation, the calibration, the final evaluation), without repeats;
+    without ``batch_tries`` (:class:`~xsys_jax.learn.selection.Runs`) every call runs one try."""
+    if not batch_tries:
+        return list(dict.fromkeys((n, 1) for n, _ in shapes_after_training(lcfg, selecting)))
     shapes = []
     if selecting:
         shapes.append((lcfg.select_episodes, 1))
@@ -351,7 +354,7 @@ def shapes_after_training(lcfg, selecting: bool) -> list[tuple[int, int]]:
 
 def compile_after_training(runs: Runs, states: cppo.TrainState, lcfg, selecting: bool) -> None:
     """Compile every program of :func:`shapes_after_training` (:meth:`Runs.compile_fresh`)."""
-    for n, k in shapes_after_training(lcfg, selecting):
+    for n, k in shapes_after_training(lcfg, selecting, runs.batch_tries):
         runs.compile_fresh(states, n, k)
 
 

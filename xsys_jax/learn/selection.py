@@ -38,8 +38,8 @@ from xsys_jax.learn.policy import shift_threshold
 from xsys_jax.system import pipeline as P
 from xsys_jax.trajectories import sources
 
-__all__ = ["Runs", "episode_keys", "statistic_spread", "Selection", "CALIBRATION_OFFSETS", "CALIBRATION_TRIES", "calibrate",
-           "calibrate_with_start", "host"]
+__all__ = ["Runs", "episode_keys", "statistic_spread", "Selection", "CALIBRATION_OFFSETS", "CALIBRATION_TRIES",
+           "calibrate", "calibrate_with_start", "host"]
 
 
 def host(tree):
@@ -342,8 +342,8 @@ def _calibrate(runs: Runs, states: TrainState, writers, n: int, confidence: floa
     offsets = np.asarray(CALIBRATION_OFFSETS, float)
 
     def run_tries(offs: list[np.ndarray], stream_set: int, index: int):
-        """Each ``[S]`` offset of ``offs`` (at most ``CALIBRATION_TRIES``, padded where the tries run side by side) on set ``stream_set``'s episodes
-        (``index``: the call's place among the set's calls, for the bootstrap's draws)."""
+        """Each ``[S]`` offset of ``offs`` (at most ``CALIBRATION_TRIES``, padded where the tries run side by
+        side) on set ``stream_set``'s episodes (``index``: the call's place among the set's calls, for the bootstrap's draws)."""
         pad = offs + [offs[-1]] * (CALIBRATION_TRIES - len(offs)) if getattr(runs, "batch_tries", True) else offs
         tries = [(states._replace(policy=shift_threshold(states.policy, jnp.asarray(o, jnp.float32), n_j)), False)
                  for o in pad]

@@ -766,6 +766,14 @@ def bench_round(base, setups, repeats: int) -> list[dict]:
     return rows
 
 
+def machine_uptime_s() -> float | None:
+    """Seconds since the machine booted (the first field of ``/proc/uptime``), or None where it cannot be read."""
+    try:
+        return float(Path("/proc/uptime").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def bench_training(base, setups, time_limit_s: float | None, command: str, rows: list | None = None) -> list[dict]:
     """Whole training runs (:func:`xsys_jax.learn.train.train`, evaluation included) of the held preset,
     one per setup: the summary's training time, the per-round times read back from the first run's MCAP
@@ -773,7 +781,11 @@ def bench_training(base, setups, time_limit_s: float | None, command: str, rows:
     the validation and the checkpoint after the round before it), samples per second; outside_training_s:
     the rest of the command (the bounds and the initial states before, confirmation and evaluation after);
     compilation_cache: the persistent cache's folder (or "off") and the programs it held before the run,
-    so that a run that read its programs from it is told from one that compiled them."""
+    so that a run that read its programs from it is told from one that compiled them; machine_uptime_s:
+    how long the machine had been up when the run began (``/proc/uptime``; None where there is none), so
+    that a fresh machine's first run is told from one after others (a GPU machine's driver and compiler
+    caches outlive the process: on one H200 the next process compiled its first round in half the time
+    with JAX's own cache off)."""
     import tempfile
 
     from xsys_jax import compile_cache, logs
@@ -790,6 +802,7 @@ def bench_training(base, setups, time_limit_s: float | None, command: str, rows:
               f"{f', time limit {time_limit_s:g} s' if time_limit_s else ''} ...", flush=True)
         folder = compile_cache.folder()
         cached = len(list(folder.iterdir())) if folder is not None and folder.is_dir() else 0
+        uptime = machine_uptime_s()
         with tempfile.TemporaryDirectory(prefix="bench-training-") as tmp:
             t0 = time.perf_counter()
             res = train.train(cfg, out=tmp, progress=True, command=command, time_limit_s=time_limit_s)
@@ -808,7 +821,8 @@ def bench_training(base, setups, time_limit_s: float | None, command: str, rows:
                    compile_s=float(walls[0]) - median if median is not None else None,
                    round_s=[float(walls[0])] + per_round.tolist(), whole_command_s=whole,
                    outside_training_s=whole - train_s, peak_bytes_in_use=_peak_bytes(),
-                   compilation_cache=dict(folder=str(folder) if folder is not None else "off", programs_before=cached))
+                   compilation_cache=dict(folder=str(folder) if folder is not None else "off", programs_before=cached),
+                   machine_uptime_s=uptime)
         if median is not None:
             row["samples_per_s_steady"] = int(res["seeds"]) * lcfg.parallel_episodes * slots / median
         if episodes < int(res["episodes_asked"]):

@@ -129,6 +129,8 @@ def test_bench_training_rates_and_time_limit(tmp_path, capsys):
     assert row["round_s_median"] == pytest.approx(row["round_s"][1])  # the wall time between the two rounds
     assert row["whole_command_s"] >= row["train_s"] and "stopped_by_time_limit" not in row
     assert row["compilation_cache"] == {"folder": "off", "programs_before": 0}  # the tests keep the cache off
+    now = bench.machine_uptime_s()  # the machine's uptime when the run began: before now, by at least the run
+    assert now is None or 0.0 < row["machine_uptime_s"] <= now - row["whole_command_s"] + 1.0
     # a time limit shorter than a round stops after the first round and says so
     assert bench.main(["--only", "training", "--predictors", "linear", "--time-limit", "1e-6", "--tag", "cut",
                        "--out", str(tmp_path), *TINY]) == 0

@@ -784,8 +784,7 @@ def bench_training(base, setups, time_limit_s: float | None, command: str, rows:
     so that a run that read its programs from it is told from one that compiled them; machine_uptime_s:
     how long the machine had been up when the run began (``/proc/uptime``; None where there is none), so
     that a fresh machine's first run is told from one after others (a GPU machine's driver and compiler
-    caches outlive the process: on one H200 the next process compiled its first round in half the time
-    with JAX's own cache off)."""
+    caches outlive the process, so a later process may compile faster with JAX's own cache off)."""
     import tempfile
 
     from xsys_jax import compile_cache, logs

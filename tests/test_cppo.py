@@ -614,7 +614,7 @@ def test_stream_keys_are_distinct_and_fresh_episodes_ignore_the_training_key(tin
     assert 0 < float(np.sum(m_g.packet_rate_hz)) < float(np.sum(m.packet_rate_hz))
 
 
-@pytest.mark.slow  # a compile of its own (about 25 s on the 2-core CPU) on the suite's longest file
+@pytest.mark.slow  # a compile of its own, on the suite's longest file
 def test_a_fresh_program_compiled_ahead_is_not_compiled_again(tiny, caplog):
     """Runs.compile_fresh (which training runs in a thread while its rounds run on a GPU) compiles the
     evaluation program of k tries of n episodes, and a later Runs.fresh_many of that shape finds it compiled."""

@@ -329,6 +329,26 @@ def _in_three_segments(pipe, ep, key, arm, kin, aligned=False):
     return carry, np.concatenate(errors)
 
 
+def test_the_unrolled_slot_scan_equals_the_plain_one(arm):
+    """On a GPU the slot scan is unrolled (``GPU_UNROLL`` slots per loop iteration); on the CPU it is not.
+    Unrolled, an episode sends the same packets with the same errors."""
+    on_gpu = jax.default_backend() in ("gpu", "cuda", "rocm")
+    cfg = SystemConfig(**SHORT)
+    assert P.Pipeline.build(cfg, "linear", "deadband_linear").unroll == (P.GPU_UNROLL if on_gpu else 1)
+    ep = P.EpisodeParams(P.system_params(cfg), S.deadband_params(0.003, 10))
+    kin = K.along_trajectory(arm, with_jacobian=False)
+    key = jax.random.key(4)
+    out = []
+    for unroll in (1, P.GPU_UNROLL):
+        pipe = P.Pipeline.build(cfg, "linear", "deadband_linear", num_slots=601, unroll=unroll)
+        q, k = arm[:601], jax.tree_util.tree_map(lambda a: a[:601], kin)  # not a multiple of the unroll
+        out.append(jax.jit(lambda: P.episode(pipe, ep, key, q, k, trace=True))())
+    (s1, t1), (s4, t4) = out
+    np.testing.assert_array_equal(np.asarray(t4.send), np.asarray(t1.send))
+    np.testing.assert_allclose(np.asarray(t4.e), np.asarray(t1.e), atol=1e-7)
+    assert int(s1.packets) > 10
+
+
 def test_block_scan_over_prediction_slots_equals_the_per_slot_scan(arm, branchless=False):
     """predict_every = 10: the episode scans blocks of 10 slots, predicting at each block's first slot
     (static); the per-slot scan decides each slot with lax.cond (the select path equals the cond path:

@@ -33,6 +33,7 @@ from xsys_jax.system import kinematics, kpi, network, prediction, reconstruction
 from xsys_jax.config import SystemConfig
 
 __all__ = [
+    "GPU_UNROLL",
     "Pipeline",
     "SystemParams",
     "EpisodeParams",
@@ -50,6 +51,8 @@ __all__ = [
     "episode",
     "summarise",
 ]
+
+GPU_UNROLL = 4  # slots per iteration of the slot scan on a GPU (results/bench/NOTES.md, the unroll line)
 
 
 class SystemParams(NamedTuple):
@@ -100,7 +103,9 @@ class Pipeline:
       backend: kinematics backend of the twin's rendering ("mjx" or "brax").
       capacity: in-flight ring entries per joint (slots).
       num_slots: the episode length T (slots).
-      unroll: ``lax.scan`` unroll factor.
+      unroll: the slot scan's unroll factor. Default: by platform, :data:`GPU_UNROLL` on a GPU, where each
+        loop iteration costs its own bookkeeping and the unrolled slots share it; 1 on the CPU, where the
+        cost is the slots' arithmetic and a longer body only compiles longer.
       branchless: compute the periodic steps (prediction, decision, control, rendering) every slot and
         select, instead of ``lax.cond``. Faster on a GPU, where a conditional costs a host round trip;
         on the CPU a skipped branch saves its work. Default: by platform. Decisions are identical;
@@ -124,7 +129,7 @@ class Pipeline:
     @staticmethod
     def build(cfg: SystemConfig, predictor: str | prediction.Predictor = "hold",
               scheduler: str | scheduling.Scheduler = "every_slot", num_slots: int | None = None,
-              backend: str | None = None, unroll: int = 1, branchless: bool | None = None,
+              backend: str | None = None, unroll: int | None = None, branchless: bool | None = None,
               block_scan: bool = True, twin: str | twin.Twin | None = None) -> "Pipeline":
         """Predictor, scheduler and twin by name or as plug-ins; ``twin=None``: the config's ``twin_model``."""
         pred = prediction.get(predictor) if isinstance(predictor, str) else predictor
@@ -134,8 +139,11 @@ class Pipeline:
         n = cfg.episode_slots if num_slots is None else int(num_slots)
         if n <= cfg.w_l:
             raise ValueError(f"an episode of {n} slots must be longer than the reconstruction window W_l = {cfg.w_l}")
+        on_gpu = jax.default_backend() in ("gpu", "cuda", "rocm")
         if branchless is None:
-            branchless = jax.default_backend() in ("gpu", "cuda", "rocm")
+            branchless = on_gpu
+        if unroll is None:
+            unroll = GPU_UNROLL if on_gpu else 1
         return Pipeline(cfg, pred, sched, model, be, network.capacity(cfg), n, unroll, bool(branchless),
                         bool(block_scan))
 

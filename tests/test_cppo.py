@@ -617,7 +617,8 @@ def test_stream_keys_are_distinct_and_fresh_episodes_ignore_the_training_key(tin
 @pytest.mark.slow  # a compile of its own, on the suite's longest file
 def test_a_fresh_program_compiled_ahead_is_not_compiled_again(tiny, caplog):
     """Runs.compile_fresh (which training runs in a thread while its rounds run on a GPU) compiles the
-    evaluation program of k tries of n episodes, and a later Runs.fresh_many of that shape finds it compiled."""
+    evaluation programs of k tries of n episodes, each shape in a thread of its own, and a later
+    Runs.fresh_many of each shape finds it compiled."""
     import logging
 
     cfg, learner, pred = tiny
@@ -628,12 +629,18 @@ def test_a_fresh_program_compiled_ahead_is_not_compiled_again(tiny, caplog):
     runs = Runs(learner, cfg, P.EpisodeParams(P.system_params(cfg.system), (), pred), hyper, seed_keys,
                 np.full(2, 2.0), batch_tries=True)  # as on a GPU
     compiled = lambda: [r.message for r in caplog.records if "Compiling" in r.message and "eval_round" in r.message]  # noqa: E731
-    with caplog.at_level(logging.WARNING), jax.log_compiles():
-        runs.compile_fresh(states, 3, 2)  # 2 tries of 3 episodes per run: a shape no other test uses
-        assert len(compiled()) == 1
-        (m, q_c), _ = runs.fresh_many([(states, False), (states, True)], Stream.VALIDATE, 2, 3)
-        assert len(compiled()) == 1
+    jax.config.update("jax_log_compiles", True)  # globally: a context would hold in this thread alone
+    try:
+        with caplog.at_level(logging.WARNING):
+            runs.compile_fresh(states, [(3, 2), (2, 3)])  # shapes no other test uses
+            assert len(compiled()) == 2
+            (m, q_c), _ = runs.fresh_many([(states, False), (states, True)], Stream.VALIDATE, 2, 3)
+            (m3, _), _, _ = runs.fresh_many([(states, False)] * 3, Stream.VALIDATE, 2, 2)
+            assert len(compiled()) == 2
+    finally:
+        jax.config.update("jax_log_compiles", False)
     assert m.packet_rate_hz.shape == (2, 3) and np.isfinite(q_c).all()
+    assert m3.packet_rate_hz.shape == (2, 2)
 
 
 def test_policy_checkpoint_round_trip(tiny, tmp_path):

@@ -22,6 +22,7 @@ evaluation each draw their episodes and their noise from a :class:`~xsys_jax.lea
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import math
@@ -106,12 +107,20 @@ class Runs:
         s_n = len(self.budgets)
         return [jax.tree_util.tree_map(lambda a, j=j: a[j * s_n:(j + 1) * s_n], out) for j in range(len(tries))]
 
-    def compile_fresh(self, states: TrainState, n: int, k: int = 1) -> None:
-        """Compile the program :meth:`fresh_many` runs for ``k`` tries of ``n`` episodes per run, without
-        running it, so that a later call of that shape finds it compiled (training compiles its programs
-        after the last round this way, in a thread of its own, while the rounds run on a GPU)."""
-        args = self._fresh_args([(states, False)] * k, Stream.VALIDATE, 0, n)
-        _eval_program(self.learner).lower(*args).compile()
+    def compile_fresh(self, states: TrainState, shapes: list[tuple[int, int]]) -> None:
+        """Compile the programs :meth:`fresh_many` runs for each ``(n, k)`` of ``shapes``, ``k`` tries of
+        ``n`` episodes per run, without running them, so that a later call of such a shape finds its
+        program compiled. Each shape is traced and compiled in a thread of its own: XLA compiles a program
+        mostly on one host core, and the programs are independent (training compiles its programs after the last round
+        this way, beside its rounds, on a GPU)."""
+        def one(shape):
+            n, k = shape
+            args = self._fresh_args([(states, False)] * k, Stream.VALIDATE, 0, n)
+            _eval_program(self.learner).lower(*args).compile()
+
+        with concurrent.futures.ThreadPoolExecutor(max(1, len(shapes))) as pool:
+            for f in [pool.submit(one, shape) for shape in shapes]:
+                f.result()
 
     def _fresh_args(self, tries: list[tuple[TrainState, bool]], stream: Stream, index: int, n: int) -> tuple:
         """The evaluation program's arguments for :meth:`fresh_many`: the runs of every try side by side."""

@@ -353,9 +353,8 @@ def shapes_after_training(lcfg, selecting: bool, batch_tries: bool = True) -> li
 
 
 def compile_after_training(runs: Runs, states: cppo.TrainState, lcfg, selecting: bool) -> None:
-    """Compile every program of :func:`shapes_after_training` (:meth:`Runs.compile_fresh`)."""
-    for n, k in shapes_after_training(lcfg, selecting, runs.batch_tries):
-        runs.compile_fresh(states, n, k)
+    """Compile every program of :func:`shapes_after_training`, side by side (:meth:`Runs.compile_fresh`)."""
+    runs.compile_fresh(states, shapes_after_training(lcfg, selecting, runs.batch_tries))
 
 
 def evaluate(runs: Runs, states: cppo.TrainState, writers, done=None) -> list[dict]:

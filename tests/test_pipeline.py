@@ -3,6 +3,8 @@
 The slot-by-slot comparison with the NumPy reference is in tests/test_pipeline_reference.py.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,12 +18,24 @@ from xsys_jax.trajectories import synthetic
 SHORT = dict(episode_ms=1500.0, w_l_ms=200.0, w_p_ms=200.0, h_ms=100.0)
 
 
-def run(cfg, predictor, scheduler, sp, q, key=0, trace=True):
-    pipe = P.Pipeline.build(cfg, predictor, scheduler, num_slots=q.shape[0])
-    ep = P.EpisodeParams(P.system_params(cfg), sp)
-    kin = K.along_trajectory(q)
-    fn = jax.jit(lambda k: P.episode(pipe, ep, k, q, kin, trace=trace))
-    return fn(jax.random.key(key))
+@functools.lru_cache(maxsize=None)
+def pipeline(cfg, predictor, scheduler, num_slots):
+    """One Pipeline per (config, predictor, scheduler, length), so that the episodes of equal pipelines run
+    one compiled program (a plug-in built twice is another object, and another program)."""
+    return P.Pipeline.build(cfg, predictor, scheduler, num_slots=num_slots)
+
+
+_episode = jax.jit(P.episode, static_argnums=(0, 5))  # one program per pipeline and trace; the rest traced
+
+
+def run(cfg, predictor, scheduler, sp, q, key=0, trace=True, system=None):
+    """An episode of ``q`` on the pipeline of ``cfg``; ``system``: the config whose physical parameters
+    (:class:`~xsys_jax.system.pipeline.SystemParams`: delays, loss, gains, weights) it runs with, traced,
+    so that systems differing only in those share the program (default: ``cfg``'s own)."""
+    pipe = pipeline(cfg, predictor, scheduler, q.shape[0])
+    ep = P.EpisodeParams(P.system_params(cfg if system is None else system), sp)
+    key = key if isinstance(key, jax.Array) else jax.random.key(key)
+    return _episode(pipe, ep, key, q, K.along_trajectory(q), trace)
 
 
 @pytest.fixture(scope="module")
@@ -185,17 +199,20 @@ def test_pose_error_by_hand_and_quaternion_sign():
 def test_baseline_framework_sends_5000_per_second_and_lags_by_the_delay(arm):
     """Every joint every slot, no prediction: exactly I * 1000 packets/s; with a constant 10-slot delay
     the twin's target at t is exactly the real angle at t - 10, and the error grows with the delay."""
-    cfg = SystemConfig(**SHORT, delay_std_ms=0.0, n_c_ms=1.0, render_hz=1000.0)
+    # a ring of 31 slots holds the 30-slot delay below too (no delay is clipped): the mean delay is a traced
+    # SystemParams leaf, so the three delays run one program
+    cfg = SystemConfig(**SHORT, delay_std_ms=0.0, n_c_ms=1.0, render_hz=1000.0, queue_capacity=31)
     s, tr = run(cfg, "hold", "every_slot", S.fixed_params(1), arm)
     assert int(s.packets) == 5 * 1500 and float(s.packet_rate_hz) == 5000.0
     assert float(s.mean_reward) == 0.0
     np.testing.assert_array_equal(np.asarray(tr.target[10:]), np.asarray(arm[:-10, :5]))
     np.testing.assert_array_equal(np.asarray(tr.received[:, 0]), np.clip(np.arange(1500) - 9, 0, None))
-    s1, _ = run(cfg.replace(delay_mean_ms=1.0), "hold", "every_slot", S.fixed_params(1), arm)
-    s30, _ = run(cfg.replace(delay_mean_ms=30.0), "hold", "every_slot", S.fixed_params(1), arm)
+    s1, _ = run(cfg, "hold", "every_slot", S.fixed_params(1), arm, system=cfg.replace(delay_mean_ms=1.0))
+    s30, _ = run(cfg, "hold", "every_slot", S.fixed_params(1), arm, system=cfg.replace(delay_mean_ms=30.0))
+    assert int(s1.clipped_delays) == int(s30.clipped_delays) == 0
     assert float(s1.mean_error) < float(s.mean_error) < float(s30.mean_error)
-    # the default system (Gaussian delay, 60 Hz): the same 5000/s
-    d, _ = run(SystemConfig(**SHORT), "hold", "every_slot", S.fixed_params(1), arm, trace=False)
+    # the default system (Gaussian delay, 60 Hz): the same 5000/s (the loss test's program below)
+    d, _ = run(SystemConfig(**SHORT), "hold", "every_slot", S.fixed_params(1), arm)
     assert float(d.packet_rate_hz) == 5000.0
 
 
@@ -229,8 +246,8 @@ def test_decide_every_sends_only_at_decision_slots(arm):
 
 
 def test_loss_drops_the_drawn_packets(arm):
-    cfg = SystemConfig(**SHORT, loss_prob=0.3)
-    s, tr = run(cfg, "hold", "every_slot", S.fixed_params(1), arm, key=3)
+    cfg = SystemConfig(**SHORT)  # the loss probability is a traced SystemParams leaf: the default system's program
+    s, tr = run(cfg, "hold", "every_slot", S.fixed_params(1), arm, key=3, system=cfg.replace(loss_prob=0.3))
     draws = jax.vmap(lambda t: network.noise(jax.random.key(3), t, 5).u)(jnp.arange(1500))
     expected_received = int(np.sum(np.asarray(draws) >= 0.3))
     # packets still in flight at the end are not received yet: at most d_max per joint
@@ -240,19 +257,21 @@ def test_loss_drops_the_drawn_packets(arm):
 
 
 def test_vmap_over_episodes_and_parameters(arm):
-    """A batch of episodes and a sweep of the deadband threshold in one program equal the single runs."""
+    """A batch of episodes and a sweep of the deadband threshold in one program equal the single runs (those
+    of the schedulers test's program: the threshold and the key are traced)."""
     cfg = SystemConfig(**SHORT)
-    pipe = P.Pipeline.build(cfg, "linear", "deadband", num_slots=1500)
+    pipe = pipeline(cfg, "linear", "deadband", 1500)
     kin = K.along_trajectory(arm)
     thresholds = jnp.array([0.005, 0.01, 0.05])
+    keys = jax.random.split(jax.random.key(0), 3)
 
     def one(th, key):
         ep = P.EpisodeParams(P.system_params(cfg), S.DeadbandParams(jnp.int32(10), th))
         return P.episode(pipe, ep, key, arm, kin)[0]
 
-    batched = jax.jit(jax.vmap(one))(thresholds, jax.random.split(jax.random.key(0), 3))
+    batched = jax.jit(jax.vmap(one))(thresholds, keys)
     for i, th in enumerate([0.005, 0.01, 0.05]):
-        single = jax.jit(one)(thresholds[i], jax.random.split(jax.random.key(0), 3)[i])
+        single, _ = run(cfg, "linear", "deadband", S.deadband_params(th, 10), arm, key=keys[i])
         assert int(batched.packets[i]) == int(single.packets)
         np.testing.assert_allclose(batched.mean_error[i], single.mean_error, rtol=1e-5)
     assert int(batched.packets[0]) > int(batched.packets[1]) > int(batched.packets[2])
@@ -318,11 +337,12 @@ def test_rollout_in_segments_equals_the_whole_episode(arm):
 
 
 def _in_three_segments(pipe, ep, key, arm, kin, aligned=False):
-    """Roll ``arm`` out in segments of 400, 700 and 400 slots, carried over: (final carry, e(t) [T])."""
+    """Roll ``arm`` out in three segments of 500 slots, carried over: (final carry, e(t) [T]). Equal
+    lengths, so that one compiled segment serves all three (the segment's start is traced)."""
     seg = jax.jit(lambda c, x: P.rollout(pipe, ep, arm[0], c, x, aligned))
     carry = P.init_carry(pipe, ep, arm[0])
     errors = []
-    for start, length in ((0, 400), (400, 700), (1100, 400)):
+    for start, length in ((0, 500), (500, 500), (1000, 500)):
         window = jax.tree_util.tree_map(lambda a: a[start : start + length], (arm, kin))
         carry, out = seg(carry, P.slot_inputs(pipe, *window, key, start))
         errors.append(np.asarray(out.e))

@@ -357,21 +357,39 @@ def test_recomputed_states_are_those_the_policy_acted_on(tiny):
     np.testing.assert_allclose(np.asarray(seg.cost), np.asarray(out.e), rtol=1e-6)
 
 
-def test_training_is_deterministic_and_logged(tmp_path, monkeypatch):
-    cfg = load_config(None, TRAIN)
-    shapes, run_tries = [], Runs.run_tries
+def _recording_tries(monkeypatch, shapes: list) -> None:
+    """Runs.run_tries, recording the (episodes, tries) of each evaluation call in ``shapes``."""
+    run_tries = Runs.run_tries
     monkeypatch.setattr(Runs, "run_tries", lambda self, tries, stream, index, n: shapes.append((n, len(tries)))
                         or run_tries(self, tries, stream, index, n))
-    train.train(cfg, tmp_path / "a", "cppo", progress=False)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """One training with the output rule, three rounds (TRAIN, 6 episodes): the run the training test reads
+    and the one the resumed run must end as. Returns the config, the run's folder, train's summary and
+    the (episodes, tries) of its evaluation calls."""
+    cfg = load_config(None, TRAIN + ["learn.episodes=6"])
+    out, shapes = tmp_path_factory.mktemp("trained"), []
+    with pytest.MonkeyPatch.context() as mp:
+        _recording_tries(mp, shapes)
+        whole = train.train(cfg, out, "cppo", progress=False)
+    return cfg, out / "cppo", whole, shapes
+
+
+def test_training_is_deterministic_and_logged(trained, tmp_path, monkeypatch):
+    cfg, a, _, shapes = trained
+    shapes = list(shapes)
+    _recording_tries(monkeypatch, shapes)  # and the calls of this test's own runs
     # every evaluation program run after the last round is one that training compiles ahead on a GPU: on the
     # CPU one try per call; side by side, the validation and confirmation's, the calibration's three offsets
     # and the final evaluation's four tries (output sampled and greedy, last iterate, trained snapshot)
     assert sorted(set(shapes)) == train.shapes_after_training(cfg.learn, True, False) == [(1, 1)]
     assert train.shapes_after_training(cfg.learn, True) == [(1, 1), (1, 3), (1, 4)]
-    ta = logs.read_run(tmp_path / "a/cppo/seed1.mcap").table("/train")
+    ta = logs.read_run(a / "seed1.mcap").table("/train")
     assert len(ta["episode"]) == cfg.learn.episodes // cfg.learn.parallel_episodes * 5  # updates
     # the two seeds differ
-    r0 = logs.read_run(tmp_path / "a/cppo/seed0.mcap").table("/train")
+    r0 = logs.read_run(a / "seed0.mcap").table("/train")
     assert not np.array_equal(r0["packet_rate_hz"], ta["packet_rate_hz"])
     # episodes of experience advance to the configured total; the budget is Gamma_c / (1 - gamma); the
     # logged step kind is the switch's (statistic against (1 - margin) budget), not the budget test
@@ -381,10 +399,10 @@ def test_training_is_deterministic_and_logged(tmp_path, monkeypatch):
     target = budget * (1 - cfg.learn.constraint_margin)
     np.testing.assert_array_equal(ta["reward_step"], (ta["statistic"] <= target).astype(float))
     np.testing.assert_array_equal(ta["within_budget"], ta["statistic"] <= budget)
-    back, cfg2 = pol.load_policy(tmp_path / "a/cppo/seed1_policy.npz")
+    back, cfg2 = pol.load_policy(a / "seed1_policy.npz")
     assert cfg2 == cfg and back.bounds.lo.shape == (35,)
     # the calibrated offset: the largest of the three largest passing the first set that passed the second
-    run = logs.read_run(tmp_path / "a/cppo/seed1.mcap")
+    run = logs.read_run(a / "seed1.mcap")
     # the output rule validated the initial policy (episode 0) and the policy after each round
     np.testing.assert_array_equal(run.table("/select")["episode"],
                                   cfg.learn.parallel_episodes * np.arange(cfg.learn.episodes // cfg.learn.parallel_episodes + 1))
@@ -393,14 +411,14 @@ def test_training_is_deterministic_and_logged(tmp_path, monkeypatch):
     # the calibrated trained snapshot is evaluated beside the output on the same episodes: the output itself
     # (to the bit) where the start did not win
     for s in range(2):
-        summ = logs.read_run(tmp_path / f"a/cppo/seed{s}.mcap").messages["/summary"][-1]
+        summ = logs.read_run(a / f"seed{s}.mcap").messages["/summary"][-1]
         same = [summ[k] == summ["trained_" + k] for k in ("packet_rate_hz", "mean_error", "constraint_statistic")]
         assert all(same) if not summ["calibrated_start"] else not all(same), summ
     # the first set: the offsets from 0 up, the first twelve always, three more while some run passed the
     # largest tried
     grid = np.asarray(selection.CALIBRATION_OFFSETS)
     for topic in ("/calibrate", "/calibrate/start"):
-        tables = [logs.read_run(tmp_path / f"a/cppo/seed{s}.mcap").table(topic) for s in range(2)]
+        tables = [logs.read_run(a / f"seed{s}.mcap").table(topic) for s in range(2)]
         tried = [t["offset"][t["set"] == 0] for t in tables]
         n = len(tried[0])
         np.testing.assert_allclose(tried[1], tried[0])
@@ -419,9 +437,9 @@ def test_training_is_deterministic_and_logged(tmp_path, monkeypatch):
     assert run.messages["/summary"][-1]["threshold_offset"] == pytest.approx(want)
     # scheduler.py --recalibrate on the trajectories training calibrated on: it undoes the saved offsets and
     # repeats training's calibration try for try, so it chooses the same offsets and evaluates the same outputs
-    rows, _ = load_experiment("scheduler").evaluate_outputs(cfg, "cppo", tmp_path / "a/cppo", 2, recalibrate=True)
+    rows, _ = load_experiment("scheduler").evaluate_outputs(cfg, "cppo", a, 2, recalibrate=True)
     for s in range(2):
-        logged = logs.read_run(tmp_path / f"a/cppo/seed{s}.mcap")
+        logged = logs.read_run(a / f"seed{s}.mcap")
         summary = logged.messages["/summary"][-1]
         assert rows[s]["threshold_offset"] == pytest.approx(summary["threshold_offset"])
         chose = logged.messages["/calibrate/start" if summary["calibrated_start"] else "/calibrate"]
@@ -431,7 +449,7 @@ def test_training_is_deterministic_and_logged(tmp_path, monkeypatch):
                                    [m["packet_rate_hz"] for m in chose], rtol=1e-6)
         # the saved trained snapshot, calibrated again as training calibrated it, evaluates as training's
         # own trained_* on the same episodes
-        meta = pol.policy_meta(tmp_path / f"a/cppo/seed{s}_trained_policy.npz")
+        meta = pol.policy_meta(a / f"seed{s}_trained_policy.npz")
         assert meta["threshold_offset"] == pytest.approx(rows[s]["trained_threshold_offset"])
         assert not meta["calibrated_start"]
         for k in ("packet_rate_hz", "mean_error", "constraint_statistic"):
@@ -471,9 +489,8 @@ def _same_run(a: Path, b: Path, seeds: int):
             assert ma == mb, topic
 
 
-def test_a_run_stopped_after_each_round_and_resumed_ends_as_an_uninterrupted_one(tmp_path):
-    cfg = load_config(None, TRAIN + ["learn.episodes=6"])
-    whole = train.train(cfg, tmp_path / "whole", "cppo", progress=False)
+def test_a_run_stopped_after_each_round_and_resumed_ends_as_an_uninterrupted_one(trained, tmp_path):
+    cfg, whole_dir, whole, _ = trained  # the uninterrupted run
     for k in (1, 2):  # stop after round 1, resume and stop after round 2, resume to the end
         part = train.train(cfg, tmp_path / "parts", "cppo", progress=False, resume=k > 1, stop_after=k,
                            checkpoint_name="ck.npz")
@@ -482,9 +499,9 @@ def test_a_run_stopped_after_each_round_and_resumed_ends_as_an_uninterrupted_one
         assert (tmp_path / "parts/cppo/ck.npz").exists() and not (tmp_path / "parts/cppo/checkpoint.npz").exists()
     rest = train.train(cfg, tmp_path / "parts", "cppo", progress=False, resume=True, checkpoint_name="ck.npz")
     assert [r["constraint_statistic"] for r in rest["eval"]] == [r["constraint_statistic"] for r in whole["eval"]]
-    _same_run(tmp_path / "whole/cppo", tmp_path / "parts/cppo", cfg.learn.seeds)
+    _same_run(whole_dir, tmp_path / "parts/cppo", cfg.learn.seeds)
     # one name per quantity: no bare "cvar" anywhere in a run's log (error_cvar, cost_cvar, statistic)
-    run = logs.read_run(tmp_path / "whole/cppo/seed0.mcap")
+    run = logs.read_run(whole_dir / "seed0.mcap")
     keys = {k for msgs in run.messages.values() for m in msgs for k in m}
     assert "cvar" not in keys and {"error_cvar", "cost_cvar", "constraint_statistic"} <= keys
     # another config cannot resume from this checkpoint
@@ -561,8 +578,10 @@ def test_a_validating_round_is_a_round_and_an_evaluation_in_one_scan(tiny):
 
     cfg, learner, pred = tiny
     s_n, e_n = cfg.learn.seeds, cfg.learn.parallel_episodes
-    q = trajectories(cfg, jax.random.key(11), s_n * (e_n + 1)).reshape(s_n, e_n + 1, -1, 7)
-    bounds = pol.fit_bounds(learner.program, cfg.system, learner.backend, q[0])
+    # the episodes two at a time: the program the other tests draw their two episodes with
+    q = jnp.concatenate([trajectories(cfg, k, 2) for k in jax.random.split(jax.random.key(11), s_n * (e_n + 1) // 2)])
+    q = q.reshape(s_n, e_n + 1, -1, 7)
+    bounds = pol.fit_bounds(learner.program, cfg.system, learner.backend, q[0, :e_n])  # as train() fits them
     st = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(jax.random.split(jax.random.key(12), s_n))
     hyper = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (s_n,)), cppo.hyper_of(cfg.learn))
     ep = P.EpisodeParams(P.system_params(cfg.system), (), pred)

@@ -18,14 +18,11 @@ def test_checkpoint_plugs_into_the_pipeline(tmp_path):
     mcfg = informer.InformerConfig(w_p=100, h=50, num_joints=5, token_slots=10, d_model=16, num_heads=2, d_ff=32,
                                    encoder_layers=1, decoder_layers=1, label_tokens=4)
     params = informer.init(jax.random.key(0), mcfg)
-    # make the model non-trivial: perturb every leaf (the zero-initialised head would make it hold)
-    @jax.jit  # one program, not one per leaf shape
-    def perturb(params):
-        leaves, tree = jax.tree_util.tree_flatten(params)
-        keys = jax.random.split(jax.random.key(1), len(leaves))
-        return jax.tree_util.tree_unflatten(tree, [l + 0.05 * jax.random.normal(k, l.shape) for l, k in zip(leaves, keys)])
-
-    params = perturb(params)
+    # make the model non-trivial: perturb every leaf (the zero-initialised head would make it hold), on the
+    # host with NumPy's generator (no program to compile)
+    rng = np.random.default_rng(1)
+    params = jax.tree_util.tree_map(
+        lambda l: jnp.asarray(np.asarray(l) + np.float32(0.05) * rng.standard_normal(l.shape, dtype=np.float32)), params)
     norm = informer.Normaliser(jnp.zeros(5), jnp.full((5,), 0.3))
     informer.save(tmp_path / "m.npz", params, mcfg, norm, {"made_by": "test"})
     predictor, pparams = load_predictor(tmp_path / "m.npz")

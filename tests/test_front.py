@@ -146,7 +146,8 @@ def test_a_family_statistic_is_the_pooled_cvar_of_the_pipelines_cost_returns(sho
     sp = S.deadband_params(float(pts.values[i]), int(pts.horizons[j]))
     errors, rates, joints = [], [], []
     for e in range(2):
-        kin = kinematics.along_trajectory(q[e], backend="brax", with_jacobian=False)
+        # with the Jacobian, which the deadband does not read: the kinematics program of the test above
+        kin = kinematics.along_trajectory(q[e], backend="brax")
         summary, tr = P.episode(pipe, P.EpisodeParams(P.system_params(cfg.system), sp, ()), keys[0, e], q[e], kin, trace=True)
         errors.append(np.asarray(tr.e))
         rates.append(float(summary.packet_rate_hz))

@@ -349,12 +349,21 @@ def _in_three_segments(pipe, ep, key, arm, kin, aligned=False):
     return carry, np.concatenate(errors)
 
 
-def test_the_unrolled_slot_scan_equals_the_plain_one(arm):
-    """On a GPU the slot scan is unrolled (``GPU_UNROLL`` slots per loop iteration); on the CPU it is not.
-    Unrolled, an episode sends the same packets with the same errors."""
+def test_the_slot_scan_is_unrolled_on_a_gpu_alone():
+    """By default the slot scan runs ``GPU_UNROLL`` slots per loop iteration on a GPU and one on the CPU;
+    an unroll asked for is kept."""
     on_gpu = jax.default_backend() in ("gpu", "cuda", "rocm")
     cfg = SystemConfig(**SHORT)
+    assert P.GPU_UNROLL > 1
     assert P.Pipeline.build(cfg, "linear", "deadband_linear").unroll == (P.GPU_UNROLL if on_gpu else 1)
+    assert P.Pipeline.build(cfg, "linear", "deadband_linear", unroll=3).unroll == 3
+
+
+@pytest.mark.slow  # two compiles of its own; the unrolled scan is the GPU's (make test-all runs it there)
+def test_the_unrolled_slot_scan_equals_the_plain_one(arm):
+    """Unrolled (``GPU_UNROLL`` slots per loop iteration), an episode sends the same packets with the same
+    errors as with one slot per iteration."""
+    cfg = SystemConfig(**SHORT)
     ep = P.EpisodeParams(P.system_params(cfg), S.deadband_params(0.003, 10))
     kin = K.along_trajectory(arm, with_jacobian=False)
     key = jax.random.key(4)

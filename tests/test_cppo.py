@@ -326,6 +326,7 @@ def test_learners_differing_only_in_sweep_and_run_fields_share_their_programs(ti
     assert wider != learner and train._round_program(wider) is not train._round_program(learner)
 
 
+@pytest.mark.slow  # a learner of its own (another init_send_prob) to compile; the training tests run the kept states
 def test_recomputed_states_are_those_the_policy_acted_on(tiny):
     """collect() recomputes each decision's state after the rollout; the actions the scheduler sampled
     inside the rollout must be exactly what the policy gives on those states with the slot's key."""

@@ -116,6 +116,7 @@ def short():
     return cfg, q
 
 
+@pytest.mark.slow  # two episode programs of its own; the pose trigger itself is checked by hand above
 def test_the_untrained_trigger_head_run_greedily_is_the_pose_trigger(short):
     """With the send branch's output at zero the trigger head's greedy policy sends exactly where the
     pose trigger at ``init_threshold`` does (the share floor of 1e-7 aside)."""
@@ -146,8 +147,7 @@ def test_a_family_statistic_is_the_pooled_cvar_of_the_pipelines_cost_returns(sho
     sp = S.deadband_params(float(pts.values[i]), int(pts.horizons[j]))
     errors, rates, joints = [], [], []
     for e in range(2):
-        # with the Jacobian, which the deadband does not read: the kinematics program of the test above
-        kin = kinematics.along_trajectory(q[e], backend="brax")
+        kin = kinematics.along_trajectory(q[e], backend="brax", with_jacobian=False)
         summary, tr = P.episode(pipe, P.EpisodeParams(P.system_params(cfg.system), sp, ()), keys[0, e], q[e], kin, trace=True)
         errors.append(np.asarray(tr.e))
         rates.append(float(summary.packet_rate_hz))

@@ -70,6 +70,7 @@ def test_queue_delivers_out_of_order_and_never_overwrites():
     assert int(over0) == 0 and int(over1) == 0 and not bool(q.valid.any())
 
 
+@pytest.mark.slow  # a pipeline of its own; the queue is checked by hand above
 def test_no_overflow_at_every_slot_with_worst_case_delays(arm):
     """Every joint every slot, delays up to d_max: nothing is overwritten, nothing clipped silently."""
     cfg = SystemConfig(**SHORT, delay_std_ms=3.0)  # capacity ceil(10 + 18) + 1 = 29
@@ -378,6 +379,7 @@ def test_the_unrolled_slot_scan_equals_the_plain_one(arm):
     assert int(s1.packets) > 10
 
 
+@pytest.mark.slow  # the NumPy reference's "predict every 3" case runs the block scan (tests/test_pipeline_reference.py)
 def test_block_scan_over_prediction_slots_equals_the_per_slot_scan(arm, branchless=False):
     """predict_every = 10: the episode scans blocks of 10 slots, predicting at each block's first slot
     (static); the per-slot scan decides each slot with lax.cond (the select path equals the cond path:

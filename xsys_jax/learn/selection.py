@@ -111,8 +111,8 @@ class Runs:
         """Compile the programs :meth:`fresh_many` runs for each ``(n, k)`` of ``shapes``, ``k`` tries of
         ``n`` episodes per run, without running them, so that a later call of such a shape finds its
         program compiled. Each shape is traced and compiled in a thread of its own: XLA compiles a program
-        mostly on one host core, and the programs are independent (training compiles its programs after the last round
-        this way, beside its rounds, on a GPU)."""
+        mostly on one host core, and the programs are independent (training compiles its programs after
+        the last round this way, beside its rounds, on a GPU)."""
         def one(shape):
             n, k = shape
             args = self._fresh_args([(states, False)] * k, Stream.VALIDATE, 0, n)

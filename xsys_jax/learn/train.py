@@ -212,20 +212,16 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     try:
         for r in range(start, rounds):
             q = traj_fn(stream_keys(seed_keys, Stream.TRAIN, r))
-            # the policies the round starts from, validated in the same program
-            args = (hyper_s, eparams, states, q) + (select.validation_episodes(max(r - 1, 0)) if select is not None else ())
+            if select is not None:  # the policies the round starts from, validated in the same program
+                before = states
+                states, m, checked = round_fn(hyper_s, eparams, states, q, *select.validation_episodes(max(r - 1, 0)))
+            else:
+                states, m = round_fn(hyper_s, eparams, states, q)
+            m = host(m)
             if r == start and r + 1 < rounds and jax.default_backend() != "cpu":
-                lowered = round_fn.lower(*args)
                 ahead = threading.Thread(target=compile_after_training, args=(runs, states, lcfg, select is not None),
                                          daemon=True)
                 ahead.start()
-                lowered.compile()  # the round's call below finds it compiled
-            before = states
-            if select is not None:
-                states, m, checked = round_fn(*args)
-            else:
-                states, m = round_fn(*args)
-            m = host(m)
             bad = _first_non_finite(m, host((states.policy, states.critic_r, states.critic_c)), names, r,
                                     learner.num_segments)
             for s, w in enumerate(writers):

@@ -37,11 +37,11 @@ def test_rate_at_interpolates_the_hull_in_log_log():
 
 def test_pose_weights_are_the_first_order_growth_of_the_pose_error():
     q = jnp.asarray(NOMINAL_POSE + np.array([0.3, -0.2, 0.4, 0.3, -0.5, 0.2, 0.1]), jnp.float32)
-    pose, jac = kinematics.ee_pose_and_jacobian(q, "brax")
+    pose, jac = kinematics.ee_pose_and_jacobian(q, "chain")
     w = np.asarray(S.pose_weights(jac, 5, 0.5, 0.5))
     eps = 1e-3
     for i in range(5):
-        moved = kinematics.ee_pose(q.at[i].add(eps), "brax")
+        moved = kinematics.ee_pose(q.at[i].add(eps), "chain")
         e = float(kpi.pose_error(pose.pos, pose.quat, moved.pos, moved.quat, 0.5, 0.5))
         assert e / eps == pytest.approx(w[i], rel=2e-2)
 
@@ -122,14 +122,14 @@ def test_the_untrained_trigger_head_run_greedily_is_the_pose_trigger(short):
     pose trigger at ``init_threshold`` does (the share floor of 1e-7 aside)."""
     cfg, q = short
     learner = cppo.make_learner(cfg)[0]
-    st = cppo.init_state(learner, jax.random.key(0), pol.fit_bounds(learner.program, cfg.system, "brax", q))
+    st = cppo.init_state(learner, jax.random.key(0), pol.fit_bounds(learner.program, cfg.system, "chain", q))
     net = st.policy.net
     net["send"][-1] = dict(net["send"][-1], w=jnp.zeros_like(net["send"][-1]["w"]))
     policy = st.policy._replace(net=net)
-    kin = kinematics.along_trajectory(q[0], backend="brax")
+    kin = kinematics.along_trajectory(q[0], backend="chain")
     sysp = P.system_params(cfg.system)
     z = int(rl.bin_to_horizon(jnp.asarray(pol.initial_horizon_bin(learner.program, cfg.system)), 10, cfg.system.h))
-    trig = P.Pipeline.build(cfg.system, "linear", "pose_trigger", backend="brax")
+    trig = P.Pipeline.build(cfg.system, "linear", "pose_trigger", backend="chain")
     tp = S.trigger_params(cfg.learn.init_threshold, z, cfg.system.omega_pos, cfg.system.omega_rot)
     _, a = P.episode(learner.pipe, P.EpisodeParams(sysp, pol.acting(policy, True), ()), jax.random.key(2), q[0], kin,
                      trace=True)
@@ -140,14 +140,14 @@ def test_the_untrained_trigger_head_run_greedily_is_the_pose_trigger(short):
 def test_a_family_statistic_is_the_pooled_cvar_of_the_pipelines_cost_returns(short):
     cfg, q = short
     qs, keys = q[None], jax.random.split(jax.random.key(3), 2)[None]
-    pts = front.sweep(cfg, "predictive_deadband", qs, keys, backend="brax", chunk=5)  # 12 values: chunks 5, 5, 2+3 padded
+    pts = front.sweep(cfg, "predictive_deadband", qs, keys, backend="chain", chunk=5)  # 12 values: chunks 5, 5, 2+3 padded
     assert pts.statistic.shape == (1, len(front.FAMILIES["predictive_deadband"].values), 3)
     i, j = 7, 1
-    pipe = P.Pipeline.build(cfg.system, "linear", "deadband_linear", backend="brax")
+    pipe = P.Pipeline.build(cfg.system, "linear", "deadband_linear", backend="chain")
     sp = S.deadband_params(float(pts.values[i]), int(pts.horizons[j]))
     errors, rates, joints = [], [], []
     for e in range(2):
-        kin = kinematics.along_trajectory(q[e], backend="brax", with_jacobian=False)
+        kin = kinematics.along_trajectory(q[e], backend="chain", with_jacobian=False)
         summary, tr = P.episode(pipe, P.EpisodeParams(P.system_params(cfg.system), sp, ()), keys[0, e], q[e], kin, trace=True)
         errors.append(np.asarray(tr.e))
         rates.append(float(summary.packet_rate_hz))

@@ -143,20 +143,20 @@ def test_jacobian_matches_finite_differences(computed, configs):
 
 
 def test_any_batch_shape(configs):
-    """Batch handling is shared by the backends: check it on brax (cheap to compile on the CPU)."""
+    """Batch handling is shared by the backends: check it on the chain (cheapest to compile)."""
     q = jnp.asarray(configs[:24].reshape(2, 3, 4, 7), jnp.float32)
-    pose = K.ee_pose(q, backend="brax")
-    jac = K.jacobian(q, backend="brax")
+    pose = K.ee_pose(q, backend="chain")
+    jac = K.jacobian(q, backend="chain")
     assert pose.pos.shape == (2, 3, 4, 3) and pose.quat.shape == (2, 3, 4, 4) and jac.shape == (2, 3, 4, 6, 7)
-    flat = K.ee_pose(q.reshape(-1, 7), backend="brax")
+    flat = K.ee_pose(q.reshape(-1, 7), backend="chain")
     np.testing.assert_allclose(pose.pos.reshape(-1, 3), flat.pos, atol=1e-6)
-    single = K.ee_pose(q[1, 2, 3], backend="brax")
+    single = K.ee_pose(q[1, 2, 3], backend="chain")
     assert single.pos.shape == (3,)
     np.testing.assert_allclose(single.pos, pose.pos[1, 2, 3], atol=1e-6)
 
 
 def test_default_backend_is_by_platform():
-    expected = "mjx" if jax.default_backend() == "gpu" else "brax"
+    expected = "mjx" if jax.default_backend() == "gpu" else "chain"
     assert K.default_backend() == expected
     with pytest.raises(ValueError, match="backend"):
         K.ee_pose(jnp.zeros(7), backend="pinocchio")
@@ -167,8 +167,8 @@ def test_default_backend_is_by_platform():
 def test_along_trajectory_chunks_match_direct(configs):
     """The chunked precompute equals one vmap, including the padded last chunk."""
     q = jnp.asarray(configs[:150].reshape(3, 50, 7), jnp.float32)
-    chunked = K.along_trajectory(q, backend="brax", chunk=64)  # 150 = 2 full chunks + a padded one
-    pose, jac = K.ee_pose_and_jacobian(q, backend="brax")
+    chunked = K.along_trajectory(q, backend="chain", chunk=64)  # 150 = 2 full chunks + a padded one
+    pose, jac = K.ee_pose_and_jacobian(q, backend="chain")
     assert chunked.pos.shape == (3, 50, 3) and chunked.jac.shape == (3, 50, 6, 7)
     np.testing.assert_allclose(chunked.pos, pose.pos, atol=1e-6)
     np.testing.assert_allclose(chunked.quat, pose.quat, atol=1e-6)
@@ -182,3 +182,18 @@ def test_quaternion_helpers_by_hand():
     # two 90-degree turns about z make 180 degrees about z: (0, 0, 0, 1).
     np.testing.assert_allclose(K.quat_mul(qz, qz), [0.0, 0.0, 0.0, 1.0], atol=1e-7)
     np.testing.assert_allclose(K.canonical_quat(jnp.array([-2.0, 0.0, 0.0, 0.0])), [1.0, 0.0, 0.0, 0.0])
+
+
+def test_chain_rotation_to_quaternion_by_hand():
+    """Shepperd's method takes each of its four branches on a rotation that picks it: the identity (the
+    trace largest) and half turns about x, y and z (that axis's diagonal entry largest)."""
+    half = np.sqrt(0.5)
+    cases = [
+        (np.eye(3), [1.0, 0.0, 0.0, 0.0]),
+        (np.diag([1.0, -1.0, -1.0]), [0.0, 1.0, 0.0, 0.0]),
+        (np.diag([-1.0, 1.0, -1.0]), [0.0, 0.0, 1.0, 0.0]),
+        (np.diag([-1.0, -1.0, 1.0]), [0.0, 0.0, 0.0, 1.0]),
+        (np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), [half, 0.0, 0.0, half]),  # 90 deg about z
+    ]
+    for r, quat in cases:
+        np.testing.assert_allclose(K._matrix_quat(jnp.asarray(r, jnp.float32)), quat, atol=1e-7)

@@ -502,7 +502,7 @@ class Config(_Validated):
 
     Attributes:
       seed: the root PRNG seed of a run.
-      kinematics_backend: "auto" (MJX on GPU, brax on CPU), "mjx" or "brax".
+      kinematics_backend: "auto" (MJX on GPU, the chain on CPU), "mjx", "brax" or "chain".
     """
 
     system: SystemConfig = dataclasses.field(default_factory=SystemConfig)
@@ -512,8 +512,8 @@ class Config(_Validated):
     kinematics_backend: str = "auto"
 
     def _validate(self) -> None:
-        if self.kinematics_backend not in ("auto", "mjx", "brax"):
-            self._fail("kinematics_backend", 'must be "auto", "mjx" or "brax"')
+        if self.kinematics_backend not in ("auto", "mjx", "brax", "chain"):
+            self._fail("kinematics_backend", 'must be "auto", "mjx", "brax" or "chain"')
 
     def check_learner(self) -> None:
         """The learner's fit to the system (checked when training starts, so that a short episode for

@@ -1,15 +1,21 @@
 """Forward kinematics and the geometric Jacobian of the Panda's flange (paper eq. 7 and appendix A).
 
-Two JAX backends read the same MJCF (``xsys_jax/assets/panda.xml``):
+Three JAX backends read the same MJCF (``xsys_jax/assets/panda.xml``):
 
 * ``"mjx"`` -- MuJoCo MJX: ``mjx.kinematics`` + ``mjx.com_pos`` + ``mjx.jac``. Fast on a GPU, slow on
   XLA:CPU (milliseconds per call).
 * ``"brax"`` -- ``brax.io.mjcf.load`` + ``brax.kinematics.forward``; the Jacobian is assembled from the
   link frames, column i = [a_i x (p - o_i); a_i] with a_i, o_i the world axis and anchor of joint i.
-  Fast on the CPU.
+* ``"chain"`` -- the serial chain from the world to the flange as a product of 4 x 4 homogeneous
+  transforms, each body's fixed offset and each hinge's rotation about its anchor (MuJoCo's compiled
+  model of the MJCF gives the constants), each small matrix product written out as a sum of outer
+  products, elementwise work that XLA fuses; the Jacobian as brax's. On the CPU XLA compiles it two to
+  three times faster than brax and MJX, whose optimised programs are larger, and it runs about twice as
+  fast as brax.
 
-``backend=None`` picks MJX when JAX's default backend is a GPU and brax otherwise. Both are tested
-against MuJoCo's C ``mj_kinematics`` / ``mj_jacSite`` and the paper's D-H chain (:mod:`xsys_jax.system.model`).
+``backend=None`` picks MJX when JAX's default backend is a GPU and the chain otherwise. All three are
+tested against MuJoCo's C ``mj_kinematics`` / ``mj_jacSite`` and the paper's D-H chain
+(:mod:`xsys_jax.system.model`).
 
 Conventions: positions in metres in the world (base) frame; unit quaternions in MuJoCo's order
 (w, x, y, z) with w >= 0; Jacobians ``[..., 6, 7]``, linear rows over angular rows, world frame.
@@ -26,6 +32,7 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from xsys_jax.system import model as panda
 
@@ -44,7 +51,7 @@ __all__ = [
     "single_pose_fn",
 ]
 
-BACKENDS = ("mjx", "brax")
+BACKENDS = ("mjx", "brax", "chain")
 
 
 class Pose(NamedTuple):
@@ -60,8 +67,8 @@ class Pose(NamedTuple):
 
 
 def default_backend() -> str:
-    """MJX on a GPU, brax elsewhere (MJX on XLA:CPU is about 100x slower than brax)."""
-    return "mjx" if jax.default_backend() in ("gpu", "cuda", "rocm") else "brax"
+    """MJX on a GPU, the chain elsewhere (MJX on XLA:CPU is about 100x slower)."""
+    return "mjx" if jax.default_backend() in ("gpu", "cuda", "rocm") else "chain"
 
 
 def _resolve(backend: str | None) -> str:
@@ -212,11 +219,126 @@ def _brax_backend() -> _Backend:
     return _Backend(pose, pose_and_jac)
 
 
+def _quat_matrix(quat) -> np.ndarray:
+    """The rotation matrix ``[3, 3]`` of a unit quaternion (w, x, y, z) (NumPy, for model constants)."""
+    w, x, y, z = (float(v) for v in quat)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def _transform(rot, pos) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3], t[:3, 3] = rot, pos
+    return t
+
+
+def _matmul(a: jax.Array, b: jax.Array) -> jax.Array:
+    """``a @ b`` for small matrices as a sum of outer products, elementwise work that XLA fuses. Not a dot
+    nor a multiply and a sum: XLA:CPU hands those to a library call per product (slower here), and one
+    such call crashed on a vmapped sweep's program (``tests/test_front.py``'s family statistic)."""
+    out = a[..., :, 0:1] * b[..., 0:1, :]
+    for k in range(1, a.shape[-1]):
+        out = out + a[..., :, k:k + 1] * b[..., k:k + 1, :]
+    return out
+
+
+def _times(m: jax.Array, v: np.ndarray) -> jax.Array:
+    """``m @ v`` for a matrix ``[3, 3]`` and a constant vector ``[3]``, elementwise as :func:`_matmul`."""
+    return sum(m[..., :, k] * float(v[k]) for k in range(len(v)))
+
+
+def _hinge(axis: np.ndarray, anchor: np.ndarray, c: jax.Array, s: jax.Array) -> jax.Array:
+    """The transform ``[4, 4]`` of a turn by the angle of cosine ``c`` and sine ``s`` about the unit
+    ``axis`` through ``anchor`` (both in the body's frame): Rodrigues' rotation, then the anchor kept."""
+    x, y, z = (float(v) for v in axis)
+    k = 1.0 - c
+    rot = jnp.stack([jnp.stack([c + x * x * k, x * y * k - z * s, x * z * k + y * s]),
+                     jnp.stack([y * x * k + z * s, c + y * y * k, y * z * k - x * s]),
+                     jnp.stack([z * x * k - y * s, z * y * k + x * s, c + z * z * k])])
+    p = jnp.asarray(anchor, c.dtype)
+    top = jnp.concatenate([rot, (p - _times(rot, anchor))[:, None]], axis=1)
+    return jnp.concatenate([top, jnp.asarray([[0.0, 0.0, 0.0, 1.0]], c.dtype)], axis=0)
+
+
+def _matrix_quat(r: jax.Array) -> jax.Array:
+    """A unit quaternion (w >= 0) of the rotation matrix ``r [3, 3]``: Shepperd's method, from the largest
+    of the trace and the diagonal, so that no candidate divides by a small number."""
+    m00, m11, m22 = r[0, 0], r[1, 1], r[2, 2]
+    tr = m00 + m11 + m22
+    cands = [
+        jnp.stack([1.0 + tr, r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]),
+        jnp.stack([r[2, 1] - r[1, 2], 1.0 + m00 - m11 - m22, r[0, 1] + r[1, 0], r[0, 2] + r[2, 0]]),
+        jnp.stack([r[0, 2] - r[2, 0], r[0, 1] + r[1, 0], 1.0 - m00 + m11 - m22, r[1, 2] + r[2, 1]]),
+        jnp.stack([r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1], 1.0 - m00 - m11 + m22]),
+    ]
+    k = jnp.argmax(jnp.stack([tr, m00, m11, m22]))
+    quat = jnp.where(k == 0, cands[0], jnp.where(k == 1, cands[1], jnp.where(k == 2, cands[2], cands[3])))
+    return canonical_quat(quat)
+
+
+@functools.lru_cache(maxsize=None)
+def _chain_backend() -> _Backend:
+    import mujoco
+
+    mj = panda.mj_model()
+    site = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, panda.FLANGE_SITE)
+    bodies, b = [], int(mj.site_bodyid[site])
+    while b != 0:  # the site's body up to the world
+        bodies.append(b)
+        b = int(mj.body_parentid[b])
+    links = []  # per body from the base: its fixed transform in its parent, then its hinge (or None)
+    for b in reversed(bodies):
+        offset = _transform(_quat_matrix(mj.body_quat[b]), mj.body_pos[b])
+        if mj.body_jntnum[b] == 0:
+            links.append((offset, None))
+            continue
+        j = int(mj.body_jntadr[b])
+        if mj.body_jntnum[b] != 1 or mj.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
+            raise RuntimeError(f"{panda.MJCF_PATH}: the chain backend needs one hinge per moving body")
+        adr = int(mj.jnt_qposadr[j])
+        links.append((offset, (adr, float(mj.qpos0[adr]), np.asarray(mj.jnt_axis[j]), np.asarray(mj.jnt_pos[j]))))
+    if sum(h is not None for _, h in links) != panda.NUM_JOINTS:
+        raise RuntimeError(f"expected {panda.NUM_JOINTS} hinge joints from the base to the flange in {panda.MJCF_PATH}")
+    site_t = _transform(_quat_matrix(mj.site_quat[site]), mj.site_pos[site])
+
+    def _frames(q):
+        """The flange's world transform ``[4, 4]`` and each joint's body frame ``[4, 4]`` before its turn."""
+        angle = q - jnp.asarray([h[1] for _, h in links if h is not None], q.dtype)
+        c, s = jnp.cos(angle), jnp.sin(angle)
+        t, joints = None, []
+        for offset, h in links:
+            off = jnp.asarray(offset, q.dtype)
+            t = off if t is None else _matmul(t, off)
+            if h is not None:
+                adr, _, axis, anchor = h
+                joints.append((t, axis, anchor))
+                t = _matmul(t, _hinge(axis, anchor, c[adr], s[adr]))
+        return _matmul(t, jnp.asarray(site_t, q.dtype)), joints
+
+    def pose(q):
+        flange, _ = _frames(q)
+        return Pose(flange[:3, 3], _matrix_quat(flange[:3, :3]))
+
+    def pose_and_jac(q):
+        flange, joints = _frames(q)
+        p = Pose(flange[:3, 3], _matrix_quat(flange[:3, :3]))
+        axes = jnp.stack([_times(t[:3, :3], a) for t, a, _ in joints])  # [7, 3]
+        anchors = jnp.stack([t[:3, 3] + _times(t[:3, :3], o) for t, _, o in joints])
+        lin = jnp.cross(axes, p.pos[None, :] - anchors)
+        return p, jnp.concatenate([lin.T, axes.T], axis=0)
+
+    return _Backend(pose, pose_and_jac)
+
+
+_BUILDERS = {"mjx": _mjx_backend, "brax": _brax_backend, "chain": _chain_backend}
+
+
 def _backend(name: str) -> _Backend:
     # The first call may happen while a caller's jit is tracing: build the (cached) model constants
     # eagerly, so no tracer is stored in the cache.
     with jax.ensure_compile_time_eval():
-        return _mjx_backend() if name == "mjx" else _brax_backend()
+        return _BUILDERS[name]()
 
 
 @functools.lru_cache(maxsize=None)

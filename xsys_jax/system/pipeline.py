@@ -100,7 +100,7 @@ class Pipeline:
       predictor: a :class:`prediction.Predictor`.
       scheduler: a :class:`scheduling.Scheduler`.
       twin: a :class:`twin.Twin`, the twin model (by default the config's ``twin_model``).
-      backend: kinematics backend of the twin's rendering ("mjx" or "brax").
+      backend: kinematics backend of the twin's rendering ("mjx", "brax" or "chain").
       capacity: in-flight ring entries per joint (slots).
       num_slots: the episode length T (slots).
       unroll: the slot scan's unroll factor. Default: by platform, :data:`GPU_UNROLL` on a GPU, where each

@@ -136,7 +136,8 @@ def bench_kinematics(batches, repeats: int, backends) -> list[dict]:
                          ratio_vs_mujoco_c=rate / ref[what], first_call_s=compile_s)
                 )
                 print(f"{what:7s} {backend:18s} batch {batch:>8d}: {rate:12.4g} configs/s "
-                      f"({rate / ref[what]:8.3g}x MuJoCo C loop), median {sec * 1e3:.3f} ms", flush=True)
+                      f"({rate / ref[what]:8.3g}x MuJoCo C loop), median {sec * 1e3:.3f} ms, first call {compile_s:.2f} s",
+                      flush=True)
     return rows
 
 

@@ -40,8 +40,9 @@ Pipeline: simulated slots per second (batch x episode slots / median seconds) of
 episodes, for the baseline framework and for linear prediction with predictive deadband, against the
 plain NumPy reference loop (xsys_jax.system.reference) run in the same process.
 
-Kinematics: configurations per second of FK (pose) and FK + Jacobian for the MJX and brax backends at
-several batch sizes, each the median of ``--repeats`` timed calls after a compiling warm-up, with
+Kinematics: configurations per second of FK (pose) and FK + Jacobian for the MJX, brax and chain backends
+at several batch sizes, each the median of ``--repeats`` timed calls after a compiling warm-up (its time
+the row's ``first_call_s``), with
 ``block_until_ready``; beside them, in the same run, MuJoCo's C functions (``mj_kinematics`` +
 ``mj_comPos`` + ``mj_jacSite``) called in a Python loop, the reference the ratios are taken against.
 """

@@ -9,9 +9,8 @@ Three JAX backends read the same MJCF (``xsys_jax/assets/panda.xml``):
 * ``"chain"`` -- the serial chain from the world to the flange as a product of 4 x 4 homogeneous
   transforms, each body's fixed offset and each hinge's rotation about its anchor (MuJoCo's compiled
   model of the MJCF gives the constants), each small matrix product written out as a sum of outer
-  products, elementwise work that XLA fuses; the Jacobian as brax's. On the CPU XLA compiles it two to
-  three times faster than brax and MJX, whose optimised programs are larger, and it runs about twice as
-  fast as brax.
+  products, elementwise work that XLA fuses; the Jacobian as brax's. XLA compiles it faster than the
+  other two, whose optimised programs are larger, and on the CPU it also runs faster than brax.
 
 ``backend=None`` picks MJX when JAX's default backend is a GPU and the chain otherwise. All three are
 tested against MuJoCo's C ``mj_kinematics`` / ``mj_jacSite`` and the paper's D-H chain

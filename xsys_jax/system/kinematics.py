@@ -296,24 +296,26 @@ def _chain_backend() -> _Backend:
         if mj.body_jntnum[b] != 1 or mj.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
             raise RuntimeError(f"{panda.MJCF_PATH}: the chain backend needs one hinge per moving body")
         adr = int(mj.jnt_qposadr[j])
-        links.append((offset, (adr, float(mj.qpos0[adr]), np.asarray(mj.jnt_axis[j]), np.asarray(mj.jnt_pos[j]))))
+        links.append((offset, (adr, np.asarray(mj.jnt_axis[j]), np.asarray(mj.jnt_pos[j]))))
     if sum(h is not None for _, h in links) != panda.NUM_JOINTS:
         raise RuntimeError(f"expected {panda.NUM_JOINTS} hinge joints from the base to the flange in {panda.MJCF_PATH}")
     site_t = _transform(_quat_matrix(mj.site_quat[site]), mj.site_pos[site])
+    qpos0 = np.asarray(mj.qpos0, float)  # a hinge turns by its angle from the model's reference configuration
 
     def _frames(q):
-        """The flange's world transform ``[4, 4]`` and each joint's body frame ``[4, 4]`` before its turn."""
-        angle = q - jnp.asarray([h[1] for _, h in links if h is not None], q.dtype)
+        """The flange's world transform ``[4, 4]`` and, in the order of ``q``, each joint's body frame
+        ``[4, 4]`` before its turn, with its axis and anchor there."""
+        angle = q - jnp.asarray(qpos0, q.dtype)
         c, s = jnp.cos(angle), jnp.sin(angle)
         t, joints = None, []
         for offset, h in links:
             off = jnp.asarray(offset, q.dtype)
             t = off if t is None else _matmul(t, off)
             if h is not None:
-                adr, _, axis, anchor = h
-                joints.append((t, axis, anchor))
+                adr, axis, anchor = h
+                joints.append((adr, t, axis, anchor))
                 t = _matmul(t, _hinge(axis, anchor, c[adr], s[adr]))
-        return _matmul(t, jnp.asarray(site_t, q.dtype)), joints
+        return _matmul(t, jnp.asarray(site_t, q.dtype)), [j[1:] for j in sorted(joints, key=lambda j: j[0])]
 
     def pose(q):
         flange, _ = _frames(q)

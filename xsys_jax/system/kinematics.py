@@ -66,7 +66,7 @@ class Pose(NamedTuple):
 
 
 def default_backend() -> str:
-    """MJX on a GPU, the chain elsewhere (MJX on XLA:CPU is about 100x slower)."""
+    """MJX on a GPU, the chain elsewhere (MJX on XLA:CPU is far slower; see results/bench/kinematics-cpu.json)."""
     return "mjx" if jax.default_backend() in ("gpu", "cuda", "rocm") else "chain"
 
 

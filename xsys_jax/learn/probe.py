@@ -31,7 +31,7 @@ def learner(lcfg: LearnConfig = PROBE, decisions: int = 64) -> cppo.Learner:
     :func:`xsys_jax.learn.cppo.update` does not need."""
     h = lcfg.hidden
     pcfg = rl.PolicyConfig(state_dim=1, num_joints=1, num_bins=lcfg.horizon_bins, hidden=(h, h), branch_hidden=h)
-    return cppo.Learner(SystemConfig(), lcfg.program(), "brax", None, pcfg, decisions)
+    return cppo.Learner(SystemConfig(), lcfg.program(), "chain", None, pcfg, decisions)
 
 
 def initial_state(learner: cppo.Learner, key: jax.Array, send_prob: float | None = None,

@@ -182,7 +182,7 @@ def bench_pipeline(batches, repeats: int, num_slots: int, unrolls, ref_slots: in
                 compile_s = time.perf_counter() - t1
                 sec = timed(run, *args, repeats=repeats)
                 rate = batch * num_slots / sec
-                rows.append(dict(op="pipeline", setup=label, backend=f"jax ({K.default_backend()} FK)", unroll=unroll,
+                rows.append(dict(op="pipeline", setup=label, backend=f"jax ({K.DEFAULT_BACKEND} FK)", unroll=unroll,
                                  branchless=pipe.branchless,
                                  batch=batch, num_slots=num_slots, seconds_median=sec, slots_per_s=rate,
                                  ratio_vs_reference=rate / ref_rate, first_call_s=compile_s))

@@ -155,9 +155,10 @@ def test_any_batch_shape(configs):
     np.testing.assert_allclose(single.pos, pose.pos[1, 2, 3], atol=1e-6)
 
 
-def test_default_backend_is_by_platform():
-    expected = "mjx" if jax.default_backend() == "gpu" else "chain"
-    assert K.default_backend() == expected
+def test_default_backend_is_the_chain():
+    assert K.DEFAULT_BACKEND == "chain"
+    q = jnp.asarray(M.NOMINAL_POSE, jnp.float32) + 0.1
+    np.testing.assert_array_equal(K.ee_pose(q).pos, K.ee_pose(q, backend="chain").pos)
     with pytest.raises(ValueError, match="backend"):
         K.ee_pose(jnp.zeros(7), backend="pinocchio")
     with pytest.raises(ValueError, match=r"\[\.\.\., 7\]"):

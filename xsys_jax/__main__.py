@@ -154,9 +154,9 @@ def cmd_demo(args, cfg) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     n = cfg.system.episode_slots
-    backend = None if cfg.kinematics_backend == "auto" else cfg.kinematics_backend
+    backend = cfg.kinematics_backend
     print(f"xsys_jax demo: {args.episodes} synthetic episodes + 1 human episode of {n / 1000:g} s, "
-          f"JAX on {jax.default_backend()}, kinematics backend {backend or kinematics.default_backend()}")
+          f"JAX on {jax.default_backend()}, kinematics backend {backend}")
 
     t0 = time.perf_counter()
     synth = sources.episodes(cfg.replace(trajectory=dict(source="synthetic")), jax.random.key(cfg.seed), args.episodes)

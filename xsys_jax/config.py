@@ -502,18 +502,18 @@ class Config(_Validated):
 
     Attributes:
       seed: the root PRNG seed of a run.
-      kinematics_backend: "auto" (MJX on GPU, the chain on CPU), "mjx", "brax" or "chain".
+      kinematics_backend: "chain" (the default), "mjx" or "brax".
     """
 
     system: SystemConfig = dataclasses.field(default_factory=SystemConfig)
     learn: LearnConfig = dataclasses.field(default_factory=LearnConfig)
     trajectory: TrajectoryConfig = dataclasses.field(default_factory=TrajectoryConfig)
     seed: int = 0
-    kinematics_backend: str = "auto"
+    kinematics_backend: str = "chain"
 
     def _validate(self) -> None:
-        if self.kinematics_backend not in ("auto", "mjx", "brax", "chain"):
-            self._fail("kinematics_backend", 'must be "auto", "mjx", "brax" or "chain"')
+        if self.kinematics_backend not in ("chain", "mjx", "brax"):
+            self._fail("kinematics_backend", 'must be "chain", "mjx" or "brax"')
 
     def check_learner(self) -> None:
         """The learner's fit to the system (checked when training starts, so that a short episode for

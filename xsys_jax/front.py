@@ -171,7 +171,7 @@ def sweep(cfg: Config, name: str, q: jax.Array, keys: jax.Array, backend: str | 
     compiled program per family and shape: ``chunk`` parameter values at a time (default: all; the last
     chunk padded), ``on_chunk(values done)`` after each."""
     fam = families(cfg.system.num_joints)[name]
-    backend = kinematics.default_backend() if backend is None else backend
+    backend = kinematics.DEFAULT_BACKEND if backend is None else backend
     program = _program(cfg, name, backend)
     values = np.asarray(fam.values, np.float32)
     n = len(values)

@@ -56,12 +56,12 @@ def compare(scheduler, vref, alphas, label="alpha", seeds=8):
     n = cfg.learn.eval_episodes
     q, noise = runs.episodes(Stream.EVALUATE, 0, n)
     keys = episode_keys(noise, n)
-    pipe = P.Pipeline.build(cfg.system, "linear", scheduler, backend=kinematics.default_backend())
+    pipe = P.Pipeline.build(cfg.system, "linear", scheduler, backend=kinematics.DEFAULT_BACKEND)
     sysp = P.system_params(cfg.system)
     lcfg = cfg.learn
     drop = front.eval_drop(cfg, pipe.num_slots)
     def episode(thr, alpha, key, qq):
-        kin = kinematics.along_trajectory(qq, backend=kinematics.default_backend(), with_jacobian=True)
+        kin = kinematics.along_trajectory(qq, backend=kinematics.DEFAULT_BACKEND, with_jacobian=True)
         ep = P.EpisodeParams(sysp, AP(jnp.int32(10), thr, alpha, jnp.float32(vref), sysp.omega_pos, sysp.omega_rot), ())
         carry = P.init_carry(pipe, ep, qq[0])
         inputs = P.slot_inputs(pipe, qq, kin, key)

@@ -228,7 +228,7 @@ def make_learner(cfg: Config) -> tuple[Learner, Any]:
         raise ConfigError(f"learn.segment_ms={prog.segment_ms}: a segment must hold a whole number of decisions "
                           f"(system.decide_every={scfg.decide_every})")
     predictor, pred_params = _predictor(prog.predictor)
-    backend = kinematics.default_backend() if cfg.kinematics_backend == "auto" else cfg.kinematics_backend
+    backend = cfg.kinematics_backend
     pipe = P.Pipeline.build(scfg, predictor=predictor, scheduler=policy_scheduler(prog, scfg),
                            backend=backend)
     return Learner(scfg, prog, backend, pipe, policy_config(prog, scfg), seg), pred_params

@@ -10,10 +10,9 @@ Three JAX backends read the same MJCF (``xsys_jax/assets/panda.xml``):
   transforms, each body's fixed offset and each hinge's rotation about its anchor (MuJoCo's compiled
   model of the MJCF gives the constants), each small matrix product written out as a sum of outer
   products, elementwise work that XLA fuses; the Jacobian as brax's. XLA compiles it faster than the
-  other two, whose optimised programs are larger, and on the CPU it also runs faster than brax.
+  other two, whose optimised programs are larger, on a GPU as on the CPU, where it also runs faster.
 
-``backend=None`` picks MJX when JAX's default backend is a GPU and the chain otherwise. All three are
-tested against MuJoCo's C ``mj_kinematics`` / ``mj_jacSite`` and the paper's D-H chain
+``backend=None`` is the chain (:data:`DEFAULT_BACKEND`). All three are tested against MuJoCo's C ``mj_kinematics`` / ``mj_jacSite`` and the paper's D-H chain
 (:mod:`xsys_jax.system.model`).
 
 Conventions: positions in metres in the world (base) frame; unit quaternions in MuJoCo's order
@@ -38,7 +37,7 @@ from xsys_jax.system import model as panda
 __all__ = [
     "BACKENDS",
     "Pose",
-    "default_backend",
+    "DEFAULT_BACKEND",
     "ee_pose",
     "jacobian",
     "ee_pose_and_jacobian",
@@ -65,14 +64,13 @@ class Pose(NamedTuple):
     quat: jax.Array
 
 
-def default_backend() -> str:
-    """MJX on a GPU, the chain elsewhere (MJX on XLA:CPU is far slower; see results/bench/kinematics-cpu.json)."""
-    return "mjx" if jax.default_backend() in ("gpu", "cuda", "rocm") else "chain"
+DEFAULT_BACKEND = "chain"
+"""The backend of ``backend=None``, on every platform (the measurements are in results/bench/NOTES.md)."""
 
 
 def _resolve(backend: str | None) -> str:
-    if backend in (None, "auto"):
-        return default_backend()
+    if backend is None:
+        return DEFAULT_BACKEND
     if backend not in BACKENDS:
         raise ValueError(f"kinematics backend {backend!r}: choose one of {', '.join(BACKENDS)} or None")
     return backend

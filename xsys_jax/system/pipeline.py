@@ -135,7 +135,7 @@ class Pipeline:
         pred = prediction.get(predictor) if isinstance(predictor, str) else predictor
         sched = scheduling.get(scheduler, cfg.num_joints) if isinstance(scheduler, str) else scheduler
         model = _twin_model(cfg.twin_model if twin is None else twin)
-        be = kinematics.default_backend() if backend in (None, "auto") else backend
+        be = kinematics.DEFAULT_BACKEND if backend is None else backend
         n = cfg.episode_slots if num_slots is None else int(num_slots)
         if n <= cfg.w_l:
             raise ValueError(f"an episode of {n} slots must be longer than the reconstruction window W_l = {cfg.w_l}")

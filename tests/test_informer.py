@@ -110,6 +110,18 @@ def test_output_shapes(cfg, batch):
         inf.apply(params, cfg, _norm(cfg), x[..., 1:, :])
 
 
+def test_network_keeps_a_lower_precision():
+    """Parameters and tokens in bfloat16 give bfloat16 out (nothing in the network promotes to float32),
+    close to the float32 network's."""
+    params = _random_output(inf.init(jax.random.PRNGKey(0), TINY_PS), 1)
+    tokens = jax.random.normal(jax.random.PRNGKey(1), (3, TINY_PS.input_tokens, TINY_PS.num_joints))
+    full = jax.jit(inf.forward_tokens, static_argnums=(1,))
+    low = full(jax.tree.map(lambda a: a.astype(jnp.bfloat16), params), TINY_PS, tokens.astype(jnp.bfloat16))
+    want = full(params, TINY_PS, tokens)
+    assert low.dtype == jnp.bfloat16 and low.shape == want.shape
+    np.testing.assert_allclose(np.asarray(low, np.float32), want, atol=0.05 * float(jnp.max(jnp.abs(want))))
+
+
 # ---------------------------------------------------------------------------------- causality, reach
 
 

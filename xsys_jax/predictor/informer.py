@@ -528,7 +528,7 @@ def encode(params: Params, cfg: InformerConfig, tokens: jax.Array) -> jax.Array:
     """Encoder: ``tokens [..., W_p / s, I]`` (normalised) -> ``[..., encoder_lengths[-1], d_model]``."""
     positions = nn.sinusoidal_positions(cfg.input_tokens, cfg.d_model)
     x = nn.dense_apply(params["encoder_embedding"], tokens)
-    x = x + _lead(positions, x.ndim)
+    x = x + _lead(positions, x.ndim).astype(x.dtype)
     for i, layer in enumerate(params["encoder"]):
         x = encoder_layer_apply(layer, x, cfg)
         if i < len(params["distil"]):
@@ -574,7 +574,7 @@ def forward_tokens(params: Params, cfg: InformerConfig, tokens: jax.Array,
     positions = nn.sinusoidal_positions(cfg.input_tokens + cfg.output_tokens, cfg.d_model)
     positions = positions[cfg.input_tokens - cfg.label_tokens:]  # continue the encoder's positions
     y = nn.dense_apply(params["decoder_embedding"], decoder_input(cfg, tokens, expert_tokens))
-    y = y + _lead(positions, y.ndim)
+    y = y + _lead(positions, y.ndim).astype(y.dtype)
     for layer in params["decoder"]:
         y = decoder_layer_apply(layer, y, memory)
     return nn.dense_apply(params["output"], y[..., cfg.label_tokens:, :])

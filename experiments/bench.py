@@ -4,7 +4,7 @@ training files at every row, ``complete`` false until their benchmark ends).
     python experiments/bench.py                 # floor, scaling, round and training on the default JAX device
     python experiments/bench.py --only scaling --batches 1024 4096 --predict-every 1 10 --slots 5000
     python experiments/bench.py --only round --scale paper --predictors linear:1 attention:10
-    python experiments/bench.py --only round --scale cpu learn.seeds=1          # trailing key=value overrides
+    python experiments/bench.py --only round --scale cpu learn.seeds=1          # key=value overrides, anywhere
     python experiments/bench.py --only training --time-limit 600 --predictors attention:10
     python experiments/bench.py --only floor --batches 64
     python experiments/bench.py --only kinematics --batches 1 1024 65536        # not part of "all"
@@ -12,7 +12,7 @@ training files at every row, ``complete`` false until their benchmark ends).
     python experiments/bench.py --only predictor --slots 2500 --predict-every 1 10 50
 
 The learner's speed (``make bench``; the learner is the preset of the paper-scale runs,
-experiments/cppo-held.toml, or ``--config``, with the trailing overrides):
+experiments/cppo-held.toml, or ``--config``, with the key=value overrides):
 
 Scaling (pipeline-scaling-<platform>.json): simulated slots per second against the number of parallel
 episodes, for the baseline framework (hold, every slot) and for the policy scheduler as training runs it
@@ -57,6 +57,7 @@ import json
 import math
 import os
 import platform
+import re
 import statistics
 import sys
 import time
@@ -845,6 +846,16 @@ SCALES = {  # the learner's layout for --only round / training; paper: the held 
 }
 
 
+_OVERRIDE = re.compile(r"[A-Za-z_][\w.]*=")
+
+
+def _overrides_first(argv: list[str]) -> list[str]:
+    """The ``key=value`` overrides moved ahead of the flags, so that one after a many-valued flag
+    (``--predictors linear:1 learn.seeds=1``) is still an override, not a value of the flag."""
+    overrides = [a for a in argv if _OVERRIDE.match(a)]
+    return overrides + [a for a in argv if not _OVERRIDE.match(a)]
+
+
 def _main(argv=None) -> int:
     from xsys_jax.config import load_config
     from xsys_jax.errors import UsageError
@@ -886,11 +897,12 @@ def _main(argv=None) -> int:
                         help="training: stop each run after the first round that ends past S seconds (default at "
                              "paper scale: 300, its full length then projected from the rounds done; else none)")
     parser.add_argument("--tag", default="", help="suffix of the output file name")
-    args = parser.parse_args(argv)
+    given = list(sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(_overrides_first(given))
 
     on_gpu = jax.default_backend() == "gpu"
     platform_tag = "gpu" if on_gpu else "cpu"
-    command = " ".join(["python", "experiments/bench.py"] + (argv if argv is not None else sys.argv[1:]))
+    command = " ".join(["python", "experiments/bench.py"] + given)
     todo = {"all": ["floor", "scaling", "round", "training"]}.get(args.only, [args.only])
 
     # every argument checked before anything runs

@@ -98,6 +98,19 @@ def test_bench_round_counts_and_split(tmp_path, capsys):
     assert out.index("compiling the rollout") < out.index("rollout first call") < out.index("compiling the round")
 
 
+def test_bench_overrides_after_a_many_valued_flag(tmp_path, capsys):
+    """``key=value`` after ``--predictors`` is an override, not a predictor: here refused as one (with
+    --only kinematics), in one line, before anything runs; the command recorded keeps the order given."""
+    bench = load("bench")
+    argv = ["--only", "kinematics", "--predictors", "linear:1", "learn.seeds=1", "--out", str(tmp_path / "x")]
+    assert bench.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: config overrides apply to the scaling") and err.count("\n") == 1
+    assert not (tmp_path / "x").exists()
+    assert bench._overrides_first(["--predictors", "linear:1", "learn.seeds=1", "--out", "/tmp/a=b"]) == \
+        ["learn.seeds=1", "--predictors", "linear:1", "--out", "/tmp/a=b"]
+
+
 def test_bench_rows_are_written_as_each_one_comes():
     """A benchmark's file is rewritten at every row appended, so that a call cut short keeps its rows."""
     seen = []

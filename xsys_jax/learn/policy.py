@@ -37,7 +37,7 @@ import numpy as np
 from xsys_jax.config import Config, LearnProgram, SystemConfig, to_dict
 from xsys_jax.errors import UserError
 from xsys_jax.fileio import open_npz, tree_arrays, tree_from_arrays, write_npz_atomic
-from xsys_jax.learn import rl
+from xsys_jax.learn import policy_kernel, rl
 from xsys_jax.system import kinematics, scheduling
 from xsys_jax.system.model import NOMINAL_POSE
 
@@ -241,9 +241,9 @@ def policy_scheduler(prog: LearnProgram, scfg: SystemConfig) -> scheduling.Sched
             bounds = jax.tree_util.tree_map(lambda a: _pick(a, params.which), bounds)
         s = state_features(prog, scfg, bounds, obs.q, obs.jac, obs.t, st)
         if params.which is None:
-            send_logits, horizon_logits = rl.policy_apply(params.policy.net, pcfg, s)
+            send_logits, horizon_logits = policy_kernel.policy_logits(params.policy.net, pcfg, s)
         else:
-            every = jax.vmap(lambda net: rl.policy_apply(net, pcfg, s))(params.policy.net)
+            every = jax.vmap(lambda net: policy_kernel.policy_logits(net, pcfg, s))(params.policy.net)
             send_logits, horizon_logits = (_pick(a, params.which) for a in every)
         send, b = rl.sample_action(key, send_logits, horizon_logits)
         send = jnp.where(greedy, send_logits > 0, send)

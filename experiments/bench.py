@@ -577,14 +577,14 @@ class _SavedRows(list):
 
 
 def bench_scaling(base, batches, repeats: int, num_slots: int, setups, attention_max_batch: int,
-                  rows: list | None = None) -> list[dict]:
+                  rows: list | None = None, baseline: bool = True) -> list[dict]:
     """Simulated slots per second against the number of parallel episodes: the baseline framework (hold,
     every slot; one jitted, vmapped :func:`~xsys_jax.system.pipeline.episode` over precomputed kinematics,
     as :func:`bench_pipeline`) and the policy scheduler as training runs it (the held preset's learner,
     its initial policy, the episodes of one run rolled out by :func:`~xsys_jax.learn.cppo.eval_round`
     with ``E`` = the batch: kinematics per segment inside, no updates). ``setups``: ``[(predictor,
-    predict_every)]`` of the policy rows. Batches in increasing order; an out-of-memory row is recorded as
-    such and ends its setup."""
+    predict_every)]`` of the policy rows; ``baseline`` False leaves the baseline framework's rows out. Batches
+    in increasing order; an out-of-memory row is recorded as such and ends its setup."""
     from xsys_jax.learn import cppo
     from xsys_jax.learn.cppo import Stream, stream_keys
     from xsys_jax.learn.policy import fit_bounds
@@ -595,7 +595,7 @@ def bench_scaling(base, batches, repeats: int, num_slots: int, setups, attention
     seg = scaling_segment(base, num_slots, setups)
     rows = [] if rows is None else rows
     label0 = "baseline framework (hold, every slot)"
-    plan = [(label0, "hold", 1)] + [(f"policy scheduler ({p}, predict_every {e})", p, e) for p, e in setups]
+    plan = [(label0, "hold", 1)] * baseline + [(f"policy scheduler ({p}, predict_every {e})", p, e) for p, e in setups]
     for label, pred, every in plan:
         policy = label != label0
         cfg = scaling_config(base, pred, every, num_slots, seg)

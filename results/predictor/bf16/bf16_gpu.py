@@ -13,7 +13,7 @@ Writes ``DIR/bf16-<platform>.json`` (default this folder):
   (GPU only);
 - ``pipeline`` rows: ``experiments/bench.py``'s scaling benchmark (the held preset's initial policy, one
   run's ``batch`` episodes of ``slots`` slots rolled out by ``cppo.eval_round``), the predictor every 10
-  slots, per variant.
+  slots, per variant, and the baseline framework's row once, beside the first.
 
 bfloat16 means :func:`bf16_accuracy.network_in`: the network's parameters and tokens in bfloat16, its
 output cast back; the normalisation, the classical forecasts and the blend stay float32.
@@ -121,10 +121,10 @@ def main(argv=None) -> int:
     pipeline = []
     if not args.skip_pipeline:
         base = load_config(bench.HELD, [])
-        for name, dtype, precision in variants:
+        for i, (name, dtype, precision) in enumerate(variants):
             with network_in(dtype), jax.default_matmul_precision(precision):
                 rows = bench.bench_scaling(base, [args.batch], args.repeats, args.slots, [("attention", 10)],
-                                           attention_max_batch=args.batch)
+                                           attention_max_batch=args.batch, baseline=i == 0)
             pipeline += [dict(r, variant=name) for r in rows]
     out = dict(command=" ".join(["python", "results/predictor/bf16/bf16_gpu.py"] + list(argv or sys.argv[1:])),
                device=bench.device_name(), jax_version=jax.__version__,

@@ -54,10 +54,26 @@ def test_policy_logits_falls_back_off_the_gpu_and_refuses_other_networks():
         policy_kernel.fused_logits(params, cfg, state[None], interpret=True)
 
 
+
+def test_the_kernel_lowers_for_a_gpu_as_one_triton_call_per_forward():
+    """Lowered for CUDA (from any machine): Pallas's Triton backend (Mosaic GPU, JAX's other GPU backend,
+    refuses a vmapped kernel), one call for all episodes and seeds, its grid one program per episode."""
+    import re
+
+    cfg = _TRIGGER
+    params = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[_perturbed(cfg, s) for s in range(2)])
+    states = jnp.zeros((2, 3, cfg.state_dim))
+    f = jax.vmap(jax.vmap(lambda n, s: policy_kernel.fused_logits(n, cfg, s), (None, 0)), (0, 0))
+    text = jax.jit(f).trace(params, states).lower(lowering_platforms=("cuda",)).as_text()
+    assert text.count("xla.gpu.triton") == 1
+    assert re.findall(r"grid_x = (\d+) : i32, grid_y = (\d+) : i32", text) == [("3", "2")]
+
+
 @pytest.mark.slow  # two rollouts to compile; the kernel is off by default (policy_kernel.ENABLED)
 def test_a_rollout_with_the_kernel_acts_as_without(monkeypatch):
     """The policy scheduler with the kernel on (through the interpreter) samples the same sends and bins
-    over a segment of a tiny learner's rollout, vmapped over its episodes, as with XLA's products."""
+    over a segment of a tiny learner's rollout, vmapped over its episodes, as with XLA's products; lowered
+    for a GPU, the rollout holds the kernel once per slot of its scan's body."""
     import functools
 
     from xsys_jax.config import load_config
@@ -75,7 +91,8 @@ def test_a_rollout_with_the_kernel_acts_as_without(monkeypatch):
     ep = P.EpisodeParams(P.system_params(cfg.system), pol.acting(st.policy), pred)
     keys = jax.random.split(jax.random.key(5), 2)
     carry = jax.vmap(lambda qe: P.init_carry(learner.pipe, ep, qe[0]))(q)
-    monkeypatch.setattr(policy_kernel, "fused_logits", functools.partial(policy_kernel.fused_logits, interpret=True))
+    fused = policy_kernel.fused_logits
+    monkeypatch.setattr(policy_kernel, "fused_logits", functools.partial(fused, interpret=True))
     segs = []
     for on in (False, True):
         monkeypatch.setattr(policy_kernel, "ENABLED", on)
@@ -83,6 +100,11 @@ def test_a_rollout_with_the_kernel_acts_as_without(monkeypatch):
         _, seg, _ = jax.jit(lambda c: cppo.collect(learner, st.policy, ep, keys, q, c, jnp.int32(0)))(carry)
         segs.append(seg)
     off, on = segs
+    # and the same rollout with the kernel compiled for a GPU lowers to one Triton call in the slot step
+    monkeypatch.setattr(policy_kernel, "fused_logits", fused)
+    text = jax.jit(lambda c: cppo.collect(learner, st.policy, ep, keys, q, c, jnp.int32(0))).trace(carry).lower(
+        lowering_platforms=("cuda",)).as_text()
+    assert text.count("xla.gpu.triton") == learner.pipe.unroll
     sent = np.asarray(off.send)
     assert sent.any() and not sent.all()
     np.testing.assert_array_equal(np.asarray(on.send), sent)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pl_triton
 
 from xsys_jax.learn import rl
 
@@ -78,7 +79,9 @@ def fused_logits(params, cfg: rl.PolicyConfig, state: jax.Array, interpret: bool
             _pad(send[1]["w"], (w_hidden, n_send)), _pad(send[1]["b"], (n_send,)),
             _pad(horizon[1]["w"], (w_hidden, n_horizon)), _pad(horizon[1]["b"], (n_horizon,))]
     out_shape = (jax.ShapeDtypeStruct((n_send,), jnp.float32), jax.ShapeDtypeStruct((n_horizon,), jnp.float32))
-    send_out, horizon_out = pl.pallas_call(_kernel, out_shape=out_shape, interpret=interpret)(*args)
+    # Triton's compiler params pick Pallas's Triton backend: Mosaic GPU, the default, refuses a vmapped kernel
+    send_out, horizon_out = pl.pallas_call(_kernel, out_shape=out_shape, interpret=interpret,
+                                           compiler_params=pl_triton.CompilerParams())(*args)
     send_logits = send_out[: cfg.num_joints]
     if cfg.trigger_index >= 0:
         u = state[cfg.trigger_index: cfg.trigger_index + cfg.num_joints]

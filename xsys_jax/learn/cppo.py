@@ -466,9 +466,8 @@ def update(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment) -> t
     opt_r = _optimiser(hyper.lr_reward_critic, prog.max_grad_norm)
     opt_c = _optimiser(hyper.lr_cost_critic, prog.max_grad_norm)
 
-    def minibatch(carry, idx):
+    def minibatch(carry, mbatch):
         st, stopped = carry
-        mbatch = jax.tree_util.tree_map(lambda x: x[idx], batch)
         (loss_pi, m), g_pi = jax.value_and_grad(policy_loss, has_aux=True)(
             st.policy.net, mbatch, learner, hyper, statistic, target, lam)
         loss_r, g_r = jax.value_and_grad(critic_loss)(st.critic_r, mbatch.states, mbatch.target_r)
@@ -485,9 +484,10 @@ def update(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment) -> t
                          opt_policy=o_pi, opt_r=o_r, opt_c=o_c)
         return (st, stopped), dict(loss_policy=loss_pi, loss_reward_critic=loss_r, loss_cost_critic=loss_c, **m)
 
-    def epoch(carry, key):
-        order = jax.random.permutation(key, n)[: n_mb * mb].reshape(n_mb, mb)
-        return jax.lax.scan(minibatch, carry, order)
+    def epoch(carry, key):  # the pass's minibatches gathered at once, so that each step reads a slice
+        order = jax.random.permutation(key, n)[: n_mb * mb]
+        mbatches = jax.tree_util.tree_map(lambda x: x[order].reshape((n_mb, mb) + x.shape[1:]), batch)
+        return jax.lax.scan(minibatch, carry, mbatches)
 
     key, key_epochs = jax.random.split(state.key)
     (state, _), ms = jax.lax.scan(epoch, (state._replace(key=key), jnp.zeros((), bool)),

@@ -395,7 +395,8 @@ def action_log_prob(
     """
     log_p_bins = jax.nn.log_softmax(horizon_logits, axis=-1)
     index = jnp.asarray(bins, jnp.int32)[..., None]
-    log_p_bin = jnp.take_along_axis(log_p_bins, index, axis=-1)[..., 0]
+    chosen = lax.broadcasted_iota(jnp.int32, log_p_bins.shape, log_p_bins.ndim - 1) == index  # a select, not a gather
+    log_p_bin = jnp.sum(jnp.where(chosen, log_p_bins, 0.0), axis=-1)
     if horizon_when_sent:
         log_p_bin = jnp.where(jnp.asarray(send, bool), log_p_bin, 0.0)
     return jnp.sum(_send_log_probs(send_logits, send) + log_p_bin, axis=-1)

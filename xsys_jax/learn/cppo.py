@@ -445,8 +445,11 @@ def update(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment) -> t
     """One update of Algorithm 1 on a segment's transitions (``E x L`` of them)."""
     prog = learner.program
     scale = 1.0 / (1.0 - prog.gamma)
-    values_r, values_c = (rl.value_apply(c, seg.states) * scale for c in (state.critic_r, state.critic_c))
-    boot_r, boot_c = (rl.value_apply(c, seg.boot) * scale for c in (state.critic_r, state.critic_c))
+    # the two critics share a shape, so they run stacked [2, ...] (reward, cost): one kernel where two were
+    stack = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.stack([x, y]), a, b)  # noqa: E731
+    critics, opt_critics = stack(state.critic_r, state.critic_c), stack(state.opt_r, state.opt_c)
+    values_r, values_c = jax.vmap(rl.value_apply, (0, None))(critics, seg.states) * scale
+    boot_r, boot_c = jax.vmap(rl.value_apply, (0, None))(critics, seg.boot) * scale
     q_c, pool, v, cvar, statistic = _constraint(learner, hyper, state, seg, values_c, boot_c)
     budget = hyper.gamma_c / (1.0 - prog.gamma)
     target = budget * (1.0 - hyper.constraint_margin)
@@ -463,26 +466,23 @@ def update(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment) -> t
     n = batch.adv_r.shape[0]
     mb = min(prog.minibatch, n)
     n_mb = n // mb if prog.minibatches == 0 else min(prog.minibatches, n // mb)
-    opt_r = _optimiser(hyper.lr_reward_critic, prog.max_grad_norm)
-    opt_c = _optimiser(hyper.lr_cost_critic, prog.max_grad_norm)
+    lr_critics = jnp.stack([jnp.asarray(hyper.lr_reward_critic, jnp.float32), jnp.asarray(hyper.lr_cost_critic, jnp.float32)])
+    critic_step = jax.vmap(lambda lr, g, o, p: _optimiser(lr, prog.max_grad_norm).update(g, o, p))
 
     def minibatch(carry, mbatch):
-        st, stopped = carry
+        (st, critics, opt_critics), stopped = carry
         (loss_pi, m), g_pi = jax.value_and_grad(policy_loss, has_aux=True)(
             st.policy.net, mbatch, learner, hyper, statistic, target, lam)
-        loss_r, g_r = jax.value_and_grad(critic_loss)(st.critic_r, mbatch.states, mbatch.target_r)
-        loss_c, g_c = jax.value_and_grad(critic_loss)(st.critic_c, mbatch.states, mbatch.target_c)
+        targets = jnp.stack([mbatch.target_r, mbatch.target_c])
+        (loss_r, loss_c), g_critics = jax.vmap(jax.value_and_grad(critic_loss), (0, None, 0))(critics, mbatch.states, targets)
         # early stopping of the policy's passes: once a minibatch's approximate KL from the behaviour
         # policy passes 1.5 target_kl, the policy and its Adam states stay as they are for the update
         stopped = stopped | ((hyper.target_kl > 0.0) & (m["approx_kl"] > 1.5 * hyper.target_kl))
         opt_pi = _policy_optimiser(hyper.lr_actor, prog.max_grad_norm, prog.two_branch, hold_horizons, stopped)
         u_pi, o_pi = opt_pi.update(g_pi, st.opt_policy, st.policy.net)
-        u_r, o_r = opt_r.update(g_r, st.opt_r, st.critic_r)
-        u_c, o_c = opt_c.update(g_c, st.opt_c, st.critic_c)
-        st = st._replace(policy=st.policy._replace(net=optim.apply_updates(st.policy.net, u_pi)),
-                         critic_r=optim.apply_updates(st.critic_r, u_r), critic_c=optim.apply_updates(st.critic_c, u_c),
-                         opt_policy=o_pi, opt_r=o_r, opt_c=o_c)
-        return (st, stopped), dict(loss_policy=loss_pi, loss_reward_critic=loss_r, loss_cost_critic=loss_c, **m)
+        u_critics, opt_critics = critic_step(lr_critics, g_critics, opt_critics, critics)
+        st = st._replace(policy=st.policy._replace(net=optim.apply_updates(st.policy.net, u_pi)), opt_policy=o_pi)
+        return ((st, optim.apply_updates(critics, u_critics), opt_critics), stopped), dict(loss_policy=loss_pi, loss_reward_critic=loss_r, loss_cost_critic=loss_c, **m)
 
     def epoch(carry, key):  # the pass's minibatches gathered at once, so that each step reads a slice
         order = jax.random.permutation(key, n)[: n_mb * mb]
@@ -490,8 +490,12 @@ def update(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment) -> t
         return jax.lax.scan(minibatch, carry, mbatches)
 
     key, key_epochs = jax.random.split(state.key)
-    (state, _), ms = jax.lax.scan(epoch, (state._replace(key=key), jnp.zeros((), bool)),
-                                  jax.random.split(key_epochs, prog.update_epochs))
+    ((state, critics, opt_critics), _), ms = jax.lax.scan(
+        epoch, ((state._replace(key=key), critics, opt_critics), jnp.zeros((), bool)),
+        jax.random.split(key_epochs, prog.update_epochs))
+    part = lambda tree, k: jax.tree_util.tree_map(lambda x: x[k], tree)  # noqa: E731
+    state = state._replace(critic_r=part(critics, 0), critic_c=part(critics, 1), opt_r=part(opt_critics, 0),
+                           opt_c=part(opt_critics, 1))
     ms = jax.tree_util.tree_map(jnp.mean, ms)
     if prog.algorithm == "lagrangian":
         lam = rl.lagrange_update(state.lam, statistic, target, hyper.lagrange_lr)

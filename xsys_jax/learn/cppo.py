@@ -466,7 +466,7 @@ def update(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment) -> t
     n = batch.adv_r.shape[0]
     mb = min(prog.minibatch, n)
     n_mb = n // mb if prog.minibatches == 0 else min(prog.minibatches, n // mb)
-    lr_critics = jnp.stack([jnp.asarray(hyper.lr_reward_critic, jnp.float32), jnp.asarray(hyper.lr_cost_critic, jnp.float32)])
+    lr_critics = jnp.stack([jnp.asarray(lr, jnp.float32) for lr in (hyper.lr_reward_critic, hyper.lr_cost_critic)])
     critic_step = jax.vmap(lambda lr, g, o, p: _optimiser(lr, prog.max_grad_norm).update(g, o, p))
 
     def minibatch(carry, mbatch):
@@ -474,7 +474,8 @@ def update(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment) -> t
         (loss_pi, m), g_pi = jax.value_and_grad(policy_loss, has_aux=True)(
             st.policy.net, mbatch, learner, hyper, statistic, target, lam)
         targets = jnp.stack([mbatch.target_r, mbatch.target_c])
-        (loss_r, loss_c), g_critics = jax.vmap(jax.value_and_grad(critic_loss), (0, None, 0))(critics, mbatch.states, targets)
+        (loss_r, loss_c), g_critics = jax.vmap(jax.value_and_grad(critic_loss), (0, None, 0))(
+            critics, mbatch.states, targets)
         # early stopping of the policy's passes: once a minibatch's approximate KL from the behaviour
         # policy passes 1.5 target_kl, the policy and its Adam states stay as they are for the update
         stopped = stopped | ((hyper.target_kl > 0.0) & (m["approx_kl"] > 1.5 * hyper.target_kl))
@@ -482,7 +483,8 @@ def update(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment) -> t
         u_pi, o_pi = opt_pi.update(g_pi, st.opt_policy, st.policy.net)
         u_critics, opt_critics = critic_step(lr_critics, g_critics, opt_critics, critics)
         st = st._replace(policy=st.policy._replace(net=optim.apply_updates(st.policy.net, u_pi)), opt_policy=o_pi)
-        return ((st, optim.apply_updates(critics, u_critics), opt_critics), stopped), dict(loss_policy=loss_pi, loss_reward_critic=loss_r, loss_cost_critic=loss_c, **m)
+        metrics = dict(loss_policy=loss_pi, loss_reward_critic=loss_r, loss_cost_critic=loss_c, **m)
+        return ((st, optim.apply_updates(critics, u_critics), opt_critics), stopped), metrics
 
     def epoch(carry, key):  # the pass's minibatches gathered at once, so that each step reads a slice
         order = jax.random.permutation(key, n)[: n_mb * mb]

@@ -256,7 +256,10 @@ def test_constraint_statistic_pools_the_last_updates_cost_returns():
         seg_k = probe.segment(learner.pcfg, st.policy, jax.random.key(10 + k), e=e, l=32)
         ref = cppo.cost_returns(seg_k.cost, lcfg.gamma, 1, drop_tail=learner.skipped)  # [E * L'] episode-major
         refs.append(np.asarray(ref).reshape(e, -1).T.reshape(-1))                     # the update's time-major order
+        before = st
         st, m = _STEP(learner, hyper, st, seg_k)
+        # each critic steps at its own rate: the cost critic's zero rate freezes it, the reward critic moves
+        assert _max_diff(st.critic_c, before.critic_c) == 0.0 and _max_diff(st.critic_r, before.critic_r) > 0.0
         if k == 0:
             for row in np.asarray(st.pool):
                 np.testing.assert_allclose(row, refs[0], rtol=1e-5, atol=1e-6)

@@ -69,7 +69,7 @@ def test_the_kernel_lowers_for_a_gpu_as_one_triton_call_per_forward():
     assert re.findall(r"grid_x = (\d+) : i32, grid_y = (\d+) : i32", text) == [("3", "2")]
 
 
-@pytest.mark.slow  # two rollouts to compile; the kernel is off by default (policy_kernel.ENABLED)
+@pytest.mark.slow  # two rollouts to compile; off a GPU the kernel is off unless forced (policy_kernel.ENABLED)
 def test_a_rollout_with_the_kernel_acts_as_without(monkeypatch):
     """The policy scheduler with the kernel on (through the interpreter) samples the same sends and bins
     over a segment of a tiny learner's rollout, vmapped over its episodes, as with XLA's products; lowered

@@ -10,10 +10,9 @@ by zeros to powers of two (Triton's block shapes), so the padding adds exact zer
 Under ``vmap`` (episodes, then seeds) Pallas turns each batch axis into an axis of the kernel's grid: one
 program per episode, each reading its seed's weights.
 
-:data:`ENABLED` is False: the rollout keeps :func:`rl.policy_apply` until the kernel's rollout is timed
-on a GPU against it (``results/bench/policy-kernel/README.md``); None would run the kernel on a GPU and
-XLA's products elsewhere (:func:`enabled`). On the CPU the kernel runs only through Pallas's
-interpreter (``interpret=True``), which the tests use to check it.
+:data:`ENABLED` is None: the kernel runs on a GPU, XLA's products elsewhere (:func:`enabled`); True or
+False forces one or the other (``results/bench/policy-kernel/README.md`` has its timings). On the CPU the
+kernel runs only through Pallas's interpreter (``interpret=True``), which the tests use to check it.
 Gradients are not defined through the kernel: the update recomputes the logits with
 :func:`rl.policy_apply`.
 """
@@ -29,7 +28,7 @@ from xsys_jax.learn import rl
 
 __all__ = ["ENABLED", "enabled", "fits", "fused_logits", "policy_logits"]
 
-ENABLED: bool | None = False  # None: by platform, the kernel on a GPU; read when the rollout is traced
+ENABLED: bool | None = None  # None: by platform, the kernel on a GPU; read when the rollout is traced
 
 
 def enabled() -> bool:

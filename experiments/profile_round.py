@@ -3,6 +3,7 @@
     python experiments/profile_round.py --out OUT                          # the held preset, 4 s episodes
     python experiments/profile_round.py --out OUT system.episode_ms=50000  # a whole paper-scale round
     python experiments/profile_round.py --summarise OUT/trace              # summarise a trace again
+    python experiments/profile_round.py --out OUT --no-trace --kernel cvar=on   # time it with a kernel forced on
 
 Builds the training program of ``--config`` (default: the held preset, ``experiments/cppo-held.toml``,
 at its paper layout of 10 seeds x 80 parallel episodes, 400 ms segments; the episodes shortened to
@@ -86,6 +87,21 @@ def summarise_trace(path: Path, top: int = 60) -> dict:
     return dict(trace=str(path), processes=sorted(set(names.values())), devices=out)
 
 
+def set_kernels(items: list[str]) -> dict[str, bool]:
+    """``NAME=on|off`` items (``policy``, ``cvar``) -> each kernel module's ``ENABLED``, set before any
+    program is traced; returns whether each kernel runs (its module's ``enabled()``)."""
+    from xsys_jax.errors import UserError
+    from xsys_jax.learn import cvar_kernel, policy_kernel
+
+    modules = {"policy": policy_kernel, "cvar": cvar_kernel}
+    for item in items:
+        name, _, value = item.partition("=")
+        if name not in modules or value not in ("on", "off"):
+            raise UserError(f"--kernel {item}: expected NAME=on or NAME=off, NAME one of {', '.join(modules)}")
+        modules[name].ENABLED = value == "on"
+    return {name: m.enabled() for name, m in modules.items()}
+
+
 def main(argv=None) -> int:
     """The command; a user error is one line on stderr and exit code 2 (:func:`xsys_jax.errors.run`)."""
     from xsys_jax import errors
@@ -109,12 +125,17 @@ def _main(argv=None) -> int:
     parser.add_argument("--no-trace", action="store_true",
                         help="time --repeats calls of each program without the profiler (writes OUT/timing.json)")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per program with --no-trace (default 3)")
+    parser.add_argument("--kernel", action="append", default=[], metavar="NAME=on|off",
+                        help="run a Pallas kernel (policy, cvar) or not, whatever its module's ENABLED says; "
+                             "repeatable (for A/B timings of the kernels)")
     args = parser.parse_args(argv)
+    kernels = set_kernels(args.kernel)
     if args.summarise:
         print(json.dumps(summarise_trace(Path(args.summarise)), indent=1))
         return 0
     if not args.out:
         parser.error("--out is required (or --summarise TRACE)")
+    print("kernels: " + ", ".join(f"{k} {'on' if v else 'off'}" for k, v in kernels.items()), flush=True)
 
     import jax
     import numpy as np
@@ -174,7 +195,7 @@ def _main(argv=None) -> int:
             print(f"timed {name}: median {rows[name]['median_s']:.3f} s of {args.repeats}", flush=True)
         (out / "timing.json").write_text(json.dumps(dict(
             config=args.config, overrides=[SHORT, *args.overrides],
-            xla_flags=os.environ.get("XLA_FLAGS", ""), device=jax.devices()[0].device_kind, seeds=s_n,
+            xla_flags=os.environ.get("XLA_FLAGS", ""), kernels=kernels, device=jax.devices()[0].device_kind, seeds=s_n,
             parallel_episodes=e_n, slots=learner.pipe.num_slots, programs=rows), indent=1) + "\n")
         return 0
     trace_dir = out / "trace"
@@ -190,7 +211,7 @@ def _main(argv=None) -> int:
     prog = learner.program
     n_mb = prog.minibatches or max(1, (e_n * learner.decisions) // prog.minibatch)
     summary.update(
-        config=args.config, overrides=[SHORT, *args.overrides], device=jax.devices()[0].device_kind,
+        config=args.config, overrides=[SHORT, *args.overrides], kernels=kernels, device=jax.devices()[0].device_kind,
         wall_s=walls, seeds=s_n, parallel_episodes=e_n, validation_episodes=v_n, slots=learner.pipe.num_slots,
         updates_per_round=updates, minibatch_steps_per_update=prog.update_epochs * n_mb,
         cvar_steps_per_update=prog.cvar_steps)

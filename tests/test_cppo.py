@@ -24,7 +24,7 @@ import pytest
 
 from xsys_jax import logs
 from xsys_jax.config import Config, ConfigError, LearnConfig, LearnProgram, SystemConfig, load_config
-from xsys_jax.learn import checkpoint, cppo, policy as pol, probe, rl, selection, train
+from xsys_jax.learn import checkpoint, cppo, policy as pol, policy_kernel, probe, rl, selection, train
 from xsys_jax.learn.cppo import Stream
 from xsys_jax.learn.selection import Runs, trajectories
 from xsys_jax.system import pipeline as P
@@ -348,7 +348,8 @@ def test_recomputed_states_are_those_the_policy_acted_on(tiny):
         carry, seg, out = step(carry, start * j)
     t = j * learner.segment + np.arange(learner.segment)
     pol_keys = jax.vmap(lambda k: jax.vmap(lambda tt: network.noise(k, tt, 5).key)(jnp.asarray(t)))(keys)
-    send_l, hor_l = rl.policy_apply(st.policy.net, learner.pcfg, seg.states)
+    # the logits as the rollout computes them (the fused kernel on a GPU, rl.policy_apply elsewhere)
+    send_l, hor_l = jax.vmap(jax.vmap(lambda s: policy_kernel.policy_logits(st.policy.net, learner.pcfg, s)))(seg.states)
     resend, rebins = jax.vmap(jax.vmap(rl.sample_action))(pol_keys, send_l, hor_l)
     assert np.asarray(seg.send).any() and not np.asarray(seg.send).all()
     np.testing.assert_array_equal(np.asarray(resend), np.asarray(seg.send))

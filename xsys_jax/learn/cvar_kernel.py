@@ -10,8 +10,8 @@ shapes) with ``-inf``, which is above no threshold.
 
 Under ``vmap`` (seeds) Pallas turns the batch axis into the kernel's grid: one program per threshold.
 
-:data:`ENABLED` is False: the update keeps XLA's loop until the kernel has been timed against it on a GPU
-(``results/bench/cvar-kernel/README.md``); None would run the kernel on a GPU and the loop elsewhere
+:data:`ENABLED` is False: the update keeps XLA's loop, since the kernel, faster alone, has not yet shown
+its gain in a round (``results/bench/cvar-kernel/README.md``); None would run it on a GPU and the loop elsewhere
 (:func:`enabled`). On the CPU it runs only through Pallas's interpreter (``interpret=True``), which the
 tests use to check it. Nothing is differentiated through the threshold.
 """

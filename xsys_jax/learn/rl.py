@@ -53,7 +53,6 @@ import jax.numpy as jnp
 from jax import lax
 
 from xsys_jax import nn
-from xsys_jax.learn import cvar_kernel
 
 __all__ = [
     "gae",
@@ -180,14 +179,9 @@ def cvar_threshold_update(
     ``samples [N]``. Returns the new threshold ``[]``. Below the ``(1 - alpha)`` quantile the step moves
     ``v`` up (by at most ``beta (1 / alpha - 1)``), above it down (by at most ``beta``), and it shrinks
     near the quantile, so ``v`` settles within about ``beta`` of the empirical value-at-risk.
-
-    Where :func:`xsys_jax.learn.cvar_kernel.enabled` and the samples fit it, the steps run as one kernel
-    (:func:`xsys_jax.learn.cvar_kernel.threshold_update`, the same steps).
     """
     samples = jnp.asarray(samples)
     v = jnp.asarray(v, samples.dtype)
-    if cvar_kernel.enabled() and cvar_kernel.fits(samples):
-        return cvar_kernel.threshold_update(v, samples, alpha, beta, steps)
     beta = jnp.asarray(beta, samples.dtype)
 
     def body(_, v_k):

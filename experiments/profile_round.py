@@ -3,7 +3,7 @@
     python experiments/profile_round.py --out OUT                          # the held preset, 4 s episodes
     python experiments/profile_round.py --out OUT system.episode_ms=50000  # a whole paper-scale round
     python experiments/profile_round.py --summarise OUT/trace              # summarise a trace again
-    python experiments/profile_round.py --out OUT --no-trace --kernel cvar=on   # time it with a kernel forced on
+    python experiments/profile_round.py --out OUT --no-trace --kernel segment=off   # time it with a kernel forced off
 
 Builds the training program of ``--config`` (default: the held preset, ``experiments/cppo-held.toml``,
 at its paper layout of 10 seeds x 80 parallel episodes, 400 ms segments; the episodes shortened to
@@ -88,12 +88,12 @@ def summarise_trace(path: Path, top: int = 60) -> dict:
 
 
 def set_kernels(items: list[str]) -> dict[str, bool]:
-    """``NAME=on|off`` items (``policy``, ``cvar``) -> each kernel module's ``ENABLED``, set before any
+    """``NAME=on|off`` items (``policy``, ``segment``) -> each kernel module's ``ENABLED``, set before any
     program is traced; returns whether each kernel runs (its module's ``enabled()``)."""
     from xsys_jax.errors import UserError
-    from xsys_jax.learn import cvar_kernel, policy_kernel
+    from xsys_jax.learn import policy_kernel, segment_kernel
 
-    modules = {"policy": policy_kernel, "cvar": cvar_kernel}
+    modules = {"policy": policy_kernel, "segment": segment_kernel}
     for item in items:
         name, _, value = item.partition("=")
         if name not in modules or value not in ("on", "off"):
@@ -126,7 +126,7 @@ def _main(argv=None) -> int:
                         help="time --repeats calls of each program without the profiler (writes OUT/timing.json)")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per program with --no-trace (default 3)")
     parser.add_argument("--kernel", action="append", default=[], metavar="NAME=on|off",
-                        help="run a Pallas kernel (policy, cvar) or not, whatever its module's ENABLED says; "
+                        help="run a Pallas kernel (policy, segment) or not, whatever its module's ENABLED says; "
                              "repeatable (for A/B timings of the kernels)")
     args = parser.parse_args(argv)
     kernels = set_kernels(args.kernel)

@@ -166,18 +166,18 @@ def test_profile_round_default_episode_fits_the_preset():
 def test_profile_round_forces_the_kernels_or_refuses_in_one_line(monkeypatch, capsys, tmp_path):
     """--kernel NAME=on|off sets the kernel modules' ENABLED before anything is traced; anything else is
     one line and exit code 2, before any work."""
-    from xsys_jax.learn import cvar_kernel, policy_kernel
+    from xsys_jax.learn import policy_kernel, segment_kernel
 
     prof = load("profile_round")
     monkeypatch.setattr(policy_kernel, "ENABLED", None)
-    monkeypatch.setattr(cvar_kernel, "ENABLED", False)
-    assert prof.set_kernels(["cvar=on", "policy=off"]) == {"policy": False, "cvar": True}
-    assert cvar_kernel.ENABLED is True and policy_kernel.ENABLED is False
-    assert prof.set_kernels([]) == {"policy": False, "cvar": True}  # nothing named: left as they are
-    for bad in ("cvar=maybe", "attention=on", "policy"):
+    monkeypatch.setattr(segment_kernel, "ENABLED", None)
+    assert prof.set_kernels(["segment=on", "policy=off"]) == {"policy": False, "segment": True}
+    assert segment_kernel.ENABLED is True and policy_kernel.ENABLED is False
+    assert prof.set_kernels([]) == {"policy": False, "segment": True}  # nothing named: left as they are
+    for bad in ("segment=maybe", "cvar=on", "policy"):
         assert prof.main(["--kernel", bad, "--out", str(tmp_path / "x")]) == 2
         assert capsys.readouterr().err.strip().splitlines() == [
-            f"error: --kernel {bad}: expected NAME=on or NAME=off, NAME one of policy, cvar"]
+            f"error: --kernel {bad}: expected NAME=on or NAME=off, NAME one of policy, segment"]
     assert not (tmp_path / "x").exists()
 
 

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 
 from xsys_jax import optim
 from xsys_jax.config import Config, ConfigError, LearnConfig, LearnProgram, SystemConfig
-from xsys_jax.learn import rl
+from xsys_jax.learn import rl, segment_kernel
 from xsys_jax.learn.policy import PolicyParams, acting, acting_stacked, initial_horizon_bin, init_policy, policy_config, \
     policy_scheduler, state_features
 from xsys_jax.system import kinematics, kpi, pipeline as P
@@ -350,7 +350,11 @@ def collect_groups(learner: Learner, eparams: P.EpisodeParams, start: jax.Array,
         return jax.vmap(lambda *a: one(*a, predict_now))(q0s, c, x, which)
 
     inputs = tree(swap, tree(cat, *[x for x, _, _ in prepared]))  # [L, sum E, ...]
-    carry, (out, scheds) = P.scan_slots(learner.pipe, body, tree(cat, *[g.carry for g in groups]), inputs, aligned)
+    carry0 = tree(cat, *[g.carry for g in groups])
+    if segment_kernel.enabled() and segment_kernel.fits(learner):  # the same slots as one kernel
+        carry, (out, scheds) = segment_kernel.scan(learner, eparams, acts, which, q0s, carry0, inputs)
+    else:
+        carry, (out, scheds) = P.scan_slots(learner.pipe, body, carry0, inputs, aligned)
     y = (P.observe(learner.pipe, eparams, inputs, out), scheds)
     edges = [sum(sizes[:k]) for k in range(len(sizes) + 1)]
     carries = [tree(lambda a, i=i: a[edges[i]:edges[i + 1]], carry) for i in range(len(groups))]

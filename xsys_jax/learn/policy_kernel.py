@@ -26,7 +26,7 @@ from jax.experimental.pallas import triton as pl_triton
 
 from xsys_jax.learn import rl
 
-__all__ = ["ENABLED", "enabled", "fits", "fused_logits", "policy_logits"]
+__all__ = ["ENABLED", "enabled", "fits", "padded_weights", "fused_logits", "policy_logits"]
 
 ENABLED: bool | None = None  # None: by platform, the kernel on a GPU; read when the rollout is traced
 
@@ -59,6 +59,20 @@ def _kernel(x_ref, w1, b1, w2, b2, ws1, bs1, wh1, bh1, ws2, bs2, wh2, bh2, send_
     horizon_ref[...] = dense(jnp.tanh(dense(f, wh1, bh1)), wh2, bh2)
 
 
+def padded_weights(params, cfg: rl.PolicyConfig, lead: int = 0) -> list[jax.Array]:
+    """The network's twelve leaves in the kernel's order (trunk, then each branch's layers, weights
+    before biases), each padded with zeros to powers of two; ``lead`` leading (stacking) axes kept."""
+    trunk, send, horizon = params["trunk"], params["send"], params["horizon"]
+    d, w_trunk, w_branch = _pow2(cfg.state_dim), _pow2(cfg.hidden[0]), _pow2(cfg.hidden[1])
+    w_hidden = _pow2(cfg.branch_hidden)
+    n_send, n_horizon = _pow2(cfg.num_joints), _pow2(cfg.num_joints * cfg.num_bins)
+    shapes = [(d, w_trunk), (w_trunk,), (w_trunk, w_branch), (w_branch,), (w_branch, w_hidden), (w_hidden,),
+              (w_branch, w_hidden), (w_hidden,), (w_hidden, n_send), (n_send,), (w_hidden, n_horizon), (n_horizon,)]
+    leaves = [trunk[0]["w"], trunk[0]["b"], trunk[1]["w"], trunk[1]["b"], send[0]["w"], send[0]["b"],
+              horizon[0]["w"], horizon[0]["b"], send[1]["w"], send[1]["b"], horizon[1]["w"], horizon[1]["b"]]
+    return [_pad(a, a.shape[:lead] + s) for a, s in zip(leaves, shapes)]
+
+
 def fused_logits(params, cfg: rl.PolicyConfig, state: jax.Array, interpret: bool = False):
     """One episode's ``state [state_dim]`` -> ``(send_logits [I], horizon_logits [I, NB])`` by the kernel;
     the same values as :func:`rl.policy_apply` (to float32 rounding). ``vmap`` it for a batch."""
@@ -66,17 +80,8 @@ def fused_logits(params, cfg: rl.PolicyConfig, state: jax.Array, interpret: bool
         raise ValueError(f"policy_kernel: needs the two-branch policy with two trunk layers, not {cfg}")
     if state.shape != (cfg.state_dim,):
         raise ValueError(f"policy_kernel: one state [{cfg.state_dim}] per call (vmap for more), got {state.shape}")
-    trunk, send, horizon = params["trunk"], params["send"], params["horizon"]
-    d, w_trunk, w_branch = _pow2(cfg.state_dim), _pow2(cfg.hidden[0]), _pow2(cfg.hidden[1])
-    w_hidden = _pow2(cfg.branch_hidden)
-    n_send, n_horizon = _pow2(cfg.num_joints), _pow2(cfg.num_joints * cfg.num_bins)
-    args = [_pad(state.astype(jnp.float32), (d,)),
-            _pad(trunk[0]["w"], (d, w_trunk)), _pad(trunk[0]["b"], (w_trunk,)),
-            _pad(trunk[1]["w"], (w_trunk, w_branch)), _pad(trunk[1]["b"], (w_branch,)),
-            _pad(send[0]["w"], (w_branch, w_hidden)), _pad(send[0]["b"], (w_hidden,)),
-            _pad(horizon[0]["w"], (w_branch, w_hidden)), _pad(horizon[0]["b"], (w_hidden,)),
-            _pad(send[1]["w"], (w_hidden, n_send)), _pad(send[1]["b"], (n_send,)),
-            _pad(horizon[1]["w"], (w_hidden, n_horizon)), _pad(horizon[1]["b"], (n_horizon,))]
+    d, n_send, n_horizon = _pow2(cfg.state_dim), _pow2(cfg.num_joints), _pow2(cfg.num_joints * cfg.num_bins)
+    args = [_pad(state.astype(jnp.float32), (d,))] + padded_weights(params, cfg)
     out_shape = (jax.ShapeDtypeStruct((n_send,), jnp.float32), jax.ShapeDtypeStruct((n_horizon,), jnp.float32))
     # Triton's compiler params pick Pallas's Triton backend: Mosaic GPU, the default, refuses a vmapped kernel
     send_out, horizon_out = pl.pallas_call(_kernel, out_shape=out_shape, interpret=interpret,

@@ -1,0 +1,123 @@
+"""The segment kernel (xsys_jax.learn.segment_kernel) against the slot scan it replaces, through Pallas's
+interpreter on the CPU."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from xsys_jax.config import load_config
+from xsys_jax.learn import cppo, policy as pol, rl, segment_kernel
+from xsys_jax.learn.selection import trajectories
+from xsys_jax.system import pipeline as P, twin
+
+# a tiny learner with the held preset's network shape: 5 joints, the trigger head, the send state; a short
+# ring (12 entries for delays of 10 +- 1.5 slots) so that delays clip, and lost packets
+KERNEL = ["system.episode_ms=2048", "learn.segment_ms=64", "learn.parallel_episodes=2", "learn.episodes=4", "learn.predictor=linear",
+          "learn.horizon_bins=10", "learn.hidden=16", "system.queue_capacity=12", "system.delay_std_ms=1.5",
+          "system.loss_prob=0.1", "learn.init_threshold=0.0002"]
+
+
+def test_draws_are_those_of_sample_action():
+    """sample_action's send is its uniform below sigmoid(logit), its bin the arg-max of logits plus the
+    Gumbel noise of its key: the draws the kernel is handed."""
+    keys = jax.random.split(jax.random.key(0), 64)
+    send_l = 2.0 * jax.random.normal(jax.random.key(1), (64, 5))
+    hor_l = jax.random.normal(jax.random.key(2), (64, 5, 10))
+    send, bins = jax.vmap(rl.sample_action)(keys, send_l, hor_l)
+    u, g = segment_kernel._draws(keys, 5, 10)
+    np.testing.assert_array_equal(np.asarray(send), np.asarray(u < jax.nn.sigmoid(send_l)))
+    np.testing.assert_array_equal(np.asarray(bins), np.asarray(jnp.argmax(hor_l + g, axis=-1)))
+    assert 0 < np.asarray(send).mean() < 1 and len(np.unique(np.asarray(bins))) == 10
+
+
+@pytest.mark.parametrize("latency", [0, 2])
+def test_display_is_the_capture_scan(latency):
+    """The display as a selection over the segment equals twin.capture at each refresh slot."""
+    length = 40
+    refresh = jax.random.bernoulli(jax.random.key(3), 0.2, (length,)).at[0].set(False)
+    shown_now = jax.random.normal(jax.random.key(4), (length, 7))
+    disp = twin.Display(jax.random.normal(jax.random.key(5), (latency + 1, 7)), jnp.zeros(7))
+    disp = disp._replace(shown=disp.frames[0])
+
+    def body(d, x):
+        d = jax.tree_util.tree_map(lambda a, b: jnp.where(x[1], a, b), twin.capture(d, x[0]), d)
+        return d, d.shown
+
+    want_disp, want = jax.lax.scan(body, disp, (shown_now, refresh))
+    got_disp, got = segment_kernel._display(disp, shown_now, refresh)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    np.testing.assert_array_equal(np.asarray(got_disp.frames), np.asarray(want_disp.frames))
+    np.testing.assert_array_equal(np.asarray(got_disp.shown), np.asarray(want_disp.shown))
+    assert int(refresh.sum()) > latency + 1  # frames older than the segment's are pushed out
+
+
+def _setup():
+    cfg = load_config(None, KERNEL)
+    learner, pred = cppo.make_learner(cfg)
+    assert segment_kernel.fits(learner)
+    n_ep = 2
+    q = trajectories(cfg, jax.random.key(3), n_ep)
+    bounds = pol.fit_bounds(learner.program, cfg.system, learner.backend, q)
+    st = cppo.init_state(learner, jax.random.key(4), bounds)
+    other = st.policy._replace(net=jax.tree_util.tree_map(
+        lambda a: a + 0.3 * jax.random.normal(jax.random.key(6), a.shape), st.policy.net))
+    ep = P.EpisodeParams(P.system_params(cfg.system), pol.acting(st.policy), pred)
+    return cfg, learner, ep, q, st.policy, other
+
+
+def _collect(learner, ep, q, policies, greedy, kernel: bool, monkeypatch, segments=2):
+    """``segments`` segments of the groups (one per policy) through collect_groups, kernel on or off."""
+    monkeypatch.setattr(segment_kernel, "ENABLED", kernel)
+    keys = list(jax.random.split(jax.random.key(5), len(policies) * q.shape[0]).reshape(len(policies), q.shape[0]))
+    carry = jax.vmap(lambda qe: P.init_carry(learner.pipe, ep, qe[0]))(q)
+
+    def one(carries, start, keys):
+        groups = tuple(cppo.Group(p, jnp.asarray(g), k, q, c) for p, g, k, c in zip(policies, greedy, keys, carries))
+        return cppo.collect_groups(learner, ep, start, groups)
+
+    step = jax.jit(one)
+    carries, results = [carry] * len(policies), []
+    for j in range(segments):
+        res = step(carries, jnp.asarray(j * learner.segment, jnp.int32), keys)
+        carries = [r[0] for r in res]
+        results.append(res)
+    return results
+
+
+def _assert_same(got, want, where=""):
+    """Every leaf equal; the pose error and what is made of it (computed by XLA after the slots, from
+    equal configurations) to float32 rounding, as two programs' fusions on a GPU may round it."""
+    flat_g = jax.tree_util.tree_flatten_with_path(got)[0]
+    flat_w = jax.tree_util.tree_flatten_with_path(want)[0]
+    assert [p for p, _ in flat_g] == [p for p, _ in flat_w]
+    for (path, a), (_, b) in zip(flat_g, flat_w):
+        name = jax.tree_util.keystr(path)
+        if name.endswith((".cost", ".e", ".disp_pos", ".disp_quat")) and jax.default_backend() == "gpu":
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-7, err_msg=where + name)
+        else:
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=where + name)
+
+
+def test_kernel_segments_equal_the_slot_scan(monkeypatch):
+    """Two segments of two groups (a sampled policy and a greedy other one), through the kernel and
+    through the slot scan: every output, every transition and the carry after each segment are equal."""
+    cfg, learner, ep, q, policy, other = _setup()
+    args = (learner, ep, q, (policy, other), (False, True))
+    want = _collect(*args, kernel=False, monkeypatch=monkeypatch)
+    got = _collect(*args, kernel=True, monkeypatch=monkeypatch)
+    for j, (g, w) in enumerate(zip(got, want)):
+        _assert_same(g, w, f"segment {j}: ")
+    sends = np.concatenate([np.asarray(w[k][1].send) for w in want for k in range(2)])
+    assert 0 < sends.mean() < 1  # some joints send, some wait
+    carry = want[-1][0][0]
+    assert int(np.sum(carry.clipped)) > 0  # delays were clipped at the ring's length
+    assert int(np.sum(carry.received.count)) < int(np.sum(carry.packets))  # packets were lost
+
+
+def test_round_half_even_is_jnp_round():
+    x = jnp.concatenate([jnp.arange(-8, 8) * 0.5, jax.random.uniform(jax.random.key(8), (1000,), minval=0, maxval=600),
+                         (jnp.arange(50) + 1.0) * (500.0 / 50.0), (jnp.arange(50) + 1.0) * (500.0 / 30.0)])
+    np.testing.assert_array_equal(np.asarray(segment_kernel._round_half_even(x)), np.asarray(jnp.round(x)))

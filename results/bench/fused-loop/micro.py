@@ -1,0 +1,118 @@
+"""Dependent policy forward passes in one kernel's loop, against one kernel launch per step.
+
+    python results/bench/fused-loop/micro.py [SEEDS EPISODES STEPS]     # default 10 80 400
+
+The question it answers: how long a slot step would take if a segment's slots ran inside one kernel
+instead of as a chain of kernels in a device loop. Each step is one forward pass of the held preset's
+policy per episode (the slot step's largest part), the next state a function of the logits, and the
+step's send logits stored, as a rollout stores its outputs. Three ways, side by side in one process:
+
+- ``xla``: ``lax.scan`` of :func:`xsys_jax.learn.rl.policy_apply` (unrolled 4, as the slot scan);
+- ``kernel``: the same scan of :func:`xsys_jax.learn.policy_kernel.fused_logits` (one launch a step);
+- ``loop``: one Pallas (Triton) kernel per episode that runs all ``STEPS`` steps in a ``fori_loop``.
+
+Prints microseconds per step for each, twice, in alternation, and the largest difference of the final
+states; writes ``$OUT/fused-loop-micro.json`` where ``OUT`` is set. Off a GPU the kernels run in
+Pallas's interpreter, so only the differences mean anything there.
+"""
+
+import datetime
+import json
+import os
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pl_triton
+
+from xsys_jax.learn import rl
+from xsys_jax.learn.policy_kernel import _pad, _pow2, fused_logits, padded_weights
+
+INTERPRET = jax.default_backend() != "gpu"
+
+
+def _next(x, s, h):
+    """The next state from the logits (shared by all three ways)."""
+    first = jnp.sum(jnp.where(jnp.arange(s.shape[0]) == 0, s, 0.0))  # s[0], without a slice (Triton lowers none)
+    return jnp.clip(x + 1e-3 * jnp.tanh(jnp.sum(h)) + 1e-3 * first, 0.0, 1.0)
+
+
+def loop_kernel(cfg: rl.PolicyConfig, steps: int):
+    d, n_send = _pow2(cfg.state_dim), _pow2(cfg.num_joints)
+
+    def kernel(x_ref, w1, b1, w2, b2, ws1, bs1, wh1, bh1, ws2, bs2, wh2, bh2, x_out, send_out):
+        def dense(x, w, b):
+            return jnp.sum(x[:, None] * w[...], axis=0) + b[...]
+
+        def body(i, x):
+            f = jnp.tanh(dense(x, w1, b1))
+            f = jnp.tanh(dense(f, w2, b2))
+            s = dense(jnp.tanh(dense(f, ws1, bs1)), ws2, bs2)
+            h = dense(jnp.tanh(dense(f, wh1, bh1)), wh2, bh2)
+            send_out[pl.ds(i, 1), :] = s[None, :]
+            return jnp.where(jnp.arange(d) < cfg.state_dim, _next(x, s, h), 0.0)
+
+        x_out[...] = jax.lax.fori_loop(0, steps, body, x_ref[...])
+
+    def run(params, state):
+        args = [_pad(state.astype(jnp.float32), (d,))] + padded_weights(params, cfg)
+        out_shape = (jax.ShapeDtypeStruct((d,), jnp.float32), jax.ShapeDtypeStruct((steps, n_send), jnp.float32))
+        x, sends = pl.pallas_call(kernel, out_shape=out_shape, interpret=INTERPRET,
+                                  compiler_params=pl_triton.CompilerParams())(*args)
+        return x[: cfg.state_dim], sends[:, : cfg.num_joints]
+
+    return run
+
+
+def main(argv) -> int:
+    seeds, episodes, steps = (int(a) for a in (argv[:3] if len(argv) >= 3 else (10, 80, 400)))
+    cfg = rl.PolicyConfig(state_dim=50, num_joints=5, num_bins=50, trigger_index=-1)  # the held preset's widths
+    nets = jax.vmap(lambda k: rl.policy_init(k, cfg))(jax.random.split(jax.random.key(0), seeds))
+    nets = jax.tree.map(lambda a: a + 0.05 * jax.random.normal(jax.random.key(1), a.shape), nets)
+    x0 = jax.random.uniform(jax.random.key(2), (seeds, episodes, cfg.state_dim))
+    per_episode = lambda f: jax.vmap(jax.vmap(f, (None, 0)), (0, 0))  # noqa: E731
+
+    def scanned(forward):
+        def one(net, x):
+            def body(x, _):
+                s, h = forward(net, x)
+                return _next(x, s, h), s
+            return jax.lax.scan(body, x, None, length=steps, unroll=4)
+        return jax.jit(per_episode(one))
+
+    ways = {"xla": scanned(lambda n, x: rl.policy_apply(n, cfg, x)),
+            "kernel": scanned(lambda n, x: fused_logits(n, cfg, x, interpret=INTERPRET)),
+            "loop": jax.jit(per_episode(loop_kernel(cfg, steps)))}
+    finals = {k: f(nets, x0) for k, f in ways.items()}
+    diff = {k: float(jnp.max(jnp.abs(finals[k][0] - finals["xla"][0]))) for k in ("kernel", "loop")}
+    diff_send = {k: float(jnp.max(jnp.abs(finals[k][1] - finals["xla"][1]))) for k in ("kernel", "loop")}
+    print(f"max |difference| from xla: final states {diff}, send logits {diff_send}", flush=True)
+
+    rows = []
+    for name in ("xla", "kernel", "loop", "xla", "kernel", "loop"):
+        f = ways[name]
+        times = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(nets, x0))
+            times.append(time.perf_counter() - t0)
+        us = statistics.median(times) / steps * 1e6
+        rows.append(dict(way=name, us_per_step=us, times_s=times))
+        print(f"{name:7s} {seeds} x {episodes} x {steps}: {us:8.2f} us a step", flush=True)
+    if os.environ.get("OUT"):
+        d = jax.devices()[0]
+        out = dict(command="python results/bench/fused-loop/micro.py " + " ".join(argv),
+                   device=f"{d.platform} ({getattr(d, 'device_kind', d.platform)})", jax_version=jax.__version__,
+                   date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                   seeds=seeds, episodes=episodes, steps=steps,
+                   max_abs_difference=dict(final_state=diff, send_logits=diff_send), rows=rows)
+        with open(os.path.join(os.environ["OUT"], "fused-loop-micro.json"), "w") as f:
+            json.dump(out, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))

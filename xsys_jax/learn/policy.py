@@ -192,7 +192,7 @@ def state_features(prog: LearnProgram, scfg: SystemConfig, bounds: rl.MinMax, q:
         d = q[..., :n_j] - sent_extrapolation(st, t)
         dev = jnp.abs(d)
         parts.append(jnp.log10((dev + _DEVIATION_FLOOR) / prog.deviation_scale_rad))
-        share = pose_weights(prog, scfg, jac) * dev
+        share = jnp.broadcast_to(pose_weights(prog, scfg, jac), dev.shape) * dev  # [I] at the nominal pose
         pose = scheduling.pose_error_estimate(_jacobian(prog, jac), d, scfg.omega_pos, scfg.omega_rot)
         u = jnp.minimum(pose[..., None], share / scheduling.POSE_TRIGGER_SHARE)
         parts.append(jnp.log10((u + _SHARE_FLOOR) / prog.init_threshold))

@@ -54,8 +54,16 @@ def test_display_is_the_capture_scan(latency):
     assert int(refresh.sum()) > latency + 1  # frames older than the segment's are pushed out
 
 
-def _setup():
-    cfg = load_config(None, KERNEL)
+# the other branches of the step: decisions every 2 slots, predictions every 4, control every slot, the
+# hold predictor, no Jacobian in the state, the logit head, a display one frame late
+VARIANT = ["system.episode_ms=2048", "learn.segment_ms=64", "learn.parallel_episodes=2", "learn.episodes=4",
+           "learn.predictor=hold", "learn.horizon_bins=10", "learn.hidden=16", "system.decide_every=2",
+           "system.predict_every=4", "system.n_c_ms=1", "system.render_latency_frames=1", "learn.use_jacobian=false",
+           "learn.send_head=logit", "learn.init_send_prob=0.1", "system.loss_prob=0.1"]
+
+
+def _setup(overrides=KERNEL):
+    cfg = load_config(None, overrides)
     learner, pred = cppo.make_learner(cfg)
     assert segment_kernel.fits(learner)
     n_ep = 2
@@ -87,15 +95,18 @@ def _collect(learner, ep, q, policies, greedy, kernel: bool, monkeypatch, segmen
     return results
 
 
-def _assert_same(got, want, where=""):
+def _assert_same(got, want, where="", float_rtol=None):
     """Every leaf equal; the pose error and what is made of it (computed by XLA after the slots, from
-    equal configurations) to float32 rounding, as two programs' fusions on a GPU may round it."""
+    equal configurations) to float32 rounding, as two programs' fusions on a GPU may round it. With
+    ``float_rtol``, every float leaf to that relative tolerance (integers and booleans still equal)."""
     flat_g = jax.tree_util.tree_flatten_with_path(got)[0]
     flat_w = jax.tree_util.tree_flatten_with_path(want)[0]
     assert [p for p, _ in flat_g] == [p for p, _ in flat_w]
     for (path, a), (_, b) in zip(flat_g, flat_w):
         name = jax.tree_util.keystr(path)
-        if name.endswith((".cost", ".e", ".disp_pos", ".disp_quat")) and jax.default_backend() == "gpu":
+        if float_rtol is not None and np.issubdtype(np.asarray(a).dtype, np.floating):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=float_rtol, atol=1e-7, err_msg=where + name)
+        elif name.endswith((".cost", ".e", ".disp_pos", ".disp_quat")) and jax.default_backend() == "gpu":
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-7, err_msg=where + name)
         else:
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=where + name)
@@ -121,3 +132,19 @@ def test_round_half_even_is_jnp_round():
     x = jnp.concatenate([jnp.arange(-8, 8) * 0.5, jax.random.uniform(jax.random.key(8), (1000,), minval=0, maxval=600),
                          (jnp.arange(50) + 1.0) * (500.0 / 50.0), (jnp.arange(50) + 1.0) * (500.0 / 30.0)])
     np.testing.assert_array_equal(np.asarray(segment_kernel._round_half_even(x)), np.asarray(jnp.round(x)))
+
+
+@pytest.mark.slow  # a second learner to compile twice (about 40 s on the CPU)
+def test_kernel_segments_equal_the_slot_scan_on_the_other_branches(monkeypatch):
+    """As above for one group, with every periodic step of the slot on another schedule than the held
+    preset's, the hold predictor, the logit head and no Jacobian in the state. Every send, bin, count and
+    stamp is equal; floats to 1e-6, as XLA on the CPU rounds the hold predictor's control input
+    ``kp (x - theta) + kd (0 - omega)`` by one unit in the last place in one of the two programs."""
+    cfg, learner, ep, q, policy, _ = _setup(VARIANT)
+    args = (learner, ep, q, (policy,), (False,))
+    want = _collect(*args, kernel=False, monkeypatch=monkeypatch)
+    got = _collect(*args, kernel=True, monkeypatch=monkeypatch)
+    for j, (g, w) in enumerate(zip(got, want)):
+        _assert_same(g, w, f"segment {j}: ", float_rtol=1e-6)
+    sends = np.asarray(want[-1][0][2].send)  # [E, L] per slot
+    assert 0 < sends.mean() < 1 and not sends[:, 1::2].any()  # decisions at even slots only

@@ -67,6 +67,46 @@ def loop_kernel(cfg: rl.PolicyConfig, steps: int):
     return run
 
 
+def block_kernel(cfg: rl.PolicyConfig, steps: int, block: int, precision):
+    """As :func:`loop_kernel`, one program per ``block`` episodes of a seed: each layer one matrix product
+    of the block's states (Triton's ``dot`` at ``precision``)."""
+    d = _pow2(cfg.state_dim)
+    n_out = max(_pow2(cfg.num_joints), 16)  # Triton's products need 16 columns or more
+
+    def kernel(x_ref, w1, b1, w2, b2, ws1, bs1, wh1, bh1, ws2, bs2, wh2, bh2, x_out, send_out):
+        def dense(x, w, b):
+            return jnp.dot(x, w[...], precision=precision) + b[...][None, :]
+
+        def body(i, x):
+            f = jnp.tanh(dense(x, w1, b1))
+            f = jnp.tanh(dense(f, w2, b2))
+            s = dense(jnp.tanh(dense(f, ws1, bs1)), ws2, bs2)
+            h = dense(jnp.tanh(dense(f, wh1, bh1)), wh2, bh2)
+            send_out[pl.ds(i, 1), :, :] = s[None]
+            first = jnp.sum(jnp.where(jnp.arange(s.shape[1])[None, :] == 0, s, 0.0), axis=1)
+            nxt = jnp.clip(x + 1e-3 * jnp.tanh(jnp.sum(h, axis=1))[:, None] + 1e-3 * first[:, None], 0.0, 1.0)
+            return jnp.where(jnp.arange(d)[None, :] < cfg.state_dim, nxt, 0.0)
+
+        x_out[...] = jax.lax.fori_loop(0, steps, body, x_ref[...])
+
+    def run(params, states):
+        n_ep = states.shape[0]
+        weights = padded_weights(params, cfg)
+        weights[8] = _pad(weights[8], (weights[8].shape[0], n_out))
+        weights[9] = _pad(weights[9], (n_out,))
+        args = [_pad(states.astype(jnp.float32), (n_ep, d))] + weights
+        full = [pl.BlockSpec(w.shape, lambda e, n=w.ndim: (0,) * n) for w in weights]
+        out_shape = (jax.ShapeDtypeStruct((n_ep, d), jnp.float32), jax.ShapeDtypeStruct((steps, n_ep, n_out), jnp.float32))
+        x, sends = pl.pallas_call(
+            kernel, out_shape=out_shape, grid=(n_ep // block,), interpret=INTERPRET,
+            in_specs=[pl.BlockSpec((block, d), lambda e: (e, 0))] + full,
+            out_specs=[pl.BlockSpec((block, d), lambda e: (e, 0)), pl.BlockSpec((steps, block, n_out), lambda e: (0, e, 0))],
+            compiler_params=pl_triton.CompilerParams(num_warps=4))(*args)
+        return x[:, : cfg.state_dim], jnp.swapaxes(sends[:, :, : cfg.num_joints], 0, 1)
+
+    return run
+
+
 def main(argv) -> int:
     seeds, episodes, steps = (int(a) for a in (argv[:3] if len(argv) >= 3 else (10, 80, 400)))
     cfg = rl.PolicyConfig(state_dim=50, num_joints=5, num_bins=50, trigger_index=-1)  # the held preset's widths
@@ -86,13 +126,17 @@ def main(argv) -> int:
     ways = {"xla": scanned(lambda n, x: rl.policy_apply(n, cfg, x)),
             "kernel": scanned(lambda n, x: fused_logits(n, cfg, x, interpret=INTERPRET)),
             "loop": jax.jit(per_episode(loop_kernel(cfg, steps)))}
+    if episodes % 16 == 0:  # one program per 16 episodes, the products in float32 and in three TF32 passes
+        x3 = jax.lax.Precision.HIGHEST if INTERPRET else jax.lax.DotAlgorithmPreset.TF32_TF32_F32_X3  # the CPU has no TF32
+        for name, prec in (("block", jax.lax.Precision.HIGHEST), ("block-tf32x3", x3)):
+            ways[name] = jax.jit(jax.vmap(block_kernel(cfg, steps, 16, prec)))
     finals = {k: f(nets, x0) for k, f in ways.items()}
-    diff = {k: float(jnp.max(jnp.abs(finals[k][0] - finals["xla"][0]))) for k in ("kernel", "loop")}
-    diff_send = {k: float(jnp.max(jnp.abs(finals[k][1] - finals["xla"][1]))) for k in ("kernel", "loop")}
+    diff = {k: float(jnp.max(jnp.abs(finals[k][0] - finals["xla"][0]))) for k in ways if k != "xla"}
+    diff_send = {k: float(jnp.max(jnp.abs(finals[k][1] - finals["xla"][1]))) for k in ways if k != "xla"}
     print(f"max |difference| from xla: final states {diff}, send logits {diff_send}", flush=True)
 
     rows = []
-    for name in ("xla", "kernel", "loop", "xla", "kernel", "loop"):
+    for name in [*ways, *ways]:
         f = ways[name]
         times = []
         for _ in range(5):

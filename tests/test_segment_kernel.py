@@ -112,6 +112,55 @@ def _assert_same(got, want, where="", float_rtol=None):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=where + name)
 
 
+def _slots(learner, ep, q, policies, greedy, segments=2):
+    """The inputs, carries and policies of ``segments`` segments of the groups (one per policy) as
+    collect_groups batches them: ``(acts, which, q0s, carry, [inputs per segment])``."""
+    n_ep = q.shape[0]
+    keys = jax.random.split(jax.random.key(5), len(policies) * n_ep)
+    qs = jnp.concatenate([q] * len(policies))
+    prepare = jax.jit(jax.vmap(lambda qe, ke, start: cppo._segment_inputs(learner, qe, ke, start)[0], (0, 0, None)))
+    inputs = [jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), prepare(qs, keys, jnp.int32(j * learner.segment)))
+              for j in range(segments)]
+    if len(policies) == 1:
+        acts, which = pol.acting(policies[0], greedy[0]), None
+    else:
+        acts = pol.acting_stacked(policies, greedy)
+        which = jnp.repeat(jnp.arange(len(policies), dtype=jnp.int32), n_ep)
+    carry = jax.vmap(lambda qe: P.init_carry(learner.pipe, ep, qe[0]))(qs)
+    return acts, which, qs[:, 0], carry, inputs
+
+
+def _scan_groups(learner, ep, slots, kernel: bool, monkeypatch):
+    """cppo.scan_groups over the segments of ``slots``, the kernel on or off: [(carry, (out, scheds))]."""
+    monkeypatch.setattr(segment_kernel, "ENABLED", kernel)
+    acts, which, q0s, carry, inputs = slots
+    run = jax.jit(lambda c, x: cppo.scan_groups(learner, ep, acts, which, q0s, c, x, True))
+    results = []
+    for x in inputs:
+        res = run(carry, x)
+        carry = res[0]
+        results.append(res)
+    return results
+
+
+def test_kernel_equals_the_slot_scan(monkeypatch):
+    """Two segments of two groups (a sampled policy and a greedy other one, stacked as a validation's
+    are) through cppo.scan_groups, the kernel against the slot scan: every slot's outputs, the scheduler
+    states the decisions read and the carry after each segment are equal."""
+    cfg, learner, ep, q, policy, other = _setup()
+    slots = _slots(learner, ep, q, (policy, other), (False, True))
+    want = _scan_groups(learner, ep, slots, False, monkeypatch)
+    got = _scan_groups(learner, ep, slots, True, monkeypatch)
+    for j, (g, w) in enumerate(zip(got, want)):
+        _assert_same(g, w, f"segment {j}: ")
+    sends = np.asarray(want[-1][1][0].send)
+    assert 0 < sends.mean() < 1  # some joints send, some wait
+    carry = want[-1][0]
+    assert int(np.sum(carry.clipped)) > 0  # delays were clipped at the ring's length
+    assert int(np.sum(carry.received.count)) < int(np.sum(carry.packets))  # packets were lost
+
+
+@pytest.mark.slow  # collect_groups around the slots: the kinematics and the transitions, two programs more
 def test_kernel_segments_equal_the_slot_scan(monkeypatch):
     """Two segments of two groups (a sampled policy and a greedy other one), through the kernel and
     through the slot scan: every output, every transition and the carry after each segment are equal."""

@@ -316,6 +316,28 @@ def collect(learner: Learner, policy: PolicyParams, eparams: P.EpisodeParams, ke
     return res
 
 
+def scan_groups(learner: Learner, eparams: P.EpisodeParams, acts, which, q0s: jax.Array, carry: P.Carry,
+                inputs: P.SlotInput, aligned: bool) -> tuple[P.Carry, tuple[P.SlotOutput, Any]]:
+    """The slots of one segment for episodes that each run one of the policies of ``acts`` (stacked,
+    episode ``e`` running policy ``which[e]``; ``which`` None: one policy): ``carry`` ``[E]``, ``inputs``
+    ``[L, E, ...]``, ``q0s [E, 7]``. Returns the carry after them and, ``[L, E, ...]``, each slot's
+    outputs (pose fields None) and the scheduler's state its decision read. The segment kernel
+    (:mod:`xsys_jax.learn.segment_kernel`) where it runs and fits the learner, else the slot scan."""
+    if segment_kernel.enabled() and segment_kernel.fits(learner):
+        return segment_kernel.scan(learner, eparams, acts, which, q0s, carry, inputs)
+    ep = eparams._replace(scheduler=acts)
+
+    def one(q0, ce, xe, w, predict_now):
+        ep_w = ep if w is None else ep._replace(scheduler=acts._replace(which=w))
+        c_next, out = P.step(learner.pipe, ep_w, q0, ce, xe, predict_now)
+        return c_next, (out, ce.sched)
+
+    def body(c, x, predict_now):  # a slot of every episode, and the scheduler's state each decision read
+        return jax.vmap(lambda *a: one(*a, predict_now))(q0s, c, x, which)
+
+    return P.scan_slots(learner.pipe, body, carry, inputs, aligned)
+
+
 def collect_groups(learner: Learner, eparams: P.EpisodeParams, start: jax.Array,
                    groups: tuple[Group, ...]) -> tuple[tuple[P.Carry, Segment, P.SlotOutput], ...]:
     """:func:`collect` for several :class:`Group` at once, in one scan over the segment's slots, so that
@@ -338,23 +360,10 @@ def collect_groups(learner: Learner, eparams: P.EpisodeParams, start: jax.Array,
     else:
         acts = acting_stacked([g.policy for g in groups], [g.greedy for g in groups])
         which = jnp.concatenate([jnp.full((n,), k, jnp.int32) for k, n in enumerate(sizes)])
-    ep = eparams._replace(scheduler=acts)
     q0s = cat(*[g.q[:, 0] for g in groups])
-
-    def one(q0, ce, xe, w, predict_now):
-        ep_w = ep if w is None else ep._replace(scheduler=acts._replace(which=w))
-        c_next, out = P.step(learner.pipe, ep_w, q0, ce, xe, predict_now)
-        return c_next, (out, ce.sched)
-
-    def body(c, x, predict_now):  # a slot of every episode, and the scheduler's state each decision read
-        return jax.vmap(lambda *a: one(*a, predict_now))(q0s, c, x, which)
-
     inputs = tree(swap, tree(cat, *[x for x, _, _ in prepared]))  # [L, sum E, ...]
-    carry0 = tree(cat, *[g.carry for g in groups])
-    if segment_kernel.enabled() and segment_kernel.fits(learner):  # the same slots as one kernel
-        carry, (out, scheds) = segment_kernel.scan(learner, eparams, acts, which, q0s, carry0, inputs)
-    else:
-        carry, (out, scheds) = P.scan_slots(learner.pipe, body, carry0, inputs, aligned)
+    carry, (out, scheds) = scan_groups(learner, eparams, acts, which, q0s, tree(cat, *[g.carry for g in groups]),
+                                       inputs, aligned)
     y = (P.observe(learner.pipe, eparams, inputs, out), scheds)
     edges = [sum(sizes[:k]) for k in range(len(sizes) + 1)]
     carries = [tree(lambda a, i=i: a[edges[i]:edges[i + 1]], carry) for i in range(len(groups))]

@@ -197,3 +197,16 @@ def test_kernel_segments_equal_the_slot_scan_on_the_other_branches(monkeypatch):
         _assert_same(g, w, f"segment {j}: ", float_rtol=1e-6)
     sends = np.asarray(want[-1][0][2].send)  # [E, L] per slot
     assert 0 < sends.mean() < 1 and not sends[:, 1::2].any()  # decisions at even slots only
+
+
+def test_kernel_in_chunks_equals_the_slot_scan(monkeypatch):
+    """With a budget of inputs that holds 16 slots, the segment runs as four kernel calls (a scan over
+    chunks, the state carried between them), with the same results as the slot scan."""
+    cfg, learner, ep, q, policy, other = _setup()
+    slots = _slots(learner, ep, q, (policy,), (False,), segments=1)
+    bytes_per_slot = 2 * 4 * (64 + 64 + 8 * 14)  # 2 episodes of float32: the state, the bins' noise, 14 x 8 lanes
+    monkeypatch.setattr(segment_kernel, "MAX_CHUNK_BYTES", 16 * bytes_per_slot)
+    assert segment_kernel._chunk_slots(learner.segment, bytes_per_slot) == 16
+    want = _scan_groups(learner, ep, slots, False, monkeypatch)
+    got = _scan_groups(learner, ep, slots, True, monkeypatch)
+    _assert_same(got, want)

@@ -19,6 +19,10 @@ computes differently:
   the first-order pose error sums the Jacobian's products elementwise: they differ from XLA's matrix
   products by float32 rounding. Every other value is the same arithmetic as the step's.
 
+The kernel's per-slot inputs (the normalised base state, the Jacobian, the draws) are made before it;
+where a segment's would pass :data:`MAX_CHUNK_BYTES`, it runs as several calls over chunks of its slots,
+the state carried from one to the next.
+
 Triton's kernels take no slices, concatenations or gathers, so joints are padded to a power of two,
 each ring of in-flight packets to one (with the two newest received samples beside it), and picks are
 masked reductions. :data:`ENABLED` is None: the kernel runs on a GPU and the slot scan elsewhere; True
@@ -91,7 +95,7 @@ def _kernel_fn(learner, n_pad: int, cap: int, cap_pad: int, length: int, dims):
     trigger = pcfg.trigger_index >= 0
     d_pad, h_pad = dims["d"], dims["nh"]
 
-    def kernel(which_ref, greedy_ref, start_ref, sys_ref, base_ref, jac_ref, w_ref, q_ref, zeta_ref, uloss_ref,
+    def kernel(which_ref, greedy_ref, sys_ref, start_ref, base_ref, jac_ref, w_ref, q_ref, zeta_ref, uloss_ref,
                usend_ref, gumbel_ref, ci_ref, cf_ref, qi_ref, qv_ref,
                w1, b1, w2, b2, ws1, bs1, wh1, bh1, ws2, bs2, wh2, bh2,
                oci_ref, ocf_ref, oqi_ref, oqv_ref, *outs):
@@ -256,6 +260,18 @@ def _kernel_fn(learner, n_pad: int, cap: int, cap_pad: int, length: int, dims):
     return kernel
 
 
+MAX_CHUNK_BYTES = 1 << 30  # the per-slot inputs drawn for one kernel call, at most (before the seed vmap)
+
+
+def _chunk_slots(length: int, bytes_per_slot: int) -> int:
+    """Slots per kernel call: the largest divisor of ``length`` whose inputs fit :data:`MAX_CHUNK_BYTES`
+    (at least one slot)."""
+    for n in range(length, 0, -1):
+        if length % n == 0 and (n * bytes_per_slot <= MAX_CHUNK_BYTES or n == 1):
+            return n
+    return 1
+
+
 def _round_half_even(x: jax.Array) -> jax.Array:
     """``jnp.round`` (half to even) by floors, which Triton lowers: exact for floats of integer part
     below 2**22."""
@@ -319,20 +335,24 @@ def scan(learner, eparams: P.EpisodeParams, acts: pol.Acting, which: Any, q0s: j
     weights = padded_weights(net, pcfg, lead=1)  # [P, ...], the episode's policy picked in the kernel
     dims = dict(d=_pow2(pcfg.state_dim), nh=_pow2(pcfg.num_joints * pcfg.num_bins))
 
-    jac = x.jac if prog.use_jacobian else jnp.broadcast_to(pol._nominal_jacobian(), (n_ep, length, 6, 7))
-    raw = pol.raw_state(x.q, x.jac if prog.use_jacobian else None, n_j, prog.use_jacobian)
-    base = jax.vmap(lambda b, r: rl.minmax_apply(b, r))(bounds, raw)  # [E, L, D_base]
-    w = pol.pose_weights(prog, scfg, x.jac if prog.use_jacobian else None)
-    w = jnp.broadcast_to(w, (n_ep, length, n_j))
-    u_send, gumbel = _draws(x.noise.key, n_j, pcfg.num_bins)
-    lanes = lambda a: _pad(a.astype(jnp.float32), a.shape[:2] + (n_pad,))  # noqa: E731
     sp = eparams.system
     sysv = _pad(jnp.stack([sp.delay_mean, sp.delay_std, sp.loss_prob, sp.kp, sp.kd]).astype(jnp.float32), (8,))
-    per_ep = [jnp.broadcast_to(which[:, None], (n_ep, n_pad)), jnp.broadcast_to(greedy.astype(jnp.int32)[:, None], (n_ep, n_pad)),
-              jnp.broadcast_to(x.t[:, :1], (n_ep, n_pad)), jnp.broadcast_to(sysv, (n_ep, 8)),
-              _pad(base, (n_ep, length, dims["d"])), _pad(jac[:, :, :, :n_j].astype(jnp.float32), (n_ep, length, n_pad, n_pad)),
-              lanes(w), lanes(x.q[..., :n_j]), lanes(x.noise.zeta), lanes(x.noise.u), lanes(u_send),
-              _pad(gumbel.reshape(n_ep, length, -1), (n_ep, length, dims["nh"]))]
+    fixed = [jnp.broadcast_to(which[:, None], (n_ep, n_pad)), jnp.broadcast_to(greedy.astype(jnp.int32)[:, None], (n_ep, n_pad)),
+             jnp.broadcast_to(sysv, (n_ep, 8))]
+    lanes = lambda a: _pad(a.astype(jnp.float32), a.shape[:2] + (n_pad,))  # noqa: E731
+    chunk = _chunk_slots(length, n_ep * (dims["d"] + dims["nh"] + n_pad * (n_pad + 6)) * 4)
+
+    def per_slot(xc):  # a chunk's inputs [E, chunk, ...] as the kernel reads them, drawn here chunk by chunk
+        n = xc.t.shape[1]
+        jac = xc.jac if prog.use_jacobian else jnp.broadcast_to(pol._nominal_jacobian(), (n_ep, n, 6, 7))
+        raw = pol.raw_state(xc.q, xc.jac if prog.use_jacobian else None, n_j, prog.use_jacobian)
+        base = jax.vmap(rl.minmax_apply)(bounds, raw)  # [E, n, D_base]
+        w = jnp.broadcast_to(pol.pose_weights(prog, scfg, xc.jac if prog.use_jacobian else None), (n_ep, n, n_j))
+        u_send, gumbel = _draws(xc.noise.key, n_j, pcfg.num_bins)
+        return [jnp.broadcast_to(xc.t[:, :1], (n_ep, n_pad)),
+                _pad(base, (n_ep, n, dims["d"])), _pad(jac[:, :, :, :n_j].astype(jnp.float32), (n_ep, n, n_pad, n_pad)),
+                lanes(w), lanes(xc.q[..., :n_j]), lanes(xc.noise.zeta), lanes(xc.noise.u), lanes(u_send),
+                _pad(gumbel.reshape(n_ep, n, -1), (n_ep, n, dims["nh"]))]
 
     c = carry
     st = c.sched
@@ -344,21 +364,29 @@ def scan(learner, eparams: P.EpisodeParams, acts: pol.Acting, which: Any, q0s: j
                     last_value=st.last_value, prev_value=st.prev_value, init=q0s[:, :n_j]), _F_ROWS, n_pad, jnp.float32)
     ring = lambda a: _pad(a, (n_ep, n_pad, cap_pad))  # noqa: E731
     qi = jnp.stack([ring(c.queue.valid.astype(jnp.int32)), ring(c.queue.stamp), ring(c.queue.arrival)], axis=1)
-    qi = _pad(qi, (n_ep, 4, n_pad, cap_pad))
-    qv = ring(c.queue.value)
-    per_ep += [ci, cf, qi, qv]
+    state = (ci, cf, _pad(qi, (n_ep, 4, n_pad, cap_pad)), ring(c.queue.value))
 
-    out_shape = ([jax.ShapeDtypeStruct(ci.shape[1:], jnp.int32), jax.ShapeDtypeStruct(cf.shape[1:], jnp.float32),
-                  jax.ShapeDtypeStruct(qi.shape[1:], jnp.int32), jax.ShapeDtypeStruct(qv.shape[1:], jnp.float32)]
-                 + [jax.ShapeDtypeStruct((length, n_pad), jnp.int32)] * len(_OUT_I)
-                 + [jax.ShapeDtypeStruct((length, n_pad), jnp.float32)] * len(_OUT_F))
-    kernel = _kernel_fn(learner, n_pad, cap, cap_pad, length, dims)
+    out_shape = ([jax.ShapeDtypeStruct(a.shape[1:], a.dtype) for a in state]
+                 + [jax.ShapeDtypeStruct((chunk, n_pad), jnp.int32)] * len(_OUT_I)
+                 + [jax.ShapeDtypeStruct((chunk, n_pad), jnp.float32)] * len(_OUT_F))
+    kernel = _kernel_fn(learner, n_pad, cap, cap_pad, chunk, dims)
     call = pl.pallas_call(kernel, out_shape=out_shape, interpret=interpret,
                           compiler_params=pl_triton.CompilerParams(num_warps=_WARPS))
-    res = jax.vmap(call, in_axes=(0,) * len(per_ep) + (None,) * len(weights))(*per_ep, *weights)
-    oci, ocf, oqi, oqv = res[:4]
-    o_i = dict(zip(_OUT_I, (swap(a[..., :n_j]) for a in res[4: 4 + len(_OUT_I)])))
-    o_f = dict(zip(_OUT_F, (swap(a[..., :n_j]) for a in res[4 + len(_OUT_I):])))
+    n_per = len(fixed) + 9 + len(state)
+
+    def part(state, xc):  # one kernel call over a chunk of the segment's slots
+        res = jax.vmap(call, in_axes=(0,) * n_per + (None,) * len(weights))(*fixed, *per_slot(xc), *state, *weights)
+        return tuple(res[:4]), res[4:]
+
+    if chunk == length:
+        state, outs = part(state, x)
+    else:  # [E, L, ...] -> chunks [K, E, L / K, ...], and the outputs back
+        xs = tree(lambda a: jnp.swapaxes(a.reshape((n_ep, length // chunk, chunk) + a.shape[2:]), 0, 1), x)
+        state, outs = jax.lax.scan(part, state, xs)
+        outs = [jnp.swapaxes(a, 0, 1).reshape((n_ep, length) + a.shape[3:]) for a in outs]
+    oci, ocf, oqi, oqv = state
+    o_i = dict(zip(_OUT_I, (swap(a[..., :n_j]) for a in outs[: len(_OUT_I)])))
+    o_f = dict(zip(_OUT_F, (swap(a[..., :n_j]) for a in outs[len(_OUT_I):])))
 
     gi = {name: oci[:, k, :n_j] for k, name in enumerate(_I_ROWS)}
     gf = {name: ocf[:, k, :n_j] for k, name in enumerate(_F_ROWS)}

@@ -35,16 +35,20 @@ INTERPRET = jax.default_backend() != "gpu"
 
 
 def _next(x, s, h):
-    """The next state from the logits (shared by all three ways)."""
+    """The next state from the logits (shared by every way)."""
     first = jnp.sum(jnp.where(jnp.arange(s.shape[0]) == 0, s, 0.0))  # s[0], without a slice (Triton lowers none)
     return jnp.clip(x + 1e-3 * jnp.tanh(jnp.sum(h)) + 1e-3 * first, 0.0, 1.0)
 
 
-def loop_kernel(cfg: rl.PolicyConfig, steps: int):
+def loop_kernel(cfg: rl.PolicyConfig, steps: int, warps: int = 4, transposed: bool = False):
+    """One program per episode; ``transposed``: each layer's weights laid out ``[out, in]`` and summed
+    along the last axis instead of the first."""
     d, n_send = _pow2(cfg.state_dim), _pow2(cfg.num_joints)
 
     def kernel(x_ref, w1, b1, w2, b2, ws1, bs1, wh1, bh1, ws2, bs2, wh2, bh2, x_out, send_out):
         def dense(x, w, b):
+            if transposed:
+                return jnp.sum(w[...] * x[None, :], axis=1) + b[...]
             return jnp.sum(x[:, None] * w[...], axis=0) + b[...]
 
         def body(i, x):
@@ -58,10 +62,13 @@ def loop_kernel(cfg: rl.PolicyConfig, steps: int):
         x_out[...] = jax.lax.fori_loop(0, steps, body, x_ref[...])
 
     def run(params, state):
-        args = [_pad(state.astype(jnp.float32), (d,))] + padded_weights(params, cfg)
+        weights = padded_weights(params, cfg)
+        if transposed:
+            weights = [w.T if w.ndim == 2 else w for w in weights]
+        args = [_pad(state.astype(jnp.float32), (d,))] + weights
         out_shape = (jax.ShapeDtypeStruct((d,), jnp.float32), jax.ShapeDtypeStruct((steps, n_send), jnp.float32))
         x, sends = pl.pallas_call(kernel, out_shape=out_shape, interpret=INTERPRET,
-                                  compiler_params=pl_triton.CompilerParams())(*args)
+                                  compiler_params=pl_triton.CompilerParams(num_warps=warps))(*args)
         return x[: cfg.state_dim], sends[:, : cfg.num_joints]
 
     return run
@@ -125,7 +132,9 @@ def main(argv) -> int:
 
     ways = {"xla": scanned(lambda n, x: rl.policy_apply(n, cfg, x)),
             "kernel": scanned(lambda n, x: fused_logits(n, cfg, x, interpret=INTERPRET)),
-            "loop": jax.jit(per_episode(loop_kernel(cfg, steps)))}
+            "loop": jax.jit(per_episode(loop_kernel(cfg, steps))),
+            "loop-1warp": jax.jit(per_episode(loop_kernel(cfg, steps, warps=1))),
+            "loop-t-1warp": jax.jit(per_episode(loop_kernel(cfg, steps, warps=1, transposed=True)))}
     if episodes % 16 == 0:  # one program per 16 episodes, the products in float32 and in three TF32 passes
         x3 = jax.lax.Precision.HIGHEST if INTERPRET else jax.lax.DotAlgorithmPreset.TF32_TF32_F32_X3  # the CPU has no TF32
         for name, prec in (("block", jax.lax.Precision.HIGHEST), ("block-tf32x3", x3)):

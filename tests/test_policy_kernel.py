@@ -109,3 +109,19 @@ def test_a_rollout_with_the_kernel_acts_as_without(monkeypatch):
     assert sent.any() and not sent.all()
     np.testing.assert_array_equal(np.asarray(on.send), sent)
     np.testing.assert_array_equal(np.asarray(on.bins)[sent], np.asarray(off.bins)[sent])
+
+
+def test_the_kernels_default_to_a_gpu_with_one_device(monkeypatch):
+    """With ENABLED None the kernels run on a GPU where one device is visible; over several devices
+    (which jit would partition, replicating a Pallas call) and off a GPU they do not."""
+    from xsys_jax.learn import segment_kernel
+
+    monkeypatch.setattr(policy_kernel, "ENABLED", None)
+    monkeypatch.setattr(segment_kernel, "ENABLED", None)
+    for backend, count, want in (("gpu", 1, True), ("gpu", 2, False), ("cpu", 1, False)):
+        monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
+        monkeypatch.setattr(jax, "device_count", lambda c=count: c)
+        assert policy_kernel.enabled() is want and segment_kernel.enabled() is want
+    monkeypatch.setattr(policy_kernel, "ENABLED", False)
+    monkeypatch.setattr(segment_kernel, "ENABLED", True)
+    assert not policy_kernel.enabled() and segment_kernel.enabled()  # forced, whatever the platform

@@ -10,11 +10,11 @@ by zeros to powers of two (Triton's block shapes), so the padding adds exact zer
 Under ``vmap`` (episodes, then seeds) Pallas turns each batch axis into an axis of the kernel's grid: one
 program per episode, each reading its seed's weights.
 
-:data:`ENABLED` is None: the kernel runs on a GPU, XLA's products elsewhere (:func:`enabled`); True or
-False forces one or the other (``results/bench/policy-kernel/README.md`` has its timings). On the CPU the
-kernel runs only through Pallas's interpreter (``interpret=True``), which the tests use to check it.
-Gradients are not defined through the kernel: the update recomputes the logits with
-:func:`rl.policy_apply`.
+:data:`ENABLED` is None: the kernel runs on a GPU where one device is visible, XLA's products elsewhere
+(:func:`enabled`); True or False forces one or the other (``results/bench/policy-kernel/README.md`` has
+its timings). On the CPU the kernel runs only through Pallas's interpreter (``interpret=True``), which
+the tests use to check it. Gradients are not defined through the kernel: the update recomputes the
+logits with :func:`rl.policy_apply`.
 """
 
 from __future__ import annotations
@@ -26,14 +26,22 @@ from jax.experimental.pallas import triton as pl_triton
 
 from xsys_jax.learn import rl
 
-__all__ = ["ENABLED", "enabled", "fits", "padded_weights", "fused_logits", "policy_logits"]
+__all__ = ["ENABLED", "on_one_gpu", "enabled", "fits", "padded_weights", "fused_logits", "policy_logits"]
 
-ENABLED: bool | None = None  # None: by platform, the kernel on a GPU; read when the rollout is traced
+ENABLED: bool | None = None  # None: the kernel on one GPU (enabled); read when the rollout is traced
+
+
+def on_one_gpu() -> bool:
+    """Whether the default backend is a GPU and one device is visible: the kernels' default. Over several
+    devices ``jit`` partitions the runs by XLA's own rules, which replicate a Pallas call (it has none),
+    so every device would run every run's kernel."""
+    return jax.default_backend() == "gpu" and jax.device_count() == 1
 
 
 def enabled() -> bool:
-    """Whether :func:`policy_logits` runs the kernel: :data:`ENABLED`, or where it is None, on a GPU."""
-    return jax.default_backend() == "gpu" if ENABLED is None else bool(ENABLED)
+    """Whether :func:`policy_logits` runs the kernel: :data:`ENABLED`, or where it is None,
+    :func:`on_one_gpu`."""
+    return on_one_gpu() if ENABLED is None else bool(ENABLED)
 
 
 def _pow2(n: int) -> int:

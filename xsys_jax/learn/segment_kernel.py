@@ -23,10 +23,11 @@ The kernel's per-slot inputs (the normalised base state, the Jacobian, the draws
 where a segment's would pass :data:`MAX_CHUNK_BYTES`, it runs as several calls over chunks of its slots,
 the state carried from one to the next.
 
-Triton's kernels take no slices, concatenations or gathers, so joints are padded to a power of two,
-each ring of in-flight packets to one (with the two newest received samples beside it), and picks are
-masked reductions. :data:`ENABLED` is None: the kernel runs on a GPU and the slot scan elsewhere; True
-forces the kernel (through Pallas's interpreter off a GPU, as the tests run it), False the scan.
+Triton's kernels take no slices, concatenations or gathers, so joints are padded to a power of two, each
+ring of in-flight packets to one (with the two newest received samples beside it), and picks are masked
+reductions. :data:`ENABLED` is None: the kernel runs on a GPU where one device is visible and the slot
+scan elsewhere; True forces the kernel (through Pallas's interpreter off a GPU, as the tests run it),
+False the scan.
 """
 
 from __future__ import annotations
@@ -39,18 +40,19 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
 
 from xsys_jax.learn import policy as pol, rl
-from xsys_jax.learn.policy_kernel import _pad, _pow2, padded_weights
+from xsys_jax.learn.policy_kernel import _pad, _pow2, on_one_gpu, padded_weights
 from xsys_jax.system import kpi, network, pipeline as P, prediction, reconstruction, scheduling, twin
 
 __all__ = ["ENABLED", "enabled", "fits", "scan"]
 
-ENABLED: bool | None = None  # None: on a GPU; read when the rollout is traced
+ENABLED: bool | None = None  # None: on one GPU (enabled); read when the rollout is traced
 _WARPS = 1  # per program: the fastest of 1, 2, 4 and 8 (results/bench/segment-kernel/README.md)
 
 
 def enabled() -> bool:
-    """Whether :func:`scan` replaces the slot scan: :data:`ENABLED`, or where it is None, on a GPU."""
-    return jax.default_backend() == "gpu" if ENABLED is None else bool(ENABLED)
+    """Whether :func:`scan` replaces the slot scan: :data:`ENABLED`, or where it is None, on a GPU where
+    one device is visible (:func:`~xsys_jax.learn.policy_kernel.on_one_gpu`)."""
+    return on_one_gpu() if ENABLED is None else bool(ENABLED)
 
 
 def fits(learner) -> bool:

@@ -389,7 +389,9 @@ def test_training_is_deterministic_and_logged(trained, tmp_path, monkeypatch):
     # every evaluation program run after the last round is one that training compiles ahead on a GPU: on the
     # CPU one try per call; side by side, the validation and confirmation's, the calibration's three offsets
     # and the final evaluation's four tries (output sampled and greedy, last iterate, trained snapshot)
-    assert sorted(set(shapes)) == train.shapes_after_training(cfg.learn, True, False) == [(1, 1)]
+    side_by_side = jax.default_backend() != "cpu"  # Runs.batch_tries' default
+    assert sorted(set(shapes)) == sorted(train.shapes_after_training(cfg.learn, True, side_by_side))
+    assert train.shapes_after_training(cfg.learn, True, False) == [(1, 1)]
     assert train.shapes_after_training(cfg.learn, True) == [(1, 1), (1, 3), (1, 4)]
     ta = logs.read_run(a / "seed1.mcap").table("/train")
     assert len(ta["episode"]) == cfg.learn.episodes // cfg.learn.parallel_episodes * 5  # updates

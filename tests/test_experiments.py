@@ -135,6 +135,7 @@ def test_bench_training_rates_and_time_limit(tmp_path, capsys):
     assert bench.main(["--only", "training", "--predictors", "linear:1", "--out", str(tmp_path), *TINY]) == 0
     res = json.loads((tmp_path / "training-cpu.json").read_text())
     assert {"command", "device", "date", "rows"} <= res.keys() and res["complete"]
+    assert res["kernels"] == {"policy": False, "segment": False}  # the CPU's default: XLA's scan
     (row,) = res["rows"]
     assert (row["seeds"], row["episodes"], row["episodes_asked"], row["rounds"]) == (1, 4, 4, 2)
     assert row["samples_per_s"] == pytest.approx(1 * 4 * 800 / row["train_s"])

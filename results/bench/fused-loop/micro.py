@@ -16,12 +16,9 @@ states; writes ``$OUT/fused-loop-micro.json`` where ``OUT`` is set. Off a GPU th
 Pallas's interpreter, so only the differences mean anything there.
 """
 
-import datetime
-import json
 import os
 import statistics
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +27,9 @@ from jax.experimental.pallas import triton as pl_triton
 
 from xsys_jax.learn import rl
 from xsys_jax.learn.policy_kernel import _pad, _pow2, fused_logits, padded_weights
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from micro_common import save, timed_calls  # noqa: E402
 
 INTERPRET = jax.default_backend() != "gpu"
 
@@ -147,23 +147,12 @@ def main(argv) -> int:
     rows = []
     for name in [*ways, *ways]:
         f = ways[name]
-        times = []
-        for _ in range(5):
-            t0 = time.perf_counter()
-            jax.block_until_ready(f(nets, x0))
-            times.append(time.perf_counter() - t0)
+        times = timed_calls(lambda: f(nets, x0), 5)
         us = statistics.median(times) / steps * 1e6
         rows.append(dict(way=name, us_per_step=us, times_s=times))
         print(f"{name:7s} {seeds} x {episodes} x {steps}: {us:8.2f} us a step", flush=True)
-    if os.environ.get("OUT"):
-        d = jax.devices()[0]
-        out = dict(command="python results/bench/fused-loop/micro.py " + " ".join(argv),
-                   device=f"{d.platform} ({getattr(d, 'device_kind', d.platform)})", jax_version=jax.__version__,
-                   date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                   seeds=seeds, episodes=episodes, steps=steps,
-                   max_abs_difference=dict(final_state=diff, send_logits=diff_send), rows=rows)
-        with open(os.path.join(os.environ["OUT"], "fused-loop-micro.json"), "w") as f:
-            json.dump(out, f, indent=1)
+    save("results/bench/fused-loop/micro.py", argv, "fused-loop-micro.json", seeds=seeds, episodes=episodes,
+         steps=steps, max_abs_difference=dict(final_state=diff, send_logits=diff_send), rows=rows)
     return 0
 
 

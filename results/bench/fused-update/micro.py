@@ -18,17 +18,17 @@ Prints microseconds per step and the largest difference of the final parameters;
 so only the difference means anything there.
 """
 
-import datetime
-import json
 import os
 import statistics
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from micro_common import save, timed_calls  # noqa: E402
 
 INTERPRET = jax.default_backend() != "gpu"
 HI = jax.lax.Precision.HIGHEST
@@ -122,22 +122,12 @@ def main(argv) -> int:
     print(f"max |difference| of the final parameters: {diff:.3g} (they moved by up to {moved:.3g})", flush=True)
     rows = []
     for name in [*ways, *ways]:
-        times = []
-        for _ in range(5):
-            t0 = time.perf_counter()
-            jax.block_until_ready(ways[name](params, xs, adv, old, mask))
-            times.append(time.perf_counter() - t0)
+        times = timed_calls(lambda: ways[name](params, xs, adv, old, mask), 5)
         us = statistics.median(times) / steps * 1e6
         rows.append(dict(way=name, us_per_step=us, times_s=times))
         print(f"{name:13s} {seeds} x {steps} steps x {batch}: {us:9.2f} us a step", flush=True)
-    if os.environ.get("OUT"):
-        d = jax.devices()[0]
-        out = dict(command="python results/bench/fused-update/micro.py " + " ".join(argv),
-                   device=f"{d.platform} ({getattr(d, 'device_kind', d.platform)})", jax_version=jax.__version__,
-                   date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                   seeds=seeds, steps=steps, batch=batch, max_abs_difference=diff, moved=moved, rows=rows)
-        with open(os.path.join(os.environ["OUT"], "fused-update-micro.json"), "w") as f:
-            json.dump(out, f, indent=1)
+    save("results/bench/fused-update/micro.py", argv, "fused-update-micro.json", seeds=seeds, steps=steps,
+         batch=batch, max_abs_difference=diff, moved=moved, rows=rows)
     return 0
 
 

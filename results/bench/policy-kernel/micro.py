@@ -10,8 +10,6 @@ difference of the logits; writes ``$OUT/policy-kernel-micro.json`` where ``OUT``
 kernel runs in Pallas's interpreter, so only the difference means anything there.
 """
 
-import datetime
-import json
 import os
 import statistics
 import sys
@@ -22,6 +20,9 @@ import jax.numpy as jnp
 
 from xsys_jax.learn import rl
 from xsys_jax.learn.policy_kernel import fused_logits
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from micro_common import save, timed_calls  # noqa: E402
 
 INTERPRET = jax.default_backend() != "gpu"
 
@@ -51,23 +52,12 @@ def main(argv) -> int:
         t0 = time.perf_counter()
         jax.block_until_ready(f(x0))
         first = time.perf_counter() - t0
-        times = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            jax.block_until_ready(f(x0))
-            times.append(time.perf_counter() - t0)
+        times = timed_calls(lambda: f(x0), 3)
         us = statistics.median(times) / steps * 1e6
         rows.append(dict(forward=name, us_per_step=us, times_s=times, first_call_s=first))
         print(f"{name:7s} {seeds} x {episodes}: {us:8.2f} us a step, first call {first:.1f} s", flush=True)
-    if os.environ.get("OUT"):
-        d = jax.devices()[0]
-        out = dict(command="python results/bench/policy-kernel/micro.py " + " ".join(argv),
-                   device=f"{d.platform} ({getattr(d, 'device_kind', d.platform)})", jax_version=jax.__version__,
-                   date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                   seeds=seeds, episodes=episodes, steps=steps, max_abs_difference=dict(send=diff[0], horizon=diff[1]),
-                   rows=rows)
-        with open(os.path.join(os.environ["OUT"], "policy-kernel-micro.json"), "w") as f:
-            json.dump(out, f, indent=1)
+    save("results/bench/policy-kernel/micro.py", argv, "policy-kernel-micro.json", seeds=seeds, episodes=episodes,
+         steps=steps, max_abs_difference=dict(send=diff[0], horizon=diff[1]), rows=rows)
     return 0
 
 

@@ -279,10 +279,12 @@ def test_target_kl_stops_the_policy_after_the_first_minibatch_that_passes_it():
     capped, _ = _STEP(learner, base._replace(target_kl=jnp.asarray(1e-12, jnp.float32)), st, seg)
     one, _ = _STEP(one_learner, base, st, seg)
     free, _ = _STEP(learner, base, st, seg)
-    assert _max_diff(capped.policy.net, one.policy.net) == 0.0
-    assert _max_diff(capped.opt_policy, one.opt_policy) == 0.0
-    assert _max_diff(free.policy.net, one.policy.net) > 0.0
-    assert _max_diff(capped.critic_r, free.critic_r) == 0.0 and _max_diff(capped.critic_c, free.critic_c) == 0.0
+    # bit for bit on the CPU; a GPU's two programs (one and two minibatches) may sum in another order
+    tol = 0.0 if jax.default_backend() == "cpu" else 1e-6
+    assert _max_diff(capped.policy.net, one.policy.net) <= tol
+    assert _max_diff(capped.opt_policy, one.opt_policy) <= tol
+    assert _max_diff(free.policy.net, one.policy.net) > 1e-4
+    assert _max_diff(capped.critic_r, free.critic_r) <= tol and _max_diff(capped.critic_c, free.critic_c) <= tol
 
 
 def test_constrained_learner_on_a_probe_problem():
@@ -621,11 +623,10 @@ def test_stream_keys_are_distinct_and_fresh_episodes_ignore_the_training_key(tin
     states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(cppo.stream_keys(seed_keys, Stream.INIT))
     hyper = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (2,)), cppo.hyper_of(cfg.learn))
     runs = Runs(learner, cfg, P.EpisodeParams(P.system_params(cfg.system), (), pred), hyper, seed_keys,
-                np.full(2, 2.0))
+                np.full(2, 2.0), batch_tries=False)
     other_key = states._replace(key=jax.random.split(jax.random.key(9), 2))
     # two tries per call, as the final evaluation makes them (sampled and greedy), side by side in one
     # program as on a GPU, and one call per try as on the CPU: the same results
-    assert not runs.batch_tries  # the CPU's default
     side = dataclasses.replace(runs, batch_tries=True)
     (m, q_c), (m2, q_c2) = side.fresh_many([(states, False), (other_key, False)], Stream.VALIDATE, 0, 1)
     np.testing.assert_array_equal(q_c, q_c2)

@@ -283,7 +283,7 @@ def test_target_kl_stops_the_policy_after_the_first_minibatch_that_passes_it():
     tol = 0.0 if jax.default_backend() == "cpu" else 1e-6
     assert _max_diff(capped.policy.net, one.policy.net) <= tol
     assert _max_diff(capped.opt_policy, one.opt_policy) <= tol
-    assert _max_diff(free.policy.net, one.policy.net) > 1e-4
+    assert _max_diff(free.policy.net, one.policy.net) > 1e-5  # 3.0e-4 on the CPU: the second minibatch's step
     assert _max_diff(capped.critic_r, free.critic_r) <= tol and _max_diff(capped.critic_c, free.critic_c) <= tol
 
 

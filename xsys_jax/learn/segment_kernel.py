@@ -13,6 +13,8 @@ computes differently:
 
 - the random draws of the policy (the send uniforms and the horizon bins' Gumbel noise of
   :func:`xsys_jax.learn.rl.sample_action`) are drawn before the kernel from the same keys;
+- the horizon head and its bins' picks run only in decision slots where a joint sends (under
+  ``lax.cond``); elsewhere the bins are zeros, which nothing reads;
 - the display (step 6) is a selection over the twin's angles at refresh slots, made after the kernel
   (:func:`_display`);
 - the policy's forward pass sums broadcast products (as :mod:`xsys_jax.learn.policy_kernel` does) and
@@ -196,18 +198,24 @@ def _kernel_fn(learner, n_pad: int, cap: int, cap_pad: int, length: int, dims):
             f = jnp.tanh(dense(x, w1, b1))
             f = jnp.tanh(dense(f, w2, b2))
             send_out = dense(jnp.tanh(dense(f, ws1, bs1)), ws2, bs2)
-            horizon_out = dense(jnp.tanh(dense(f, wh1, bh1)), wh2, bh2)
             send_logits = pcfg.sharpness * (u_feat - send_out) if trigger else send_out
             sampled = at(usend_ref, i) < jax.nn.sigmoid(send_logits)
             send = jnp.where(greedy, send_logits > 0, sampled) & (lane < n_j)
-            noisy = horizon_out + at(gumbel_ref, i)
-            slot_h = jnp.arange(h_pad)
-            b = jnp.zeros((n_pad,), jnp.int32)
-            for j in range(n_j):
-                seg = (slot_h >= j * n_b) & (slot_h < (j + 1) * n_b)
-                bj = jnp.where(greedy, jnp.argmax(jnp.where(seg, horizon_out, -jnp.inf)),
-                               jnp.argmax(jnp.where(seg, noisy, -jnp.inf))).astype(jnp.int32) - j * n_b
-                b = jnp.where(lane == j, bj, b)
+
+            def bins():  # a horizon is drawn only with a packet: the branch runs in slots where a joint sends
+                horizon_out = dense(jnp.tanh(dense(f, wh1, bh1)), wh2, bh2)
+                noisy = horizon_out + at(gumbel_ref, i)
+                slot_h = jnp.arange(h_pad)
+                b = jnp.zeros((n_pad,), jnp.int32)
+                for j in range(n_j):
+                    seg = (slot_h >= j * n_b) & (slot_h < (j + 1) * n_b)
+                    bj = jnp.where(greedy, jnp.argmax(jnp.where(seg, horizon_out, -jnp.inf)),
+                                   jnp.argmax(jnp.where(seg, noisy, -jnp.inf))).astype(jnp.int32) - j * n_b
+                    b = jnp.where(lane == j, bj, b)
+                return b
+
+            sending = jnp.max(jnp.where(send & ((t % scfg.decide_every) == 0), 1, 0)) > 0
+            b = jax.lax.cond(sending, bins, lambda: jnp.zeros((n_pad,), jnp.int32))
             z_new = jnp.clip(_round_half_even((b.astype(jnp.float32) + 1.0) * (float(h) / float(n_b))), 1, h)
             z_new = z_new.astype(jnp.int32)  # rl.bin_to_horizon
             z = jnp.where(send, z_new, ci["sched_horizon"])

@@ -53,9 +53,14 @@ def trajectories(cfg: Config, key: jax.Array, batch: int) -> jax.Array:
     return sources.episodes(cfg, key, batch).q.astype(jnp.float32)
 
 
-@functools.lru_cache(maxsize=16)
 def trajectory_program(cfg: Config, n: int):
-    """``keys [S] -> [S, n, T, 7]``: ``n`` episodes per run, compiled once per count and config."""
+    """``keys [S] -> [S, n, T, 7]``: ``n`` episodes per run, one program per count and per the parts of the
+    config the episodes depend on (configs that differ elsewhere share it, and its compilation)."""
+    return _trajectory_program(_trajectory_cfg(cfg), n)
+
+
+@functools.lru_cache(maxsize=16)
+def _trajectory_program(cfg: Config, n: int):
     return jax.jit(jax.vmap(lambda k: trajectories(cfg, k, n)))
 
 
@@ -138,7 +143,7 @@ class Runs:
         (:func:`episode_keys` gives the per-episode keys)."""
         keys = stream_keys(self.seed_keys, stream, index)
         key_q, key_noise = jax.vmap(jax.random.split, out_axes=1)(keys)
-        return trajectory_program(_trajectory_cfg(self.cfg), n)(key_q), key_noise
+        return trajectory_program(self.cfg, n)(key_q), key_noise
 
     def result(self, metrics, q_c: np.ndarray, s: int, budget: float | None = None) -> dict:
         """Run ``s``'s result over its episodes: packet rate, mean error, CVaR of e(t), the constraint

@@ -155,7 +155,10 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
         print(f"train {variant}: preparing {n_runs} runs (the state's input bounds, the initial policies; "
               "compiling) ...", file=sys.stderr, flush=True)
     key_bounds = jax.random.split(jax.random.key(cfg.seed))[0]
-    bounds = fit_bounds(learner.program, cfg.system, learner.backend, trajectories(cfg, key_bounds, min(8, e_n)))
+    # the bounds' episodes by the program that makes the runs' (same draws): with as many episodes as a
+    # validation's or a round's, it is compiled once for both
+    q_bounds = trajectory_program(cfg, min(8, e_n))(jnp.stack([key_bounds] * n_runs))[0]
+    bounds = fit_bounds(learner.program, cfg.system, learner.backend, q_bounds)
     seed_keys = run_keys(cfg, seeds_of)
     states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(stream_keys(seed_keys, Stream.INIT))
     initial = states.policy  # (a resumed run rebuilds them here too: they compete with the output after calibration)

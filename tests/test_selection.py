@@ -15,9 +15,23 @@ from xsys_jax import logs
 from xsys_jax.config import LearnConfig, load_config
 from xsys_jax.learn import train
 from xsys_jax.learn.policy import load_policy
-from xsys_jax.learn.selection import statistic_spread
+from xsys_jax.learn.selection import statistic_spread, trajectories, trajectory_program
 
 from test_cppo import TINY
+
+
+def test_one_trajectory_program_serves_configs_that_draw_the_same_episodes():
+    """Configs that differ outside the system and the trajectory share one compiled trajectory program; a
+    different count or episode length does not; and the program's first run draws bit for bit the
+    episodes of :func:`trajectories` (the state's bounds are drawn so)."""
+    cfg = load_config(None, ["system.episode_ms=2200"])
+    other = load_config(None, ["system.episode_ms=2200", "learn.seeds=3", "learn.target_kl=0.002"])
+    assert trajectory_program(cfg, 2) is trajectory_program(other, 2)
+    assert trajectory_program(cfg, 2) is not trajectory_program(cfg, 3)
+    assert trajectory_program(cfg, 2) is not trajectory_program(load_config(None, ["system.episode_ms=2300"]), 2)
+    key = jax.random.key(7)
+    got = np.asarray(trajectory_program(cfg, 2)(jnp.stack([key] * 3))[0])
+    np.testing.assert_array_equal(got, np.asarray(trajectories(cfg, key, 2)))
 
 
 def test_statistic_spread_is_a_bootstrap_over_whole_episodes():

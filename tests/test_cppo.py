@@ -546,8 +546,8 @@ def _cli(out: Path, resume: bool) -> list[str]:
 @pytest.mark.slow
 def test_sigkill_at_random_points_then_resume_is_bit_identical(tmp_path):
     """The CLI run (6 rounds) killed with SIGKILL four times at random moments (during start-up and
-    compilation, or just after a new checkpoint: in the next round, its validation or its logs), resumed
-    each time, then let finish; against one run never killed."""
+    compilation, or just after a new checkpoint: in the next rounds, their validation or their logs, or
+    the evaluation after the last), resumed each time, then let finish; against one run never killed."""
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     subprocess.run(_cli(tmp_path / "whole", False), check=True, env=env, capture_output=True)
     rng = random.Random(0)
@@ -558,7 +558,8 @@ def test_sigkill_at_random_points_then_resume_is_bit_identical(tmp_path):
                                 stderr=subprocess.DEVNULL)
         if kills < 4:
             seen = ckpt.stat().st_mtime_ns if ckpt.exists() else 0
-            if rng.random() < 0.25:
+            # with every round done no checkpoint follows: the kill lands in start-up or the evaluation
+            if rng.random() < 0.25 or _rounds_done(ckpt) == 6:
                 time.sleep(rng.uniform(1.0, 10.0))  # start-up, compilation or the log's replay
             else:
                 while proc.poll() is None and (not ckpt.exists() or ckpt.stat().st_mtime_ns == seen):
@@ -644,8 +645,8 @@ def test_stream_keys_are_distinct_and_fresh_episodes_ignore_the_training_key(tin
 @pytest.mark.slow  # a compile of its own, on the suite's longest file
 def test_a_fresh_program_compiled_ahead_is_not_compiled_again(tiny, caplog):
     """Runs.compile_fresh (which training runs in a thread while its rounds run on a GPU) compiles the
-    evaluation programs of k tries of n episodes, each shape in a thread of its own, and a later
-    Runs.fresh_many of each shape finds it compiled."""
+    evaluation programs of k tries of n episodes and their episodes' programs, each shape in a thread of
+    its own, and a later Runs.fresh_many of each shape finds them compiled."""
     import logging
 
     cfg, learner, pred = tiny
@@ -655,15 +656,26 @@ def test_a_fresh_program_compiled_ahead_is_not_compiled_again(tiny, caplog):
     hyper = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (2,)), cppo.hyper_of(cfg.learn))
     runs = Runs(learner, cfg, P.EpisodeParams(P.system_params(cfg.system), (), pred), hyper, seed_keys,
                 np.full(2, 2.0), batch_tries=True)  # as on a GPU
-    compiled = lambda: [r.message for r in caplog.records if "Compiling" in r.message and "eval_round" in r.message]  # noqa: E731
+    drawn = []  # whether each draw of episodes during compile_fresh made values: none should
+
+    def episodes(*a):
+        q, key = Runs.episodes(runs, *a)
+        drawn.append(not isinstance(q, jax.core.Tracer))
+        return q, key
+
+    runs.episodes = episodes
+    compiled = lambda name: [r.message for r in caplog.records if f"Compiling jit({name})" in r.message]  # noqa: E731
     jax.config.update("jax_log_compiles", True)  # globally: a context would hold in this thread alone
     try:
         with caplog.at_level(logging.WARNING):
             runs.compile_fresh(states, [(3, 2), (2, 3)])  # shapes no other test uses
-            assert len(compiled()) == 2
+            assert len(compiled("eval_round")) == 2
+            assert drawn == [False, False]  # traced for their shapes, not run
+            del runs.episodes
+            draws = len(compiled("draw"))  # the episodes' programs, lowered from shapes (unless compiled before)
             (m, q_c), _ = runs.fresh_many([(states, False), (states, True)], Stream.VALIDATE, 2, 3)
             (m3, _), _, _ = runs.fresh_many([(states, False)] * 3, Stream.VALIDATE, 2, 2)
-            assert len(compiled()) == 2
+            assert len(compiled("eval_round")) == 2 and len(compiled("draw")) == draws
     finally:
         jax.config.update("jax_log_compiles", False)
     assert m.packet_rate_hz.shape == (2, 3) and np.isfinite(q_c).all()

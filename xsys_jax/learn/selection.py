@@ -61,7 +61,10 @@ def trajectory_program(cfg: Config, n: int):
 
 @functools.lru_cache(maxsize=16)
 def _trajectory_program(cfg: Config, n: int):
-    return jax.jit(jax.vmap(lambda k: trajectories(cfg, k, n)))
+    def draw(key):
+        return trajectories(cfg, key, n)
+
+    return jax.jit(jax.vmap(draw))
 
 
 @functools.lru_cache(maxsize=16)
@@ -117,10 +120,20 @@ class Runs:
         ``n`` episodes per run, without running them, so that a later call of such a shape finds its
         program compiled. Each shape is traced and compiled in a thread of its own: XLA compiles a program
         mostly on one host core, and the programs are independent (training compiles its programs after
-        the last round this way, beside its rounds, on a GPU)."""
+        the last round this way, beside its rounds, on a GPU). The programs are lowered from the shapes of
+        their arguments, the episodes' program included, so that nothing runs on the device meanwhile; where
+        the runs are spread over several devices the arguments are made, to carry their sharding."""
+        spread = any(len(a.sharding.device_set) > 1 for a in jax.tree_util.tree_leaves(states))
+
         def one(shape):
             n, k = shape
-            args = self._fresh_args([(states, False)] * k, Stream.VALIDATE, 0, n)
+            make = lambda: self._fresh_args([(states, False)] * k, Stream.VALIDATE, 0, n)  # noqa: E731
+            if spread:
+                args = make()
+            else:
+                args = jax.eval_shape(make)
+                keys = jax.eval_shape(lambda: stream_keys(self.seed_keys, Stream.VALIDATE, 0))
+                trajectory_program(self.cfg, n).lower(keys).compile()
             _eval_program(self.learner).lower(*args).compile()
 
         with concurrent.futures.ThreadPoolExecutor(max(1, len(shapes))) as pool:

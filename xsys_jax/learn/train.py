@@ -3,11 +3,13 @@ logs, the output rule, the final evaluation, and the ``train`` / ``evaluate`` co
 
 Each round the driver draws the runs' trajectories, runs the compiled round
 (:func:`xsys_jax.learn.cppo.run_round`, ``vmap``ped over runs), writes one ``/train`` message per update
-and one ``/train/episodes`` per round to each run's MCAP, and draws the progress bar.
+and one ``/train/episodes`` per round to each run's MCAP, and draws the progress bar; those writes, the
+validation and the checkpoint of a round run in a worker thread while the next round runs.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import json
 import sys
@@ -212,62 +214,78 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     bar = Progress(lcfg.episodes, f"train {variant}", unit="ep") if progress else None
     if bar is not None and start:
         bar.done = float(start * e_n)
-    try:
-        for r in range(start, rounds):
-            q = traj_fn(stream_keys(seed_keys, Stream.TRAIN, r))
-            if select is not None:  # the policies the round starts from, validated in the same program
-                before = states
-                states, m, checked = round_fn(hyper_s, eparams, states, q, *select.validation_episodes(max(r - 1, 0)))
-            else:
-                states, m = round_fn(hyper_s, eparams, states, q)
-            m = host(m)
-            if r == start and r + 1 < rounds and jax.default_backend() != "cpu":
-                ahead = threading.Thread(target=compile_after_training, args=(runs, states, lcfg, select is not None),
-                                         daemon=True)
-                ahead.start()
-            bad = _first_non_finite(m, host((states.policy, states.critic_r, states.critic_c)), names, r,
-                                    learner.num_segments)
-            for s, w in enumerate(writers):
-                u = jax.tree_util.tree_map(lambda a: a[s], m.update)
-                for j in range(learner.num_segments):
-                    w.write("/train", _train_message(r, j, learner, e_n, m, u, s, float(budgets[s])))
-                statistic = float(np.mean(u.statistic))
-                w.write("/train/episodes", dict(
-                    episode=(r + 1) * e_n, packet_rate_hz=float(np.mean(m.packet_rate_hz[s])),
-                    mean_error=float(np.mean(m.mean_error[s])), error_cvar=float(np.mean(m.error_cvar[s])),
-                    cost_cvar=float(np.mean(u.cost_cvar)), statistic=statistic, budget=float(budgets[s]),
-                    within_budget=bool(statistic <= budgets[s]), mean_horizon=m.mean_horizon[s].tolist(),
-                    wall_s=time.perf_counter() - t0, device=device))
+
+    def after_round(r: int, m, states, before, checked) -> None:
+        """The host's part of round ``r``: its logs, the validation of the policies it started from and
+        the checkpoint after it. It runs in a worker thread while the device runs round ``r + 1``, which
+        depends on none of it; the next round's outcome waits for it, so that an error here (a
+        non-finite value) is raised before anything of round ``r + 1`` is kept."""
+        m = host(m)
+        bad = _first_non_finite(m, host((states.policy, states.critic_r, states.critic_c)), names, r,
+                                learner.num_segments)
+        for s, w in enumerate(writers):
+            u = jax.tree_util.tree_map(lambda a: a[s], m.update)
+            for j in range(learner.num_segments):
+                w.write("/train", _train_message(r, j, learner, e_n, m, u, s, float(budgets[s])))
+            statistic = float(np.mean(u.statistic))
+            w.write("/train/episodes", dict(
+                episode=(r + 1) * e_n, packet_rate_hz=float(np.mean(m.packet_rate_hz[s])),
+                mean_error=float(np.mean(m.mean_error[s])), error_cvar=float(np.mean(m.error_cvar[s])),
+                cost_cvar=float(np.mean(u.cost_cvar)), statistic=statistic, budget=float(budgets[s]),
+                within_budget=bool(statistic <= budgets[s]), mean_horizon=m.mean_horizon[s].tolist(),
+                wall_s=time.perf_counter() - t0, device=device))
+            w.flush()
+        if bad is not None:
+            kept = f"the checkpoint after round {r} ({ckpt}) and the logs" if r else "the logs"
+            raise NonFiniteError(f"train {variant}: stopped in round {r + 1}: {bad}; {kept} up to here are kept")
+        if bar is not None:
+            bar.update(e_n, pkt_s=float(np.mean(m.packet_rate_hz)), err=float(np.mean(m.mean_error)),
+                       **{"cost_cvar" if lcfg.constraint == "cvar" else "cost_mean": float(np.mean(m.update.statistic))},
+                       budget=float(budgets[0]))
+        if select is not None:  # the policies this round started from: round 0's are the initial ones
+            select.validate(r - 1, before, writers, host(checked))
+            for w in writers:
                 w.flush()
-            if bad is not None:
-                if bar is not None:
-                    bar.close()
-                kept = f"the checkpoint after round {r} ({ckpt}) and the logs" if r else "the logs"
-                raise NonFiniteError(f"train {variant}: stopped in round {r + 1}: {bad}; {kept} up to here are kept")
-            if bar is not None:
-                bar.update(e_n, pkt_s=float(np.mean(m.packet_rate_hz)), err=float(np.mean(m.mean_error)),
-                           **{"cost_cvar" if lcfg.constraint == "cvar" else "cost_mean": float(np.mean(m.update.statistic))},
-                           budget=float(budgets[0]))
-            episodes_done = (r + 1) * e_n
-            stop = time_limit_s is not None and r + 1 < rounds and time.perf_counter() - t0 > time_limit_s
-            if select is not None:  # the policies this round started from: round 0's are the initial ones
-                select.validate(r - 1, before, writers, host(checked))
-                for w in writers:
-                    w.flush()
-            checkpoint.save(ckpt, r + 1, states, select, time.perf_counter() - t0, print_)
-            if stop_after is not None and r + 1 >= stop_after and r + 1 < rounds:
-                if bar is not None:
-                    bar.close()
-                if ahead is not None:
-                    ahead.join()
-                return dict(variant=variant, seeds=n_runs, episodes=episodes_done, stopped_after=r + 1)
-            if stop:
-                if bar is not None:
-                    bar.close()
-                    bar = None
-                print(f"train {variant}: time limit of {time_limit_s:g} s reached after {episodes_done} of "
-                      f"{rounds * e_n} episodes; saving and evaluating the policies as they are", file=sys.stderr)
-                break
+        checkpoint.save(ckpt, r + 1, states, select, time.perf_counter() - t0, print_)
+
+    try:
+        with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="after-round") as worker:
+            pending = None  # the last round's after_round, running while this round runs
+            for r in range(start, rounds):
+                q = traj_fn(stream_keys(seed_keys, Stream.TRAIN, r))
+                before, checked = states, None
+                if select is not None:  # the policies the round starts from, validated in the same program
+                    states, m, checked = round_fn(hyper_s, eparams, states, q,
+                                                  *select.validation_episodes(max(r - 1, 0)))
+                else:
+                    states, m = round_fn(hyper_s, eparams, states, q)
+                if pending is not None:
+                    pending.result()
+                pending = worker.submit(after_round, r, m, states, before, checked)
+                if r == start and r + 1 < rounds and jax.default_backend() != "cpu":
+                    jax.block_until_ready(m)
+                    ahead = threading.Thread(target=compile_after_training, args=(runs, states, lcfg, select is not None),
+                                             daemon=True)
+                    ahead.start()
+                episodes_done = (r + 1) * e_n
+                stop = time_limit_s is not None and r + 1 < rounds and time.perf_counter() - t0 > time_limit_s
+                if stop_after is not None and r + 1 >= stop_after and r + 1 < rounds:
+                    pending.result()
+                    if bar is not None:
+                        bar.close()
+                    if ahead is not None:
+                        ahead.join()
+                    return dict(variant=variant, seeds=n_runs, episodes=episodes_done, stopped_after=r + 1)
+                if stop:
+                    pending.result()
+                    if bar is not None:
+                        bar.close()
+                        bar = None
+                    print(f"train {variant}: time limit of {time_limit_s:g} s reached after {episodes_done} of "
+                          f"{rounds * e_n} episodes; saving and evaluating the policies as they are", file=sys.stderr)
+                    break
+            if pending is not None:
+                pending.result()
         if bar is not None:
             bar.close()
         if ahead is not None:

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from xsys_jax import program_cache
 from xsys_jax.config import Config, LearnProgram
 from xsys_jax.learn import rl
 from xsys_jax.learn.cppo import Learner, Stream, TrainState, eval_round, stream_keys
@@ -69,7 +70,8 @@ def _trajectory_program(cfg: Config, n: int):
 
 @functools.lru_cache(maxsize=16)
 def _eval_program(learner: Learner):
-    return jax.jit(jax.vmap(functools.partial(eval_round, learner), in_axes=(0, None, 0, 0, 0, 0)))
+    return program_cache.jit(jax.vmap(functools.partial(eval_round, learner), in_axes=(0, None, 0, 0, 0, 0)),
+                             "evaluation", learner)
 
 
 @dataclasses.dataclass

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsys_jax import logs, sharding
+from xsys_jax import logs, program_cache, sharding
 from xsys_jax.errors import UserError
 from xsys_jax.config import Config, apply_overrides, to_dict
 from xsys_jax.learn import checkpoint, cppo
@@ -45,14 +45,16 @@ def run_keys(cfg: Config, seeds: list[int]) -> jax.Array:
 @functools.lru_cache(maxsize=16)
 def _round_program(learner: Learner):
     """The compiled round, vmapped over runs (``hyper``, ``state``, ``q`` batched; cached per learner)."""
-    return jax.jit(jax.vmap(functools.partial(cppo.run_round, learner), in_axes=(0, None, 0, 0)))
+    return program_cache.jit(jax.vmap(functools.partial(cppo.run_round, learner), in_axes=(0, None, 0, 0)),
+                             "round", learner)
 
 
 @functools.lru_cache(maxsize=16)
 def _validating_round_program(learner: Learner):
     """The compiled round that validates the policies it starts from alongside
     (:func:`~xsys_jax.learn.cppo.run_round_validating`), vmapped over runs."""
-    return jax.jit(jax.vmap(functools.partial(cppo.run_round_validating, learner), in_axes=(0, None, 0, 0, 0, 0)))
+    return program_cache.jit(jax.vmap(functools.partial(cppo.run_round_validating, learner),
+                                      in_axes=(0, None, 0, 0, 0, 0)), "validating-round", learner)
 
 
 def _train_message(r: int, j: int, learner: Learner, e_n: int, m, u, s: int, budget: float) -> dict:

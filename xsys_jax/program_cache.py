@@ -1,0 +1,202 @@
+"""Traced programs kept on disk beside the compilation cache, so that a later process that builds the
+same program skips tracing and lowering it.
+
+JAX's persistent cache (:mod:`xsys_jax.compile_cache`) stores compiled programs, but every process
+still traces and lowers its programs to find them there: for the training round at the paper layout
+that is seconds before the first round starts. :func:`jit` is ``jax.jit`` for the learner's large
+programs with one more level of cache: the first process to build a program exports it
+(``jax.export``, the lowered module with its argument and result shapes) into ``programs/`` of the
+compilation cache's folder; a later process with the same key reads it and calls it instead of tracing
+``fn``. The module read back is the one that was lowered, so the results are those of tracing anew.
+
+The key is everything tracing could depend on: the program's name and static arguments (their value,
+with functions by their module, name and closure), the arguments' tree, shapes and dtypes, the
+package's source files, JAX's version and flags, the platform and its devices, and the switches of the
+Pallas kernels. It is off where the compilation cache is off, for arguments spread over several devices,
+and for any program that cannot be exported or read back (it is then traced as by ``jax.jit``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import os
+import pickle
+import re
+import threading
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import numpy as np
+
+__all__ = ["jit", "Program", "folder", "key_of"]
+
+_TRITON = "__gpu$xla.gpu.triton"  # the custom call of Pallas's Triton kernels
+
+
+def folder() -> Path | None:
+    """``programs/`` in JAX's compilation cache folder while the cache is on, else None."""
+    cache = jax.config.jax_compilation_cache_dir
+    return Path(cache) / "programs" if cache else None
+
+
+@functools.cache
+def _source_digest() -> str:
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def _stable(obj: Any, depth: int = 0) -> str:
+    """A text of ``obj`` that is the same in every process for equal values, or ValueError."""
+    if depth > 20:
+        raise ValueError("too deep")
+    rec = functools.partial(_stable, depth=depth + 1)
+    if obj is None or isinstance(obj, (bool, int, float, str, bytes)):
+        return repr(obj)
+    if isinstance(obj, (np.ndarray, np.generic, jax.Array)):
+        a = np.asarray(obj)
+        return f"array({a.dtype},{a.shape},{hashlib.sha256(a.tobytes()).hexdigest()})"
+    if isinstance(obj, functools.partial):
+        return f"partial({rec(obj.func)},{rec(obj.args)},{rec(sorted(obj.keywords.items()))})"
+    if callable(obj) and hasattr(obj, "__code__"):
+        cells = [c.cell_contents for c in (obj.__closure__ or ())]
+        return f"fn({obj.__module__}.{obj.__qualname__},{rec(cells)},{rec(obj.__defaults__)})"
+    if isinstance(obj, type) or (callable(obj) and hasattr(obj, "__qualname__")):
+        return f"ref({getattr(obj, '__module__', '')}.{obj.__qualname__})"
+    if dataclasses.is_dataclass(obj):
+        fields = [(f.name, getattr(obj, f.name)) for f in dataclasses.fields(obj)]
+        return f"{type(obj).__qualname__}({rec(fields)})"
+    if isinstance(obj, tuple) and hasattr(obj, "_fields"):
+        return f"{type(obj).__qualname__}({rec(list(zip(obj._fields, obj)))})"
+    if isinstance(obj, (list, tuple)):
+        return "[" + ",".join(rec(x) for x in obj) + "]"
+    if isinstance(obj, dict):
+        return "{" + ",".join(f"{rec(k)}:{rec(v)}" for k, v in sorted(obj.items(), key=lambda kv: repr(kv[0]))) + "}"
+    text = repr(obj)
+    if re.search(r"0x[0-9a-f]{6,}", text):
+        raise ValueError(f"no stable text for {type(obj).__qualname__}")
+    return text
+
+
+@functools.cache
+def _jaxlib_version() -> str:
+    import importlib.metadata
+
+    try:
+        return importlib.metadata.version("jaxlib")
+    except importlib.metadata.PackageNotFoundError:
+        return ""
+
+
+def _kernel_switches() -> str:
+    from xsys_jax.learn import policy_kernel, segment_kernel
+
+    return repr({m.__name__: m.enabled() for m in (policy_kernel, segment_kernel)})
+
+
+def key_of(name: str, static: tuple, args: tuple) -> str:
+    """The key of program ``name`` with ``static`` arguments on ``args`` (see the module's docstring)."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    shapes = [(tuple(np.shape(x)), str(jax.numpy.result_type(x) if not hasattr(x, "dtype") else x.dtype),
+               bool(getattr(x, "weak_type", False))) for x in leaves]
+    flags = {k: v for k, v in jax.config.values.items() if "cache" not in k and "log" not in k}
+    devices = [(d.platform, getattr(d, "device_kind", "")) for d in jax.devices()]
+    parts = [name, _stable(static), str(tree), repr(shapes), _source_digest(), jax.__version__,
+             _jaxlib_version(), _stable(flags), repr(devices),
+             _kernel_switches()]
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:32]
+
+
+def _spread(args: tuple) -> bool:
+    return any(isinstance(x, jax.Array) and len(x.sharding.device_set) > 1 for x in jax.tree_util.tree_leaves(args))
+
+
+def _abstract(x):
+    return jax.ShapeDtypeStruct(np.shape(x), x.dtype if hasattr(x, "dtype") else jax.numpy.result_type(x))
+
+
+class Program:
+    """``jax.jit(fn)`` whose traced module is kept on disk under :func:`folder` (see the module's
+    docstring); called, or lowered with :meth:`lower`, like the jitted function."""
+
+    def __init__(self, fn: Callable, name: str, static: tuple = ()):
+        self._jitted = jax.jit(fn)
+        self._fn, self._name, self._static = fn, name, static
+        self._loaded: dict[str, tuple[Callable, Any] | None] = {}  # key -> (call on leaves, out tree) or None
+        self._lock = threading.Lock()
+
+    def __call__(self, *args):
+        got = self._get(args)
+        if got is None:
+            return self._jitted(*args)
+        call, out_tree = got
+        return jax.tree_util.tree_unflatten(out_tree, call(*jax.tree_util.tree_leaves(args)))
+
+    def lower(self, *args):
+        """The lowered program (``.compile()`` it), for arguments or their shapes; a later call on such
+        arguments finds it compiled."""
+        got = self._get(args)
+        if got is None:
+            return self._jitted.lower(*args)
+        return got[0].lower(*[_abstract(x) for x in jax.tree_util.tree_leaves(args)])
+
+    def _get(self, args: tuple):
+        root = folder()
+        if root is None or _spread(args):
+            return None
+        try:
+            key = key_of(self._name, self._static, args)
+        except ValueError:
+            return None
+        with self._lock:
+            if key not in self._loaded:
+                self._loaded[key] = self._load_or_export(root, key, args)
+            return self._loaded[key]
+
+    def _load_or_export(self, root: Path, key: str, args: tuple):
+        try:
+            from jax import export
+        except ImportError:
+            return None
+        path = root / f"{self._name}-{key}.bin"
+        if path.exists():
+            try:
+                head, _, body = path.read_bytes().partition(b"\n")
+                out_tree = pickle.loads(bytes.fromhex(head.decode()))
+                return jax.jit(export.deserialize(bytearray(body)).call), out_tree
+            except Exception:  # noqa: BLE001  an entry cut short or of another version: export it again
+                path.unlink(missing_ok=True)
+        leaves, in_tree = jax.tree_util.tree_flatten(args)
+        box = {}
+
+        def flat(*xs):
+            out = self._fn(*jax.tree_util.tree_unflatten(in_tree, xs))
+            ys, box["tree"] = jax.tree_util.tree_flatten(out)
+            return tuple(ys)
+
+        try:
+            exported = export.export(jax.jit(flat), disabled_checks=[export.DisabledSafetyCheck.custom_call(_TRITON)])(
+                *[_abstract(x) for x in leaves])
+            blob = pickle.dumps(box["tree"]).hex().encode() + b"\n" + bytes(exported.serialize())
+        except Exception:  # noqa: BLE001  not exportable, or no serializer: traced as by jax.jit
+            return None
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+            tmp.write_bytes(blob)
+            tmp.replace(path)
+        except OSError:
+            pass  # a read-only folder: this process uses the export, the next traces again
+        return jax.jit(exported.call), box["tree"]
+
+
+def jit(fn: Callable, name: str, *static) -> Program:
+    """:class:`Program` of ``fn`` named ``name`` (a file name's part); ``static``: the values ``fn`` was
+    built from (a learner, say), part of the key."""
+    return Program(fn, name, tuple(static))

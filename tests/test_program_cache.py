@@ -149,3 +149,19 @@ def test_the_folder_is_in_the_compilation_caches(tmp_path):
         assert program_cache.folder() is None
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_a_program_that_cannot_be_exported_is_traced_and_not_tried_again(cache, monkeypatch):
+    from jax import export
+
+    def host_side(x):  # a host callback: not exportable
+        return jax.pure_callback(lambda a: np.asarray(a) * 2.0, jax.ShapeDtypeStruct(x.shape, x.dtype), x)
+
+    tries = []
+    real_export = export.export
+    monkeypatch.setattr(export, "export", lambda *a, **k: tries.append(1) or real_export(*a, **k))
+    x = jnp.arange(3.0)
+    for _ in range(2):  # the second Program, as in a later process, does not try again
+        np.testing.assert_array_equal(np.asarray(program_cache.jit(host_side, "test-callback")(x)), [0.0, 2.0, 4.0])
+        assert tries == [1]
+    assert len(list(cache.glob("test-callback-*.none"))) == 1 and not list(cache.glob("test-callback-*.bin"))

@@ -165,6 +165,9 @@ class Program:
         except ImportError:
             return None
         path = root / f"{self._name}-{key}.bin"
+        refused = path.with_suffix(".none")  # an export that failed: later processes trace without trying
+        if refused.exists():
+            return None
         if path.exists():
             try:
                 head, _, body = path.read_bytes().partition(b"\n")
@@ -184,7 +187,14 @@ class Program:
             exported = export.export(jax.jit(flat), disabled_checks=[export.DisabledSafetyCheck.custom_call(_TRITON)])(
                 *[_abstract(x) for x in leaves])
             blob = pickle.dumps(box["tree"]).hex().encode() + b"\n" + bytes(exported.serialize())
-        except Exception:  # noqa: BLE001  not exportable, or no serializer: traced as by jax.jit
+        except ImportError:  # no serializer installed: traced as by jax.jit
+            return None
+        except Exception:  # noqa: BLE001  not exportable: traced as by jax.jit, here and in later processes
+            try:
+                root.mkdir(parents=True, exist_ok=True)
+                refused.touch()
+            except OSError:
+                pass
             return None
         try:
             root.mkdir(parents=True, exist_ok=True)

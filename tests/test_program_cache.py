@@ -165,3 +165,24 @@ def test_a_program_that_cannot_be_exported_is_traced_and_not_tried_again(cache, 
         np.testing.assert_array_equal(np.asarray(program_cache.jit(host_side, "test-callback")(x)), [0.0, 2.0, 4.0])
         assert tries == [1]
     assert len(list(cache.glob("test-callback-*.none"))) == 1 and not list(cache.glob("test-callback-*.bin"))
+
+
+def test_a_weakly_typed_argument_and_the_strong_result_fed_back_share_one_program(cache, caplog):
+    import logging
+
+    state, x = args()
+    weak = jnp.broadcast_to(jnp.asarray(0), (3,))  # a Python int's weak type
+    assert weak.weak_type
+    prog = make()
+    TRACED.clear()
+    s1, _ = prog(state._replace(step=weak), x)
+    assert not s1.step.weak_type and TRACED == [1]
+    jax.config.update("jax_log_compiles", True)
+    try:
+        with caplog.at_level(logging.WARNING):
+            s2, _ = prog(s1, x)  # a round fed the last round's state: the same program, compiled already
+            assert not [r.getMessage()[:300] for r in caplog.records if "Compiling" in r.message]
+    finally:
+        jax.config.update("jax_log_compiles", False)
+    assert TRACED == [1] and len(list(cache.glob("test-step-*.bin"))) == 1
+    np.testing.assert_array_equal(np.asarray(s2.step), [2, 2, 2])

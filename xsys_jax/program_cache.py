@@ -10,7 +10,8 @@ compilation cache's folder; a later process with the same key reads it and calls
 ``fn``. The module read back is the one that was lowered, so the results are those of tracing anew.
 
 The key is everything tracing could depend on: the program's name and static arguments (their value,
-with functions by their module, name and closure), the arguments' tree, shapes and dtypes, the
+with functions by their module, name and closure), the arguments' tree, shapes and dtypes (not JAX's
+weak types: the module is exported for strong ones, and weakly typed arguments are made strong), the
 package's source files, JAX's version and flags, the platform and its devices, and the switches of the
 Pallas kernels. It is off where the compilation cache is off, for arguments spread over several devices,
 and for any program that cannot be exported or read back (it is then traced as by ``jax.jit``).
@@ -103,8 +104,7 @@ def _kernel_switches() -> str:
 def key_of(name: str, static: tuple, args: tuple) -> str:
     """The key of program ``name`` with ``static`` arguments on ``args`` (see the module's docstring)."""
     leaves, tree = jax.tree_util.tree_flatten(args)
-    shapes = [(tuple(np.shape(x)), str(jax.numpy.result_type(x) if not hasattr(x, "dtype") else x.dtype),
-               bool(getattr(x, "weak_type", False))) for x in leaves]
+    shapes = [(a.shape, str(a.dtype)) for a in map(_abstract, leaves)]
     flags = {k: v for k, v in jax.config.values.items() if "cache" not in k and "log" not in k}
     devices = [(d.platform, getattr(d, "device_kind", "")) for d in jax.devices()]
     parts = [name, _stable(static), str(tree), repr(shapes), _source_digest(), jax.__version__,
@@ -117,8 +117,25 @@ def _spread(args: tuple) -> bool:
     return any(isinstance(x, jax.Array) and len(x.sharding.device_set) > 1 for x in jax.tree_util.tree_leaves(args))
 
 
-def _abstract(x):
-    return jax.ShapeDtypeStruct(np.shape(x), x.dtype if hasattr(x, "dtype") else jax.numpy.result_type(x))
+def _canonical(x):
+    """An argument as the module's results are: a JAX array of a strong type (the module was exported for
+    strong types) committed to its device, so that a round fed the last round's state finds the program
+    the first round compiled rather than compiling it again for other argument types."""
+    if not isinstance(x, jax.Array):
+        x = jax.numpy.asarray(x)
+    if getattr(x, "weak_type", False):
+        x = jax.numpy.asarray(x, x.dtype)
+    if not x.committed:
+        x = jax.device_put(x, jax.sharding.SingleDeviceSharding(next(iter(x.sharding.device_set))))
+    return x
+
+
+def _abstract(x, sharding=None):
+    """The shape and (canonical) dtype of an argument or of a ``jax.ShapeDtypeStruct``."""
+    dtype = x.dtype if hasattr(x, "dtype") else jax.numpy.result_type(x)
+    if not jax.dtypes.issubdtype(dtype, jax.dtypes.extended):
+        dtype = jax.dtypes.canonicalize_dtype(dtype)
+    return jax.ShapeDtypeStruct(np.shape(x), dtype, sharding=sharding)
 
 
 class Program:
@@ -136,7 +153,7 @@ class Program:
         if got is None:
             return self._jitted(*args)
         call, out_tree = got
-        return jax.tree_util.tree_unflatten(out_tree, call(*jax.tree_util.tree_leaves(args)))
+        return jax.tree_util.tree_unflatten(out_tree, call(*[_canonical(x) for x in jax.tree_util.tree_leaves(args)]))
 
     def lower(self, *args):
         """The lowered program (``.compile()`` it), for arguments or their shapes; a later call on such
@@ -144,7 +161,8 @@ class Program:
         got = self._get(args)
         if got is None:
             return self._jitted.lower(*args)
-        return got[0].lower(*[_abstract(x) for x in jax.tree_util.tree_leaves(args)])
+        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])  # where _canonical commits the arguments
+        return got[0].lower(*[_abstract(x, device) for x in jax.tree_util.tree_leaves(args)])
 
     def _get(self, args: tuple):
         root = folder()

@@ -19,6 +19,7 @@ and for any program that cannot be exported or read back (it is then traced as b
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -208,19 +209,15 @@ class Program:
         except ImportError:  # no serializer installed: traced as by jax.jit
             return None
         except Exception:  # noqa: BLE001  not exportable: traced as by jax.jit, here and in later processes
-            try:
+            with contextlib.suppress(OSError):  # a read-only folder: later processes try again
                 root.mkdir(parents=True, exist_ok=True)
                 refused.touch()
-            except OSError:
-                pass
             return None
-        try:
+        with contextlib.suppress(OSError):  # a read-only folder: this process uses the export, the next traces
             root.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
             tmp.write_bytes(blob)
             tmp.replace(path)
-        except OSError:
-            pass  # a read-only folder: this process uses the export, the next traces again
         return jax.jit(exported.call), box["tree"]
 
 

@@ -26,8 +26,8 @@ logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(message)
 jax.config.update("jax_log_compiles", True)  # cache hits and misses logged as warnings
 
 def main():
-    def f(x):  # a program that takes over a second to compile on the CPU
-        for _ in range(400):
+    def f(x):  # a program that takes several seconds to compile on the CPU, so well over the cache's floor
+        for _ in range(1200):
             x = jnp.sin(x @ x.T)[:, :64] + jax.lax.fori_loop(0, 3, lambda i, y: jnp.tanh(y), x)
         return x
     lowered = jax.jit(f).lower(jnp.ones((64, 64)))

@@ -1,5 +1,6 @@
 """The command line: generate round trips through the loaders; user mistakes give one clear line, no traceback."""
 
+import os
 import subprocess
 import sys
 
@@ -62,3 +63,29 @@ def test_train_and_evaluate_refuse_user_mistakes_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "junk.npz" in err and "Traceback" not in err
     assert not any(tmp_path.iterdir())  # nothing half-written
+
+
+PRECISION_CHILD = """
+import importlib.util, sys
+spec = importlib.util.spec_from_file_location("entry", sys.argv[1])
+spec.loader.exec_module(importlib.util.module_from_spec(spec))  # runs the module's top level, not its main
+import jax
+print(jax.config.jax_default_matmul_precision)
+"""
+
+
+def test_every_command_runs_float32_products_unless_the_environment_says_otherwise():
+    """Each entry point that traces the system pins JAX's matmul precision to "highest" before JAX is
+    imported (TF32 products on a GPU otherwise), and leaves a value set in the environment alone."""
+    from conftest import ROOT
+    entries = [ROOT / "xsys_jax" / "__main__.py", *(ROOT / "experiments" / f"{n}.py" for n in (
+        "ablation", "baselines", "bench", "paper_figures", "probe", "profile_round", "scaling", "scheduler",
+        "sweep"))]
+    base = {k: v for k, v in os.environ.items() if k != "JAX_DEFAULT_MATMUL_PRECISION"}
+    for env, want in ((base, "highest"), ({**base, "JAX_DEFAULT_MATMUL_PRECISION": "tensorfloat32"},
+                                          "tensorfloat32")):
+        for entry in entries:
+            out = subprocess.run([sys.executable, "-c", PRECISION_CHILD, str(entry)], env={**env, "PYTHONPATH": str(ROOT)},
+                                 capture_output=True, text=True, timeout=120, cwd=ROOT)
+            assert out.returncode == 0, (entry.name, out.stderr[-500:])
+            assert out.stdout.split()[-1] == want, entry.name

@@ -14,15 +14,22 @@ Commands:
 
 Every command takes a TOML config file (``--config``) and ``section.field=value`` overrides, e.g.
 ``python -m xsys_jax demo system.num_joints=7 trajectory.synthetic.tremor_rad=0``.
+
+Matrix products run in float32 on every platform (``JAX_DEFAULT_MATMUL_PRECISION=highest`` unless the
+environment sets it), so a GPU's run follows the CPU's up to rounding rather than TF32's 10-bit
+mantissas; set ``JAX_DEFAULT_MATMUL_PRECISION=tensorfloat32`` for the faster products.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
+
+os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")  # before JAX is imported (the docstring)
 
 __all__ = ["main"]
 

@@ -454,6 +454,15 @@ def _batch(learner: Learner, state: TrainState, seg: Segment, values_r, values_c
                  flat(swap(ret_r)) / scale, flat(swap(ret_c)) / scale)
 
 
+def _varying_as(tree, key: jax.Array):
+    """``tree`` as it is, made to depend on ``key``. Under ``vmap`` over runs a scan's carry that starts as
+    a constant and comes out batched makes vmap trace the scan's body a second time (its fixpoint over
+    the carries), and nested scans multiply that; tied to a run's key, the carry is batched from the
+    start. ``where(p, x, x)`` is ``x`` for every dtype, and XLA drops it."""
+    p = jax.random.key_data(key).reshape(-1)[0] > 0
+    return jax.tree_util.tree_map(lambda x: jnp.where(p, x, x), tree)
+
+
 def update(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment) -> tuple[TrainState, UpdateMetrics]:
     """One update of Algorithm 1 on a segment's transitions (``E x L`` of them)."""
     prog = learner.program
@@ -506,7 +515,7 @@ def update(learner: Learner, hyper: Hyper, state: TrainState, seg: Segment) -> t
 
     key, key_epochs = jax.random.split(state.key)
     ((state, critics, opt_critics), _), ms = jax.lax.scan(
-        epoch, ((state._replace(key=key), critics, opt_critics), jnp.zeros((), bool)),
+        epoch, ((state._replace(key=key), critics, opt_critics), _varying_as(jnp.zeros((), bool), key)),
         jax.random.split(key_epochs, prog.update_epochs))
     part = lambda tree, k: jax.tree_util.tree_map(lambda x: x[k], tree)  # noqa: E731
     state = state._replace(critic_r=part(critics, 0), critic_c=part(critics, 1), opt_r=part(opt_critics, 0),
@@ -546,7 +555,7 @@ def _rollout(learner: Learner, hyper: Hyper, eparams: P.EpisodeParams, state: Tr
 
     def group(policy, q_g, key_g, greedy_g):
         ep = eparams._replace(scheduler=acting(policy, greedy_g))
-        carry = jax.vmap(lambda qe: P.init_carry(learner.pipe, ep, qe[0]))(q_g)
+        carry = _varying_as(jax.vmap(lambda qe: P.init_carry(learner.pipe, ep, qe[0]))(q_g), key_g)
         return Group(policy, greedy_g, jax.random.split(key_g, q_g.shape[0]), q_g, carry)
 
     groups = [group(state.policy, q, key, greedy)]

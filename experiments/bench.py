@@ -680,7 +680,6 @@ def bench_round(base, setups, repeats: int) -> list[dict]:
     from the median of ``repeats``."""
     from xsys_jax.learn import cppo, train
     from xsys_jax.learn.cppo import Stream, stream_keys
-    from xsys_jax.learn.policy import fit_bounds
     from xsys_jax.learn.selection import Runs, trajectories, trajectory_program
     from xsys_jax.system import pipeline as P
 
@@ -692,9 +691,8 @@ def bench_round(base, setups, repeats: int) -> list[dict]:
         s_n, e_n, t_n = lcfg.seeds, lcfg.parallel_episodes, learner.pipe.num_slots
         eparams = P.EpisodeParams(P.system_params(cfg.system), (), pred_params)
         key_bounds = jax.random.split(jax.random.key(cfg.seed))[0]
-        bounds = fit_bounds(learner.program, cfg.system, learner.backend, trajectories(cfg, key_bounds, min(8, e_n)))
         seed_keys = train.run_keys(cfg, list(range(s_n)))
-        states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(stream_keys(seed_keys, Stream.INIT))
+        _, states = cppo.init_states(learner, trajectories(cfg, key_bounds, min(8, e_n)), stream_keys(seed_keys, Stream.INIT))
         hyper = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (s_n,)), cppo.hyper_of(lcfg))
         row = dict(predictor=pred, predict_every=every, seeds=s_n, parallel_episodes=e_n,
                    episode_s=t_n * cfg.system.slot_ms / 1000.0, num_slots=t_n, segment_slots=learner.segment,

@@ -143,7 +143,6 @@ def _main(argv=None) -> int:
     from xsys_jax.config import load_config
     from xsys_jax.learn import cppo
     from xsys_jax.learn.cppo import Stream, hyper_of, make_learner, stream_keys
-    from xsys_jax.learn.policy import fit_bounds
     from xsys_jax.learn.selection import _eval_program, trajectories, trajectory_program
     from xsys_jax.learn.train import _round_program, run_keys
     from xsys_jax.system import pipeline as P
@@ -154,10 +153,9 @@ def _main(argv=None) -> int:
     s_n, e_n, v_n = lcfg.seeds, lcfg.parallel_episodes, max(1, lcfg.select_episodes)
     eparams = P.EpisodeParams(P.system_params(cfg.system), (), pred_params)
     hyper = jax.tree_util.tree_map(lambda a: jax.numpy.broadcast_to(a, (s_n,) + jax.numpy.shape(a)), hyper_of(lcfg))
-    bounds = fit_bounds(learner.program, cfg.system, learner.backend,
-                        trajectories(cfg, jax.random.key(0), min(8, e_n)))
     seed_keys = run_keys(cfg, list(range(s_n)))
-    states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(stream_keys(seed_keys, Stream.INIT))
+    _, states = cppo.init_states(learner, trajectories(cfg, jax.random.key(0), min(8, e_n)),
+                                 stream_keys(seed_keys, Stream.INIT))
     q = trajectory_program(cfg, e_n)(stream_keys(seed_keys, Stream.TRAIN, 0))
     q_v = trajectory_program(cfg, v_n)(stream_keys(seed_keys, Stream.VALIDATE, 0))
     noise = stream_keys(seed_keys, Stream.EVALUATE, 0)

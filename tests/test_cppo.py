@@ -610,6 +610,23 @@ def test_a_validating_round_is_a_round_and_an_evaluation_in_one_scan(tiny):
     assert not np.allclose(st_b.policy.net["send"][0]["w"], st.policy.net["send"][0]["w"])  # it learned
 
 
+def test_initial_states_in_one_program_are_the_op_by_op_ones(tiny):
+    """train() fits the bounds and makes every run's fresh learner in one compiled program
+    (cppo.init_states): the same bounds and states, bit for bit, as fit_bounds and init_state run op by op."""
+    cfg, learner, _ = tiny
+    q = trajectories(cfg, jax.random.key(1), 2)
+    keys = cppo.stream_keys(jax.random.split(jax.random.key(0), 3), Stream.INIT)
+    bounds = pol.fit_bounds(learner.program, cfg.system, learner.backend, q)
+    states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(keys)
+    raw = lambda t: [np.asarray(jax.random.key_data(a) if jnp.issubdtype(a.dtype, jax.dtypes.prng_key) else a)  # noqa: E731
+                     for a in jax.tree_util.tree_leaves(t)]
+    got = cppo.init_states(learner, q, keys)
+    assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure((bounds, states))
+    for a, b in zip(raw((bounds, states)), raw(got)):
+        np.testing.assert_array_equal(a, b)
+    assert any(not np.array_equal(a[0], a[1]) for a in raw(got[1].policy.net))  # each run its own draws
+
+
 def test_stream_keys_are_distinct_and_fresh_episodes_ignore_the_training_key(tiny):
     """(After the validating-round test: the same evaluation program.) Validation, confirmation and evaluation draw their episodes and noise from streams of their own: the
     result does not depend on the training state's key (which the next training round splits), and two

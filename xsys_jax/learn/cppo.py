@@ -37,8 +37,8 @@ import jax.numpy as jnp
 from xsys_jax import optim
 from xsys_jax.config import Config, ConfigError, LearnConfig, LearnProgram, SystemConfig
 from xsys_jax.learn import rl, segment_kernel
-from xsys_jax.learn.policy import PolicyParams, acting, acting_stacked, initial_horizon_bin, init_policy, policy_config, \
-    policy_scheduler, state_features
+from xsys_jax.learn.policy import PolicyParams, acting, acting_stacked, fit_bounds, initial_horizon_bin, init_policy, \
+    policy_config, policy_scheduler, state_features
 from xsys_jax.system import kinematics, kpi, pipeline as P
 
 __all__ = [
@@ -54,6 +54,7 @@ __all__ = [
     "Learner",
     "make_learner",
     "init_state",
+    "init_states",
     "Group",
     "collect",
     "collect_groups",
@@ -274,6 +275,16 @@ def init_state(learner: Learner, key: jax.Array, bounds: rl.MinMax) -> TrainStat
     opt_policy = _policy_optimiser(1.0, prog.max_grad_norm, prog.two_branch).init(policy.net)
     return TrainState(policy, critic_r, critic_c, opt_policy,
                       opt.init(critic_r), opt.init(critic_c), zero, zero, key_run, jnp.zeros((), jnp.int32), pool)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def init_states(learner: Learner, q: jax.Array, keys: jax.Array) -> tuple[rl.MinMax, TrainState]:
+    """The state's input bounds fitted on the episodes ``q [..., T, 7]`` (:func:`~xsys_jax.learn.policy.fit_bounds`)
+    and a fresh learner per run from ``keys [S]`` (their :attr:`Stream.INIT` keys), in one compiled
+    program: ``(bounds, TrainState [S, ...])``. Run op by op, the same work is about 120 programs too small
+    for the persistent compilation cache, compiled again in every process."""
+    bounds = fit_bounds(learner.program, learner.system, learner.backend, q)
+    return bounds, jax.vmap(lambda k: init_state(learner, k, bounds))(keys)
 
 
 # ------------------------------------------------------------------------------------------ collection

@@ -295,7 +295,8 @@ def initial_horizon_bin(prog: LearnProgram, scfg: SystemConfig) -> int | None:
     if prog.init_horizon_ms <= 0:
         return None
     z = scfg.slots(prog.init_horizon_ms)
-    grid = np.asarray(rl.bin_to_horizon(jnp.arange(prog.horizon_bins), prog.horizon_bins, scfg.h))
+    with jax.ensure_compile_time_eval():  # a number of the config, also while init is traced
+        grid = np.asarray(rl.bin_to_horizon(jnp.arange(prog.horizon_bins), prog.horizon_bins, scfg.h))
     return int(np.argmin(np.abs(grid - z)))
 
 

@@ -26,7 +26,7 @@ from xsys_jax.errors import UserError
 from xsys_jax.config import Config, apply_overrides, to_dict
 from xsys_jax.learn import checkpoint, cppo
 from xsys_jax.learn.cppo import Hyper, Learner, Stream, hyper_of, make_learner, stream_keys
-from xsys_jax.learn.policy import acting, check_policy, fit_bounds, load_policy, save_policy
+from xsys_jax.learn.policy import acting, check_policy, load_policy, save_policy
 from xsys_jax.learn.selection import CALIBRATION_TRIES, Runs, Selection, calibrate, calibrate_with_start, host, \
     trajectories, trajectory_program
 from xsys_jax.learn.variants import variant_config
@@ -162,9 +162,8 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
     # the bounds' episodes by the program that makes the runs' (same draws): with as many episodes as a
     # validation's or a round's, it is compiled once for both
     q_bounds = trajectory_program(cfg, min(8, e_n))(jnp.stack([key_bounds] * n_runs))[0]
-    bounds = fit_bounds(learner.program, cfg.system, learner.backend, q_bounds)
     seed_keys = run_keys(cfg, seeds_of)
-    states = jax.vmap(lambda k: cppo.init_state(learner, k, bounds))(stream_keys(seed_keys, Stream.INIT))
+    _, states = cppo.init_states(learner, q_bounds, stream_keys(seed_keys, Stream.INIT))
     initial = states.policy  # (a resumed run rebuilds them here too: they compete with the output after calibration)
 
     mesh = sharding.run_mesh(n_runs, lcfg.devices)

@@ -209,10 +209,24 @@ def statistic_spread(prog: LearnProgram, q_c: np.ndarray, confidence: float, rng
     return float(max(0.0, np.quantile(boot, confidence) - np.median(boot)))
 
 
+@jax.jit
 def _where_runs(mask, new, old):
-    """Per run (the leading axis of every leaf): ``new`` where ``mask``, else ``old``."""
+    """Per run (the leading axis of every leaf): ``new`` where ``mask``, else ``old``. (Compiled whole:
+    op by op it is a program per leaf shape, compiled again in every process.)"""
     keep = jnp.asarray(mask)
     return jax.tree_util.tree_map(lambda n, o: jnp.where(keep.reshape((-1,) + (1,) * (n.ndim - 1)), n, o), new, old)
+
+
+@jax.jit
+def _stack_trees(trees: list):
+    """The trees of ``trees`` stacked leaf by leaf on a new leading axis."""
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
+
+
+@jax.jit
+def _pick_runs(stacked, idx):
+    """Per run ``s``: the ``idx[s]``-th of the stacked trees (``stacked`` ``[N, S, ...]`` leaves)."""
+    return jax.tree_util.tree_map(lambda a: a[idx, jnp.arange(a.shape[1])], stacked)
 
 
 class Selection:
@@ -278,13 +292,13 @@ class Selection:
         rates = np.stack([np.where(q, r, np.inf) for _, _, q, r in self.snapshots])  # [N, S]
         order = np.argsort(rates, axis=0, kind="stable")  # each run's candidates, cheapest first
         tries = np.zeros(n_s, int)
-        stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[p for _, p, _, _ in self.snapshots])
+        stacked = _stack_trees([p for _, p, _, _ in self.snapshots])
         for j in range(len(self.snapshots)):
             idx = order[np.minimum(tries, len(self.snapshots) - 1), runs]
             pending = (self.episode < 0) & np.isfinite(rates[idx, runs])
             if not pending.any():
                 break
-            pol = jax.tree_util.tree_map(lambda a: a[jnp.asarray(idx), jnp.arange(n_s)], stacked)
+            pol = _pick_runs(stacked, jnp.asarray(idx))
             res, stat, bound = self._bounds(states._replace(policy=pol), Stream.CONFIRM, j, self.confirm_episodes)
             passed = pending & (bound <= self.limits)
             for s in np.flatnonzero(pending):

@@ -53,3 +53,47 @@ def test_a_command_stores_its_programs_and_the_next_reads_them(tmp_path):
     assert "Persistent compilation cache hit for 'jit_f'" not in first.stderr
     assert "Persistent compilation cache hit for 'jit_f'" in second.stderr
     assert len(entries) == 1 and sorted(p.name for p in (tmp_path / "cache").iterdir()) == entries
+
+
+KERNEL = """
+import jax, jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plt
+
+def double(x_ref, o_ref):
+    o_ref[...] = x_ref[...] * 2.0
+
+def lowered():
+    f = jax.jit(lambda x: pl.pallas_call(double, out_shape=jax.ShapeDtypeStruct((16, 16), jnp.float32),
+                                         compiler_params=plt.CompilerParams(num_warps=4, num_stages=1))(x))
+    return f.trace(jnp.ones((16, 16))).lower(lowering_platforms=("cuda",)).as_text()
+"""
+
+LOWER = """
+import hashlib, sys
+from xsys_jax import compile_cache
+compile_cache.enable()
+import kernel
+print(hashlib.sha256(kernel.lowered().encode()).hexdigest())
+"""
+
+
+def test_a_kernel_lowers_to_the_same_program_in_any_folder(tmp_path):
+    """A Pallas kernel's module carries its source locations, and it is part of the compiled program (and
+    so of the cache's key): with the cache on, paths inside the repository are relative, so two copies of a
+    repository in different folders lower a kernel to the same program; with it off they do not."""
+    for copy in ("a", "b"):
+        (tmp_path / copy / "xsys_jax").mkdir(parents=True)
+        (tmp_path / copy / "xsys_jax" / "__init__.py").write_text("")
+        (tmp_path / copy / "xsys_jax" / "compile_cache.py").write_text((ROOT / "xsys_jax" / "compile_cache.py").read_text())
+        (tmp_path / copy / "kernel.py").write_text(KERNEL)
+
+    def digest(copy, cache):
+        env = {**os.environ, compile_cache.ENV: cache, "PYTHONPATH": str(tmp_path / copy)}
+        out = subprocess.run([sys.executable, "-c", LOWER], env=env, cwd=tmp_path / copy, capture_output=True,
+                             text=True, check=True, timeout=120)
+        return out.stdout.split()[-1]
+
+    cache = str(tmp_path / "cache")
+    assert digest("a", cache) == digest("b", cache)
+    assert digest("a", "off") != digest("b", "off")  # the absolute paths differ in one letter

@@ -5,11 +5,17 @@ Every command turns it on through :func:`xsys_jax.errors.run`. The folder is ``$
 default ``xsys_jax-cache`` in the Python environment's prefix (``.venv/xsys_jax-cache`` for the Makefile's
 environment, so that ``make clean`` removes it); ``XSYS_JAX_CACHE=off`` leaves the cache off, and so does a
 folder that cannot be created. Programs that compile in under a second are not stored.
+
+Source paths inside the repository's folder are written relative to it in the programs' locations
+(``jax_hlo_source_file_canonicalization_regex``, unless it is set already). The Pallas kernels' modules
+carry their kernels' source locations, and those modules are part of a program's key: with absolute paths,
+a clone in another folder would compile every program with a kernel again.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -39,4 +45,10 @@ def enable() -> Path | None:
 
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    if not jax.config.jax_hlo_source_file_canonicalization_regex:
+        jax.config.update("jax_hlo_source_file_canonicalization_regex", "^" + re.escape(str(ROOT) + os.sep))
     return path
+
+
+ROOT = Path(__file__).resolve().parents[1]
+"""The repository's folder (the package's parent)."""

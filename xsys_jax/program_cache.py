@@ -12,7 +12,8 @@ compilation cache's folder; a later process with the same key reads it and calls
 The key is everything tracing could depend on: the program's name and static arguments (their value,
 with functions by their module, name and closure), the arguments' tree, shapes and dtypes (not JAX's
 weak types: the module is exported for strong ones, and weakly typed arguments are made strong), the
-package's source files, JAX's version and flags, the platform and its devices, and the switches of the
+package's source files, JAX's version and flags (but the cache's, the logs' and the source paths'
+canonicalization, which holds the folder), the platform and its devices, and the switches of the
 Pallas kernels. It is off where the compilation cache is off, for arguments spread over several devices,
 and for any program that cannot be exported or read back (it is then traced as by ``jax.jit``).
 """
@@ -106,7 +107,8 @@ def key_of(name: str, static: tuple, args: tuple) -> str:
     """The key of program ``name`` with ``static`` arguments on ``args`` (see the module's docstring)."""
     leaves, tree = jax.tree_util.tree_flatten(args)
     shapes = [(a.shape, str(a.dtype)) for a in map(_abstract, leaves)]
-    flags = {k: v for k, v in jax.config.values.items() if "cache" not in k and "log" not in k}
+    flags = {k: v for k, v in jax.config.values.items()
+             if "cache" not in k and "log" not in k and k != "jax_hlo_source_file_canonicalization_regex"}
     devices = [(d.platform, getattr(d, "device_kind", "")) for d in jax.devices()]
     parts = [name, _stable(static), str(tree), repr(shapes), _source_digest(), jax.__version__,
              _jaxlib_version(), _stable(flags), repr(devices),

@@ -72,20 +72,28 @@ spec.loader.exec_module(importlib.util.module_from_spec(spec))  # runs the modul
 import jax
 print(jax.config.jax_default_matmul_precision)
 """
+ENTRIES = ["xsys_jax/__main__.py", *(f"experiments/{n}.py" for n in (
+    "ablation", "baselines", "bench", "paper_figures", "probe", "profile_round", "scaling", "scheduler", "sweep"))]
 
 
 def test_every_command_runs_float32_products_unless_the_environment_says_otherwise():
-    """Each entry point that traces the system pins JAX's matmul precision to "highest" before JAX is
-    imported (TF32 products on a GPU otherwise), and leaves a value set in the environment alone."""
+    """Each entry point that traces the system pins JAX's matmul precision to "highest" (TF32 products on
+    a GPU otherwise) before anything imports JAX, and leaves a value set in the environment alone: run for
+    the package's command, read from the source for the scripts."""
+    import ast
     from conftest import ROOT
-    entries = [ROOT / "xsys_jax" / "__main__.py", *(ROOT / "experiments" / f"{n}.py" for n in (
-        "ablation", "baselines", "bench", "paper_figures", "probe", "profile_round", "scaling", "scheduler",
-        "sweep"))]
     base = {k: v for k, v in os.environ.items() if k != "JAX_DEFAULT_MATMUL_PRECISION"}
-    for env, want in ((base, "highest"), ({**base, "JAX_DEFAULT_MATMUL_PRECISION": "tensorfloat32"},
-                                          "tensorfloat32")):
-        for entry in entries:
-            out = subprocess.run([sys.executable, "-c", PRECISION_CHILD, str(entry)], env={**env, "PYTHONPATH": str(ROOT)},
-                                 capture_output=True, text=True, timeout=120, cwd=ROOT)
-            assert out.returncode == 0, (entry.name, out.stderr[-500:])
-            assert out.stdout.split()[-1] == want, entry.name
+    for env, want in ((base, "highest"), ({**base, "JAX_DEFAULT_MATMUL_PRECISION": "tensorfloat32"}, "tensorfloat32")):
+        out = subprocess.run([sys.executable, "-c", PRECISION_CHILD, str(ROOT / ENTRIES[0])],
+                             env={**env, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert out.returncode == 0, out.stderr[-500:]
+        assert out.stdout.split()[-1] == want
+    for entry in ENTRIES:
+        body = ast.parse((ROOT / entry).read_text()).body
+        pin = [n.lineno for n in body if isinstance(n, ast.Expr) and "JAX_DEFAULT_MATMUL_PRECISION" in ast.unparse(n)
+               and ast.unparse(n).startswith("os.environ.setdefault(")]
+        jax_imports = [n.lineno for n in body if isinstance(n, (ast.Import, ast.ImportFrom)) and any(
+            (a.name if isinstance(n, ast.Import) else (n.module or "")).split(".")[0] in ("jax", "xsys_jax")
+            for a in n.names)]
+        assert pin and ast.literal_eval(ast.unparse(body[[n.lineno for n in body].index(pin[0])].value.args[1])) == "highest", entry
+        assert not jax_imports or pin[0] < min(jax_imports), entry

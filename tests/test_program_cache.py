@@ -186,3 +186,18 @@ def test_a_weakly_typed_argument_and_the_strong_result_fed_back_share_one_progra
         jax.config.update("jax_log_compiles", False)
     assert TRACED == [1] and len(list(cache.glob("test-step-*.bin"))) == 1
     np.testing.assert_array_equal(np.asarray(s2.step), [2, 2, 2])
+
+
+def test_a_folder_that_cannot_be_written_leaves_the_program_traced_in_each_process(tmp_path, monkeypatch):
+    import functools
+
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")  # a folder under a file cannot be made (as a read-only one cannot, even for root)
+    monkeypatch.setattr(program_cache, "folder", lambda: blocked / "programs")
+    want = jax.jit(jax.vmap(functools.partial(step, 2.0)))(*args())
+    TRACED.clear()
+    for _ in range(2):  # the second Program, as in a later process, finds nothing and traces again
+        got = make()(*args())
+        for a, b in zip(leaves(got), leaves(want)):
+            np.testing.assert_array_equal(a, b)
+    assert TRACED == [1, 1] and blocked.read_text() == ""

@@ -50,7 +50,8 @@ def test_bad_trajectory_file_is_reported_by_name(tmp_path, capsys):
 
 def test_train_and_evaluate_refuse_user_mistakes_in_one_line(tmp_path, capsys):
     assert main(["train", "--variant", "nope", "--out", str(tmp_path)]) == 2
-    assert "unknown variant 'nope'" in capsys.readouterr().err
+    got = capsys.readouterr()
+    assert "unknown variant 'nope'" in got.err and got.out == ""  # refused before the run's header
     assert main(["train", "learn.segment_ms=700", "--out", str(tmp_path)]) == 2
     assert "learn.segment_ms=700" in capsys.readouterr().err
     assert main(["evaluate", "--policy", str(tmp_path / "missing.npz"), "--out", str(tmp_path)]) == 2

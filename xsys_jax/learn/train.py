@@ -418,8 +418,9 @@ def main_train(args, cfg: Config) -> int:
     if n_runs < 1:
         print(f"error: --seeds must be at least 1, got {n_runs}", file=sys.stderr)
         return 2
-    print(f"xsys_jax train: variant {args.variant}, {n_runs} seeds x {cfg.learn.episodes} episodes "
-          f"of {cfg.system.episode_ms / 1000:g} s, predictor {cfg.learn.predictor}, JAX on {jax.default_backend()}")
+    shown = variant_config(cfg, args.variant)  # an unknown variant is an error before anything is printed
+    print(f"xsys_jax train: variant {args.variant}, {n_runs} seeds x {shown.learn.episodes} episodes "
+          f"of {shown.system.episode_ms / 1000:g} s, predictor {shown.learn.predictor}, JAX on {jax.default_backend()}")
     res = train(cfg, out, args.variant, seeds=n_runs, command=command, time_limit_s=args.time_limit,
                 resume=args.resume)
     try:

@@ -52,6 +52,11 @@ def test_train_and_evaluate_refuse_user_mistakes_in_one_line(tmp_path, capsys):
     assert main(["train", "--variant", "nope", "--out", str(tmp_path)]) == 2
     got = capsys.readouterr()
     assert "unknown variant 'nope'" in got.err and got.out == ""  # refused before the run's header
+    blocked = tmp_path.parent / f"{tmp_path.name}_file"
+    blocked.write_text("")
+    assert main(["train", "--out", str(blocked / "runs")]) == 2  # a folder that cannot be made
+    got = capsys.readouterr()
+    assert blocked.name in got.err and len(got.err.strip().splitlines()) == 1 and got.out == ""
     assert main(["train", "learn.segment_ms=700", "--out", str(tmp_path)]) == 2
     assert "learn.segment_ms=700" in capsys.readouterr().err
     assert main(["evaluate", "--policy", str(tmp_path / "missing.npz"), "--out", str(tmp_path)]) == 2

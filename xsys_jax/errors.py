@@ -10,10 +10,12 @@ stderr and exit code 2.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+from pathlib import Path
 from typing import Callable
 
-__all__ = ["UserError", "UsageError", "ArgumentParser", "run"]
+__all__ = ["UserError", "UsageError", "ArgumentParser", "writable_folder", "run"]
 
 
 class UserError(ValueError):
@@ -30,6 +32,17 @@ class ArgumentParser(argparse.ArgumentParser):
 
     def error(self, message: str):
         raise UsageError(f"{message} (see {self.prog} --help)")
+
+
+def writable_folder(path: str | Path, what: str = "--out") -> None:
+    """:class:`UsageError` where folder ``path`` could not be made (a file on its way, or the nearest
+    existing folder not writable), found without making anything."""
+    path = Path(path)
+    ancestor = next(p for p in (path, *path.parents) if p.exists() or p == p.parent)
+    if not ancestor.is_dir():
+        raise UsageError(f"{what} {path}: {ancestor} is not a folder")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise UsageError(f"{what} {path}: {ancestor} is not writable")
 
 
 def message(err: BaseException) -> str:

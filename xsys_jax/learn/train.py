@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsys_jax import logs, program_cache, sharding
+from xsys_jax import errors, logs, program_cache, sharding
 from xsys_jax.errors import UserError
 from xsys_jax.config import Config, apply_overrides, to_dict
 from xsys_jax.learn import checkpoint, cppo
@@ -155,6 +155,7 @@ def train(cfg: Config, out: str | Path, variant: str = "cppo", seeds: int | None
         raise ValueError(f"train: {n_runs} runs need as many run names and seeds (got {len(names)}, {len(seeds_of)})")
     eparams = P.EpisodeParams(P.system_params(cfg.system), (), pred_params)
 
+    out.mkdir(parents=True, exist_ok=True)  # a folder that cannot be made fails here, before any compilation
     if progress:
         print(f"train {variant}: preparing {n_runs} runs (the state's input bounds, the initial policies; "
               "compiling) ...", file=sys.stderr, flush=True)
@@ -419,6 +420,7 @@ def main_train(args, cfg: Config) -> int:
         print(f"error: --seeds must be at least 1, got {n_runs}", file=sys.stderr)
         return 2
     shown = variant_config(cfg, args.variant)  # an unknown variant is an error before anything is printed
+    errors.writable_folder(out)  # and so is an output folder that cannot be made
     print(f"xsys_jax train: variant {args.variant}, {n_runs} seeds x {shown.learn.episodes} episodes "
           f"of {shown.system.episode_ms / 1000:g} s, predictor {shown.learn.predictor}, JAX on {jax.default_backend()}")
     res = train(cfg, out, args.variant, seeds=n_runs, command=command, time_limit_s=args.time_limit,

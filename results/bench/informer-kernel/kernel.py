@@ -228,12 +228,17 @@ def _ff_weights(p: dict, pl_: Plan) -> dict:
             "w2": _pad(p["dense2"]["w"], (fp, pl_.dp)), "b2": _pad(p["dense2"]["b"], (pl_.dp,))}
 
 
-def _storage_order(pl_: Plan, length: int) -> np.ndarray:
-    """The token index held at each row of the first layer's input (-1: padding)."""
-    rows = np.full(_rows(pl_.encoder[0].blocks), -1, np.int64)
-    for b in pl_.encoder[0].blocks:
+def _row_tokens(blocks: tuple[Block, ...]) -> np.ndarray:
+    """The token index held at each row of ``blocks`` (-1: padding)."""
+    rows = np.full(_rows(blocks), -1, np.int64)
+    for b in blocks:
         rows[b.start: b.start + b.valid] = b.token + b.step * np.arange(b.valid)
     return rows
+
+
+def _storage_order(pl_: Plan, length: int) -> np.ndarray:
+    """The token index held at each row of the first layer's input (-1: padding)."""
+    return _row_tokens(pl_.encoder[0].blocks)
 
 
 def prepare(params, cfg: informer.InformerConfig, block_rows: int = ROWS) -> dict:
@@ -716,8 +721,9 @@ def _kernel(pl_: Plan, treedef, n_weights: int, with_tops: bool):
 
 
 def _stages(pl_: Plan) -> tuple[tuple[str, int], ...]:
-    """The kernels of the network split by layer: ``("layer", i)`` (the embedding before the first),
-    ``("distil", i)`` after layer ``i``, then ``("decoder", 0)`` (the decoder's layers and output)."""
+    """The network split by layer: ``("layer", i)`` kernels (the embedding before the first), the
+    distilling layer ``("distil", i)`` after layer ``i`` by XLA (:func:`_distil_xla`), then the
+    ``("decoder", 0)`` kernel (the decoder's layers and output)."""
     out = []
     for i in range(len(pl_.encoder)):
         out.append(("layer", i))
@@ -726,8 +732,22 @@ def _stages(pl_: Plan) -> tuple[tuple[str, int], ...]:
     return tuple(out) + (("decoder", 0),)
 
 
+def _distil_xla(w, x, lp: LayerPlan, nxt: LayerPlan):
+    """The distilling layer between two kernels, by XLA (:func:`informer.distil_apply` on the prepared,
+    zero-padded weights): ``x [N, rows, dp]`` in ``lp``'s row order -> ``[N, rows', dp]`` in ``nxt``'s, its
+    padded rows zeros. (As a kernel it spills the most of the layers; by XLA it reads and writes a window's
+    tokens once.)"""
+    rows = _row_tokens(lp.blocks)
+    natural = jnp.take(x, jnp.asarray(np.argsort(np.where(rows >= 0, rows, rows.size))[: lp.length]), axis=1)
+    precision = {"float32": "highest", "tf32": "tensorfloat32", "bf16": "bfloat16"}[_MODE["products"]]
+    with jax.default_matmul_precision(precision):  # XLA's products in the kernels' format (a CPU's stay float32)
+        y = informer.distil_apply({"conv": {"w": w["w"], "b": w["b"]}}, natural)  # [N, nxt.length, dp]
+    out = _row_tokens(nxt.blocks)
+    return jnp.where(jnp.asarray(out >= 0)[None, :, None], jnp.take(y, jnp.asarray(np.maximum(out, 0)), axis=1), 0.0)
+
+
 def _stage_kernel(pl_: Plan, treedef, n_weights: int, stage: tuple[str, int], with_top: bool):
-    """One stage of :func:`_stages` as a kernel: its input and output token blocks pass through memory
+    """A kernel of :func:`_stages`: its input and output token blocks pass through memory
     (``[rows, dp]`` a window, in the layer's row order), the rest as in :func:`_kernel`."""
     kind, i = stage
 
@@ -749,9 +769,6 @@ def _stage_kernel(pl_: Plan, treedef, n_weights: int, stage: tuple[str, int], wi
             store(out_ref, x, lp.blocks)
             if with_top:
                 refs[n_weights + 1][...] = table
-        elif kind == "distil":
-            lp, nxt = pl_.encoder[i], pl_.encoder[i + 1]
-            store(out_ref, _distil(w["distil"][i], load(in_ref, lp.blocks), lp, nxt.blocks), nxt.blocks)
         else:
             _decode(w, dec_ref, load(in_ref, pl_.encoder[-1].blocks), pl_, out_ref)
 
@@ -778,7 +795,8 @@ def _traced(params, cfg, tokens, expert_tokens, with_tops: bool, num_warps: int 
     if expert_tokens is not None:
         expert_tokens = expert_tokens.reshape((-1,) + expert_tokens.shape[-2:]).astype(jnp.float32)
     tok, dec = _inputs(pl_, cfg, tokens, expert_tokens)
-    weights, treedef = jax.tree_util.tree_flatten(prepare(params, cfg, block_rows) if weights is None else weights)
+    weights_tree = prepare(params, cfg, block_rows) if weights is None else weights
+    weights, treedef = jax.tree_util.tree_flatten(weights_tree)
     n_sparse = sum(lp.n_top is not None for lp in pl_.encoder)
     params_ = _CompilerParams(num_warps=num_warps, num_stages=1)
     if stages:
@@ -786,6 +804,9 @@ def _traced(params, cfg, tokens, expert_tokens, with_tops: bool, num_warps: int 
         for stage in _stages(pl_):
             kind, i = stage
             top = with_tops and kind == "layer" and pl_.encoder[i].n_top is not None
+            if kind == "distil":
+                x = _distil_xla(weights_tree["distil"][i], x, pl_.encoder[i], pl_.encoder[i + 1])
+                continue
             if kind == "decoder":
                 rows, args = _rows(pl_.decoder), (x, dec)
             else:

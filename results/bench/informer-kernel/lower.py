@@ -5,7 +5,7 @@ pass compute, counted from their shapes.
 
 Prints, for ``informer.forward_tokens``'s program and for the kernel as one kernel and as a kernel a
 layer (float32, TF32 and bfloat16 products), per window the multiply-add FLOPs (2 per multiply-add) of
-every ``dot_general`` (in the kernels' bodies), and the time they take for ``N`` windows of the shipped
+every ``dot_general`` (in the kernels' bodies, and beside them in XLA's program), and the time they take for ``N`` windows of the shipped
 model at an H100's dense rate for their format; for the kernels, the count of Triton custom calls
 (``__gpu$xla.gpu.triton``) in the module that ``jax.jit(kernel.forward_tokens)`` lowers to for CUDA.
 """
@@ -71,12 +71,14 @@ def main(argv) -> int:
         outer = jax.make_jaxpr(lambda p, t, e, kw=kw: K.forward_tokens(p, cfg, t, e, **kw))(params, one_tok, one_ex).jaxpr
         bodies = [e.params["jaxpr"] for e in outer.eqns if e.primitive.name == "pallas_call"]
         flops = sum(dot_flops(b) for b in bodies)
+        xla = dot_flops(outer) - flops  # the products outside the kernels (the distilling layer's, by XLA)
         products = sum(1 for b in bodies for e in b.eqns if e.primitive.name == "dot_general")
         peak = PEAKS[kw.get("products", "float32")]
         print(f"{label}: {text.count('__gpu$xla.gpu.triton')} Triton custom call(s) for {n} windows; "
               f"{sum(len(b.eqns) for b in bodies)} equations at the bodies' top level, {products} products there; "
-              f"{flops / 1e6:.1f} MFLOP a window in products (padding and one-hot products included), "
-              f"{flops * n / peak * 1e3:.3f} ms for {n} windows at {peak / 1e12:.0f} TFLOP/s")
+              f"{flops / 1e6:.1f} MFLOP a window in the kernels' products (padding and one-hot products included), "
+              f"{flops * n / peak * 1e3:.3f} ms for {n} windows at {peak / 1e12:.0f} TFLOP/s; "
+              f"{xla / 1e6:.1f} MFLOP a window in XLA's, {xla * n / F32_FLOPS * 1e3:.3f} ms in float32")
     return 0
 
 

@@ -275,3 +275,19 @@ def test_no_warp_notice_on_the_console(tmp_path):
         import warp  # noqa: F401
     except ImportError:  # without Warp installed, brax alone prints the notice: the test above can fail
         assert "warp" in (loud.stdout + loud.stderr).lower()
+
+
+def test_an_output_folder_that_cannot_be_made_is_named_before_anything_is_made(tmp_path, monkeypatch):
+    import os
+
+    from xsys_jax import errors
+
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")
+    with pytest.raises(errors.UsageError, match="a-file is not a folder"):
+        errors.writable_folder(blocked / "runs" / "x")
+    errors.writable_folder(tmp_path / "new" / "deeper")  # a folder that can be made: nothing raised, nothing made
+    monkeypatch.setattr(os, "access", lambda path, mode: False)  # a read-only folder (root writes anywhere)
+    with pytest.raises(errors.UsageError, match=f"{tmp_path.name} is not writable"):
+        errors.writable_folder(tmp_path / "new")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]

@@ -260,3 +260,17 @@ def test_the_calibrated_start_replaces_an_output_it_beats_on_the_same_episodes()
     start = [m for t, m in logs_[0].messages if t == "/calibrate/start"]
     assert [m["offset"] for m in start[:18]] == pytest.approx([0.05 * k for k in range(18)])
     assert [m["passed"] for m in start[:18]] == [True] * 16 + [False] * 2
+
+
+def test_the_constraint_statistic_is_the_worst_tails_mean_or_the_mean():
+    """CVaR: the mean of the worst ceil(alpha N) returns (5 % of 2,000 is 100 even in float32), the
+    program compiled once a shape and the same value as the op-by-op reference; otherwise the mean."""
+    from xsys_jax.learn import rl, selection
+
+    q_c = np.random.default_rng(3).gamma(2.0, 1.0, 2000).astype(np.float32)
+    cvar = dataclasses.replace(LearnConfig(), constraint="cvar", cvar_level=0.95).program()
+    got = selection.constraint_statistic(cvar, q_c)
+    assert got == pytest.approx(float(np.sort(q_c.astype(np.float64))[-100:].mean()), rel=1e-6)
+    assert got == float(rl.cvar_sorted(jnp.asarray(q_c), 0.05))  # bit for bit
+    mean = dataclasses.replace(LearnConfig(), constraint="mean").program()
+    assert selection.constraint_statistic(mean, q_c) == pytest.approx(float(np.mean(q_c)), rel=1e-6)

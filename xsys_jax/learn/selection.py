@@ -184,10 +184,13 @@ def _trajectory_cfg(cfg: Config) -> Config:
     return Config(system=cfg.system, trajectory=cfg.trajectory)
 
 
+_cvar_sorted = jax.jit(rl.cvar_sorted)  # one program a shape (op by op it is about a dozen, each compiled)
+
+
 def constraint_statistic(prog: LearnProgram, q_c: np.ndarray) -> float:
     """The constrained statistic of cost returns ``q_c``: their CVaR or their mean."""
     if prog.constraint == "cvar":
-        return float(rl.cvar_sorted(jnp.asarray(q_c), prog.cvar_tail))
+        return float(_cvar_sorted(jnp.asarray(q_c), prog.cvar_tail))
     return float(np.mean(q_c))
 
 

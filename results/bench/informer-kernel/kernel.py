@@ -25,8 +25,9 @@ What it computes differently from :mod:`xsys_jax.predictor.informer`:
   hidden width to whole chunks. Padded key rows are masked with ``-inf``, padded token rows are zeros.
 
 By default every product is float32 (``Precision.HIGHEST``: IEEE on a GPU, not TF32), so a one-hot
-product moves values exactly; with TF32 or bfloat16 products a one-hot product moves its values in three
-parts the format holds exactly (:func:`_move`). Covered (:func:`fits`): ``d_model <= 64``, at most 64 selected queries and sampled keys
+product moves values exactly; with TF32 or bfloat16 products a one-hot product that feeds an addition
+(the distilling layer's shifts) moves its values in three parts the format holds exactly (:func:`_move`),
+and one that only feeds products (the gathers and scatters) is one product (:func:`_gather`). Covered (:func:`fits`): ``d_model <= 64``, at most 64 selected queries and sampled keys
 a layer, a distilling layer only after the first of at most two encoder layers; both attentions, both
 ProbSparse measures, every head.
 """
@@ -322,6 +323,14 @@ def _truncate(v, bits: int):
     return lax.bitcast_convert_type(lax.bitcast_convert_type(v, jnp.uint32) & mask, jnp.float32)
 
 
+def _gather(one_hot, v):
+    """``one_hot @ v`` for a 0/1 matrix with at most one 1 a row, where the result only feeds products in
+    the products' format: one product in every format. In a narrow one it moves ``v`` rounded to the
+    format, the value the next product would take anyway (a format's rounding leaves a value it holds
+    as it is), so the outputs are those of an exact move (:func:`_move`)."""
+    return _dot(one_hot, v)
+
+
 def _move(one_hot, v):
     """``one_hot @ v`` exactly, for a 0/1 matrix with at most one 1 a row (a gather, a scatter, a shift):
     in float32 one product; in a narrower format ``v`` is split into three parts that the format holds
@@ -499,7 +508,7 @@ def _measure(p, x, blocks, lp: LayerPlan, pl_: Plan, picks_ref):
     scale = np.float32(1.0 / math.sqrt(pl_.dh))
     if lp.picks is not None:
         picks = picks_ref[...]  # [tp], -1 past the sampled keys
-        sample = sum(_move(((picks[:, None] == _tokens(b)[None, :]) & _valid(b)[None, :]).astype(jnp.float32), xb)
+        sample = sum(_gather(((picks[:, None] == _tokens(b)[None, :]) & _valid(b)[None, :]).astype(jnp.float32), xb)
                      for xb, b in zip(x, blocks))  # [tp, dp]: the sampled keys' rows
         key_ok = _iota((1, pl_.tp), 1) < len(lp.picks)
     n_keys = lp.length if lp.picks is None else len(lp.picks)
@@ -572,7 +581,7 @@ def _probsparse_heads(p, x, lp: LayerPlan, pl_: Plan, picks_ref):
 
     def head(h, done):
         top = _top_column(table, h, pl_)
-        q_top = sum(_move(((top[:, None] == _tokens(b)[None, :]) & _valid(b)[None, :]).astype(jnp.float32),
+        q_top = sum(_gather(((top[:, None] == _tokens(b)[None, :]) & _valid(b)[None, :]).astype(jnp.float32),
                          _project(xb, p, "q", h)) for xb, b in zip(x, blocks))  # [tp, dhp], gathered
         s = _softmax_init(pl_.tp, pl_.dhp)
         v_sum = jnp.zeros((pl_.dhp,), jnp.float32)
@@ -603,7 +612,7 @@ def _probsparse_output(p, heads, b: Block, pl_: Plan):
         top = _top_column(heads.table, h, pl_)
         scatter = ((_tokens(b)[:, None] == top[None, :]) & _valid(b)[:, None]).astype(jnp.float32)  # [size, tp]
         chosen = jnp.sum(scatter, axis=1) > 0
-        ctx = jnp.where(chosen[:, None], _move(scatter, _pick(heads.contexts, h)), _pick(heads.lazies, h)[None, :])
+        ctx = jnp.where(chosen[:, None], _gather(scatter, _pick(heads.contexts, h)), _pick(heads.lazies, h)[None, :])
         return out + _dot(ctx, _load(p["ow"], h))
 
     return _heads(pl_, head, jnp.zeros((b.size, pl_.dp), jnp.float32) + _load(p["ob"])[None, :])

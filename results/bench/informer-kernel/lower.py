@@ -78,7 +78,8 @@ def main(argv) -> int:
               f"{sum(len(b.eqns) for b in bodies)} equations at the bodies' top level, {products} products there; "
               f"{flops / 1e6:.1f} MFLOP a window in the kernels' products (padding and one-hot products included), "
               f"{flops * n / peak * 1e3:.3f} ms for {n} windows at {peak / 1e12:.0f} TFLOP/s; "
-              f"{xla / 1e6:.1f} MFLOP a window in XLA's, {xla * n / F32_FLOPS * 1e3:.3f} ms in float32")
+              f"{xla / 1e6:.1f} MFLOP a window in XLA's (in the same format), {xla * n / peak * 1e3:.3f} ms; "
+              f"in all {(flops + xla) / 1e6:.1f} MFLOP, {(flops + xla) * n / peak * 1e3:.3f} ms")
     return 0
 
 

@@ -251,9 +251,28 @@ def test_an_exact_move_in_a_narrow_format_moves_every_bit():
     for products in ("tf32", "bf16"):
         K._MODE.update(products=products, interpret=True)
         try:
-            moved = jax.jit(K._move)(one_hot, v)
-            single = jax.jit(K._dot)(one_hot, v)
+            moved = jax.jit(lambda a, b: K._move(a, b))(one_hot, v)  # a new function a format: traced anew
+            single = jax.jit(lambda a, b: K._dot(a, b))(one_hot, v)
         finally:
             K._MODE.update(products="float32", interpret=False)
         np.testing.assert_array_equal(np.asarray(moved), np.asarray(v[picks]))
         assert not np.array_equal(np.asarray(single), np.asarray(v[picks]))
+
+
+def test_a_gather_that_feeds_a_narrow_product_gives_what_an_exact_gather_gives():
+    """``_gather`` is one product in every format; in TF32 or bfloat16 it rounds the values it moves, and
+    the product it feeds rounds them anyway, so that product's result is the exact gather's, bit for bit."""
+    v = jax.random.normal(jax.random.key(15), (32, 16)) * 3.0
+    w = jax.random.normal(jax.random.key(16), (16, 16))
+    picks = jax.random.permutation(jax.random.key(17), 32)[:16]
+    one_hot = (picks[:, None] == jnp.arange(32)[None, :]).astype(jnp.float32)
+    for products in ("tf32", "bf16"):
+        K._MODE.update(products=products, interpret=True)
+        try:
+            got = jax.jit(lambda o, a, b: K._dot(K._gather(o, a), b))(one_hot, v, w)
+            want = jax.jit(lambda a, b: K._dot(a, b))(v[picks], w)  # a new function a format: traced anew
+            moved = jax.jit(lambda a, b: K._gather(a, b))(one_hot, v)
+        finally:
+            K._MODE.update(products="float32", interpret=False)
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+        assert not np.array_equal(np.asarray(moved), np.asarray(v[picks]))  # the moved values are rounded

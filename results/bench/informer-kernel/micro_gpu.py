@@ -3,7 +3,7 @@ of ``kernel.py`` (one kernel or one a layer, float32, TF32 or bfloat16 products)
 process.
 
     python results/bench/informer-kernel/micro_gpu.py --out DIR [--sizes 800 4096] [--calls 20]
-        [--variants xla kernel-w4 kernel-w8 ...] [--no-queries]
+        [--variants xla xla-tf32 kernel-w8-s-tf32 kernel-w4-s-tf32 kernel-w8-s-bf16 ...] [--no-queries]
 
 For each batch size N: N windows of 2,000 slots cut evenly from every shipped human recording
 (``xsys_jax/data/human_arm_adl.npz``), normalised and decimated into the network's tokens and expert
@@ -80,7 +80,8 @@ def main(argv) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--sizes", type=int, nargs="+", default=[800, 4096])
     ap.add_argument("--calls", type=int, default=20)
-    ap.add_argument("--variants", nargs="+", default=["xla", "kernel-w4", "kernel-w8"])
+    ap.add_argument("--variants", nargs="+",
+                    default=["xla", "xla-tf32", "kernel-w8-s-tf32", "kernel-w4-s-tf32", "kernel-w8-s-bf16"])
     ap.add_argument("--no-queries", action="store_true", help="skip the selected queries' check")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)

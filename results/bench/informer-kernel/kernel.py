@@ -744,8 +744,7 @@ def _stages(pl_: Plan) -> tuple[tuple[str, int], ...]:
 def _distil_xla(w, x, lp: LayerPlan, nxt: LayerPlan):
     """The distilling layer between two kernels, by XLA (:func:`informer.distil_apply` on the prepared,
     zero-padded weights): ``x [N, rows, dp]`` in ``lp``'s row order -> ``[N, rows', dp]`` in ``nxt``'s, its
-    padded rows zeros. (As a kernel it spills the most of the layers; by XLA it reads and writes a window's
-    tokens once.)"""
+    padded rows zeros. By XLA it reads and writes a window's tokens once."""
     rows = _row_tokens(lp.blocks)
     natural = jnp.take(x, jnp.asarray(np.argsort(np.where(rows >= 0, rows, rows.size))[: lp.length]), axis=1)
     precision = {"float32": "highest", "tf32": "tensorfloat32", "bf16": "bfloat16"}[_MODE["products"]]

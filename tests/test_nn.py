@@ -273,6 +273,50 @@ def test_orthogonal_init(shape, scale):
     assert not np.allclose(w, np.asarray(init(jax.random.key(8), shape)))
 
 
+def test_qr_under_vmap_is_the_batched_decomposition():
+    """nn.qr under vmap (one matrix at a time) gives the batched jnp.linalg.qr's numbers, bit for bit,
+    for one and two vmapped axes and for an unbatched operand closed over."""
+    a = jnp.asarray(_normal((3, 2, 9, 6), seed=21))
+    want = jax.jit(jnp.linalg.qr)(a)
+    got = jax.jit(jax.vmap(jax.vmap(nn.qr)))(a)
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+    got1 = jax.jit(jax.vmap(nn.qr))(a[0])
+    np.testing.assert_array_equal(np.asarray(got1[0]), np.asarray(want.Q[0]))
+    shared = jax.jit(jax.vmap(lambda x: nn.qr(a[0, 0])[0] * x))(jnp.arange(2.0))
+    np.testing.assert_array_equal(np.asarray(shared[1]), np.asarray(want.Q[0, 0]))
+
+
+_MANY_INITS = """
+import jax
+from xsys_jax import nn
+init = nn.orthogonal(1.0)
+shapes = [(35, 64), (64, 64), (64, 3)] * 3
+f = jax.jit(lambda keys: [jax.vmap(lambda k: init(jax.random.fold_in(k, i), s))(keys) for i, s in enumerate(shapes)])
+for _ in range(5):
+    jax.block_until_ready(f(jax.random.split(jax.random.key(0), 10)))
+print("finished")
+"""
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "sched_setaffinity") or len(__import__("os").sched_getaffinity(0)) < 2,
+                    reason="needs two CPUs to pin to")
+def test_vmapped_orthogonal_inits_finish_on_two_cpus():
+    """Nine vmapped orthogonal initialisers in one program, on a process pinned to two CPUs (XLA's
+    intra-op pool then has two threads). With a batched LAPACK QR each, two kernels block both threads
+    waiting for tasks that no thread is left to run, and the first call never returns."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    two = sorted(os.sched_getaffinity(0))[:2]
+    proc = subprocess.run([sys.executable, "-c", _MANY_INITS], env=env, capture_output=True, text=True, timeout=240,
+                          preexec_fn=lambda: os.sched_setaffinity(0, two))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split() == ["finished"]
+
+
 def test_glorot_and_lecun_statistics():
     n_in, n_out = 300, 200
     limit = math.sqrt(6.0 / (n_in + n_out))

@@ -34,6 +34,7 @@ __all__ = [
     "glorot_uniform",
     "lecun_normal",
     "orthogonal",
+    "qr",
     "zeros",
     "ones",
     "dense_init",
@@ -87,6 +88,28 @@ def lecun_normal(key: jax.Array, shape: Sequence[int], dtype=jnp.float32) -> jax
     return std * jax.random.truncated_normal(key, -2.0, 2.0, tuple(shape), dtype)
 
 
+@jax.custom_batching.custom_vmap
+def qr(a: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``jnp.linalg.qr(a)`` (reduced) of one matrix ``a [m, n]``; under ``jax.vmap`` a loop of single
+    decompositions (``lax.map``), giving the same numbers as the batched one.
+
+    On XLA:CPU a batched QR is a LAPACK kernel that splits its batch into tasks on XLA's intra-op thread
+    pool and blocks its pool thread until they are done. When as many such kernels run at once as the
+    pool has threads (two independent layers' initialisers on a 2-core machine), no thread is left to
+    run their tasks and the program never finishes. A kernel with one matrix runs in its own thread.
+    """
+    q, r = jnp.linalg.qr(a)
+    return q, r
+
+
+@qr.def_vmap
+def _qr_vmap(axis_size: int, in_batched: list[bool], a: jax.Array):
+    del axis_size
+    if not in_batched[0]:
+        return qr(a), (False, False)
+    return jax.lax.map(qr, a), (True, True)
+
+
 def orthogonal(scale: float = 1.0) -> Initializer:
     """Orthogonal initialiser (Saxe et al. 2014), as used by PPO implementations (``sqrt(2)`` for hidden
     layers, ``0.01`` for the policy head, ``1`` for the value head).
@@ -94,7 +117,8 @@ def orthogonal(scale: float = 1.0) -> Initializer:
     The returned ``init(key, shape, dtype)`` views ``shape`` as a matrix ``[prod(shape[:-1]), shape[-1]]``
     = ``[rows, cols]``, draws a Gaussian matrix, takes its QR decomposition and fixes the signs with
     ``sign(diag(R))`` (so Q is Haar-distributed). With ``rows >= cols`` the columns are orthonormal,
-    ``W^T W = scale^2 I``; with ``rows < cols`` the rows are, ``W W^T = scale^2 I``.
+    ``W^T W = scale^2 I``; with ``rows < cols`` the rows are, ``W W^T = scale^2 I``. Under ``jax.vmap``
+    the matrices are decomposed one at a time (:func:`qr`).
     """
 
     def init(key: jax.Array, shape: Sequence[int], dtype=jnp.float32) -> jax.Array:
@@ -105,7 +129,7 @@ def orthogonal(scale: float = 1.0) -> Initializer:
         n_rows = math.prod(shape) // n_cols
         tall = (n_rows, n_cols) if n_rows >= n_cols else (n_cols, n_rows)
         a = jax.random.normal(key, tall, jnp.float32)
-        q, r = jnp.linalg.qr(a)  # q [tall[0], tall[1]] with orthonormal columns
+        q, r = qr(a)  # q [tall[0], tall[1]] with orthonormal columns
         q = q * jnp.sign(jnp.diag(r))[None, :]
         if n_rows < n_cols:
             q = q.T

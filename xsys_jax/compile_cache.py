@@ -4,7 +4,8 @@ later process that builds the same one (same computation, shapes, device and JAX
 Every command turns it on through :func:`xsys_jax.errors.run`. The folder is ``$XSYS_JAX_CACHE``, by
 default ``xsys_jax-cache`` in the Python environment's prefix (``.venv/xsys_jax-cache`` for the Makefile's
 environment, so that ``make clean`` removes it); ``XSYS_JAX_CACHE=off`` leaves the cache off, and so does a
-folder that cannot be created. Programs that compile in under a second are not stored.
+folder that cannot be created. Programs that compile in under JAX's floor are not stored: a second, unless
+``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` says otherwise.
 
 Source paths inside the repository's folder are written relative to it in the programs' locations
 (``jax_hlo_source_file_canonicalization_regex``, unless it is set already). The Pallas kernels' modules
@@ -44,7 +45,6 @@ def enable() -> Path | None:
     import jax
 
     jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     if not jax.config.jax_hlo_source_file_canonicalization_regex:
         jax.config.update("jax_hlo_source_file_canonicalization_regex", "^" + re.escape(str(ROOT) + os.sep))
     return path

@@ -19,21 +19,15 @@ def test_the_folder_follows_the_environment(monkeypatch, tmp_path):
 
 
 CHILD = """
-import logging, sys, time, jax, jax.numpy as jnp
+import logging, sys, jax, jax.numpy as jnp
 from xsys_jax import errors
 
 logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(message)s")
 jax.config.update("jax_log_compiles", True)  # cache hits and misses logged as warnings
 
 def main():
-    def f(x):  # a program that takes several seconds to compile on the CPU, so well over the cache's floor
-        for _ in range(1200):
-            x = jnp.sin(x @ x.T)[:, :64] + jax.lax.fori_loop(0, 3, lambda i, y: jnp.tanh(y), x)
-        return x
-    lowered = jax.jit(f).lower(jnp.ones((64, 64)))
-    t = time.perf_counter()
-    lowered.compile()
-    print(time.perf_counter() - t)
+    x = jnp.ones((64, 64))
+    jax.block_until_ready(jax.jit(lambda x: jnp.sin(x @ x.T) + 1.0)(x))
     return 0
 
 sys.exit(errors.run(main))
@@ -42,17 +36,23 @@ sys.exit(errors.run(main))
 
 def test_a_command_stores_its_programs_and_the_next_reads_them(tmp_path):
     """Two processes build the same program through errors.run: the first misses the cache and writes the
-    program to the folder, the second hits it (JAX's own log says which) and writes nothing."""
-    env = {**os.environ, compile_cache.ENV: str(tmp_path / "cache"), "PYTHONPATH": str(ROOT)}
-    run = lambda: subprocess.run([sys.executable, "-c", CHILD], env=env, capture_output=True, text=True,  # noqa: E731
-                                 check=True, timeout=300)
-    first = run()
-    assert float(first.stdout.split()[-1]) >= 1.0, "the test program compiles under the cache's one-second floor"
+    program to the folder, the second hits it (JAX's own log says which) and writes nothing. The floor is
+    JAX's setting: at 0 s every program is stored; at its default (a second) this quick one is not."""
+    def run(cache, **floor):
+        env = {k: v for k, v in os.environ.items() if k != "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"}
+        env.update({compile_cache.ENV: str(tmp_path / cache), "PYTHONPATH": str(ROOT), **floor})
+        return subprocess.run([sys.executable, "-c", CHILD], env=env, capture_output=True, text=True,
+                              check=True, timeout=300)
+
+    hit = "Persistent compilation cache hit for 'jit__lambda'"
+    first = run("cache", JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     entries = sorted(p.name for p in (tmp_path / "cache").iterdir())
-    second = run()
-    assert "Persistent compilation cache hit for 'jit_f'" not in first.stderr
-    assert "Persistent compilation cache hit for 'jit_f'" in second.stderr
-    assert len(entries) == 1 and sorted(p.name for p in (tmp_path / "cache").iterdir()) == entries
+    second = run("cache", JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    assert hit not in first.stderr and hit in second.stderr
+    assert any(e.startswith("jit__lambda-") for e in entries), entries
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == entries
+    run("default")
+    assert not any(p.name.startswith("jit__lambda-") for p in (tmp_path / "default").iterdir())
 
 
 KERNEL = """

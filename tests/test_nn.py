@@ -3,6 +3,9 @@ invariants the policy and the predictor rely on (causality, finite masked rows, 
 
 import functools
 import math
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -288,6 +291,8 @@ def test_qr_under_vmap_is_the_batched_decomposition():
 
 
 _MANY_INITS = """
+import os, sys
+os.sched_setaffinity(0, [int(c) for c in sys.argv[1:]])  # before jax sizes its pools
 import jax
 from xsys_jax import nn
 init = nn.orthogonal(1.0)
@@ -299,20 +304,16 @@ print("finished")
 """
 
 
-@pytest.mark.skipif(not hasattr(__import__("os"), "sched_setaffinity") or len(__import__("os").sched_getaffinity(0)) < 2,
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
                     reason="needs two CPUs to pin to")
 def test_vmapped_orthogonal_inits_finish_on_two_cpus():
     """Nine vmapped orthogonal initialisers in one program, on a process pinned to two CPUs (XLA's
     intra-op pool then has two threads). With a batched LAPACK QR each, two kernels block both threads
     waiting for tasks that no thread is left to run, and the first call never returns."""
-    import os
-    import subprocess
-    import sys
-
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     two = sorted(os.sched_getaffinity(0))[:2]
-    proc = subprocess.run([sys.executable, "-c", _MANY_INITS], env=env, capture_output=True, text=True, timeout=240,
-                          preexec_fn=lambda: os.sched_setaffinity(0, two))
+    proc = subprocess.run([sys.executable, "-c", _MANY_INITS, *map(str, two)], env=env, capture_output=True,
+                          text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.split() == ["finished"]
 

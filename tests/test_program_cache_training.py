@@ -1,7 +1,13 @@
 """Training with its programs kept traced (xsys_jax/program_cache.py) is the run tracing gives: once
-exported, and once read back by a later process."""
+exported, and once read back by a later process.
+
+Slow (three trainings, each compiling its round and evaluation programs: 85 s on the 2-core CPU); the
+default suite covers the mechanism on small programs in tests/test_program_cache.py (a program read back
+is not traced and gives what tracing gives; the key; entries cut short; programs that cannot be
+exported)."""
 
 import numpy as np
+import pytest
 
 from xsys_jax import logs, program_cache
 from xsys_jax.config import load_config
@@ -26,6 +32,7 @@ def _log(path):
             for t in ("/train", "/train/episodes", "/eval", "/summary")}
 
 
+@pytest.mark.slow
 def test_training_exported_and_read_back_is_the_traced_run(tmp_path, monkeypatch):
     cfg = load_config(None, TINY)
     _forget()

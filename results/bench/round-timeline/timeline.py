@@ -9,7 +9,11 @@ Two measurements, in one process:
    copies (``selection.host``), the validation (``Selection.validate``), the checkpoint
    (``checkpoint.save``) and the log writes (``RunWriter.write``), each with its thread.
 
-    python results/bench/round-timeline/timeline.py --out DIR [--episodes 800] [key=value ...]
+    python results/bench/round-timeline/timeline.py --out DIR [--episodes 800] [--statistic-on-host] [key=value ...]
+
+``--statistic-on-host``: the validation's constraint statistic, where it runs in the loop's worker
+thread (beside the next round), computed on the host's CPU device instead of the default one, so that
+it does not queue behind the round on an accelerator; the calls after training are left as they are.
 
 Writes ``DIR/timeline.json`` (every event, and per round the summary printed).
 """
@@ -82,6 +86,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", required=True)
     ap.add_argument("--episodes", type=int, default=800)
+    ap.add_argument("--statistic-on-host", action="store_true")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
     out = Path(args.out)
@@ -101,6 +106,18 @@ def main() -> int:
     checkpoint.save = timed("checkpoint", checkpoint.save)
     selection.Selection.validate = timed("validate", selection.Selection.validate)
     logs.RunWriter.write = timed("log write", logs.RunWriter.write)
+    if args.statistic_on_host:
+        import numpy as np
+
+        cpu = jax.devices("cpu")[0]
+        statistic = selection.constraint_statistic
+
+        def on_host(prog, q_c):
+            if prog.constraint == "cvar" and threading.current_thread().name.startswith("after-round"):
+                return float(selection._cvar_sorted(jax.device_put(np.asarray(q_c), cpu), prog.cvar_tail))
+            return statistic(prog, q_c)
+
+        selection.constraint_statistic = on_host
     t0 = time.perf_counter()
     res = train.train(cfg, out=out / "run", progress=True, command="timeline")
     whole = time.perf_counter() - t0
@@ -118,7 +135,7 @@ def main() -> int:
         print(json.dumps(rounds[-1]), flush=True)
     doc = dict(command=" ".join(["python", *sys.argv]), device=f"{jax.default_backend()} ({jax.devices()[0].device_kind})",
                jax_version=jax.__version__, date=datetime.now(timezone.utc).isoformat(timespec="seconds"),
-               gil=gil, train_wall_s=res.get("train_wall_s"), whole_s=whole, rounds=rounds,
+               statistic_on_host=args.statistic_on_host, gil=gil, train_wall_s=res.get("train_wall_s"), whole_s=whole, rounds=rounds,
                events=[dict(what=w, thread=th, start=s - t0, end=e - t0) for w, th, s, e in ev])
     (out / "timeline.json").write_text(json.dumps(doc, indent=1))
     print(f"wrote {out / 'timeline.json'}")

@@ -1,7 +1,7 @@
 """Training with its programs kept traced (xsys_jax/program_cache.py) is the run tracing gives: once
 exported, and once read back by a later process.
 
-Slow (three trainings, each compiling its round and evaluation programs: 85 s on the 2-core CPU); the
+Slow (three trainings, each compiling its round and evaluation programs); the
 default suite covers the mechanism on small programs in tests/test_program_cache.py (a program read back
 is not traced and gives what tracing gives; the key; entries cut short; programs that cannot be
 exported)."""

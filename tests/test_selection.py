@@ -263,14 +263,20 @@ def test_the_calibrated_start_replaces_an_output_it_beats_on_the_same_episodes()
 
 
 def test_the_constraint_statistic_is_the_worst_tails_mean_or_the_mean():
-    """CVaR: the mean of the worst ceil(alpha N) returns (5 % of 2,000 is 100 even in float32), the
-    program compiled once a shape and the same value as the op-by-op reference; otherwise the mean."""
+    """CVaR, on the host: the mean of the worst ceil(alpha N) returns (5 % of 2,000 is 100 even in float32,
+    5 % of 1,999 is 100, of 3 is 1), summed in float64, and rl.cvar_sorted's value to float32 rounding;
+    returns [episodes, K] pooled; otherwise the mean."""
     from xsys_jax.learn import rl, selection
 
-    q_c = np.random.default_rng(3).gamma(2.0, 1.0, 2000).astype(np.float32)
     cvar = dataclasses.replace(LearnConfig(), constraint="cvar", cvar_level=0.95).program()
-    got = selection.constraint_statistic(cvar, q_c)
-    assert got == pytest.approx(float(np.sort(q_c.astype(np.float64))[-100:].mean()), rel=1e-6)
-    assert got == float(rl.cvar_sorted(jnp.asarray(q_c), 0.05))  # bit for bit
+    reference = jax.jit(rl.cvar_sorted)
+    for n, k in ((2000, 100), (1999, 100), (3, 1)):
+        q_c = np.random.default_rng(n).gamma(2.0, 1.0, n).astype(np.float32)
+        got = selection.constraint_statistic(cvar, q_c)
+        assert got == pytest.approx(float(np.sort(q_c.astype(np.float64))[-k:].mean()), rel=1e-12), n
+        assert got == pytest.approx(float(reference(jnp.asarray(q_c), 0.05)), rel=1e-6), n
+    q_c = np.random.default_rng(3).gamma(2.0, 1.0, (4, 500)).astype(np.float32)
+    pooled = np.sort(q_c.ravel().astype(np.float64))[-100:].mean()
+    assert selection.constraint_statistic(cvar, q_c) == pytest.approx(pooled, rel=1e-12)
     mean = dataclasses.replace(LearnConfig(), constraint="mean").program()
     assert selection.constraint_statistic(mean, q_c) == pytest.approx(float(np.mean(q_c)), rel=1e-6)

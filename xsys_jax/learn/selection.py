@@ -25,7 +25,6 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import functools
-import math
 from typing import Any, NamedTuple
 
 import jax
@@ -34,7 +33,6 @@ import numpy as np
 
 from xsys_jax import program_cache
 from xsys_jax.config import Config, LearnProgram
-from xsys_jax.learn import rl
 from xsys_jax.learn.cppo import Learner, Stream, TrainState, eval_round, stream_keys
 from xsys_jax.learn.policy import shift_threshold
 from xsys_jax.system import pipeline as P
@@ -184,13 +182,25 @@ def _trajectory_cfg(cfg: Config) -> Config:
     return Config(system=cfg.system, trajectory=cfg.trajectory)
 
 
-_cvar_sorted = jax.jit(rl.cvar_sorted)  # one program a shape (op by op it is about a dozen, each compiled)
+def _tail_count(alpha: float, n: int) -> int:
+    """How many of ``n`` samples the CVaR at tail ``alpha`` averages, computed as ``rl.cvar_sorted`` does."""
+    return int(np.clip(np.ceil(np.float32(alpha) * np.float32(n) * np.float32(1.0 - 1e-6)), 1, n))
+
+
+def cvar_host(samples: np.ndarray, alpha: float) -> float:
+    """:func:`xsys_jax.learn.rl.cvar_sorted` on the host: the mean of the worst ``k = ceil(alpha N)`` of
+    ``samples`` (flattened; ``k`` as there, in float32), found by a partial sort and summed in float64.
+    The selection's samples are already on the host, and a device program there would queue behind the
+    round the device is running."""
+    x = np.asarray(samples, np.float32).reshape(-1)
+    k = _tail_count(alpha, x.size)
+    return float(-np.mean(np.partition(-x, k - 1)[:k], dtype=np.float64))
 
 
 def constraint_statistic(prog: LearnProgram, q_c: np.ndarray) -> float:
-    """The constrained statistic of cost returns ``q_c``: their CVaR or their mean."""
+    """The constrained statistic of cost returns ``q_c``: their CVaR or their mean (on the host)."""
     if prog.constraint == "cvar":
-        return float(_cvar_sorted(jnp.asarray(q_c), prog.cvar_tail))
+        return cvar_host(q_c, prog.cvar_tail)
     return float(np.mean(q_c))
 
 
@@ -205,7 +215,7 @@ def statistic_spread(prog: LearnProgram, q_c: np.ndarray, confidence: float, rng
     x = q_c[:, :: max(1, q_c.shape[1] // per_episode)]
     picks = x[rng.integers(0, n, (resamples, n))].reshape(resamples, -1)  # [B, n K']
     if prog.constraint == "cvar":
-        k = max(1, int(math.ceil(prog.cvar_tail * picks.shape[1] * (1.0 - 1e-6))))  # as rl.cvar_sorted
+        k = _tail_count(prog.cvar_tail, picks.shape[1])
         boot = -np.mean(np.partition(-picks, k - 1, axis=1)[:, :k], axis=1)
     else:
         boot = np.mean(picks, axis=1)

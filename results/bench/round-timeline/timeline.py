@@ -9,11 +9,10 @@ Two measurements, in one process:
    copies (``selection.host``), the validation (``Selection.validate``), the checkpoint
    (``checkpoint.save``) and the log writes (``RunWriter.write``), each with its thread.
 
-    python results/bench/round-timeline/timeline.py --out DIR [--episodes 800] [--statistic-on-host] [key=value ...]
+    python results/bench/round-timeline/timeline.py --out DIR [--episodes 800] [key=value ...]
 
-``--statistic-on-host``: the validation's constraint statistic, where it runs in the loop's worker
-thread (beside the next round), computed on the host's CPU device instead of the default one, so that
-it does not queue behind the round on an accelerator; the calls after training are left as they are.
+Matrix products in float32 (``JAX_DEFAULT_MATMUL_PRECISION=highest``) unless the variable is set, as in
+``python -m xsys_jax`` and ``experiments/bench.py``, so that its programs are theirs.
 
 Writes ``DIR/timeline.json`` (every event, and per round the summary printed).
 """
@@ -23,6 +22,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import os
 import sys
 import threading
 import time
@@ -32,6 +32,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
+os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -86,7 +87,6 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", required=True)
     ap.add_argument("--episodes", type=int, default=800)
-    ap.add_argument("--statistic-on-host", action="store_true")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
     out = Path(args.out)
@@ -106,18 +106,6 @@ def main() -> int:
     checkpoint.save = timed("checkpoint", checkpoint.save)
     selection.Selection.validate = timed("validate", selection.Selection.validate)
     logs.RunWriter.write = timed("log write", logs.RunWriter.write)
-    if args.statistic_on_host:
-        import numpy as np
-
-        cpu = jax.devices("cpu")[0]
-        statistic = selection.constraint_statistic
-
-        def on_host(prog, q_c):
-            if prog.constraint == "cvar" and threading.current_thread().name.startswith("after-round"):
-                return float(selection._cvar_sorted(jax.device_put(np.asarray(q_c), cpu), prog.cvar_tail))
-            return statistic(prog, q_c)
-
-        selection.constraint_statistic = on_host
     t0 = time.perf_counter()
     res = train.train(cfg, out=out / "run", progress=True, command="timeline")
     whole = time.perf_counter() - t0
@@ -135,7 +123,7 @@ def main() -> int:
         print(json.dumps(rounds[-1]), flush=True)
     doc = dict(command=" ".join(["python", *sys.argv]), device=f"{jax.default_backend()} ({jax.devices()[0].device_kind})",
                jax_version=jax.__version__, date=datetime.now(timezone.utc).isoformat(timespec="seconds"),
-               statistic_on_host=args.statistic_on_host, gil=gil, train_wall_s=res.get("train_wall_s"), whole_s=whole, rounds=rounds,
+               matmul_precision=jax.config.jax_default_matmul_precision, gil=gil, train_wall_s=res.get("train_wall_s"), whole_s=whole, rounds=rounds,
                events=[dict(what=w, thread=th, start=s - t0, end=e - t0) for w, th, s, e in ev])
     (out / "timeline.json").write_text(json.dumps(doc, indent=1))
     print(f"wrote {out / 'timeline.json'}")

@@ -1,6 +1,9 @@
 """Dependent policy forward passes in one kernel's loop, against one kernel launch per step.
 
-    python results/bench/fused-loop/micro.py [SEEDS EPISODES STEPS]     # default 10 80 400
+    python results/bench/fused-loop/micro.py [SEEDS EPISODES STEPS [trunk]]     # default 10 80 400
+
+``trunk``: every way leaves out the horizon head (the segment kernel computes it only in slots where a
+joint sends), so the block way's weights fit a GPU's shared memory.
 
 The question it answers: how long a slot step would take if a segment's slots ran inside one kernel
 instead of as a chain of kernels in a device loop. Each step is one forward pass of the held preset's
@@ -32,6 +35,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from micro_common import save, timed_calls  # noqa: E402
 
 INTERPRET = jax.default_backend() != "gpu"
+HORIZON = True  # False with the ``trunk`` argument
 
 
 def _next(x, s, h):
@@ -55,7 +59,7 @@ def loop_kernel(cfg: rl.PolicyConfig, steps: int, warps: int = 4, transposed: bo
             f = jnp.tanh(dense(x, w1, b1))
             f = jnp.tanh(dense(f, w2, b2))
             s = dense(jnp.tanh(dense(f, ws1, bs1)), ws2, bs2)
-            h = dense(jnp.tanh(dense(f, wh1, bh1)), wh2, bh2)
+            h = dense(jnp.tanh(dense(f, wh1, bh1)), wh2, bh2) if HORIZON else jnp.zeros((1,), jnp.float32)
             send_out[pl.ds(i, 1), :] = s[None, :]
             return jnp.where(jnp.arange(d) < cfg.state_dim, _next(x, s, h), 0.0)
 
@@ -88,7 +92,7 @@ def block_kernel(cfg: rl.PolicyConfig, steps: int, block: int, precision):
             f = jnp.tanh(dense(x, w1, b1))
             f = jnp.tanh(dense(f, w2, b2))
             s = dense(jnp.tanh(dense(f, ws1, bs1)), ws2, bs2)
-            h = dense(jnp.tanh(dense(f, wh1, bh1)), wh2, bh2)
+            h = dense(jnp.tanh(dense(f, wh1, bh1)), wh2, bh2) if HORIZON else jnp.zeros((x.shape[0], 1), jnp.float32)
             send_out[pl.ds(i, 1), :, :] = s[None]
             first = jnp.sum(jnp.where(jnp.arange(s.shape[1])[None, :] == 0, s, 0.0), axis=1)
             nxt = jnp.clip(x + 1e-3 * jnp.tanh(jnp.sum(h, axis=1))[:, None] + 1e-3 * first[:, None], 0.0, 1.0)
@@ -115,6 +119,8 @@ def block_kernel(cfg: rl.PolicyConfig, steps: int, block: int, precision):
 
 
 def main(argv) -> int:
+    global HORIZON
+    HORIZON = "trunk" not in argv[3:]
     seeds, episodes, steps = (int(a) for a in (argv[:3] if len(argv) >= 3 else (10, 80, 400)))
     cfg = rl.PolicyConfig(state_dim=50, num_joints=5, num_bins=50, trigger_index=-1)  # the held preset's widths
     nets = jax.vmap(lambda k: rl.policy_init(k, cfg))(jax.random.split(jax.random.key(0), seeds))
@@ -126,7 +132,7 @@ def main(argv) -> int:
         def one(net, x):
             def body(x, _):
                 s, h = forward(net, x)
-                return _next(x, s, h), s
+                return _next(x, s, h if HORIZON else 0.0 * h), s
             return jax.lax.scan(body, x, None, length=steps, unroll=4)
         return jax.jit(per_episode(one))
 
@@ -152,7 +158,7 @@ def main(argv) -> int:
         rows.append(dict(way=name, us_per_step=us, times_s=times))
         print(f"{name:7s} {seeds} x {episodes} x {steps}: {us:8.2f} us a step", flush=True)
     save("results/bench/fused-loop/micro.py", argv, "fused-loop-micro.json", seeds=seeds, episodes=episodes,
-         steps=steps, max_abs_difference=dict(final_state=diff, send_logits=diff_send), rows=rows)
+         steps=steps, horizon_head=HORIZON, max_abs_difference=dict(final_state=diff, send_logits=diff_send), rows=rows)
     return 0
 
 

@@ -8,7 +8,8 @@ process.
 For each batch size N: N windows of 2,000 slots cut evenly from every shipped human recording
 (``xsys_jax/data/human_arm_adl.npz``), normalised and decimated into the network's tokens and expert
 tokens as ``informer.apply`` makes them. Variants: ``xla`` (float32), ``xla-tf32`` and ``xla-bf16``
-(XLA's products at those default precisions); ``kernel-wW`` (W warps a program, row blocks of 64, one
+(XLA's products at those default precisions), ``xla-bf16-net`` (the parameters, tokens and activations in
+bfloat16, XLA's products); ``kernel-wW`` (W warps a program, row blocks of 64, one
 kernel, float32), with the parts ``-rR`` (row blocks of R rows), ``-s`` (a kernel a layer), ``-tf32``
 or ``-bf16`` (the products in that format) in that order, the weights prepared once (``kernel.prepare``);
 a ``-params`` suffix pads the weights in each call (``forward_tokens``'s contract). Each is compiled apart (``compile_s``: lowering and compilation), called twice, then the
@@ -109,6 +110,13 @@ def main(argv) -> int:
 
     def variant(name):
         """``(jitted f(first, tokens, expert_tokens), first)``: ``first`` the params or prepared weights."""
+        if name == "xla-bf16-net":  # parameters, tokens and activations in bfloat16, as tests/test_informer.py runs it
+            low = jax.tree.map(lambda a: a.astype(jnp.bfloat16), params)
+
+            def xla_low(p, t, e):
+                return informer.forward_tokens(p, cfg, t.astype(jnp.bfloat16), e.astype(jnp.bfloat16)).astype(jnp.float32)
+
+            return jax.jit(xla_low), low
         if name.startswith("xla"):
             precision = {"xla": "highest", "xla-tf32": "tensorfloat32", "xla-bf16": "bfloat16"}[name]
 

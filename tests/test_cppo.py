@@ -580,7 +580,7 @@ def test_sigkill_at_random_points_then_resume_is_bit_identical(tmp_path):
 
 
 def test_a_validating_round_is_a_round_and_an_evaluation_in_one_scan(tiny):
-    """(After the training test, whose validating round it reuses.) run_round_validating
+    """(After the training test, whose validating round and evaluation programs it reuses.) run_round_validating
     steps the validation episodes (the starting policy, no learning) in the same slot scan as the round's:
     its training state and metrics are run_round's, and its validation is what eval_round gives for the
     starting policy on those episodes."""
@@ -598,15 +598,14 @@ def test_a_validating_round_is_a_round_and_an_evaluation_in_one_scan(tiny):
     q_t, q_v, key_v = q[:, :e_n], q[:, e_n:], jax.random.split(jax.random.key(13), s_n)
     st_b, m_b, (m_v, q_cv) = train._validating_round_program(learner)(hyper, ep, st, q_t, q_v, key_v)
     st_a, m_a = train._round_program(learner)(hyper, ep, st, q_t)
-    two = lambda x: jax.tree_util.tree_map(lambda a: jnp.concatenate([a, a]), x)  # noqa: E731
-    m_e, q_ce = _eval_program(learner)(two(hyper), ep, two(st), two(q_v), two(key_v), jnp.zeros(2 * s_n, bool))
+    m_e, q_ce = _eval_program(learner)(hyper, ep, st, q_v, key_v, jnp.zeros(s_n, bool))
     np.testing.assert_array_equal(jax.random.key_data(st_a.key), jax.random.key_data(st_b.key))
     for a, b in zip(jax.tree_util.tree_leaves((st_a._replace(key=()), m_a)),
                     jax.tree_util.tree_leaves((st_b._replace(key=()), m_b))):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
-    np.testing.assert_array_equal(m_v.packet_rate_hz, m_e.packet_rate_hz[:s_n])  # the same sends
-    np.testing.assert_allclose(q_cv, q_ce[:s_n], rtol=1e-5)
-    np.testing.assert_allclose(m_v.mean_error, m_e.mean_error[:s_n], rtol=1e-5)
+    np.testing.assert_array_equal(m_v.packet_rate_hz, m_e.packet_rate_hz)  # the same sends
+    np.testing.assert_allclose(q_cv, q_ce, rtol=1e-5)
+    np.testing.assert_allclose(m_v.mean_error, m_e.mean_error, rtol=1e-5)
     assert not np.allclose(st_b.policy.net["send"][0]["w"], st.policy.net["send"][0]["w"])  # it learned
 
 

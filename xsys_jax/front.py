@@ -145,7 +145,8 @@ def _program(cfg: Config, name: str, backend: str):
         carry = P.init_carry(pipe, eparams, q[0])
         inputs = P.slot_inputs(pipe, q, kin, key)
 
-        carry, e = P.scan_observed(pipe, eparams, q[0], carry, inputs, True, lambda out: out.e)
+        body = lambda c, x, p: P.step(pipe, eparams, q[0], c, x, p)  # noqa: E731
+        carry, e = P.scan_observed(pipe, eparams, body, carry, inputs, True, lambda out: out.e)
         seconds = pipe.num_slots * pipe.slot_s
         per_joint = carry.packets.astype(jnp.float32) / seconds
         return jnp.sum(per_joint), jnp.mean(e), rl.cvar_sorted(e, 1.0 - lcfg.cvar_level), e, per_joint

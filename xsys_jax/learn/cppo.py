@@ -337,23 +337,6 @@ def scan_groups(learner: Learner, eparams: P.EpisodeParams, acts, which, q0s: ja
     if segment_kernel.enabled() and segment_kernel.fits(learner):
         return segment_kernel.scan(learner, eparams, acts, which, q0s, carry, inputs)
     ep = eparams._replace(scheduler=acts)
-    length = jax.tree_util.tree_leaves(inputs)[0].shape[0]
-    if P.defers(learner.pipe, aligned, length):  # a window predictor: the segment's predictions in one batch
-        pipe = learner.pipe
-        epw = lambda w: ep if w is None else ep._replace(scheduler=acts._replace(which=w))  # noqa: E731
-
-        def transport(c, x):  # every episode's slot; the scheduler's state its decision read beside
-            return jax.vmap(lambda ce, xe, w: (lambda r: (r[0], (r[1], ce.sched)))(P.transport(pipe, epw(w), ce, xe)))(
-                c, x, which)
-
-        def predict(rec, hist, t):
-            return jax.vmap(lambda q0, r, hi, te: P.predict(pipe, ep, q0, r, hi, te))(q0s, rec, hist, t)
-
-        def serve(c, x, sent):
-            return jax.vmap(lambda ce, xe, s: P.serve(pipe, ep, ce, xe, s))(c, x, sent)
-
-        carry, ((_, scheds), out) = P.scan_deferred(pipe, transport, predict, serve, carry, inputs)
-        return carry, (out, scheds)
 
     def one(q0, ce, xe, w, predict_now):
         ep_w = ep if w is None else ep._replace(scheduler=acts._replace(which=w))

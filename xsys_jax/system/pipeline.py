@@ -47,12 +47,6 @@ __all__ = [
     "step",
     "observe",
     "scan_observed",
-    "defers",
-    "scan_deferred",
-    "transport",
-    "predict",
-    "serve",
-    "Sent",
     "rollout",
     "episode",
     "summarise",
@@ -281,24 +275,16 @@ def _maybe(pipe: "Pipeline", always: bool, pred, true_fn, false_fn):
     return jax.lax.cond(pred, true_fn, false_fn)
 
 
-class Sent(NamedTuple):
-    """What a slot's transport (:func:`transport`) hands the server's side of the slot (:func:`serve`).
-    Attributes: send ``[I]`` bool, horizon ``[I]`` int32 (z in force), received ``[I]`` int32 (packets
-    received so far)."""
-
-    send: jax.Array
-    horizon: jax.Array
-    received: jax.Array
-
-
-def transport(pipe: Pipeline, eparams: EpisodeParams, carry: Carry, inp: SlotInput) -> tuple[Carry, Sent]:
-    """Steps 1, 3 and 4 of a slot: delivery (and the receiver's state), the scheduler's decision and the
-    network. They read nothing the predictor or the twin computes, so a segment's transport can run
-    ahead of its predictions (:func:`scan`). Returns the carry with the queue, the receiver's state, the
-    scheduler's state, the horizon and the counters of this slot, the rest as given."""
+def step(pipe: Pipeline, eparams: EpisodeParams, q0: jax.Array, carry: Carry, inp: SlotInput,
+         predict_now: bool | None = None) -> tuple[Carry, SlotOutput]:
+    """One slot of docs/pipeline.md, steps 1-8, but for the kinematics of steps 6 and 7: the display
+    captures a configuration, and ``e``, ``disp_pos`` and ``disp_quat`` of the output are None until
+    :func:`observe`. ``predict_now``: whether this slot runs the predictor, if known when tracing
+    (:func:`scan_slots`); None: decided from ``t`` and ``predict_every``."""
     cfg, sp = pipe.cfg, eparams.system
     n_j = pipe.num_joints
     t = inp.t
+    init_q = q0[:n_j].astype(jnp.float32)
     noise = inp.noise
 
     # 1. Delivery.
@@ -307,6 +293,17 @@ def transport(pipe: Pipeline, eparams: EpisodeParams, carry: Carry, inp: SlotInp
     history = carry.history
     if pipe.predictor.needs_window:
         history = reconstruction.record(history, queue.stamp, queue.value, arrived, t)
+
+    # 2. Prediction.
+    def predict():
+        win = reconstruction.window(history, received, t, cfg.w_p, init_q) if pipe.predictor.needs_window else None
+        return pipe.predictor.predict(eparams.predictor, received, win, t, init_q), t.astype(jnp.int32)
+
+    if predict_now is None:
+        forecast, t1 = _maybe(pipe, cfg.predict_every == 1, _every(t, cfg.predict_every), predict,
+                              lambda: (carry.forecast, carry.t1))
+    else:
+        forecast, t1 = predict() if predict_now else (carry.forecast, carry.t1)
 
     # 3. Decision.
     obs = scheduling.Observation(t, inp.q, inp.jac)
@@ -326,35 +323,8 @@ def transport(pipe: Pipeline, eparams: EpisodeParams, carry: Carry, inp: SlotInp
     lost = noise.u < sp.loss_prob
     queue, overwrites = network.enqueue(queue, t, send, inp.q[:n_j].astype(jnp.float32), delay, lost)
 
-    new = carry._replace(
-        queue=queue, received=received, history=history, horizon=horizon, sched=sched,
-        packets=carry.packets + send.astype(jnp.int32),
-        clipped=carry.clipped + jnp.sum(clipped & send & ~lost).astype(jnp.int32),
-        overwrites=carry.overwrites + overwrites.astype(jnp.int32),
-    )
-    return new, Sent(send, horizon, received.count)
-
-
-def predict(pipe: Pipeline, eparams: EpisodeParams, q0: jax.Array, received: reconstruction.Received, history: Any,
-            t: jax.Array) -> tuple[Any, jax.Array]:
-    """Step 2: the forecast made at slot ``t`` from the receiver's state after that slot's delivery (and
-    the window reconstructed from ``history`` for a window predictor), and its slot ``t1``."""
-    init_q = q0[: pipe.num_joints].astype(jnp.float32)
-    win = reconstruction.window(history, received, t, pipe.cfg.w_p, init_q) if pipe.predictor.needs_window else None
-    return pipe.predictor.predict(eparams.predictor, received, win, t, init_q), t.astype(jnp.int32)
-
-
-def serve(pipe: Pipeline, eparams: EpisodeParams, carry: Carry, inp: SlotInput, sent: Sent) -> tuple[Carry, SlotOutput]:
-    """Steps 5-8 of a slot from the carry's forecast (that of the slot's prediction, or the one in force)
-    and what the slot's transport sent: control, rendering (the configuration; its pose in
-    :func:`observe`), the reward, the twin's motion."""
-    cfg, sp = pipe.cfg, eparams.system
-    n_j = pipe.num_joints
-    t = inp.t
-    forecast = carry.forecast
-
     # 5. Control.
-    t_target = carry.t1 + sent.horizon
+    t_target = t1 + horizon
     value = pipe.predictor.value_at(forecast, t_target)
 
     def control():
@@ -370,33 +340,19 @@ def serve(pipe: Pipeline, eparams: EpisodeParams, carry: Carry, inp: SlotInput, 
     display = _maybe(pipe, False, inp.refresh, render, lambda: carry.display)
 
     # 7. KPI (the reward; the pose error in observe).
-    r = kpi.reward(sent.send)
+    r = kpi.reward(send)
 
     # 8. Twin.
-    out = SlotOutput(None, r, sent.send, sent.horizon, tw.theta, target, value, None, None, sent.received,
-                     display.shown)
-    return carry._replace(twin=pipe.twin.advance(tw, pipe.slot_s), target=target, display=display), out
-
-
-def step(pipe: Pipeline, eparams: EpisodeParams, q0: jax.Array, carry: Carry, inp: SlotInput,
-         predict_now: bool | None = None) -> tuple[Carry, SlotOutput]:
-    """One slot of docs/pipeline.md, steps 1-8, but for the kinematics of steps 6 and 7: the display
-    captures a configuration, and ``e``, ``disp_pos`` and ``disp_quat`` of the output are None until
-    :func:`observe`. ``predict_now``: whether this slot runs the predictor, if known when tracing
-    (:func:`scan_slots`); None: decided from ``t`` and ``predict_every``. The slot is :func:`transport`,
-    then :func:`predict` where it predicts, then :func:`serve`."""
-    cfg = pipe.cfg
-    carry, sent = transport(pipe, eparams, carry, inp)
-
-    def now():
-        return predict(pipe, eparams, q0, carry.received, carry.history, inp.t)
-
-    if predict_now is None:
-        forecast, t1 = _maybe(pipe, cfg.predict_every == 1, _every(inp.t, cfg.predict_every), now,
-                              lambda: (carry.forecast, carry.t1))
-    else:
-        forecast, t1 = now() if predict_now else (carry.forecast, carry.t1)
-    return serve(pipe, eparams, carry._replace(forecast=forecast, t1=t1), inp, sent)
+    out = SlotOutput(None, r, send, horizon, tw.theta, target, value, None, None, received.count, display.shown)
+    new = Carry(
+        queue=queue, received=received, history=history, forecast=forecast, t1=t1,
+        twin=pipe.twin.advance(tw, pipe.slot_s),
+        target=target, display=display, horizon=horizon, sched=sched,
+        packets=carry.packets + send.astype(jnp.int32),
+        clipped=carry.clipped + jnp.sum(clipped & send & ~lost).astype(jnp.int32),
+        overwrites=carry.overwrites + overwrites.astype(jnp.int32),
+    )
+    return new, out
 
 
 def observe(pipe: Pipeline, eparams: EpisodeParams, inputs: SlotInput, out: SlotOutput) -> SlotOutput:
@@ -418,28 +374,18 @@ def _chunk(length: int, multiple: int, most: int) -> int:
     return length
 
 
-def scan_observed(pipe: Pipeline, eparams: EpisodeParams, q0: jax.Array, carry, inputs: SlotInput, aligned: bool,
+def scan_observed(pipe: Pipeline, eparams: EpisodeParams, body, carry, inputs: SlotInput, aligned: bool,
                   keep=lambda out: out, chunk: int = 1000):
-    """The slots of ``inputs`` of one episode (first configuration ``q0``) from ``carry``, in chunks of at
-    most ``chunk`` slots (a divisor of their count, whole blocks of ``predict_every`` when ``aligned``):
-    each chunk's outputs are observed (:func:`observe`) once its slots have run, and only
-    ``keep(outputs)`` is kept, so that memory grows with what is kept, not with the configurations shown.
-    Each chunk is :func:`scan_deferred` where it :func:`defers`, else :func:`scan_slots` of :func:`step`."""
+    """:func:`scan_slots` of ``body(carry, slot_input, predict_now) -> (carry, SlotOutput)`` (a
+    :func:`step`) over the slots of ``inputs``, in chunks of at most ``chunk`` slots (a divisor of their
+    count, whole blocks of ``predict_every`` when ``aligned``): each chunk's outputs are observed
+    (:func:`observe`) once its slots have run, and only ``keep(outputs)`` is kept, so that memory grows
+    with what is kept, not with the configurations shown."""
     length = jax.tree_util.tree_leaves(inputs)[0].shape[0]
     c = _chunk(length, pipe.cfg.predict_every if aligned else 1, chunk)
 
     def part(cr, xs):
-        if defers(pipe, aligned, c):
-            def moved(c_, x):
-                c_, sent = transport(pipe, eparams, c_, x)
-                return c_, (sent,)
-
-            cr, (_, out) = scan_deferred(
-                pipe, moved,
-                lambda rec, hist, t: predict(pipe, eparams, q0, rec, hist, t),
-                lambda c_, x, sent: serve(pipe, eparams, c_, x, sent), cr, xs)
-        else:
-            cr, out = scan_slots(pipe, lambda c_, x, p: step(pipe, eparams, q0, c_, x, p), cr, xs, aligned)
+        cr, out = scan_slots(pipe, body, cr, xs, aligned)
         return cr, keep(observe(pipe, eparams, xs, out))
 
     if c == length:
@@ -486,76 +432,13 @@ def scan_slots(pipe: Pipeline, body, carry, inputs, aligned: bool):
     return carry, tree(lambda a: a.reshape((length,) + a.shape[2:]), ys)
 
 
-SNAPSHOT_BYTES = 1 << 30  # the receiver's states kept for a chunk's deferred predictions, at most (scan_deferred)
-
-
-def defers(pipe: Pipeline, aligned: bool, length: int) -> bool:
-    """Whether a scan of ``length`` slots runs its predictions after its transport (:func:`scan_deferred`):
-    for a window predictor, with the slots in whole aligned blocks of ``predict_every`` (or predicting
-    every slot) under the block scan."""
-    n = pipe.cfg.predict_every
-    return pipe.predictor.needs_window and pipe.block_scan and (n == 1 or (aligned and length % n == 0))
-
-
-def scan_deferred(pipe: Pipeline, transport_body, predict_body, serve_body, carry: Carry, inputs,
-                  most_bytes: int = SNAPSHOT_BYTES):
-    """The slot scan of a pipeline whose predictor reads the reconstructed window, with its predictions
-    taken out of the chain of slots (for :func:`defers` scans; ``carry`` and ``inputs`` batched or not,
-    the bodies alike).
-
-    The transport of a slot (:func:`transport`: delivery, decision, network) reads nothing the predictor
-    or the twin computes, so the slots of a chunk run their transport first (``transport_body(carry,
-    slot_input) -> (carry, y)``, ``y`` holding a :class:`Sent` as ``y[0]``), keeping the receiver's state
-    at each prediction slot (the first of each block of ``predict_every``); then every prediction of the
-    chunk runs at once (``predict_body(received, history, t) -> (forecast, t1)``, mapped over the
-    chunk's prediction slots); then the slots' serving (``serve_body(carry, slot_input, sent) -> (carry,
-    SlotOutput)``: control, rendering, the twin), each block from its forecast. The chunks (a divisor of
-    the slots, in whole blocks) keep the receiver's states of at most ``most_bytes`` (one chunk at
-    least a block). The arithmetic is :func:`step`'s; the predictions are one batch instead of one call
-    each, so a window predictor's forward passes no longer run one after another.
-
-    Returns the carry after the slots and ``(y, SlotOutput)`` per slot."""
-    n = pipe.cfg.predict_every
-    tree = jax.tree_util.tree_map
-    length = jax.tree_util.tree_leaves(inputs)[0].shape[0]
-    per_block = sum(a.size * a.dtype.itemsize for a in jax.tree_util.tree_leaves((carry.received, carry.history)))
-    c = _chunk(length, n, n * max(1, most_bytes // max(per_block, 1)))
-
-    def part(cr, xs):
-        nb = c // n
-        xb = tree(lambda a: a.reshape((nb, n) + a.shape[1:]), xs)
-
-        def transport_block(cr, x):
-            cr, y0 = transport_body(cr, tree(lambda a: a[0], x))
-            shot = (cr.received, cr.history, x.t[0])
-            if n == 1:
-                return cr, (tree(lambda a: a[None], y0), shot)
-            cr, ys = jax.lax.scan(transport_body, cr, tree(lambda a: a[1:], x), unroll=pipe.unroll)
-            return cr, (tree(lambda a, b: jnp.concatenate([a[None], b]), y0, ys), shot)
-
-        cr, (ys, shots) = jax.lax.scan(transport_block, cr, xb)
-        forecasts = jax.vmap(predict_body)(*shots)
-
-        def serve_block(cr, args):
-            x, y, (forecast, t1) = args
-            return jax.lax.scan(lambda cr, a: serve_body(cr, a[0], a[1][0]), cr._replace(forecast=forecast, t1=t1),
-                                (x, y), unroll=pipe.unroll)
-
-        cr, outs = jax.lax.scan(serve_block, cr, (xb, ys, forecasts))
-        return cr, tree(lambda a: a.reshape((c,) + a.shape[2:]), (ys, outs))
-
-    if c == length:
-        return part(carry, inputs)
-    carry, ys = jax.lax.scan(part, carry, tree(lambda a: a.reshape((length // c, c) + a.shape[1:]), inputs))
-    return carry, tree(lambda a: a.reshape((length,) + a.shape[2:]), ys)
-
-
 def rollout(pipe: Pipeline, eparams: EpisodeParams, q0: jax.Array, carry: Carry, inputs: SlotInput,
             aligned: bool = False) -> tuple[Carry, SlotOutput]:
     """Run the slots of ``inputs`` from ``carry`` (a segment, for RL), observed (:func:`observe`).
     ``aligned``: the segment's first slot is a multiple of ``predict_every`` (see :func:`scan_slots`)."""
-    length = jax.tree_util.tree_leaves(inputs)[0].shape[0]
-    return scan_observed(pipe, eparams, q0, carry, inputs, aligned, chunk=length)
+    body = lambda c, x, p: step(pipe, eparams, q0, c, x, p)  # noqa: E731
+    carry, out = scan_slots(pipe, body, carry, inputs, aligned)
+    return carry, observe(pipe, eparams, inputs, out)
 
 
 def summarise(pipe: Pipeline, carry: Carry, errors: jax.Array, rewards: jax.Array) -> Summary:
@@ -582,7 +465,8 @@ def episode(pipe: Pipeline, eparams: EpisodeParams, key: jax.Array, q: jax.Array
     carry = init_carry(pipe, eparams, q[0])
     inputs = slot_inputs(pipe, q, kin, key)
 
+    body = lambda c, x, p: step(pipe, eparams, q[0], c, x, p)  # noqa: E731
     keep = (lambda out: out) if trace else (lambda out: (out.e, out.r))
-    carry, ys = scan_observed(pipe, eparams, q[0], carry, inputs, True, keep)
+    carry, ys = scan_observed(pipe, eparams, body, carry, inputs, True, keep)
     errors, rewards = (ys.e, ys.r) if trace else ys
     return summarise(pipe, carry, errors, rewards), (ys if trace else None)

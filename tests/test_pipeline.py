@@ -217,6 +217,25 @@ def test_baseline_framework_sends_5000_per_second_and_lags_by_the_delay(arm):
     assert float(d.packet_rate_hz) == 5000.0
 
 
+def test_the_displayed_pose_is_the_kinematics_of_each_slots_configuration(arm):
+    """observe runs the kinematics only at the first slot and the refresh slots (61 of the 1,000 slots of
+    a chunk at 60 Hz and 1 kHz: ceil(1000 / 16.67) refreshes and the first slot); every slot's displayed
+    pose and pose error are still those of the configuration it shows (the baseline test's program)."""
+    cfg = SystemConfig(**SHORT)
+    assert P._shown_slots(pipeline(cfg, "hold", "every_slot", 1500), 1000) == 61
+    assert P._shown_slots(pipeline(cfg.replace(render_hz=1000.0), "hold", "every_slot", 1500), 1000) == 1000
+    _, tr = run(cfg, "hold", "every_slot", S.fixed_params(1), arm)
+    shown = np.asarray(tr.shown)
+    assert 80 <= len(np.unique(shown[:, 0])) <= 91  # it moves: a new configuration at most every refresh
+    full = jax.jit(K.ee_pose)(tr.shown)  # every slot's own kinematics
+    np.testing.assert_allclose(np.asarray(tr.disp_pos), np.asarray(full.pos), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(tr.disp_quat), np.asarray(full.quat), atol=1e-6)
+    real = K.along_trajectory(arm)
+    sp = P.system_params(cfg)
+    e = kpi.pose_error(real.pos, real.quat, full.pos, full.quat, sp.omega_pos, sp.omega_rot)
+    np.testing.assert_allclose(np.asarray(tr.e), np.asarray(e), atol=1e-6)
+
+
 def test_a_still_arm_has_zero_error():
     q = jnp.broadcast_to(jnp.asarray(synthetic.panda.NOMINAL_POSE, jnp.float32), (1500, 7))
     s, tr = run(SystemConfig(**SHORT), "linear", "every_slot", S.fixed_params(5), q)

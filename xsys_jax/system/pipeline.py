@@ -24,10 +24,12 @@ computes them after the scan, for all its slots at once, instead of one slot at 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from xsys_jax.system import kinematics, kpi, network, prediction, reconstruction, scheduling, twin
 from xsys_jax.config import SystemConfig
@@ -355,12 +357,39 @@ def step(pipe: Pipeline, eparams: EpisodeParams, q0: jax.Array, carry: Carry, in
     return new, out
 
 
+@functools.lru_cache(maxsize=256)
+def _shown_slots(pipe: Pipeline, length: int) -> int:
+    """The most slots, among ``length`` consecutive scanned slots, at which the configuration on screen
+    may differ from the slot before's (the first slot counted): one plus the most refreshes in any such
+    run of the pipeline's refresh schedule, read past the episode's end as :func:`slot_inputs` reads it."""
+    mask = twin.refresh_mask(pipe.cfg, pipe.num_slots)
+    ext = np.concatenate([mask, np.full(length, mask[-1])]).astype(np.int64)
+    runs = np.concatenate([[0], np.cumsum(ext)])
+    return min(length, int(np.max(runs[length:] - runs[:-length])) + 1)
+
+
 def observe(pipe: Pipeline, eparams: EpisodeParams, inputs: SlotInput, out: SlotOutput) -> SlotOutput:
-    """Steps 6 and 7's kinematics for outputs of :func:`step` with any leading axes (slots, episodes), the
-    ``inputs`` they came from leading with the same: the displayed pose, the forward kinematics of the
-    configuration shown, and the pose error against the real flange's."""
+    """Steps 6 and 7's kinematics for outputs of :func:`step`, with the slots on the leading axis (or one
+    slot) and any axes after it (episodes), the ``inputs`` they came from alike: the displayed pose, the
+    forward kinematics of the configuration shown, and the pose error against the real flange's.
+
+    The configuration shown changes only at refresh slots, so the forward kinematics runs only on the
+    configurations of the first slot and of each refresh slot, and every slot takes the pose of the last
+    of them at or before it: the same poses for the 6 % of the slots' kinematics at 60 Hz and 1 kHz."""
     sp = eparams.system
-    pose = kinematics.ee_pose(out.shown, backend=pipe.backend)
+    refresh = jnp.asarray(inputs.refresh)
+    length = refresh.shape[0] if refresh.ndim else 0
+    marks = _shown_slots(pipe, length) if length else 0
+    if marks and marks < length:
+        shown = out.shown.reshape((length, -1, out.shown.shape[-1]))  # [L, B, 7]
+        mark = refresh.reshape((length, -1)) | (jnp.arange(length) == 0)[:, None]  # [L, B]
+        rank = jnp.cumsum(mark.astype(jnp.int32), axis=0) - 1  # the last mark at or before each slot
+        where = jax.vmap(lambda m: jnp.nonzero(m, size=marks, fill_value=0)[0], in_axes=1, out_axes=1)(mark)
+        few = kinematics.ee_pose(jnp.take_along_axis(shown, where[..., None], axis=0), backend=pipe.backend)
+        back = lambda a: jnp.take_along_axis(a, rank[..., None], axis=0).reshape(refresh.shape + a.shape[-1:])  # noqa: E731
+        pose = kinematics.Pose(back(few.pos), back(few.quat))
+    else:
+        pose = kinematics.ee_pose(out.shown, backend=pipe.backend)
     e = kpi.pose_error(inputs.pos, inputs.quat, pose.pos, pose.quat, sp.omega_pos, sp.omega_rot)
     return out._replace(e=e, disp_pos=pose.pos, disp_quat=pose.quat)
 

@@ -384,7 +384,9 @@ def observe(pipe: Pipeline, eparams: EpisodeParams, inputs: SlotInput, out: Slot
         shown = out.shown.reshape((length, -1, out.shown.shape[-1]))  # [L, B, 7]
         mark = refresh.reshape((length, -1)) | (jnp.arange(length) == 0)[:, None]  # [L, B]
         rank = jnp.cumsum(mark.astype(jnp.int32), axis=0) - 1  # the last mark at or before each slot
-        where = jax.vmap(lambda m: jnp.nonzero(m, size=marks, fill_value=0)[0], in_axes=1, out_axes=1)(mark)
+        # the k-th mark's slot: the count of slots before it, those of rank below k
+        k = jnp.arange(marks, dtype=jnp.int32)[:, None, None]
+        where = jnp.minimum(jnp.sum((rank[None] < k).astype(jnp.int32), axis=1), length - 1)  # [K, B]
         few = kinematics.ee_pose(jnp.take_along_axis(shown, where[..., None], axis=0), backend=pipe.backend)
         back = lambda a: jnp.take_along_axis(a, rank[..., None], axis=0).reshape(refresh.shape + a.shape[-1:])  # noqa: E731
         pose = kinematics.Pose(back(few.pos), back(few.quat))

@@ -67,7 +67,10 @@ def rotmat_to_quat(r):
 
 @pytest.fixture(scope="module")
 def configs():
-    return random_configs(N_CONFIGS)
+    """Random configurations within the limits, the first replaced by q = 0 (the hand-worked pose)."""
+    c = random_configs(N_CONFIGS)
+    c[0] = 0.0
+    return c
 
 
 @pytest.fixture(scope="module")
@@ -91,16 +94,17 @@ def test_dh_chain_matches_mujoco(configs, reference):
     np.testing.assert_allclose(M.dh_jacobian(configs), jac, atol=1e-12)
 
 
-def test_zero_pose_by_hand():
+def test_zero_pose_by_hand(computed, configs):
     """At q = 0 the D-H chain gives x = a4 + a5... worked out: x = 0.0825 - 0.0825 + 0.088 = 0.088,
-    z = 0.333 + 0.316 + 0.384 - 0.107 = 0.926 (the flange points down), orientation RotX(pi)."""
+    z = 0.333 + 0.316 + 0.384 - 0.107 = 0.926 (the flange points down), orientation RotX(pi); every
+    backend gives it (the first of the fixture's configurations, in its compiled program)."""
     pos, rot = M.dh_forward(np.zeros(7))
     np.testing.assert_allclose(pos, [0.088, 0.0, 0.926], atol=1e-12)
     np.testing.assert_allclose(rot, np.diag([1.0, -1.0, -1.0]), atol=1e-12)
-    for backend in K.BACKENDS:
-        p = K.ee_pose(jnp.zeros(7), backend=backend)
-        np.testing.assert_allclose(p.pos, [0.088, 0.0, 0.926], atol=TOL)
-        np.testing.assert_allclose(p.quat, [0.0, 1.0, 0.0, 0.0], atol=TOL)
+    backend, p, q, _ = computed
+    assert not configs[0].any()
+    np.testing.assert_allclose(p[0], [0.088, 0.0, 0.926], atol=TOL, err_msg=backend)
+    np.testing.assert_allclose(q[0], [0.0, 1.0, 0.0, 0.0], atol=TOL, err_msg=backend)
 
 
 def test_pose_matches_mujoco(computed, reference):

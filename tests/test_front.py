@@ -146,9 +146,14 @@ def test_a_family_statistic_is_the_pooled_cvar_of_the_pipelines_cost_returns(sho
     pipe = P.Pipeline.build(cfg.system, "linear", "deadband_linear", backend="chain")
     sp = S.deadband_params(float(pts.values[i]), int(pts.horizons[j]))
     errors, rates, joints = [], [], []
+
+    @jax.jit  # one program for both episodes
+    def episode(key, qe):
+        kin = kinematics.along_trajectory(qe, backend="chain", with_jacobian=False)
+        return P.episode(pipe, P.EpisodeParams(P.system_params(cfg.system), sp, ()), key, qe, kin, trace=True)
+
     for e in range(2):
-        kin = kinematics.along_trajectory(q[e], backend="chain", with_jacobian=False)
-        summary, tr = P.episode(pipe, P.EpisodeParams(P.system_params(cfg.system), sp, ()), keys[0, e], q[e], kin, trace=True)
+        summary, tr = episode(keys[0, e], q[e])
         errors.append(np.asarray(tr.e))
         rates.append(float(summary.packet_rate_hz))
         joints.append(np.asarray(summary.packets_per_joint) / 2.5)

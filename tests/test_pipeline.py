@@ -359,12 +359,15 @@ def test_rollout_in_segments_equals_the_whole_episode(arm):
 def _in_three_segments(pipe, ep, key, arm, kin, aligned=False):
     """Roll ``arm`` out in three segments of 500 slots, carried over: (final carry, e(t) [T]). Equal
     lengths, so that one compiled segment serves all three (the segment's start is traced)."""
-    seg = jax.jit(lambda c, x: P.rollout(pipe, ep, arm[0], c, x, aligned))
+    @jax.jit
+    def seg(c, start):  # the segment's inputs made in the same program
+        window = jax.tree_util.tree_map(lambda a: jax.lax.dynamic_slice_in_dim(a, start, 500), (arm, kin))
+        return P.rollout(pipe, ep, arm[0], c, P.slot_inputs(pipe, *window, key, start), aligned)
+
     carry = P.init_carry(pipe, ep, arm[0])
     errors = []
-    for start, length in ((0, 500), (500, 500), (1000, 500)):
-        window = jax.tree_util.tree_map(lambda a: a[start : start + length], (arm, kin))
-        carry, out = seg(carry, P.slot_inputs(pipe, *window, key, start))
+    for start in (0, 500, 1000):
+        carry, out = seg(carry, jnp.asarray(start, jnp.int32))
         errors.append(np.asarray(out.e))
     return carry, np.concatenate(errors)
 

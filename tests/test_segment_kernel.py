@@ -22,15 +22,64 @@ KERNEL = ["system.episode_ms=2048", "learn.segment_ms=64", "learn.parallel_episo
 
 def test_draws_are_those_of_sample_action():
     """sample_action's send is its uniform below sigmoid(logit), its bin the arg-max of logits plus the
-    Gumbel noise of its key: the draws the kernel is handed."""
+    Gumbel noise the kernel draws from the bins' key it is handed."""
     keys = jax.random.split(jax.random.key(0), 64)
     send_l = 2.0 * jax.random.normal(jax.random.key(1), (64, 5))
     hor_l = jax.random.normal(jax.random.key(2), (64, 5, 10))
     send, bins = jax.vmap(rl.sample_action)(keys, send_l, hor_l)
-    u, g = segment_kernel._draws(keys, 5, 10)
+    u, k = segment_kernel._draws(keys, 5)
+    g = jax.vmap(lambda kk: segment_kernel._gumbel(kk[0], kk[1], 64)[:50].reshape(5, 10))(k)
     np.testing.assert_array_equal(np.asarray(send), np.asarray(u < jax.nn.sigmoid(send_l)))
     np.testing.assert_array_equal(np.asarray(bins), np.asarray(jnp.argmax(hor_l + g, axis=-1)))
     assert 0 < np.asarray(send).mean() < 1 and len(np.unique(np.asarray(bins))) == 10
+
+
+@pytest.mark.parametrize("shape", [(7, 25), (256,), (3, 2, 5)])
+def test_gumbel_is_that_of_jax_random(shape):
+    """The kernel's hash and bits are jax.random's for the same key, in every element of a draw of any
+    shape (row-major); its noise is gumbel's to a unit in the last place (XLA's CPU logarithm rounds
+    some shapes' elements by one, bit for bit in the kernel's own shape of 256 lanes)."""
+    keys = jax.random.split(jax.random.key(11), 32)
+    n = int(np.prod(shape))
+    data = jax.random.key_data(keys)
+    want = jax.vmap(lambda k: jax.random.gumbel(k, shape, jnp.float32).reshape(-1))(keys)
+    got = jax.vmap(lambda d: segment_kernel._gumbel(d[0], d[1], n))(data)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-7, atol=2e-7)
+    if shape == (256,):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    bits = jax.vmap(lambda k: jax.random.bits(k, shape, jnp.uint32).reshape(-1))(keys)
+    count = jnp.arange(n, dtype=jnp.uint32)
+    hashed = jax.vmap(lambda d: segment_kernel._threefry2x32(d[0], d[1], jnp.zeros_like(count), count))(data)
+    np.testing.assert_array_equal(np.asarray(hashed[0] ^ hashed[1]), np.asarray(bits))
+    assert len(np.unique(np.asarray(bits))) == bits.size  # distinct words: the count reaches the hash
+
+
+def test_gumbel_in_a_kernel_is_that_of_jax_random():
+    """The noise and bits drawn inside a Pallas kernel (Triton's on a GPU, the interpreter elsewhere)
+    from each program's key are jax.random's: the bits equal, the noise within two units in the last
+    place (the kernel's logarithm is Triton's)."""
+    from jax.experimental import pallas as pl
+
+    keys = jax.random.split(jax.random.key(12), 16)
+    data = jax.random.key_data(keys)  # uint32 [16, 2]
+    lanes = jnp.zeros((16, 8), jnp.uint32).at[:, :2].set(data)
+
+    def kernel(k_ref, g_ref, b_ref):
+        kv, lane = k_ref[...], jnp.arange(8)
+        k1, k2 = (jnp.sum(jnp.where(lane == k, kv, jnp.uint32(0))) for k in (0, 1))
+        g_ref[...] = segment_kernel._gumbel(k1, k2, 256)
+        count = jnp.arange(256).astype(jnp.uint32)
+        h1, h2 = segment_kernel._threefry2x32(k1, k2, jnp.zeros_like(count), count)
+        b_ref[...] = h1 ^ h2
+
+    call = pl.pallas_call(kernel, out_shape=[jax.ShapeDtypeStruct((256,), jnp.float32),
+                                             jax.ShapeDtypeStruct((256,), jnp.uint32)],
+                          interpret=jax.default_backend() != "gpu")
+    g, b = jax.jit(jax.vmap(call))(lanes)
+    want_b = jax.vmap(lambda k: jax.random.bits(k, (256,), jnp.uint32))(keys)
+    want_g = jax.vmap(lambda k: jax.random.gumbel(k, (256,), jnp.float32))(keys)
+    np.testing.assert_array_equal(np.asarray(b), np.asarray(want_b))
+    np.testing.assert_allclose(np.asarray(g), np.asarray(want_g), rtol=3e-7, atol=3e-7)
 
 
 @pytest.mark.parametrize("latency", [0, 2])
@@ -204,9 +253,24 @@ def test_kernel_in_chunks_equals_the_slot_scan(monkeypatch):
     chunks, the state carried between them), with the same results as the slot scan."""
     cfg, learner, ep, q, policy, other = _setup()
     slots = _slots(learner, ep, q, (policy,), (False,), segments=1)
-    bytes_per_slot = 2 * 4 * (64 + 64 + 8 * 14)  # 2 episodes of float32: the state, the bins' noise, 14 x 8 lanes
+    bytes_per_slot = 2 * 4 * (64 + 8 * 15)  # 2 episodes of 4-byte words: the state, 15 x 8 lanes
     monkeypatch.setattr(segment_kernel, "MAX_CHUNK_BYTES", 16 * bytes_per_slot)
     assert segment_kernel._chunk_slots(learner.segment, bytes_per_slot) == 16
     want = _scan_groups(learner, ep, slots, False, monkeypatch)
     got = _scan_groups(learner, ep, slots, True, monkeypatch)
     _assert_same(got, want)
+
+
+def test_kernel_only_under_the_draws_it_repeats(monkeypatch):
+    """Forced on, the kernel still gives way to the slot scan where JAX's keys would draw otherwise than
+    its threefry arithmetic (the original, unpartitionable threefry; the high-range Gumbel mode)."""
+    monkeypatch.setattr(segment_kernel, "ENABLED", True)
+    assert segment_kernel.enabled()
+    for name in ("jax_threefry_partitionable", "jax_high_dynamic_range_gumbel"):
+        old = getattr(jax.config, name)
+        jax.config.update(name, not old)
+        try:
+            assert not segment_kernel.enabled(), name
+        finally:
+            jax.config.update(name, old)
+    assert segment_kernel.enabled()

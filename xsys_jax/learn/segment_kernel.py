@@ -11,17 +11,20 @@ policy scheduler (:func:`xsys_jax.learn.policy.policy_scheduler`, the two-branch
 state), a line predictor (``linear`` or ``hold``) and the double-integrator twin (:func:`fits`). What it
 computes differently:
 
-- the random draws of the policy (the send uniforms and the horizon bins' Gumbel noise of
-  :func:`xsys_jax.learn.rl.sample_action`) are drawn before the kernel from the same keys;
-- the horizon head and its bins' picks run only in decision slots where a joint sends (under
-  ``lax.cond``); elsewhere the bins are zeros, which nothing reads;
+- the policy's send uniforms (of :func:`xsys_jax.learn.rl.sample_action`) are drawn before the kernel
+  from the same keys, with each slot's key of the horizon bins;
+- the horizon head, its bins' Gumbel noise and their picks run only in decision slots where a joint sends
+  (under ``lax.cond``); elsewhere the bins are zeros, which nothing reads. The noise is drawn there from
+  the bins' key by :func:`_gumbel`, the arithmetic of ``jax.random.gumbel`` under the threefry key
+  :func:`enabled` requires;
 - the display (step 6) is a selection over the twin's angles at refresh slots, made after the kernel
   (:func:`_display`);
 - the policy's forward pass sums broadcast products (as :mod:`xsys_jax.learn.policy_kernel` does) and
   the first-order pose error sums the Jacobian's products elementwise: they differ from XLA's matrix
   products by float32 rounding. Every other value is the same arithmetic as the step's.
 
-The kernel's per-slot inputs (the normalised base state, the Jacobian, the draws) are made before it;
+The kernel's per-slot inputs (the normalised base state, the Jacobian, the uniforms and keys) are made
+before it;
 where a segment's would pass :data:`MAX_CHUNK_BYTES`, it runs as several calls over chunks of its slots,
 the state carried from one to the next.
 
@@ -29,7 +32,9 @@ Triton's kernels take no slices, concatenations or gathers, so joints are padded
 ring of in-flight packets to one (with the two newest received samples beside it), and picks are masked
 reductions. :data:`ENABLED` is None: the kernel runs on a GPU where one device is visible and the slot
 scan elsewhere; True forces the kernel (through Pallas's interpreter off a GPU, as the tests run it),
-False the scan.
+False the scan. Either way the kernel runs only where JAX's keys are threefry's, split and drawn as
+``jax_threefry_partitionable`` does, with the "low" Gumbel mode (JAX's defaults): the draws it makes are
+theirs.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
 
@@ -53,8 +59,11 @@ _WARPS = 1  # per program: the fastest of 1, 2, 4 and 8 (results/bench/segment-k
 
 def enabled() -> bool:
     """Whether :func:`scan` replaces the slot scan: :data:`ENABLED`, or where it is None, on a GPU where
-    one device is visible (:func:`~xsys_jax.learn.policy_kernel.on_one_gpu`)."""
-    return on_one_gpu() if ENABLED is None else bool(ENABLED)
+    one device is visible (:func:`~xsys_jax.learn.policy_kernel.on_one_gpu`); never where the keys are
+    not the threefry keys whose draws :func:`_gumbel` repeats."""
+    threefry = (jax.config.jax_default_prng_impl == "threefry2x32" and jax.config.jax_threefry_partitionable
+                and not getattr(jax.config, "jax_high_dynamic_range_gumbel", False))
+    return threefry and (on_one_gpu() if ENABLED is None else bool(ENABLED))
 
 
 def fits(learner) -> bool:
@@ -100,7 +109,7 @@ def _kernel_fn(learner, n_pad: int, cap: int, cap_pad: int, length: int, dims):
     d_pad, h_pad = dims["d"], dims["nh"]
 
     def kernel(which_ref, greedy_ref, sys_ref, start_ref, base_ref, jac_ref, w_ref, q_ref, zeta_ref, uloss_ref,
-               usend_ref, gumbel_ref, ci_ref, cf_ref, qi_ref, qv_ref,
+               usend_ref, kbin_ref, ci_ref, cf_ref, qi_ref, qv_ref,
                w1, b1, w2, b2, ws1, bs1, wh1, bh1, ws2, bs2, wh2, bh2,
                oci_ref, ocf_ref, oqi_ref, oqv_ref, *outs):
         out_i, out_f = outs[: len(_OUT_I)], outs[len(_OUT_I):]
@@ -204,7 +213,9 @@ def _kernel_fn(learner, n_pad: int, cap: int, cap_pad: int, length: int, dims):
 
             def bins():  # a horizon is drawn only with a packet: the branch runs in slots where a joint sends
                 horizon_out = dense(jnp.tanh(dense(f, wh1, bh1)), wh2, bh2)
-                noisy = horizon_out + at(gumbel_ref, i)
+                kb = at(kbin_ref, i)  # the bins' key in lanes 0 and 1
+                k1, k2 = (jnp.sum(jnp.where(lane == k, kb, jnp.uint32(0))) for k in (0, 1))
+                noisy = horizon_out + _gumbel(k1, k2, h_pad)  # lane j NB + b: joint j's bin b
                 slot_h = jnp.arange(h_pad)
                 b = jnp.zeros((n_pad,), jnp.int32)
                 for j in range(n_j):
@@ -291,17 +302,50 @@ def _round_half_even(x: jax.Array) -> jax.Array:
     return jnp.where((frac > 0.5) | ((frac == 0.5) & odd), fl + 1.0, fl)
 
 
-def _draws(keys: jax.Array, n_j: int, n_b: int) -> tuple[jax.Array, jax.Array]:
-    """The policy's draws of :func:`rl.sample_action` from its keys ``[...]``: the send uniforms
-    ``[..., I]`` and the horizon bins' Gumbel noise ``[..., I, NB]`` (``categorical`` is the arg-max of
-    logits plus this noise)."""
+def _draws(keys: jax.Array, n_j: int) -> tuple[jax.Array, jax.Array]:
+    """The policy's draws of :func:`rl.sample_action` from its keys ``[...]``, as the kernel is handed
+    them: the send uniforms ``[..., I]`` and the key data ``uint32 [..., 2]`` of the horizon bins' draw
+    (``categorical`` is the arg-max of the logits plus ``gumbel`` of that key, :func:`_gumbel`)."""
     def one(key):
         key_send, key_bin = jax.random.split(key)
-        return (jax.random.uniform(key_send, (n_j,), jnp.float32),
-                jax.random.gumbel(key_bin, (n_j, n_b), jnp.float32))
+        return jax.random.uniform(key_send, (n_j,), jnp.float32), jax.random.key_data(key_bin)
     flat = keys.reshape(-1)
-    u, g = jax.vmap(one)(flat)
-    return u.reshape(keys.shape + (n_j,)), g.reshape(keys.shape + (n_j, n_b))
+    u, k = jax.vmap(one)(flat)
+    return u.reshape(keys.shape + (n_j,)), k.reshape(keys.shape + (2,))
+
+
+_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))  # threefry2x32's rotations, rounds of four in turn
+
+
+def _threefry2x32(k1: jax.Array, k2: jax.Array, x1: jax.Array, x2: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The Threefry-2x32 hash (20 rounds) of the counts ``(x1, x2)`` under the key ``(k1, k2)``, all
+    ``uint32``, as JAX's threefry computes it: by additions, rotations and exclusive ors, which Triton
+    lowers."""
+    u32 = lambda v: jnp.asarray(v, jnp.uint32)  # noqa: E731
+    ks = (k1, k2, k1 ^ k2 ^ u32(0x1BD11BDA))
+    x = (x1 + ks[0], x2 + ks[1])
+    for g in range(5):
+        for r in _ROTATIONS[g % 2]:
+            a = x[0] + x[1]
+            x = (a, a ^ ((x[1] << u32(r)) | (x[1] >> u32(32 - r))))
+        x = (x[0] + ks[(g + 1) % 3], x[1] + ks[(g + 2) % 3] + u32(g + 1))
+    return x
+
+
+def _gumbel(k1: jax.Array, k2: jax.Array, n: int) -> jax.Array:
+    """``jax.random.gumbel`` of the threefry key ``(k1, k2)`` (``uint32`` scalars), float32, flattened:
+    element ``c`` of ``[n]`` is element ``c`` of the row-major draw of any shape of ``n`` elements or more.
+
+    Its bits are the hash of the count ``(0, c)``, its two words' exclusive or; the uniform in
+    ``[tiny, 1)`` takes their 23 high bits as its mantissa; the noise is ``-log(-log(u))``: JAX's
+    arithmetic under ``jax_threefry_partitionable`` and the "low" Gumbel mode (both JAX's defaults)."""
+    count = jnp.arange(n).astype(jnp.uint32)
+    b1, b2 = _threefry2x32(k1, k2, jnp.zeros_like(count), count)
+    bits = (b1 ^ b2) >> jnp.uint32(9) | jnp.uint32(np.float32(1.0).view(np.uint32))
+    floats = jax.lax.bitcast_convert_type(bits, jnp.float32) - jnp.float32(1.0)
+    tiny = jnp.float32(np.finfo(np.float32).tiny)
+    uniform = jnp.maximum(tiny, floats * (jnp.float32(1.0) - tiny) + tiny)
+    return -jnp.log(-jnp.log(uniform))
 
 
 def _display(disp: twin.Display, shown_now: jax.Array, refresh: jax.Array) -> tuple[twin.Display, jax.Array]:
@@ -327,6 +371,8 @@ def scan(learner, eparams: P.EpisodeParams, acts: pol.Acting, which: Any, q0s: j
     them) and the scheduler's state that slot's decision read."""
     if not fits(learner):
         raise ValueError("segment_kernel: the learner's pipeline is not one the kernel computes (see fits)")
+    if str(jax.random.key_impl(inputs.noise.key)) != "threefry2x32":
+        raise ValueError("segment_kernel: the slots' keys are not threefry2x32 keys, whose draws the kernel makes")
     interpret = jax.default_backend() != "gpu" if interpret is None else interpret
     pipe, prog, scfg, pcfg = learner.pipe, learner.program, learner.system, learner.pcfg
     n_j, cap = pcfg.num_joints, pipe.capacity
@@ -350,7 +396,7 @@ def scan(learner, eparams: P.EpisodeParams, acts: pol.Acting, which: Any, q0s: j
     fixed = [jnp.broadcast_to(which[:, None], (n_ep, n_pad)), jnp.broadcast_to(greedy.astype(jnp.int32)[:, None], (n_ep, n_pad)),
              jnp.broadcast_to(sysv, (n_ep, 8))]
     lanes = lambda a: _pad(a.astype(jnp.float32), a.shape[:2] + (n_pad,))  # noqa: E731
-    chunk = _chunk_slots(length, n_ep * (dims["d"] + dims["nh"] + n_pad * (n_pad + 6)) * 4)
+    chunk = _chunk_slots(length, n_ep * (dims["d"] + n_pad * (n_pad + 7)) * 4)
 
     def per_slot(xc):  # a chunk's inputs [E, chunk, ...] as the kernel reads them, drawn here chunk by chunk
         n = xc.t.shape[1]
@@ -358,11 +404,11 @@ def scan(learner, eparams: P.EpisodeParams, acts: pol.Acting, which: Any, q0s: j
         raw = pol.raw_state(xc.q, xc.jac if prog.use_jacobian else None, n_j, prog.use_jacobian)
         base = jax.vmap(rl.minmax_apply)(bounds, raw)  # [E, n, D_base]
         w = jnp.broadcast_to(pol.pose_weights(prog, scfg, xc.jac if prog.use_jacobian else None), (n_ep, n, n_j))
-        u_send, gumbel = _draws(xc.noise.key, n_j, pcfg.num_bins)
+        u_send, key_bin = _draws(xc.noise.key, n_j)
         return [jnp.broadcast_to(xc.t[:, :1], (n_ep, n_pad)),
                 _pad(base, (n_ep, n, dims["d"])), _pad(jac[:, :, :, :n_j].astype(jnp.float32), (n_ep, n, n_pad, n_pad)),
                 lanes(w), lanes(xc.q[..., :n_j]), lanes(xc.noise.zeta), lanes(xc.noise.u), lanes(u_send),
-                _pad(gumbel.reshape(n_ep, n, -1), (n_ep, n, dims["nh"]))]
+                _pad(key_bin, (n_ep, n, n_pad))]
 
     c = carry
     st = c.sched

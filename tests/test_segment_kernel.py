@@ -266,7 +266,9 @@ def test_kernel_only_under_the_draws_it_repeats(monkeypatch):
     its threefry arithmetic (the original, unpartitionable threefry; the high-range Gumbel mode)."""
     monkeypatch.setattr(segment_kernel, "ENABLED", True)
     assert segment_kernel.enabled()
-    for name in ("jax_threefry_partitionable", "jax_high_dynamic_range_gumbel"):
+    names = [n for n in ("jax_threefry_partitionable", "jax_high_dynamic_range_gumbel") if hasattr(jax.config, n)]
+    assert "jax_threefry_partitionable" in names
+    for name in names:
         old = getattr(jax.config, name)
         jax.config.update(name, not old)
         try:

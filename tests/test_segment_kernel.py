@@ -276,3 +276,14 @@ def test_kernel_only_under_the_draws_it_repeats(monkeypatch):
         finally:
             jax.config.update(name, old)
     assert segment_kernel.enabled()
+
+
+def test_kernel_refuses_keys_of_another_implementation():
+    """Slot keys of another PRNG implementation (rbg) stop the kernel with one clear error: its noise
+    would not be theirs."""
+    cfg, learner, ep, q, policy, other = _setup()
+    acts, which, q0s, carry, (inputs,) = _slots(learner, ep, q, (policy,), (False,), segments=1)
+    rbg = jax.random.split(jax.random.key(0, impl="rbg"), inputs.noise.key.size).reshape(inputs.noise.key.shape)
+    inputs = inputs._replace(noise=inputs.noise._replace(key=rbg))
+    with pytest.raises(ValueError, match="not threefry2x32 keys"):
+        segment_kernel.scan(learner, ep, acts, which, q0s, carry, inputs, interpret=True)

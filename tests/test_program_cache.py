@@ -102,6 +102,16 @@ def test_the_key_follows_what_tracing_depends_on():
         assert program_cache.key_of("p", (2.0,), args()) != base
     finally:
         segment_kernel.ENABLED = old
+    old = segment_kernel.MAX_CHUNK_BYTES
+    segment_kernel.MAX_CHUNK_BYTES = old // 2  # a module constant set at run time
+    try:
+        assert program_cache.key_of("p", (2.0,), args()) != base
+        segment_kernel.MAX_CHUNK_BYTES = object()  # one with no stable text: no key, so no cache
+        with pytest.raises(ValueError, match="no stable text"):
+            program_cache.key_of("p", (2.0,), args())
+    finally:
+        segment_kernel.MAX_CHUNK_BYTES = old
+    assert program_cache.key_of("p", (2.0,), args()) == base  # set back to its source's value
 
     def inner(a):
         return lambda: a
@@ -111,6 +121,20 @@ def test_the_key_follows_what_tracing_depends_on():
     assert program_cache.key_of("p", (inner(1),), args()) != program_cache.key_of("p", (inner(2),), args())
     with pytest.raises(ValueError, match="no stable text"):
         program_cache.key_of("p", (object(),), args())
+
+
+def test_a_module_constant_set_at_run_time_is_traced_anew(cache, monkeypatch):
+    from xsys_jax.system import scheduling
+
+    def scaled(x):
+        return x * scheduling.POSE_TRIGGER_SHARE  # read when traced
+
+    x = jnp.ones((3,), jnp.float32)
+    share = scheduling.POSE_TRIGGER_SHARE
+    np.testing.assert_allclose(np.asarray(program_cache.jit(scaled, "test-share")(x)), share)  # exported
+    monkeypatch.setattr(scheduling, "POSE_TRIGGER_SHARE", 4.0 * share)
+    np.testing.assert_allclose(np.asarray(program_cache.jit(scaled, "test-share")(x)), 4.0 * share)
+    assert len(list(cache.glob("test-share-*.bin"))) == 2  # one program for each value
 
 
 def test_off_without_the_compilation_cache_and_where_no_key_is_stable(cache, monkeypatch):

@@ -12,14 +12,16 @@ compilation cache's folder; a later process with the same key reads it and calls
 The key is everything tracing could depend on: the program's name and static arguments (their value,
 with functions by their module, name and closure), the arguments' tree, shapes and dtypes (not JAX's
 weak types: the module is exported for strong ones, and weakly typed arguments are made strong), the
-package's source files, JAX's version and flags (but the cache's, the logs' and the source paths'
-canonicalization, which holds the folder), the platform and its devices, and the switches of the
-Pallas kernels. It is off where the compilation cache is off, for arguments spread over several devices,
+package's source files, the package's module constants whose values differ from their source's (as a
+script that sets ``segment_kernel.MAX_CHUNK_BYTES`` before training changes them), JAX's version and flags
+(but the cache's, the logs' and the source paths' canonicalization, which holds the folder), the platform
+and its devices, and the switches of the Pallas kernels. It is off where the compilation cache is off, for arguments spread over several devices,
 and for any program that cannot be exported or read back (it is then traced as by ``jax.jit``).
 """
 
 from __future__ import annotations
 
+import ast
 import contextlib
 import dataclasses
 import functools
@@ -27,6 +29,7 @@ import hashlib
 import os
 import pickle
 import re
+import sys
 import threading
 from pathlib import Path
 from typing import Any, Callable
@@ -53,6 +56,51 @@ def _source_digest() -> str:
         h.update(str(path.relative_to(root)).encode())
         h.update(path.read_bytes())
     return h.hexdigest()
+
+
+_CONSTANT = re.compile(r"_?[A-Z][A-Z0-9_]*")  # a module constant's name
+_LITERAL = (ast.Expression, ast.Constant, ast.Tuple, ast.UnaryOp, ast.BinOp, ast.operator, ast.unaryop, ast.Load)
+
+
+@functools.cache
+def _source_constants(path: str) -> dict[str, Any]:
+    """The constants a module's source binds at its top level to literals or arithmetic on them
+    (``NAME = 1 << 30``, ``NAME: int = 4``), by name."""
+    out = {}
+    for node in ast.parse(Path(path).read_bytes()).body:
+        target = node.targets[0] if isinstance(node, ast.Assign) and len(node.targets) == 1 else getattr(node, "target", None)
+        value = getattr(node, "value", None)
+        if not (isinstance(target, ast.Name) and _CONSTANT.fullmatch(target.id) and value is not None):
+            continue
+        expr = ast.Expression(value)
+        if all(isinstance(n, _LITERAL) for n in ast.walk(expr)):
+            try:
+                out[target.id] = eval(compile(expr, path, "eval"), {"__builtins__": {}})  # noqa: S307  literals only
+            except Exception:  # noqa: BLE001  arithmetic that fails (1 / 0): not a constant
+                pass
+    return out
+
+
+@functools.cache
+def _package_constants(name: str, path: str | None) -> dict[str, Any]:
+    """:func:`_source_constants` of module ``name`` at ``path`` if it is one of the package's source files."""
+    if not (name == "xsys_jax" or name.startswith("xsys_jax.")) or not path or not path.endswith(".py"):
+        return {}
+    resolved = Path(path).resolve()
+    return _source_constants(str(resolved)) if Path(__file__).resolve().parent in resolved.parents else {}
+
+
+def _changed_constants() -> str:
+    """The package's module constants, in the modules imported so far, whose values are not those their
+    source gives them: ``module.NAME=value`` lines, sorted (empty when none changed). ValueError for a
+    value with no stable text."""
+    lines = []
+    for name, module in sorted((k, m) for k, m in list(sys.modules.items()) if k.startswith("xsys_jax")):
+        for const, value in _package_constants(name, getattr(module, "__file__", None)).items():
+            live = getattr(module, const, None)
+            if type(live) is not type(value) or live != value:
+                lines.append(f"{name}.{const}={_stable(live)}")
+    return "\n".join(lines)
 
 
 def _stable(obj: Any, depth: int = 0) -> str:
@@ -112,7 +160,7 @@ def key_of(name: str, static: tuple, args: tuple) -> str:
     devices = [(d.platform, getattr(d, "device_kind", "")) for d in jax.devices()]
     parts = [name, _stable(static), str(tree), repr(shapes), _source_digest(), jax.__version__,
              _jaxlib_version(), _stable(flags), repr(devices),
-             _kernel_switches()]
+             _kernel_switches(), _changed_constants()]
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:32]
 
 

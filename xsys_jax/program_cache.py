@@ -77,7 +77,7 @@ def _source_constants(path: str) -> dict[str, Any]:
             try:
                 out[target.id] = eval(compile(expr, path, "eval"), {"__builtins__": {}})  # noqa: S307  literals only
             except Exception:  # noqa: BLE001  arithmetic that fails (1 / 0): not a constant
-                pass
+                continue
     return out
 
 

@@ -23,14 +23,9 @@ import sys
 import time
 
 
-def dump(path: str, block_rows: int, stages: bool = False, products: str = "float32") -> None:
-    import jax
-    import jax.numpy as jnp
+def triton_modules(lower_for_cuda) -> list[str]:
+    """The Triton IR of each Pallas call that ``lower_for_cuda()`` lowers, as text without locations."""
     from jax._src.pallas.triton import pallas_call_registration as registration
-
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    import kernel as K
-    from xsys_jax.predictor import informer
 
     modules = []
     lower = registration.lowering.lower_jaxpr_to_triton_module
@@ -41,13 +36,27 @@ def dump(path: str, block_rows: int, stages: bool = False, products: str = "floa
         return result
 
     registration.lowering.lower_jaxpr_to_triton_module = keep
+    try:
+        lower_for_cuda()
+    finally:
+        registration.lowering.lower_jaxpr_to_triton_module = lower
+    return modules
+
+
+def dump(path: str, block_rows: int, stages: bool = False, products: str = "float32") -> None:
+    import jax
+    import jax.numpy as jnp
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import kernel as K
+    from xsys_jax.predictor import informer
+
     params, cfg, _, _ = informer.load(os.path.join(os.path.dirname(informer.__file__), "..", "data", "predictor.npz"))
     tok = jax.ShapeDtypeStruct((800, cfg.input_tokens, cfg.num_joints), jnp.float32)
     ex = jax.ShapeDtypeStruct((800, cfg.output_tokens, cfg.num_joints * len(informer.EXPERTS)), jnp.float32)
     f = jax.jit(lambda p, t, e: K.forward_tokens(p, cfg, t, e, block_rows=block_rows, stages=stages,
                                                          products=products))
-    f.trace(params, tok, ex).lower(lowering_platforms=("cuda",))
-    registration.lowering.lower_jaxpr_to_triton_module = lower
+    modules = triton_modules(lambda: f.trace(params, tok, ex).lower(lowering_platforms=("cuda",)))
     stem, ext = os.path.splitext(path)
     for k, module in enumerate(modules):
         name = f"{stem}-{k + 1}{ext}" if stages else path

@@ -5,8 +5,9 @@ process for the segment kernel as the tree computes it and for the horizon head'
     git show HEAD:xsys_jax/learn/segment_kernel.py > /tmp/tree_segment_kernel.py
     patch -p1 < results/bench/segment-kernel/spills/pieces.patch
     python results/bench/segment-kernel/spills/pieces_rollout.py OUT.json /tmp/tree_segment_kernel.py 16384 32 64
+    python results/bench/segment-kernel/spills/pieces_rollout.py OUT.json /tmp/tree_segment_kernel.py 10x80 32
 
-The second argument is the tree's ``xsys_jax/learn/segment_kernel.py`` (its ``_kernel_fn`` replaces the
+The third argument is the episodes of one seed, or SEEDSxEPISODES (10x80: the held preset's layout). The second argument is the tree's ``xsys_jax/learn/segment_kernel.py`` (its ``_kernel_fn`` replaces the
 patched module's for the ``tree`` variant); each PIECE is a ``_H_PIECE``. Writes OUT.json after each
 round of timed calls: medians, each call's time, and whether each variant's outputs equal the tree's.
 """
@@ -29,19 +30,20 @@ from xsys_jax.learn.selection import _eval_program, trajectories, trajectory_pro
 from xsys_jax.learn.train import run_keys  # noqa: E402
 from xsys_jax.system import pipeline as P  # noqa: E402
 
-out_path, tree_path, n_ep, pieces = sys.argv[1], sys.argv[2], int(sys.argv[3]), [int(a) for a in sys.argv[4:]]
+out_path, tree_path, pieces = sys.argv[1], sys.argv[2], [int(a) for a in sys.argv[4:]]
+n_seeds, n_ep = (int(a) for a in sys.argv[3].split("x")) if "x" in sys.argv[3] else (1, int(sys.argv[3]))
 spec = importlib.util.spec_from_file_location("tree_segment_kernel", tree_path)
 tree = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(tree)
-cfg = load_config("experiments/cppo-held.toml", ["system.episode_ms=4000", "learn.seeds=1",
+cfg = load_config("experiments/cppo-held.toml", ["system.episode_ms=4000", f"learn.seeds={n_seeds}",
                                                   f"learn.parallel_episodes={n_ep}", f"learn.episodes={n_ep}"])
 learner, pred_params = make_learner(cfg)
 eparams = P.EpisodeParams(P.system_params(cfg.system), (), pred_params)
-hyper = jax.tree_util.tree_map(lambda a: jax.numpy.broadcast_to(a, (1,) + jax.numpy.shape(a)), hyper_of(cfg.learn))
-seed_keys = run_keys(cfg, [0])
+hyper = jax.tree_util.tree_map(lambda a: jax.numpy.broadcast_to(a, (n_seeds,) + jax.numpy.shape(a)), hyper_of(cfg.learn))
+seed_keys = run_keys(cfg, list(range(n_seeds)))
 _, states = cppo.init_states(learner, trajectories(cfg, jax.random.key(0), 8), stream_keys(seed_keys, Stream.INIT))
 q = trajectory_program(cfg, n_ep)(stream_keys(seed_keys, Stream.TRAIN, 0))
-args = (hyper, eparams, states, q, stream_keys(seed_keys, Stream.EVALUATE, 0), jax.numpy.zeros((1,), bool))
+args = (hyper, eparams, states, q, stream_keys(seed_keys, Stream.EVALUATE, 0), jax.numpy.zeros((n_seeds,), bool))
 own = segment_kernel._kernel_fn
 compiled, results = {}, {}
 for name in ["tree"] + [f"pieces{p}" for p in pieces]:
@@ -62,7 +64,7 @@ for r in range(5):
         times[name].append(time.perf_counter() - t0)
     print("timed", r, {k: round(v[-1], 4) for k, v in times.items()}, flush=True)
     with open(out_path, "w") as f:
-        json.dump(dict(device=jax.devices()[0].device_kind, jax=jax.__version__, episodes=n_ep, seeds=1,
+        json.dump(dict(device=jax.devices()[0].device_kind, jax=jax.__version__, episodes=n_ep, seeds=n_seeds,
                        slots=learner.pipe.num_slots, same_outputs_as_tree=same, times_s=times,
                        median_s={k: float(np.median(v)) for k, v in times.items()}), f, indent=1)
 print("medians", {k: round(float(np.median(v)), 4) for k, v in times.items()}, "same as tree:", same, flush=True)

@@ -47,9 +47,6 @@ def test_gumbel_is_that_of_jax_random(shape):
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-7, atol=2e-7)
     if shape == (256,):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
-        pieces = jax.vmap(lambda d: jnp.concatenate([segment_kernel._gumbel(d[0], d[1], 32, c)
-                                                     for c in range(0, n, 32)]))(data)
-        np.testing.assert_array_equal(np.asarray(pieces), np.asarray(got))  # the kernel's draw in pieces
     bits = jax.vmap(lambda k: jax.random.bits(k, shape, jnp.uint32).reshape(-1))(keys)
     count = jnp.arange(n, dtype=jnp.uint32)
     hashed = jax.vmap(lambda d: segment_kernel._threefry2x32(d[0], d[1], jnp.zeros_like(count), count))(data)
@@ -107,10 +104,9 @@ def test_display_is_the_capture_scan(latency):
 
 
 # the other branches of the step: decisions every 2 slots, predictions every 4, control every slot, the
-# hold predictor, no Jacobian in the state, the logit head, a display one frame late, horizon logits (5 x 3
-# padded to 16) narrower than the kernel's pieces of them
+# hold predictor, no Jacobian in the state, the logit head, a display one frame late
 VARIANT = ["system.episode_ms=2048", "learn.segment_ms=64", "learn.parallel_episodes=2", "learn.episodes=4",
-           "learn.predictor=hold", "learn.horizon_bins=3", "learn.hidden=16", "system.decide_every=2",
+           "learn.predictor=hold", "learn.horizon_bins=10", "learn.hidden=16", "system.decide_every=2",
            "system.predict_every=4", "system.n_c_ms=1", "system.render_latency_frames=1", "learn.use_jacobian=false",
            "learn.send_head=logit", "learn.init_send_prob=0.1", "system.loss_prob=0.1"]
 

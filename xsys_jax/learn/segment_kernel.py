@@ -16,8 +16,7 @@ computes differently:
 - the horizon head, its bins' Gumbel noise and their picks run only in decision slots where a joint sends
   (under ``lax.cond``); elsewhere the bins are zeros, which nothing reads. The noise is drawn there from
   the bins' key by :func:`_gumbel`, the arithmetic of ``jax.random.gumbel`` under the threefry key
-  :func:`enabled` requires. The head's logits are made in products of :data:`_H_PIECE` columns, each joint's
-  pick kept over the pieces (the first of equal maxima, as ``argmax``'s);
+  :func:`enabled` requires;
 - the display (step 6) is a selection over the twin's angles at refresh slots, made after the kernel
   (:func:`_display`);
 - the policy's forward pass sums broadcast products (as :mod:`xsys_jax.learn.policy_kernel` does) and
@@ -55,8 +54,6 @@ from xsys_jax.system import kpi, network, pipeline as P, prediction, reconstruct
 __all__ = ["ENABLED", "enabled", "fits", "scan"]
 
 ENABLED: bool | None = None  # None: on one GPU (enabled); read when the rollout is traced
-_H_PIECE = 32  # columns of the horizon head's logits a product: the whole [64, 256] layer spills the slot loop's
-# registers (results/bench/segment-kernel/spills/README.md)
 _WARPS = 1  # per program: the fastest of 1, 2, 4 and 8 (results/bench/segment-kernel/README.md)
 
 
@@ -215,28 +212,17 @@ def _kernel_fn(learner, n_pad: int, cap: int, cap_pad: int, length: int, dims):
             send = jnp.where(greedy, send_logits > 0, sampled) & (lane < n_j)
 
             def bins():  # a horizon is drawn only with a packet: the branch runs in slots where a joint sends
-                g = jnp.tanh(dense(f, wh1, bh1))
+                horizon_out = dense(jnp.tanh(dense(f, wh1, bh1)), wh2, bh2)
                 kb = at(kbin_ref, i)  # the bins' key in lanes 0 and 1
                 k1, k2 = (jnp.sum(jnp.where(lane == k, kb, jnp.uint32(0))) for k in (0, 1))
-                # the logits (lane j NB + b: joint j's bin b) in pieces of _H_PIECE, each joint's arg-max of
-                # logits (greedy) or logits plus noise kept over the pieces, the first of equal maxima
-                best = [(jnp.float32(-jnp.inf), jnp.int32(0)) for _ in range(n_j)]
-                piece = min(_H_PIECE, h_pad)  # both powers of two
-                for c in range(0, h_pad, piece):
-                    out = (jnp.sum(g[:, None] * jnp.sum(wh2[pl.ds(which, 1), :, pl.ds(c, piece)], axis=0), axis=0)
-                           + jnp.sum(bh2[pl.ds(which, 1), pl.ds(c, piece)], axis=0))
-                    score = jnp.where(greedy, out, out + _gumbel(k1, k2, piece, c))
-                    slot_h = c + jnp.arange(piece)
-                    for j in range(n_j):
-                        if j * n_b >= c + piece or (j + 1) * n_b <= c:
-                            continue  # none of joint j's bins in this piece
-                        masked = jnp.where((slot_h >= j * n_b) & (slot_h < (j + 1) * n_b), score, -jnp.inf)
-                        top, where = jnp.max(masked), jnp.argmax(masked).astype(jnp.int32) + c
-                        better = top > best[j][0]
-                        best[j] = (jnp.where(better, top, best[j][0]), jnp.where(better, where, best[j][1]))
+                noisy = horizon_out + _gumbel(k1, k2, h_pad)  # lane j NB + b: joint j's bin b
+                slot_h = jnp.arange(h_pad)
                 b = jnp.zeros((n_pad,), jnp.int32)
                 for j in range(n_j):
-                    b = jnp.where(lane == j, best[j][1] - j * n_b, b)
+                    seg = (slot_h >= j * n_b) & (slot_h < (j + 1) * n_b)
+                    bj = jnp.where(greedy, jnp.argmax(jnp.where(seg, horizon_out, -jnp.inf)),
+                                   jnp.argmax(jnp.where(seg, noisy, -jnp.inf))).astype(jnp.int32) - j * n_b
+                    b = jnp.where(lane == j, bj, b)
                 return b
 
             sending = jnp.max(jnp.where(send & ((t % scfg.decide_every) == 0), 1, 0)) > 0
@@ -346,15 +332,14 @@ def _threefry2x32(k1: jax.Array, k2: jax.Array, x1: jax.Array, x2: jax.Array) ->
     return x
 
 
-def _gumbel(k1: jax.Array, k2: jax.Array, n: int, offset: int = 0) -> jax.Array:
+def _gumbel(k1: jax.Array, k2: jax.Array, n: int) -> jax.Array:
     """``jax.random.gumbel`` of the threefry key ``(k1, k2)`` (``uint32`` scalars), float32, flattened:
     element ``c`` of ``[n]`` is element ``c`` of the row-major draw of any shape of ``n`` elements or more.
 
     Its bits are the hash of the count ``(0, c)``, its two words' exclusive or; the uniform in
     ``[tiny, 1)`` takes their 23 high bits as its mantissa; the noise is ``-log(-log(u))``: JAX's
-    arithmetic under ``jax_threefry_partitionable`` and the "low" Gumbel mode (both JAX's defaults).
-    With ``offset``, elements ``offset`` to ``offset + n - 1`` of that draw."""
-    count = (offset + jnp.arange(n)).astype(jnp.uint32)
+    arithmetic under ``jax_threefry_partitionable`` and the "low" Gumbel mode (both JAX's defaults)."""
+    count = jnp.arange(n).astype(jnp.uint32)
     b1, b2 = _threefry2x32(k1, k2, jnp.zeros_like(count), count)
     bits = (b1 ^ b2) >> jnp.uint32(9) | jnp.uint32(np.float32(1.0).view(np.uint32))
     floats = jax.lax.bitcast_convert_type(bits, jnp.float32) - jnp.float32(1.0)

@@ -4,10 +4,10 @@ alternate; every output is compared with the first version's.
 
     python results/bench/segment-kernel/spills/kernel_ab.py OUT.json EPISODES NAME=VERSION...
 
-EPISODES: the episodes of one seed, or SEEDSxEPISODES (10x80: the held preset's layout). VERSION: a number
-(the package's kernel with ``_H_PIECE`` set to it) or the path of a copy of
-``xsys_jax/learn/segment_kernel.py`` (its ``_kernel_fn`` replaces the package's). For example
-``unrolled=32 rolled=/tmp/rolled.py``. Writes OUT.json after each round of timed calls: each version's
+EPISODES: the episodes of one seed, or SEEDSxEPISODES (10x80: the held preset's layout). VERSION: the path
+of a copy of ``xsys_jax/learn/segment_kernel.py`` (its ``_kernel_fn`` replaces the package's), or a number:
+the package's kernel with ``_H_PIECE`` set to it, where the package has ``pieces.patch`` applied. For
+example ``tree=/tmp/tree_segment_kernel.py pieces32=32``. Writes OUT.json after each round of timed calls: each version's
 compilation and first call, each call's time, the medians, and whether its outputs equal the first's.
 """
 import importlib.util

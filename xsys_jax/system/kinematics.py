@@ -8,9 +8,10 @@ Three JAX backends read the same MJCF (``xsys_jax/assets/panda.xml``):
   link frames, column i = [a_i x (p - o_i); a_i] with a_i, o_i the world axis and anchor of joint i.
 * ``"chain"`` -- the serial chain from the world to the flange as a product of 4 x 4 homogeneous
   transforms, each body's fixed offset and each hinge's rotation about its anchor (MuJoCo's compiled
-  model of the MJCF gives the constants), each small matrix product written out as a sum of outer
-  products, elementwise work that XLA fuses; the Jacobian as brax's. XLA compiles it faster than the
-  other two, whose optimised programs are larger, on a GPU as on the CPU, where it also runs faster.
+  model of the MJCF gives the constants), written out entry by entry, so that a batch's kinematics is
+  elementwise work on arrays of the batch's shape, which XLA fuses; the Jacobian as brax's. XLA compiles
+  it faster than the other two, whose optimised programs are larger, on a GPU as on the CPU, where it
+  also runs faster.
 
 ``backend=None`` is the chain (:data:`DEFAULT_BACKEND`). All three are tested against MuJoCo's C ``mj_kinematics`` / ``mj_jacSite`` and the paper's D-H chain
 (:mod:`xsys_jax.system.model`).
@@ -230,48 +231,101 @@ def _transform(rot, pos) -> np.ndarray:
     return t
 
 
-def _matmul(a: jax.Array, b: jax.Array) -> jax.Array:
-    """``a @ b`` for small matrices as a sum of outer products, elementwise work that XLA fuses. Not a dot
-    nor a multiply and a sum: XLA:CPU hands those to a library call per product (slower here), and one
-    such call crashed on a vmapped sweep's program (``tests/test_front.py``'s family statistic)."""
-    out = a[..., :, 0:1] * b[..., 0:1, :]
-    for k in range(1, a.shape[-1]):
-        out = out + a[..., :, k:k + 1] * b[..., k:k + 1, :]
+# The chain's arithmetic is written entry by entry: a matrix is a nested list of entries, each a float32
+# constant (np.float32) or an array of any batch shape, so that the whole chain is elementwise work on
+# the batch, which XLA fuses. A constant 0 or 1 is not multiplied by: x * 0 and x + 0 drop out, x * 1 is x,
+# exactly, in the order the full products would add the other terms.
+
+
+def _is(a, value: float) -> bool:
+    return isinstance(a, np.floating) and a == value
+
+
+def _mul(a, b):
+    if _is(a, 0.0) or _is(b, 0.0):
+        return np.float32(0.0)
+    if _is(a, 1.0):
+        return b
+    return a if _is(b, 1.0) else a * b
+
+
+def _add(a, b):
+    if _is(a, 0.0):
+        return b
+    return a if _is(b, 0.0) else a + b
+
+
+def _sub(a, b):
+    if _is(b, 0.0):
+        return a
+    return -b if _is(a, 0.0) else a - b
+
+
+def _dot(terms) -> object:
+    """``sum(a * b for a, b in terms)``, left to right, with :func:`_mul` and :func:`_add`."""
+    out = np.float32(0.0)
+    for a, b in terms:
+        out = _add(out, _mul(a, b))
     return out
 
 
-def _times(m: jax.Array, v: np.ndarray) -> jax.Array:
-    """``m @ v`` for a matrix ``[3, 3]`` and a constant vector ``[3]``, elementwise as :func:`_matmul`."""
-    return sum(m[..., :, k] * float(v[k]) for k in range(len(v)))
+def _constant(m: np.ndarray) -> list:
+    """A constant homogeneous transform ``[4, 4]`` as its top three rows of float32 entries."""
+    return [[np.float32(v) for v in row] for row in np.asarray(m)[:3]]
 
 
-def _hinge(axis: np.ndarray, anchor: np.ndarray, c: jax.Array, s: jax.Array) -> jax.Array:
-    """The transform ``[4, 4]`` of a turn by the angle of cosine ``c`` and sine ``s`` about the unit
+def _compose(a: list, b: list) -> list:
+    """``a @ b`` of two homogeneous transforms (each its top three rows; the bottom row is (0, 0, 0, 1))."""
+    return [[_dot((a[i][k], b[k][j]) for k in range(3)) if j < 3
+             else _add(_dot((a[i][k], b[k][3]) for k in range(3)), a[i][3]) for j in range(4)] for i in range(3)]
+
+
+def _rotate(r: list, v: np.ndarray) -> list:
+    """``r @ v`` for the rotation block of ``r`` and a constant vector ``v [3]``."""
+    return [_dot((r[i][k], np.float32(v[k])) for k in range(3)) for i in range(3)]
+
+
+def _hinge(axis: np.ndarray, anchor: np.ndarray, c, s) -> list:
+    """The transform (top three rows) of a turn by the angle of cosine ``c`` and sine ``s`` about the unit
     ``axis`` through ``anchor`` (both in the body's frame): Rodrigues' rotation, then the anchor kept."""
     x, y, z = (float(v) for v in axis)
     k = 1.0 - c
-    rot = jnp.stack([jnp.stack([c + x * x * k, x * y * k - z * s, x * z * k + y * s]),
-                     jnp.stack([y * x * k + z * s, c + y * y * k, y * z * k - x * s]),
-                     jnp.stack([z * x * k - y * s, z * y * k + x * s, c + z * z * k])])
-    p = jnp.asarray(anchor, c.dtype)
-    top = jnp.concatenate([rot, (p - _times(rot, anchor))[:, None]], axis=1)
-    return jnp.concatenate([top, jnp.asarray([[0.0, 0.0, 0.0, 1.0]], c.dtype)], axis=0)
+    f = np.float32
+    rot = [[_add(c, _mul(f(x * x), k)), _sub(_mul(f(x * y), k), _mul(f(z), s)), _add(_mul(f(x * z), k), _mul(f(y), s))],
+           [_add(_mul(f(y * x), k), _mul(f(z), s)), _add(c, _mul(f(y * y), k)), _sub(_mul(f(y * z), k), _mul(f(x), s))],
+           [_sub(_mul(f(z * x), k), _mul(f(y), s)), _add(_mul(f(z * y), k), _mul(f(x), s)), _add(c, _mul(f(z * z), k))]]
+    moved = _rotate(rot, anchor)
+    return [rot[i] + [_sub(f(anchor[i]), moved[i])] for i in range(3)]
+
+
+def _matrix_quat_entries(r) -> list:
+    """A unit quaternion (w >= 0, its four entries) of the rotation ``r`` (``r[i][j]``: an array ``[3, 3]``
+    or nested entries): Shepperd's method, from the largest of the trace and the diagonal (the first of
+    them where two are equal), so that no candidate divides by a small number."""
+    m00, m11, m22 = r[0][0], r[1][1], r[2][2]
+    tr = m00 + m11 + m22
+    cands = [
+        [1.0 + tr, r[2][1] - r[1][2], r[0][2] - r[2][0], r[1][0] - r[0][1]],
+        [r[2][1] - r[1][2], 1.0 + m00 - m11 - m22, r[0][1] + r[1][0], r[0][2] + r[2][0]],
+        [r[0][2] - r[2][0], r[0][1] + r[1][0], 1.0 - m00 + m11 - m22, r[1][2] + r[2][1]],
+        [r[1][0] - r[0][1], r[0][2] + r[2][0], r[1][2] + r[2][1], 1.0 - m00 - m11 + m22],
+    ]
+    first = (tr >= m00) & (tr >= m11) & (tr >= m22)
+    second = (m00 >= m11) & (m00 >= m22)
+    third = m11 >= m22
+    quat = [jnp.where(first, a, jnp.where(second, b, jnp.where(third, c, d))) for a, b, c, d in zip(*cands)]
+    norm = jnp.sqrt(quat[0] * quat[0] + quat[1] * quat[1] + quat[2] * quat[2] + quat[3] * quat[3])
+    quat = [v / norm for v in quat]
+    return [jnp.where(quat[0] < 0, -v, v) for v in quat]
 
 
 def _matrix_quat(r: jax.Array) -> jax.Array:
-    """A unit quaternion (w >= 0) of the rotation matrix ``r [3, 3]``: Shepperd's method, from the largest
-    of the trace and the diagonal, so that no candidate divides by a small number."""
-    m00, m11, m22 = r[0, 0], r[1, 1], r[2, 2]
-    tr = m00 + m11 + m22
-    cands = [
-        jnp.stack([1.0 + tr, r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]),
-        jnp.stack([r[2, 1] - r[1, 2], 1.0 + m00 - m11 - m22, r[0, 1] + r[1, 0], r[0, 2] + r[2, 0]]),
-        jnp.stack([r[0, 2] - r[2, 0], r[0, 1] + r[1, 0], 1.0 - m00 + m11 - m22, r[1, 2] + r[2, 1]]),
-        jnp.stack([r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1], 1.0 - m00 - m11 + m22]),
-    ]
-    k = jnp.argmax(jnp.stack([tr, m00, m11, m22]))
-    quat = jnp.where(k == 0, cands[0], jnp.where(k == 1, cands[1], jnp.where(k == 2, cands[2], cands[3])))
-    return canonical_quat(quat)
+    """:func:`_matrix_quat_entries` of a rotation matrix ``r [3, 3]``, as ``[4]``."""
+    return jnp.stack(_matrix_quat_entries(r))
+
+
+def _cross(a: list, b: list) -> list:
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 
 
 @functools.lru_cache(maxsize=None)
@@ -286,7 +340,7 @@ def _chain_backend() -> _Backend:
         b = int(mj.body_parentid[b])
     links = []  # per body from the base: its fixed transform in its parent, then its hinge (or None)
     for b in reversed(bodies):
-        offset = _transform(_quat_matrix(mj.body_quat[b]), mj.body_pos[b])
+        offset = _constant(_transform(_quat_matrix(mj.body_quat[b]), mj.body_pos[b]))
         if mj.body_jntnum[b] == 0:
             links.append((offset, None))
             continue
@@ -297,35 +351,43 @@ def _chain_backend() -> _Backend:
         links.append((offset, (adr, np.asarray(mj.jnt_axis[j]), np.asarray(mj.jnt_pos[j]))))
     if sum(h is not None for _, h in links) != panda.NUM_JOINTS:
         raise RuntimeError(f"expected {panda.NUM_JOINTS} hinge joints from the base to the flange in {panda.MJCF_PATH}")
-    site_t = _transform(_quat_matrix(mj.site_quat[site]), mj.site_pos[site])
+    site_t = _constant(_transform(_quat_matrix(mj.site_quat[site]), mj.site_pos[site]))
     qpos0 = np.asarray(mj.qpos0, float)  # a hinge turns by its angle from the model's reference configuration
 
     def _frames(q):
-        """The flange's world transform ``[4, 4]`` and, in the order of ``q``, each joint's body frame
-        ``[4, 4]`` before its turn, with its axis and anchor there."""
+        """The flange's world transform (top three rows) and, in the order of ``q``, each joint's body
+        frame before its turn, with its axis and anchor there."""
         angle = q - jnp.asarray(qpos0, q.dtype)
         c, s = jnp.cos(angle), jnp.sin(angle)
         t, joints = None, []
         for offset, h in links:
-            off = jnp.asarray(offset, q.dtype)
-            t = off if t is None else _matmul(t, off)
+            t = offset if t is None else _compose(t, offset)
             if h is not None:
                 adr, axis, anchor = h
                 joints.append((adr, t, axis, anchor))
-                t = _matmul(t, _hinge(axis, anchor, c[adr], s[adr]))
-        return _matmul(t, jnp.asarray(site_t, q.dtype)), [j[1:] for j in sorted(joints, key=lambda j: j[0])]
+                t = _compose(t, _hinge(axis, anchor, c[..., adr], s[..., adr]))
+        return _compose(t, site_t), [j[1:] for j in sorted(joints, key=lambda j: j[0])]
+
+    def _pose(flange) -> Pose:
+        shape = jnp.shape(flange[0][0])
+        pos = jnp.stack([jnp.broadcast_to(flange[i][3], shape) for i in range(3)], axis=-1)
+        return Pose(pos, jnp.stack(_matrix_quat_entries(flange), axis=-1))
 
     def pose(q):
-        flange, _ = _frames(q)
-        return Pose(flange[:3, 3], _matrix_quat(flange[:3, :3]))
+        return _pose(_frames(q)[0])
 
     def pose_and_jac(q):
         flange, joints = _frames(q)
-        p = Pose(flange[:3, 3], _matrix_quat(flange[:3, :3]))
-        axes = jnp.stack([_times(t[:3, :3], a) for t, a, _ in joints])  # [7, 3]
-        anchors = jnp.stack([t[:3, 3] + _times(t[:3, :3], o) for t, _, o in joints])
-        lin = jnp.cross(axes, p.pos[None, :] - anchors)
-        return p, jnp.concatenate([lin.T, axes.T], axis=0)
+        p = [flange[i][3] for i in range(3)]
+        lin, ang = [], []
+        for t, a, o in joints:
+            axis = _rotate(t, a)
+            anchor = [_add(t[i][3], v) for i, v in enumerate(_rotate(t, o))]
+            lin.append(_cross(axis, [p[i] - anchor[i] for i in range(3)]))
+            ang.append(axis)
+        shape = jnp.shape(p[0])
+        rows = [[jnp.broadcast_to(col[i], shape) for col in cols] for cols in (lin, ang) for i in range(3)]
+        return _pose(flange), jnp.stack([jnp.stack(row, axis=-1) for row in rows], axis=-2)
 
     return _Backend(pose, pose_and_jac)
 

@@ -40,7 +40,9 @@ def version(spec: str):
     return mod._kernel_fn, getattr(mod, "_H_PIECE", 0)
 
 
-def main(out_path: str, episodes: str, versions: dict[str, str], repeats: int = 5):
+def rollout_args(episodes: str):
+    """``(learner, n_seeds, n_ep, args)``: the held preset's learner for EPISODES and the arguments of its
+    rollout program (``selection._eval_program``), the episodes drawn as profile_round.py draws them."""
     n_seeds, n_ep = (int(a) for a in episodes.split("x")) if "x" in episodes else (1, int(episodes))
     cfg = load_config("experiments/cppo-held.toml", ["system.episode_ms=4000", f"learn.seeds={n_seeds}",
                                                       f"learn.parallel_episodes={n_ep}", f"learn.episodes={n_ep}"])
@@ -52,6 +54,11 @@ def main(out_path: str, episodes: str, versions: dict[str, str], repeats: int = 
     _, states = cppo.init_states(learner, trajectories(cfg, jax.random.key(0), 8), stream_keys(seed_keys, Stream.INIT))
     q = trajectory_program(cfg, n_ep)(stream_keys(seed_keys, Stream.TRAIN, 0))
     args = (hyper, eparams, states, q, stream_keys(seed_keys, Stream.EVALUATE, 0), jax.numpy.zeros((n_seeds,), bool))
+    return learner, n_seeds, n_ep, args
+
+
+def main(out_path: str, episodes: str, versions: dict[str, str], repeats: int = 5):
+    learner, n_seeds, n_ep, args = rollout_args(episodes)
     compiled, results, first_s = {}, {}, {}
     for name, spec in versions.items():
         segment_kernel._kernel_fn, segment_kernel._H_PIECE = version(spec)

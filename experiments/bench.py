@@ -953,6 +953,7 @@ def _main(argv=None) -> int:
         config_name = str(Path(args.config).resolve().relative_to(root))
 
     from xsys_jax.learn import policy_kernel, segment_kernel
+    from xsys_jax.system import kinematics_kernel
 
     def save(name: str, rows: list[dict], repeats: int, complete: bool = True, **extra) -> None:
         """``OUT/<name>-<platform>.json``; ``complete`` False: the rows so far of a benchmark still running
@@ -960,7 +961,8 @@ def _main(argv=None) -> int:
         result = dict(benchmark=name, command=command, device=device_name(), jax_version=jax.__version__,
                       date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                       precision="float32", matmul_precision=jax.config.jax_default_matmul_precision,
-                      kernels=dict(policy=policy_kernel.enabled(), segment=segment_kernel.enabled()),
+                      kernels=dict(policy=policy_kernel.enabled(), segment=segment_kernel.enabled(),
+                                   kinematics=kinematics_kernel.enabled()),
                       repeats=repeats, **extra, complete=complete, rows=list(rows))
         path = out_dir / f"{name}-{platform_tag}{('-' + args.tag) if args.tag else ''}.json"
         tmp = path.with_suffix(".json.tmp")

@@ -88,12 +88,13 @@ def summarise_trace(path: Path, top: int = 60) -> dict:
 
 
 def set_kernels(items: list[str]) -> dict[str, bool]:
-    """``NAME=on|off`` items (``policy``, ``segment``) -> each kernel module's ``ENABLED``, set before any
-    program is traced; returns whether each kernel runs (its module's ``enabled()``)."""
+    """``NAME=on|off`` items (``policy``, ``segment``, ``kinematics``) -> each kernel module's ``ENABLED``,
+    set before any program is traced; returns whether each kernel runs (its module's ``enabled()``)."""
     from xsys_jax.errors import UserError
     from xsys_jax.learn import policy_kernel, segment_kernel
+    from xsys_jax.system import kinematics_kernel
 
-    modules = {"policy": policy_kernel, "segment": segment_kernel}
+    modules = {"policy": policy_kernel, "segment": segment_kernel, "kinematics": kinematics_kernel}
     for item in items:
         name, _, value = item.partition("=")
         if name not in modules or value not in ("on", "off"):
@@ -126,7 +127,7 @@ def _main(argv=None) -> int:
                         help="time --repeats calls of each program without the profiler (writes OUT/timing.json)")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per program with --no-trace (default 3)")
     parser.add_argument("--kernel", action="append", default=[], metavar="NAME=on|off",
-                        help="run a Pallas kernel (policy, segment) or not, whatever its module's ENABLED says; "
+                        help="run a Pallas kernel (policy, segment, kinematics) or not, whatever its module's ENABLED says; "
                              "repeatable (for A/B timings of the kernels)")
     args = parser.parse_args(argv)
     kernels = set_kernels(args.kernel)

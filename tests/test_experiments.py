@@ -168,17 +168,20 @@ def test_profile_round_forces_the_kernels_or_refuses_in_one_line(monkeypatch, ca
     """--kernel NAME=on|off sets the kernel modules' ENABLED before anything is traced; anything else is
     one line and exit code 2, before any work."""
     from xsys_jax.learn import policy_kernel, segment_kernel
+    from xsys_jax.system import kinematics_kernel
 
     prof = load("profile_round")
     monkeypatch.setattr(policy_kernel, "ENABLED", None)
     monkeypatch.setattr(segment_kernel, "ENABLED", None)
-    assert prof.set_kernels(["segment=on", "policy=off"]) == {"policy": False, "segment": True}
-    assert segment_kernel.ENABLED is True and policy_kernel.ENABLED is False
-    assert prof.set_kernels([]) == {"policy": False, "segment": True}  # nothing named: left as they are
+    monkeypatch.setattr(kinematics_kernel, "ENABLED", None)
+    assert prof.set_kernels(["segment=on", "policy=off", "kinematics=on"]) == {"policy": False, "segment": True,
+                                                                             "kinematics": True}
+    assert segment_kernel.ENABLED is True and policy_kernel.ENABLED is False and kinematics_kernel.ENABLED is True
+    assert prof.set_kernels([]) == {"policy": False, "segment": True, "kinematics": True}  # nothing named: as they are
     for bad in ("segment=maybe", "cvar=on", "policy"):
         assert prof.main(["--kernel", bad, "--out", str(tmp_path / "x")]) == 2
         assert capsys.readouterr().err.strip().splitlines() == [
-            f"error: --kernel {bad}: expected NAME=on or NAME=off, NAME one of policy, segment"]
+            f"error: --kernel {bad}: expected NAME=on or NAME=off, NAME one of policy, segment, kinematics"]
     assert not (tmp_path / "x").exists()
 
 

@@ -202,3 +202,32 @@ def test_chain_rotation_to_quaternion_by_hand():
     ]
     for r, quat in cases:
         np.testing.assert_allclose(K._matrix_quat(jnp.asarray(r, jnp.float32)), quat, atol=1e-7)
+
+
+def test_the_kinematics_kernel_is_the_chain_and_mujoco(configs, reference, monkeypatch):
+    """``along_trajectory`` through the Pallas kernel (forced: its interpreter off a GPU) against the
+    chain's XLA fusions to 1e-6 and MuJoCo's C functions to TOL: under vmap, as each episode's segment is
+    run (100 configurations a trajectory, part of one program's block), through the chunked path, and
+    without the Jacobian."""
+    from xsys_jax.system import kinematics_kernel
+
+    q = jnp.asarray(configs.reshape(2, 100, 7), jnp.float32)
+
+    def kin(**kw):
+        return jax.jit(jax.vmap(lambda e: K.along_trajectory(e, backend="chain", **kw)))(q)
+
+    monkeypatch.setattr(kinematics_kernel, "ENABLED", False)
+    assert not kinematics_kernel.enabled()
+    xla, xla_pose = kin(), kin(with_jacobian=False)
+    monkeypatch.setattr(kinematics_kernel, "ENABLED", True)
+    assert "pallas_call" in str(jax.make_jaxpr(lambda e: K.along_trajectory(e, backend="chain"))(q[0]))
+    kernel, pose = kin(), kin(with_jacobian=False)
+    chunked = K.along_trajectory(q.reshape(-1, 7), backend="chain", chunk=64)  # 4 chunks, the last padded
+    assert pose.jac is None and kernel.jac.shape == (2, 100, 6, 7)
+    pos, quat, jac = (a.reshape(configs.shape[:1] + a.shape[2:]) for a in (kernel.pos, kernel.quat, kernel.jac))
+    for got, want in ((pos, reference[0]), (quat, reference[1]), (jac, reference[2])):
+        assert np.abs(np.asarray(got) - want).max() < TOL
+    for a, b in ((kernel.pos, xla.pos), (kernel.quat, xla.quat), (kernel.jac, xla.jac), (pose.pos, xla_pose.pos),
+                 (pose.quat, xla_pose.quat), (chunked.jac, xla.jac.reshape(-1, 6, 7)),
+                 (chunked.quat, xla.quat.reshape(-1, 4))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)

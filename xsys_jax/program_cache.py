@@ -147,8 +147,9 @@ def _jaxlib_version() -> str:
 
 def _kernel_switches() -> str:
     from xsys_jax.learn import policy_kernel, segment_kernel
+    from xsys_jax.system import kinematics_kernel
 
-    return repr({m.__name__: m.enabled() for m in (policy_kernel, segment_kernel)})
+    return repr({m.__name__: m.enabled() for m in (policy_kernel, segment_kernel, kinematics_kernel)})
 
 
 def key_of(name: str, static: tuple, args: tuple) -> str:

@@ -13,7 +13,8 @@ Three JAX backends read the same MJCF (``xsys_jax/assets/panda.xml``):
   it faster than the other two, whose optimised programs are larger, on a GPU as on the CPU, where it
   also runs faster.
 
-``backend=None`` is the chain (:data:`DEFAULT_BACKEND`). All three are tested against MuJoCo's C ``mj_kinematics`` / ``mj_jacSite`` and the paper's D-H chain
+``backend=None`` is the chain (:data:`DEFAULT_BACKEND`). :func:`along_trajectory` runs the chain as one
+Pallas kernel on a GPU (:mod:`xsys_jax.system.kinematics_kernel`). All three are tested against MuJoCo's C ``mj_kinematics`` / ``mj_jacSite`` and the paper's D-H chain
 (:mod:`xsys_jax.system.model`).
 
 Conventions: positions in metres in the world (base) frame; unit quaternions in MuJoCo's order
@@ -33,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsys_jax.system import model as panda
+from xsys_jax.system import kinematics_kernel, model as panda
 
 __all__ = [
     "BACKENDS",
@@ -127,6 +128,7 @@ def quiet_import_mjx():
 class _Backend(NamedTuple):
     pose: Callable[[jax.Array], Pose]
     pose_and_jac: Callable[[jax.Array], tuple[Pose, jax.Array]]
+    entries: Callable | None = None  # the chain's entries of the angles (kinematics_kernel.along)
 
 
 @functools.lru_cache(maxsize=None)
@@ -355,41 +357,50 @@ def _chain_backend() -> _Backend:
     qpos0 = np.asarray(mj.qpos0, float)  # a hinge turns by its angle from the model's reference configuration
 
     def _frames(q):
-        """The flange's world transform (top three rows) and, in the order of ``q``, each joint's body
-        frame before its turn, with its axis and anchor there."""
-        angle = q - jnp.asarray(qpos0, q.dtype)
-        c, s = jnp.cos(angle), jnp.sin(angle)
+        """The flange's world transform (top three rows) and, in the order of ``q`` (a list of the seven
+        angles' arrays), each joint's body frame before its turn, with its axis and anchor there."""
         t, joints = None, []
         for offset, h in links:
             t = offset if t is None else _compose(t, offset)
             if h is not None:
                 adr, axis, anchor = h
                 joints.append((adr, t, axis, anchor))
-                t = _compose(t, _hinge(axis, anchor, c[..., adr], s[..., adr]))
+                angle = q[adr] - np.float32(qpos0[adr])
+                t = _compose(t, _hinge(axis, anchor, jnp.cos(angle), jnp.sin(angle)))
         return _compose(t, site_t), [j[1:] for j in sorted(joints, key=lambda j: j[0])]
 
-    def _pose(flange) -> Pose:
-        shape = jnp.shape(flange[0][0])
-        pos = jnp.stack([jnp.broadcast_to(flange[i][3], shape) for i in range(3)], axis=-1)
-        return Pose(pos, jnp.stack(_matrix_quat_entries(flange), axis=-1))
-
-    def pose(q):
-        return _pose(_frames(q)[0])
-
-    def pose_and_jac(q):
+    def entries(q, with_jacobian: bool) -> list:
+        """The pose's 7 entries (position, then quaternion) and, ``with_jacobian``, the Jacobian's 42 (row
+        by row) of the seven angles' arrays ``q``, each an array of their shape."""
         flange, joints = _frames(q)
         p = [flange[i][3] for i in range(3)]
-        lin, ang = [], []
-        for t, a, o in joints:
-            axis = _rotate(t, a)
-            anchor = [_add(t[i][3], v) for i, v in enumerate(_rotate(t, o))]
-            lin.append(_cross(axis, [p[i] - anchor[i] for i in range(3)]))
-            ang.append(axis)
-        shape = jnp.shape(p[0])
-        rows = [[jnp.broadcast_to(col[i], shape) for col in cols] for cols in (lin, ang) for i in range(3)]
-        return _pose(flange), jnp.stack([jnp.stack(row, axis=-1) for row in rows], axis=-2)
+        out = p + _matrix_quat_entries(flange)
+        if with_jacobian:
+            lin, ang = [], []
+            for t, a, o in joints:
+                axis = _rotate(t, a)
+                anchor = [_add(t[i][3], v) for i, v in enumerate(_rotate(t, o))]
+                lin.append(_cross(axis, [p[i] - anchor[i] for i in range(3)]))
+                ang.append(axis)
+            out += [col[i] for cols in (lin, ang) for i in range(3) for col in cols]
+        shape = jnp.shape(q[0])
+        return [jnp.broadcast_to(jnp.asarray(v, jnp.float32), shape) for v in out]
 
-    return _Backend(pose, pose_and_jac)
+    def _split(q, with_jacobian):
+        out = entries([q[..., j] for j in range(q.shape[-1])], with_jacobian)
+        pose = Pose(jnp.stack(out[:3], axis=-1), jnp.stack(out[3:7], axis=-1))
+        if not with_jacobian:
+            return pose
+        jac = jnp.stack([jnp.stack(out[7 + 7 * r: 14 + 7 * r], axis=-1) for r in range(6)], axis=-2)
+        return pose, jac
+
+    def pose(q):
+        return _split(q, False)
+
+    def pose_and_jac(q):
+        return _split(q, True)
+
+    return _Backend(pose, pose_and_jac, entries)
 
 
 _BUILDERS = {"mjx": _mjx_backend, "brax": _brax_backend, "chain": _chain_backend}
@@ -453,21 +464,27 @@ class ArmKinematics(NamedTuple):
 def along_trajectory(q: jax.Array, backend: str | None = None, chunk: int = 8192,
                      with_jacobian: bool = True) -> ArmKinematics:
     """Pose and Jacobian at every sample of ``q [..., T, 7]``, in chunks of ``chunk`` configurations so
-    that memory stays bounded for long batches (``lax.map`` over chunks, ``vmap`` inside). With
+    that memory stays bounded for long batches (``lax.map`` over chunks, ``vmap`` inside; for the chain,
+    the kernel of :mod:`~xsys_jax.system.kinematics_kernel` where it is enabled). With
     ``with_jacobian=False`` the Jacobian is not computed (``jac`` is None): a batch of 4096 episodes of
     50 s would need 34 GB for it."""
     q = jnp.asarray(q)
     if q.shape[-1:] != (panda.NUM_JOINTS,):
         raise ValueError(f"joint angles must have shape [..., 7], got {q.shape}")
     batch = q.shape[:-1]
-    out = _along(_resolve(backend), int(chunk), bool(with_jacobian))(q.reshape((-1, panda.NUM_JOINTS)).astype(jnp.float32))
+    run = _along(_resolve(backend), int(chunk), bool(with_jacobian), kinematics_kernel.enabled())
+    out = run(q.reshape((-1, panda.NUM_JOINTS)).astype(jnp.float32))
     return jax.tree_util.tree_map(lambda a: a.reshape(batch + a.shape[1:]), out)
 
 
 @functools.lru_cache(maxsize=None)
-def _along(name: str, chunk: int, with_jacobian: bool):
+def _along(name: str, chunk: int, with_jacobian: bool, kernel: bool):
     be = _backend(name)
-    if with_jacobian:
+    if kernel and be.entries is not None:
+        def fn(flat):
+            pos, quat, jac = kinematics_kernel.along(be.entries, flat, with_jacobian)
+            return Pose(pos, quat), jac
+    elif with_jacobian:
         fn = jax.vmap(be.pose_and_jac)
     else:
         fn = jax.vmap(lambda q: (be.pose(q), None))

@@ -1,6 +1,6 @@
 # The chain's kinematics entry by entry (the package, entries.patch applied) against the tree before it
 # (its 4 x 4 products, made here by reversing the patch), on one GPU in one call, from the repository root:
-#   OUT=/tmp/kin bash results/bench/around-kernel/call-kin.sh
+#   OUT=/tmp/kin bash results/bench/around-kernel/call-kin.sh   (ran at 4a75dac^ with entries.patch applied, i.e. 4a75dac)
 OUT=${OUT:-/tmp/kin}; D=results/bench/around-kernel; mkdir -p $OUT
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD:$PYTHONPATH
 patch -R -p1 -o /tmp/kinematics_tree.py xsys_jax/system/kinematics.py < $D/entries.patch || exit 1

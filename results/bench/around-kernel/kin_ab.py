@@ -7,7 +7,8 @@ calls alternate.
     python results/bench/around-kernel/kin_ab.py OUT.json EPISODES NAME=VERSION...
 
 EPISODES: the episodes of one seed, or SEEDSxEPISODES (10x80: the held preset's layout). VERSION: the path
-of a copy of ``kinematics.py`` (its ``_chain_backend`` replaces the package's) or ``package``. Writes
+of a copy of ``kinematics.py`` (its ``_chain_backend`` replaces the package's), ``package`` (as it
+runs by default), ``package:kernel`` or ``package:xla`` (the kinematics kernel forced on or off). Writes
 OUT.json after each round of timed calls: compilation and first call, each call's time, the medians, and
 each output's largest difference from the first version's.
 """
@@ -28,15 +29,17 @@ sys.path.insert(0, os.path.join(os.getcwd(), "results", "bench", "segment-kernel
 from kernel_ab import rollout_args  # noqa: E402
 
 from xsys_jax.learn.selection import _eval_program  # noqa: E402
-from xsys_jax.system import kinematics as K  # noqa: E402
+from xsys_jax.system import kinematics as K, kinematics_kernel  # noqa: E402
 
 PACKAGE = K._chain_backend
 
 
 def use(spec: str) -> None:
     """Make the chain backend that of VERSION ``spec`` and drop every cached program."""
-    if spec == "package":
+    if spec.startswith("package"):
         K._BUILDERS["chain"] = PACKAGE
+        K._MODE = spec.partition(":")[2] or "xla"  # modes.patch's switch (call-modes.sh)
+        kinematics_kernel.ENABLED = {"kernel": True, "xla": False}.get(spec.partition(":")[2])
     else:
         loader = importlib.util.spec_from_file_location("kinematics_" + os.path.basename(spec)[:-3], spec)
         mod = importlib.util.module_from_spec(loader)
@@ -62,6 +65,7 @@ def main(out_path: str, episodes: str, versions: dict[str, str], repeats: int = 
                                                      with_jacobian=learner.program.use_jacobian))(x)
 
     programs = {"kinematics": (kin, (seg,)), "rollout": (None, args)}
+    programs = {k: v for k, v in programs.items() if k in os.environ.get("PROGRAMS", "kinematics rollout").split()}
     compiled, results, first_s = {}, {}, {}
     for name, spec in versions.items():
         use(spec)

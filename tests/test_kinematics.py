@@ -207,8 +207,8 @@ def test_chain_rotation_to_quaternion_by_hand():
 def test_the_kinematics_kernel_is_the_chain_and_mujoco(configs, reference, monkeypatch):
     """``along_trajectory`` through the Pallas kernel (forced: its interpreter off a GPU) against the
     chain's XLA fusions to 1e-6 and MuJoCo's C functions to TOL: under vmap, as each episode's segment is
-    run (100 configurations a trajectory, part of one program's block), through the chunked path, and
-    without the Jacobian."""
+    run (100 configurations a trajectory, part of one program's block), through the chunked path,
+    without the Jacobian, and on no configurations at all."""
     from xsys_jax.system import kinematics_kernel
 
     q = jnp.asarray(configs.reshape(2, 100, 7), jnp.float32)
@@ -224,6 +224,8 @@ def test_the_kinematics_kernel_is_the_chain_and_mujoco(configs, reference, monke
     kernel, pose = kin(), kin(with_jacobian=False)
     chunked = K.along_trajectory(q.reshape(-1, 7), backend="chain", chunk=64)  # 4 chunks, the last padded
     assert pose.jac is None and kernel.jac.shape == (2, 100, 6, 7)
+    empty = K.along_trajectory(jnp.zeros((0, 7)), backend="chain")  # no configurations, one program
+    assert empty.pos.shape == (0, 3) and empty.quat.shape == (0, 4) and empty.jac.shape == (0, 6, 7)
     pos, quat, jac = (a.reshape(configs.shape[:1] + a.shape[2:]) for a in (kernel.pos, kernel.quat, kernel.jac))
     for got, want in ((pos, reference[0]), (quat, reference[1]), (jac, reference[2])):
         assert np.abs(np.asarray(got) - want).max() < TOL

@@ -43,7 +43,7 @@ def along(entries: Callable[[list, bool], list], flat: jax.Array, with_jacobian:
     n = flat.shape[0]
     width = 7 + 42 * with_jacobian
     rows = 64 if with_jacobian else 8
-    n_pad = -(-n // BLOCK) * BLOCK
+    n_pad = max(1, -(-n // BLOCK)) * BLOCK  # one program at least: an empty batch too
     angles = jnp.pad(flat.astype(jnp.float32), ((0, n_pad - n), (0, 8 - NUM_JOINTS))).T  # [8, n_pad]
 
     def kernel(q_ref, o_ref):

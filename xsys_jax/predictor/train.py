@@ -51,7 +51,8 @@ class TrainSettings:
     window's term is its error relative to linear's. Without it the windows of stale data, whose errors
     are up to 10^4 times larger, decide the loss and the model learns to hedge towards hold on fresh
     windows too); model (InformerConfig field
-    overrides)."""
+    overrides; the default is the shipped checkpoint's network: the mixture head without offsets on 40
+    tokens of 50 slots, one ProbSparse encoder layer and one decoder layer of width 32, 2 heads)."""
 
     data_seconds: float = 20.0
     synthetic_train: int = 8
@@ -69,7 +70,9 @@ class TrainSettings:
     weight_by_linear: bool = True
     weight_power: float = 1.0
     window_power: float = 2.0
-    model: tuple = (("baseline", "mixture"), ("offset_ramp_slots", 100), ("mixture_offsets", False))
+    model: tuple = (("baseline", "mixture"), ("offset_ramp_slots", 100), ("mixture_offsets", False),
+                    ("token_slots", 50), ("label_tokens", 4), ("d_model", 32), ("num_heads", 2), ("d_ff", 64),
+                    ("encoder_layers", 1))
 
 
 SCALES = {

@@ -56,3 +56,17 @@ def test_horizon_weights_against_numpy(power):
     rms = np.sqrt(np.mean(((lin - yn) / std) ** 2, axis=(0, 2)))
     want = 1.0 / rms ** power
     np.testing.assert_allclose(w, want / want.mean(), rtol=2e-4)
+
+
+def test_the_shipped_checkpoint_is_what_make_predictor_trains():
+    """The package's checkpoint has the network `TrainSettings.model` makes at `--scale cpu` (so `make
+    predictor` rebuilds it), and its meta records that scale's settings."""
+    from xsys_jax.predictor.load import DEFAULT_CHECKPOINT
+    from xsys_jax.predictor.train import model_config
+    from importlib import resources
+
+    params, mcfg, norm, meta = informer.load(str(resources.files("xsys_jax").joinpath(DEFAULT_CHECKPOINT)))
+    assert mcfg == model_config(Config(), SCALES["cpu"])
+    assert [list(kv) for kv in SCALES["cpu"].model] == meta["settings"]["model"]
+    assert (mcfg.token_slots, mcfg.d_model, mcfg.encoder_layers, mcfg.input_tokens) == (50, 32, 1, 40)
+    assert norm.mean.shape == norm.std.shape == (mcfg.num_joints,)

@@ -85,6 +85,21 @@ def test_lowered_from_shapes_a_later_call_finds_it_compiled(cache, caplog):
         jax.config.update("jax_log_compiles", False)
 
 
+def test_the_compiled_program_of_a_lowering_takes_the_programs_own_arguments(cache):
+    """``lower(...).compile()`` of a program read back is called like the program (nested arguments, not the
+    module's flat leaves) and gives what tracing gives."""
+    import functools
+
+    want = jax.jit(jax.vmap(functools.partial(step, 2.0)))(*args())
+    make()(*args())  # the entry on disk
+    compiled = make().lower(*args()).compile()
+    got = compiled(*args())
+    assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+    for a, b in zip(leaves(got), leaves(want)):
+        np.testing.assert_array_equal(a, b)
+    assert compiled.memory_analysis() is not None  # the compiled program's own methods pass through
+
+
 def test_the_key_follows_what_tracing_depends_on():
     base = program_cache.key_of("p", (2.0,), args())
     assert program_cache.key_of("p", (2.0,), args()) == base  # equal inputs, equal key

@@ -209,12 +209,12 @@ class Program:
 
     def lower(self, *args):
         """The lowered program (``.compile()`` it), for arguments or their shapes; a later call on such
-        arguments finds it compiled."""
+        arguments finds it compiled, and the compiled program takes the same arguments as this one."""
         got = self._get(args)
         if got is None:
             return self._jitted.lower(*args)
         device = jax.sharding.SingleDeviceSharding(jax.devices()[0])  # where _canonical commits the arguments
-        return got[0].lower(*[_abstract(x, device) for x in jax.tree_util.tree_leaves(args)])
+        return _Lowered(got[0].lower(*[_abstract(x, device) for x in jax.tree_util.tree_leaves(args)]), got[1])
 
     def _get(self, args: tuple):
         root = folder()
@@ -270,6 +270,32 @@ class Program:
             tmp.write_bytes(blob)
             tmp.replace(path)
         return jax.jit(exported.call), box["tree"]
+
+
+class _Lowered:
+    """A loaded module's lowering, whose :meth:`compile` gives a program called on the original (nested)
+    arguments rather than on the module's flat leaves."""
+
+    def __init__(self, lowered, out_tree):
+        self._lowered, self._out_tree = lowered, out_tree
+
+    def compile(self):
+        return _Compiled(self._lowered.compile(), self._out_tree)
+
+    def __getattr__(self, name):
+        return getattr(self._lowered, name)
+
+
+class _Compiled:
+    def __init__(self, compiled, out_tree):
+        self._compiled, self._out_tree = compiled, out_tree
+
+    def __call__(self, *args):
+        leaves = [_canonical(x) for x in jax.tree_util.tree_leaves(args)]
+        return jax.tree_util.tree_unflatten(self._out_tree, self._compiled(*leaves))
+
+    def __getattr__(self, name):  # cost_analysis, memory_analysis, as_text
+        return getattr(self._compiled, name)
 
 
 def jit(fn: Callable, name: str, *static) -> Program:

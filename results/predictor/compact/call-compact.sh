@@ -4,7 +4,8 @@
 #   OUT=/tmp/compact bash results/predictor/compact/call-compact.sh
 # 1. informer.apply by XLA for the previous, t20-d32 and the shipped checkpoint, side by side;
 # 2. paper-scale C-PPO with attention at predict_every 10 (the shipped checkpoint), all rounds, with an
-#    empty compilation cache, then again with the cache it filled (as far as the call allows).
+#    empty compilation cache, then again with the cache it filled (as far as the call allows);
+# 3. if time is left, the pipeline with attention at predict_every 10 at 4,096 episodes.
 OUT=${OUT:-/tmp/compact}; D=results/predictor/compact; mkdir -p $OUT
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD:$PYTHONPATH XSYS_JAX_CACHE=/tmp/xc
 python3 $D/apply_gpu.py --out $OUT/apply-gpu.json $D/previous.npz $D/t20-d32.npz xsys_jax/data/predictor.npz
@@ -14,4 +15,9 @@ for run in cold warm; do
     --scale paper --predictors attention:10 --time-limit $(( left - 90 )) --out /tmp/train-$run 2>&1 \
     | grep -v "^training \|it/s\]" | tail -12
   cp /tmp/train-$run/training-gpu.json $OUT/training-gpu-$run.json
+  echo "[$SECONDS s] training $run done"
 done
+left=$(( ${DEADLINE:-560} - SECONDS ))
+[ $left -ge 100 ] && timeout $left python3 experiments/bench.py --only scaling --batches 4096 --slots 2500 \
+  --predictors attention:10 --attention-max-batch 4096 --out $OUT/scaling 2>&1 | tail -4
+echo "[$SECONDS s] end"

@@ -1,0 +1,160 @@
+"""The attention model's inputs two ways, side by side: ``reconstruction.window`` then the model's own
+reading of it (``window``: ``decimate`` of the window, and its values at the four slots the mixture's
+experts read), against ``tokens.inputs`` straight from the ring (``tokens``); each alone and followed by
+the whole forecast (``+apply``: ``informer.apply`` on the window, :func:`apply_inputs` on the inputs),
+vmapped over seeds and episodes as in the rollout, with the shipped checkpoint.
+
+    python results/bench/window-tokens/bench_tokens.py --out FILE [--seeds 10] [--episodes 88] [--calls 20]
+
+The rings are random (per joint a packet rate from none to every slot, stale entries, an anchor or none).
+Checks the largest difference of the inputs and of the forecasts first, then times each variant, every
+call waited for, the variants alternated. Writes FILE (JSON: command, device, date, rows).
+"""
+
+import os
+
+os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
+
+import argparse  # noqa: E402
+import datetime  # noqa: E402
+import json  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[3]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import tokens as T  # noqa: E402
+from xsys_jax.predictor import informer, load  # noqa: E402
+from xsys_jax.system import reconstruction as R  # noqa: E402
+
+
+def random_state(rng, n: int, joints: int, w_l: int, t0: int):
+    """``n`` episodes' rings, their two newest samples and initial poses."""
+    size = w_l + 1
+    grid = np.arange(t0 - w_l, t0)
+    rate = rng.choice([0.0, 0.0005, 0.01, 0.05, 0.5, 1.0], size=(n, joints))
+    got = rng.random((n, joints, w_l)) < rate[..., None]
+    phase = rng.random((n, joints, 1)) * 6
+    sig = (np.sin(grid / 300.0 + phase) * 1.5 + rng.normal(0, 0.01, (n, joints, w_l))).astype(np.float32)
+    stamp = np.full((n, joints, size), -1, np.int32)
+    value = np.zeros((n, joints, size), np.float32)
+    stamp[:, :, grid % size] = np.where(got, grid, -1)
+    value[:, :, grid % size] = np.where(got, sig, 0.0)
+    stale = (~got) & (rng.random((n, joints, w_l)) < 0.1)  # an older stamp left in the entry: not a sample
+    stamp[:, :, grid % size] = np.where(stale, grid - size, stamp[:, :, grid % size])
+    has_anchor = rng.random((n, joints)) < 0.6
+    a_st = np.where(has_anchor, t0 - w_l - 1 - rng.integers(0, 500, (n, joints)), -1).astype(np.int32)
+    a_v = rng.normal(0, 1, (n, joints)).astype(np.float32)
+    st = np.where(got, grid, -1)
+    s1 = st.max(-1)
+    s2 = np.where(st == s1[..., None], -1, st).max(-1)
+    at = lambda s: np.where(s >= 0, np.take_along_axis(sig, np.maximum(s - grid[0], 0)[..., None], -1)[..., 0], 0)  # noqa: E731
+    none = s1 < 0
+    rec = R.Received(jnp.asarray(np.where(none, a_st, s1).astype(np.int32)),
+                     jnp.asarray(np.where(none, a_v, at(s1)).astype(np.float32)),
+                     jnp.asarray(s2.astype(np.int32)), jnp.asarray(at(s2).astype(np.float32)),
+                     jnp.zeros((n, joints), jnp.int32))
+    hist = R.History(jnp.asarray(stamp), jnp.asarray(value), jnp.asarray(a_st), jnp.asarray(a_v))
+    return hist, rec, jnp.asarray(rng.normal(0, 1, (n, joints)).astype(np.float32))
+
+
+def points_of(cfg) -> tuple[int, ...]:
+    """The window slots :func:`informer.experts` reads, as offsets from its end."""
+    span = cfg.mixture_span
+    return (-1, -2, -1 - span, -1 - 2 * span)
+
+
+def apply_inputs(params, cfg, norm, token_means, values):
+    """``informer.apply`` ("mixture" head without offsets) from the window's token means ``[..., T, I]``
+    and its values at :func:`points_of` ``[..., 4, I]``."""
+    span = cfg.mixture_span
+    mini = jnp.zeros(values.shape[:-2] + (2 * span + 1, values.shape[-1]), values.dtype)
+    for k, off in enumerate(points_of(cfg)):
+        mini = mini.at[..., 2 * span + 1 + off, :].set(values[..., k, :])
+    std = informer._lead(norm.std, mini.ndim)
+    i_n, k_e = cfg.num_joints, len(informer.EXPERTS)
+    ex = informer.experts(cfg, mini)
+    rel = (ex - mini[..., -1:, :, None]) / std[..., None]
+    ex_tokens = informer.decimate(rel.reshape(rel.shape[:-2] + (i_n * k_e,)), cfg.token_slots)
+    xn = (token_means - informer._lead(norm.mean, token_means.ndim)) / informer._lead(norm.std, token_means.ndim)
+    out = informer.forward_tokens(params, cfg, xn, ex_tokens)
+    prior = params["mixture_prior"].reshape(cfg.output_tokens, i_n * k_e)
+    logits = informer.upsample(out[..., i_n:] + informer._lead(prior, out.ndim), cfg.token_slots)
+    weights = jax.nn.softmax(logits.reshape(logits.shape[:-1] + (i_n, k_e)), axis=-1)
+    return jnp.sum(weights * ex, axis=-1)
+
+
+def main(argv) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--episodes", type=int, default=88)
+    ap.add_argument("--calls", type=int, default=20)
+    args = ap.parse_args(argv)
+    params, cfg, norm, _ = informer.load(Path(load.__file__).parent.parent / load.DEFAULT_CHECKPOINT)
+    if cfg.baseline != "mixture" or cfg.mixture_offsets:
+        raise SystemExit("bench_tokens.py: the checkpoint's head must be the mixture without offsets")
+    joints, w_p, t0, s, e = cfg.num_joints, cfg.w_p, 5000, args.seeds, args.episodes
+    hist, rec, init = random_state(np.random.default_rng(0), s * e, joints, w_p, t0)
+    shape = lambda a: a.reshape((s, e) + a.shape[1:])  # noqa: E731
+    state = jax.tree_util.tree_map(shape, (hist, rec, init))
+    pts = points_of(cfg)
+
+    def batched(fn):
+        return jax.jit(jax.vmap(jax.vmap(fn)))
+
+    def window_inputs(h, r, q):
+        x = R.window(h, r, jnp.int32(t0), w_p, q)
+        return informer.decimate(x, cfg.token_slots), x[jnp.array(pts)]
+
+    def tokens_inputs(h, r, q):
+        return T.inputs(h, r, jnp.int32(t0), w_p, q, cfg.token_slots, pts)
+
+    progs = {
+        "window": batched(window_inputs),
+        "tokens": batched(tokens_inputs),
+        "window+apply": batched(lambda h, r, q: informer.apply(params, cfg, norm, R.window(h, r, jnp.int32(t0), w_p, q))),
+        "tokens+apply": batched(lambda h, r, q: apply_inputs(params, cfg, norm, *tokens_inputs(h, r, q))),
+    }
+    a_in, b_in = (jax.device_get(progs[k](*state)) for k in ("window", "tokens"))
+    a_f, b_f = (np.asarray(progs[k](*state)) for k in ("window+apply", "tokens+apply"))
+    diff = dict(token_means_max_abs=float(np.max(np.abs(a_in[0] - b_in[0]))),
+                values_max_abs=float(np.max(np.abs(a_in[1] - b_in[1]))),
+                forecast_max_abs=float(np.max(np.abs(a_f - b_f))),
+                forecast_rms=float(np.sqrt(np.mean((a_f - b_f) ** 2))))
+    print(" ".join(f"{k} {v:.3g}" for k, v in diff.items()), flush=True)
+    compile_s = {}
+    for name, f in progs.items():
+        t = time.perf_counter()
+        f.lower(*state).compile()
+        compile_s[name] = time.perf_counter() - t
+        jax.block_until_ready(f(*state))
+    times = {name: [] for name in progs}
+    for _ in range(args.calls):
+        for name, f in progs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(f(*state))
+            times[name].append((time.perf_counter() - t) * 1e3)
+    rows = [dict(variant=k, median_ms=statistics.median(v), compile_s=compile_s[k], times_ms=v) for k, v in times.items()]
+    for r in rows:
+        print(f"{r['variant']:>14}: {r['median_ms']:.3f} ms", flush=True)
+    device = jax.devices()[0]
+    doc = dict(command="python " + " ".join([sys.argv[0]] + argv), device=f"{device.platform} ({device.device_kind})",
+               jax_version=jax.__version__, date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+               seeds=s, episodes=e, window_slots=w_p, token_slots=cfg.token_slots, points=pts, difference=diff, rows=rows)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(doc, indent=1) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

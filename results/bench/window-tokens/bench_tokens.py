@@ -1,7 +1,9 @@
 """The attention model's inputs two ways, side by side: ``reconstruction.window`` then the model's own
 reading of it (``window``: ``decimate`` of the window, and its values at the four slots the mixture's
 experts read), against ``tokens.inputs`` straight from the ring (``tokens``); each alone and followed by
-the whole forecast (``+apply``: ``informer.apply`` on the window, :func:`apply_inputs` on the inputs),
+the whole forecast (``+apply``: ``informer.apply`` on the window, :func:`apply_inputs` on the inputs;
+``window+apply_inputs``: the window's own inputs into :func:`apply_inputs`, which normalises the 40 token
+means instead of the 2,000 slots),
 vmapped over seeds and episodes as in the rollout, with the shipped checkpoint.
 
     python results/bench/window-tokens/bench_tokens.py --out FILE [--seeds 10] [--episodes 88] [--calls 20]
@@ -123,10 +125,12 @@ def main(argv) -> int:
         "tokens": batched(tokens_inputs),
         "window+apply": batched(lambda h, r, q: informer.apply(params, cfg, norm, R.window(h, r, jnp.int32(t0), w_p, q))),
         "tokens+apply": batched(lambda h, r, q: apply_inputs(params, cfg, norm, *tokens_inputs(h, r, q))),
+        "window+apply_inputs": batched(lambda h, r, q: apply_inputs(params, cfg, norm, *window_inputs(h, r, q))),
     }
     a_in, b_in = (jax.device_get(progs[k](*state)) for k in ("window", "tokens"))
-    a_f, b_f = (np.asarray(progs[k](*state)) for k in ("window+apply", "tokens+apply"))
-    diff = dict(token_means_max_abs=float(np.max(np.abs(a_in[0] - b_in[0]))),
+    a_f, b_f, c_f = (np.asarray(progs[k](*state)) for k in ("window+apply", "tokens+apply", "window+apply_inputs"))
+    diff = dict(window_inputs_forecast_max_abs=float(np.max(np.abs(a_f - c_f))),
+                token_means_max_abs=float(np.max(np.abs(a_in[0] - b_in[0]))),
                 values_max_abs=float(np.max(np.abs(a_in[1] - b_in[1]))),
                 forecast_max_abs=float(np.max(np.abs(a_f - b_f))),
                 forecast_rms=float(np.sqrt(np.mean((a_f - b_f) ** 2))))

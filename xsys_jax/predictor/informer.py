@@ -5,9 +5,10 @@ in one pass.
 
 Pipeline of :func:`apply` for one window (any leading batch shape ``[...]`` is carried through):
 
-1. **normalise**: ``(x - mean) / std`` with the per-joint :class:`Normaliser` fitted on training windows;
-2. **decimate**: average each block of ``token_slots`` slots into one token, ``[W_p / s, I]``
+1. **decimate**: average each block of ``token_slots`` slots into one token, ``[W_p / s, I]``
    (:func:`decimate`);
+2. **normalise**: ``(token - mean) / std`` with the per-joint :class:`Normaliser` fitted on training
+   windows (the block means of the normalised window, with ``s`` times fewer operations);
 3. **encoder**: dense value embedding to ``d_model`` plus the sinusoidal positional encoding, then
    ``encoder_layers`` post-norm self-attention layers; with ``distil`` a distilling layer between
    consecutive layers (Informer's ``ConvLayer``: conv1d over 3 tokens, ELU, max-pool of 3 with stride 2,
@@ -592,10 +593,10 @@ def apply(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array) -
     slots after the window's last slot. Un-jitted; ``cfg`` is static."""
     _check_window(cfg, x)
     mean, std = _lead(norm.mean, x.ndim), _lead(norm.std, x.ndim)
-    xn = (x - mean) / std
+    tokens = (decimate(x, cfg.token_slots) - mean) / std  # the normalised window's block means
     if cfg.baseline == "mixture":
-        return _apply_mixture(params, cfg, xn, x, std)
-    out = forward_tokens(params, cfg, decimate(xn, cfg.token_slots))  # [..., H / s, I]
+        return _apply_mixture(params, cfg, tokens, x, std)
+    out = forward_tokens(params, cfg, tokens)  # [..., H / s, I]
     if cfg.residual_to_last:
         offsets = upsample(out, cfg.token_slots, anchor=jnp.zeros_like(out[..., 0, :]))
         base = x[..., -1:, :]  # exactly x[-1] when the offsets are 0
@@ -616,13 +617,14 @@ def _ramp(cfg: InformerConfig, ndim: int, dtype) -> jax.Array:
     return _lead(ramp[:, None], ndim)
 
 
-def _apply_mixture(params: Params, cfg: InformerConfig, xn: jax.Array, x: jax.Array, std: jax.Array) -> jax.Array:
-    """The "mixture" head: ``sum_k w_k expert_k + ramp * offset * std`` (see :class:`InformerConfig`)."""
+def _apply_mixture(params: Params, cfg: InformerConfig, tokens: jax.Array, x: jax.Array, std: jax.Array) -> jax.Array:
+    """The "mixture" head: ``sum_k w_k expert_k + ramp * offset * std`` (see :class:`InformerConfig`);
+    ``tokens`` are the normalised window's block means."""
     i_n, k_e = cfg.num_joints, len(EXPERTS)
     ex = experts(cfg, x)  # [..., H, I, K] rad
     rel = (ex - x[..., -1:, :, None]) / std[..., None]  # normalised, relative to the last value
     ex_tokens = decimate(rel.reshape(rel.shape[:-2] + (i_n * k_e,)), cfg.token_slots)
-    out = forward_tokens(params, cfg, decimate(xn, cfg.token_slots), ex_tokens)  # [..., H / s, I (1 + K)]
+    out = forward_tokens(params, cfg, tokens, ex_tokens)  # [..., H / s, I (1 + K)]
     offsets = upsample(out[..., :i_n], cfg.token_slots, anchor=jnp.zeros_like(out[..., 0, :i_n]))
     prior = params["mixture_prior"].reshape(cfg.output_tokens, i_n * k_e)
     logits = upsample(out[..., i_n:] + _lead(prior, out.ndim), cfg.token_slots)  # [..., H, I K]

@@ -2,8 +2,9 @@
 reading of it (``window``: ``decimate`` of the window, and its values at the four slots the mixture's
 experts read), against ``tokens.inputs`` straight from the ring (``tokens``); each alone and followed by
 the whole forecast (``+apply``: ``informer.apply`` on the window, :func:`apply_inputs` on the inputs;
-``window+apply_inputs``: the window's own inputs into :func:`apply_inputs`, which normalises the 40 token
-means instead of the 2,000 slots),
+``window+apply_inputs``: the window's own inputs into :func:`apply_inputs`;
+``window+apply_normalised_window``: :func:`apply_normalised_window`, which normalises the 2,000 slots
+before decimating them, as ``informer.apply`` did before it normalised the 40 token means instead),
 vmapped over seeds and episodes as in the rollout, with the shipped checkpoint.
 
     python results/bench/window-tokens/bench_tokens.py --out FILE [--seeds 10] [--episodes 88] [--calls 20]
@@ -94,6 +95,14 @@ def apply_inputs(params, cfg, norm, token_means, values):
     return jnp.sum(weights * ex, axis=-1)
 
 
+def apply_normalised_window(params, cfg, norm, x):
+    """``informer.apply`` ("mixture" head without offsets) as it was before it decimated first: the whole
+    window normalised, then decimated."""
+    std = informer._lead(norm.std, x.ndim)
+    xn = (x - informer._lead(norm.mean, x.ndim)) / std
+    return informer._apply_mixture(params, cfg, informer.decimate(xn, cfg.token_slots), x, std)
+
+
 def main(argv) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
@@ -126,10 +135,14 @@ def main(argv) -> int:
         "window+apply": batched(lambda h, r, q: informer.apply(params, cfg, norm, R.window(h, r, jnp.int32(t0), w_p, q))),
         "tokens+apply": batched(lambda h, r, q: apply_inputs(params, cfg, norm, *tokens_inputs(h, r, q))),
         "window+apply_inputs": batched(lambda h, r, q: apply_inputs(params, cfg, norm, *window_inputs(h, r, q))),
+        "window+apply_normalised_window": batched(lambda h, r, q: apply_normalised_window(
+            params, cfg, norm, R.window(h, r, jnp.int32(t0), w_p, q))),
     }
     a_in, b_in = (jax.device_get(progs[k](*state)) for k in ("window", "tokens"))
-    a_f, b_f, c_f = (np.asarray(progs[k](*state)) for k in ("window+apply", "tokens+apply", "window+apply_inputs"))
+    a_f, b_f, c_f, d_f = (np.asarray(progs[k](*state)) for k in
+                          ("window+apply", "tokens+apply", "window+apply_inputs", "window+apply_normalised_window"))
     diff = dict(window_inputs_forecast_max_abs=float(np.max(np.abs(a_f - c_f))),
+                normalised_window_forecast_max_abs=float(np.max(np.abs(a_f - d_f))),
                 token_means_max_abs=float(np.max(np.abs(a_in[0] - b_in[0]))),
                 values_max_abs=float(np.max(np.abs(a_in[1] - b_in[1]))),
                 forecast_max_abs=float(np.max(np.abs(a_f - b_f))),

@@ -80,8 +80,10 @@ def inputs(hist: R.History, rec: R.Received, t0, length: int, init, token_slots:
 
     # values at the points: r(p) by the newest sample at or before and the first after
     p = w_l + jnp.asarray(points)  # [P]
-    cand = jnp.where(has[:, None, :] & (pos[None, None, :] > p[None, :, None]), pos[None, None, :], w_l)
-    nxt_p = jnp.min(cand, axis=-1)  # [I, P]; the points lie near the end, a full reduction is cheap enough
+    tail = -min(points)  # the next sample after any point lies in the last `tail` slots
+    t_pos = pos[w_l - tail:]
+    cand = jnp.where(has[:, None, w_l - tail:] & (t_pos[None, None, :] > p[None, :, None]), t_pos[None, None, :], w_l)
+    nxt_p = jnp.min(cand, axis=-1)  # [I, P]
     vals = _value(rel, last, p[None, :], nxt_p, anchor_q, anchor_v, has_anchor, rec, init, ref, base) + ref[:, None]
     return tokens.T, vals.T
 

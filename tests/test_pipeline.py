@@ -137,6 +137,51 @@ def test_window_by_hand():
     np.testing.assert_allclose(np.asarray(win[:, 0]), want, atol=1e-6)
     none = R.window(R.init_history(1, 10), R.init_received(1), jnp.int32(20), 4, jnp.array([0.42]))
     np.testing.assert_allclose(np.asarray(none), 0.42)
+    # the same window's block means of 5 slots and its values at the last and third-last slot
+    means, values = R.window_means(hist, rec, jnp.int32(20), 10, jnp.array([0.0]), 5, (-1, -3))
+    np.testing.assert_allclose(np.asarray(means[:, 0]), [1.2, 1.7], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(values[:, 0]), [1.9, 1.7], atol=1e-6)
+    means, values = R.window_means(R.init_history(1, 10), R.init_received(1), jnp.int32(20), 4, jnp.array([0.42]),
+                                   2, (-1,))
+    np.testing.assert_allclose(np.asarray(means), 0.42)
+    np.testing.assert_allclose(np.asarray(values), 0.42)
+
+
+def _random_rings(rng, n: int, joints: int, w_l: int, t0: int):
+    """Rings with a packet rate from none to every slot per joint, stale entries (older stamps, not
+    samples), an anchor or none, and the two newest samples to match."""
+    size, grid = w_l + 1, np.arange(t0 - w_l, t0)
+    got = rng.random((n, joints, w_l)) < rng.choice([0.0, 0.005, 0.05, 0.5, 1.0], (n, joints))[..., None]
+    sig = (np.sin(grid / 30.0 + 6 * rng.random((n, joints, 1))) + 0.01 * rng.normal(size=(n, joints, w_l)))
+    stamp, value = np.full((n, joints, size), -1, np.int32), np.zeros((n, joints, size), np.float32)
+    stale = ~got & (rng.random((n, joints, w_l)) < 0.1)
+    stamp[:, :, grid % size] = np.where(got, grid, np.where(stale, grid - size, -1))
+    value[:, :, grid % size] = np.where(got, sig, 0.0)
+    anchor = np.where(rng.random((n, joints)) < 0.6, t0 - w_l - 1 - rng.integers(0, 50, (n, joints)), -1)
+    a_val = rng.normal(size=(n, joints))
+    st = np.where(got, grid, -1)
+    s1 = st.max(-1)
+    s2 = np.where(st == s1[..., None], -1, st).max(-1)
+    at = lambda s: np.where(s >= 0, np.take_along_axis(sig, np.maximum(s - grid[0], 0)[..., None], -1)[..., 0], 0.0)  # noqa: E731
+    f32, i32 = (lambda a: jnp.asarray(a, jnp.float32)), (lambda a: jnp.asarray(a, jnp.int32))  # noqa: E731
+    rec = R.Received(i32(np.where(s1 < 0, anchor, s1)), f32(np.where(s1 < 0, a_val, at(s1))), i32(s2), f32(at(s2)),
+                     i32(np.zeros((n, joints))))
+    return R.History(i32(stamp), f32(value), i32(anchor), f32(a_val)), rec, f32(rng.normal(size=(n, joints)))
+
+
+@pytest.mark.parametrize("length", [200, 120])
+def test_window_means_are_the_windows_block_means_and_values(length):
+    """window_means against window's block means and values on random rings: every packet rate, stale
+    entries, an anchor or none, a window shorter than the ring."""
+    w_l, t0, block, points = 200, 500, 20, (-1, -2, -21, -41, -length)
+    hist, rec, init = _random_rings(np.random.default_rng(length), 64, 5, w_l, t0)
+    win = jax.vmap(lambda h, r, q: R.window(h, r, jnp.int32(t0), length, q))(hist, rec, init)
+    means, values = jax.vmap(lambda h, r, q: R.window_means(h, r, jnp.int32(t0), length, q, block, points))(
+        hist, rec, init)
+    win = np.asarray(win, np.float64)
+    want = win.reshape(64, length // block, block, 5).mean(axis=2)
+    np.testing.assert_allclose(np.asarray(means), want, atol=2e-6)
+    np.testing.assert_allclose(np.asarray(values), win[:, [length + p for p in points]], atol=1e-6)
 
 
 # --- twin ------------------------------------------------------------------------------------------

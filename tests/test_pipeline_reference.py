@@ -81,8 +81,9 @@ def test_jax_pipeline_matches_numpy_reference(case, arm):
 
 
 def test_window_reconstruction_matches_reference():
-    """Random sends with random delays into the History ring, then the JAX window against
-    reference.reconstruct at many slots (out-of-order arrivals, gaps, the anchor, extrapolation)."""
+    """Random sends with random delays into the History ring, then the JAX window (and window_means of its
+    last 40 slots) against reference.reconstruct at many slots (out-of-order arrivals, gaps, the anchor,
+    extrapolation)."""
     rng = np.random.default_rng(0)
     w_l, n_j, slots = 60, 3, 400
     hist, rec = R.init_history(n_j, w_l), R.init_received(n_j)
@@ -92,6 +93,7 @@ def test_window_reconstruction_matches_reference():
     record = jax.jit(R.record)
     receive = jax.jit(R.receive)
     window = jax.jit(R.window, static_argnums=3)
+    means_of = jax.jit(lambda h, r, t, q: R.window_means(h, r, t, 40, q, 10, (-1, -2, -11, -40)))
     rate = np.array([0.5, 0.05, 0.01])  # dense, sparse, very sparse (gaps longer than the window)
     for t in range(slots):
         arriving = [p for p in in_flight if p[0] == t]
@@ -108,9 +110,12 @@ def test_window_reconstruction_matches_reference():
         hist = record(hist, jnp.asarray(st), jnp.asarray(va), jnp.asarray(mask), jnp.int32(t))
         if t % 7 == 3:
             got = np.asarray(window(hist, rec, jnp.int32(t), w_l, init))
+            means, values = (np.asarray(a) for a in means_of(hist, rec, jnp.int32(t), init))
             for j in range(n_j):
                 want = reference.reconstruct(received[j], t, w_l, float(init[j]))
                 np.testing.assert_allclose(got[:, j], want, atol=1e-5, err_msg=f"t={t} joint={j}")
+                np.testing.assert_allclose(means[:, j], want[w_l - 40:].reshape(4, 10).mean(axis=1), atol=1e-5)
+                np.testing.assert_allclose(values[:, j], want[[-1, -2, -11, -40]], atol=1e-5)
         for j in range(n_j):
             if rng.random() < rate[j]:
                 value = np.sin(0.05 * t + j) + 0.01 * rng.normal()

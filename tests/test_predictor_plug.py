@@ -4,6 +4,7 @@ model applied to the reconstructed window (checked against the NumPy reference w
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from xsys_jax.predictor import informer
 from xsys_jax.system import kinematics as K, network, pipeline as P, reference, scheduling as S
@@ -14,9 +15,12 @@ from xsys_jax.trajectories import synthetic
 CFG = SystemConfig(episode_ms=600.0, w_l_ms=100.0, w_p_ms=100.0, h_ms=50.0, predict_every=50)
 
 
-def test_checkpoint_plugs_into_the_pipeline(tmp_path):
+@pytest.mark.parametrize("head", [{}, {"baseline": "mixture", "mixture_span": 20}])
+def test_checkpoint_plugs_into_the_pipeline(tmp_path, head):
+    """The pipeline feeds the model the window's block means and values from the ring; its forecasts are
+    the model on the NumPy reference's whole window (the "hold" head reads one value, the mixture four)."""
     mcfg = informer.InformerConfig(w_p=100, h=50, num_joints=5, token_slots=10, d_model=16, num_heads=2, d_ff=32,
-                                   encoder_layers=1, decoder_layers=1, label_tokens=4)
+                                   encoder_layers=1, decoder_layers=1, label_tokens=4, **head)
     params = informer.init(jax.random.key(0), mcfg)
     # make the model non-trivial: perturb every leaf (the zero-initialised head would make it hold), on the
     # host with NumPy's generator (no program to compile)
@@ -27,6 +31,7 @@ def test_checkpoint_plugs_into_the_pipeline(tmp_path):
     informer.save(tmp_path / "m.npz", params, mcfg, norm, {"made_by": "test"})
     predictor, pparams = load_predictor(tmp_path / "m.npz")
     assert predictor.needs_window and predictor.name == "attention"
+    assert predictor.window_means == (10, informer.input_points(mcfg))
 
     q = synthetic.generate(jax.random.key(2), 600).q
     kin = K.along_trajectory(q, with_jacobian=False)

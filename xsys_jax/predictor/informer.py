@@ -106,7 +106,12 @@ __all__ = [
     "encode",
     "decoder_input",
     "forward_tokens",
+    "experts",
+    "experts_at",
+    "input_points",
+    "window_inputs",
     "apply",
+    "apply_inputs",
     "loss",
     "train_step",
     "make_epoch",
@@ -556,14 +561,41 @@ def experts(cfg: InformerConfig, x: jax.Array) -> jax.Array:
     (rad); the same formulas as :func:`xsys_jax.system.prediction.window_hold`, ``window_linear`` and
     ``window_const_accel`` (output slot ``k`` lies ``n = k + 2`` slots past the window's last slot)."""
     span = cfg.mixture_span
-    n = _lead(jnp.arange(2, cfg.h + 2, dtype=x.dtype)[:, None], x.ndim)  # [..., H, 1]
-    x0, x1 = x[..., -1:, :], x[..., -2:-1, :]
-    xs1, xs2 = x[..., -1 - span:-span, :], x[..., -1 - 2 * span:-2 * span, :]
-    hold = jnp.broadcast_to(x0, x.shape[:-2] + (cfg.h, x.shape[-1]))
+    points = [x[..., -1:, :], x[..., -2:-1, :], x[..., -1 - span:-span, :], x[..., -1 - 2 * span:-2 * span, :]]
+    return experts_at(cfg, jnp.concatenate(points, axis=-2))
+
+
+def experts_at(cfg: InformerConfig, values: jax.Array) -> jax.Array:
+    """:func:`experts` from the window's values at the "mixture" head's :func:`input_points`
+    ``[..., 4, I]`` (rad)."""
+    span = cfg.mixture_span
+    n = _lead(jnp.arange(2, cfg.h + 2, dtype=values.dtype)[:, None], values.ndim)  # [..., H, 1]
+    x0, x1, xs1, xs2 = (values[..., k:k + 1, :] for k in range(4))
+    hold = jnp.broadcast_to(x0, values.shape[:-2] + (cfg.h, values.shape[-1]))
     linear = x0 + (x0 - x1) * n
     v, a = (x0 - xs1) / span, (x0 - 2 * xs1 + xs2) / (span * span)
     accel = x0 + v * n + 0.5 * a * n * (n + span)
     return jnp.stack([hold, linear, accel], axis=-1)
+
+
+def input_points(cfg: InformerConfig) -> tuple[int, ...]:
+    """The window's slots the head reads besides the token means, as offsets from its end (-1: the last
+    slot): for the "mixture" head the last, the one before, and ``mixture_span`` and ``2 mixture_span``
+    slots before the last (its experts); with ``residual_to_last`` the last (and the one before for the
+    "linear" baseline); none otherwise."""
+    if cfg.baseline == "mixture":
+        return (-1, -2, -1 - cfg.mixture_span, -1 - 2 * cfg.mixture_span)
+    if cfg.residual_to_last:
+        return (-1, -2) if cfg.baseline == "linear" else (-1,)
+    return ()
+
+
+def window_inputs(cfg: InformerConfig, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """All :func:`apply_inputs` reads of windows ``x [..., W_p, I]`` (rad): the block means ``[..., W_p / s,
+    I]`` and the values at :func:`input_points` ``[..., P, I]`` (one gather: slicing the points apart makes
+    XLA:CPU recompute a fused window for each of them)."""
+    idx = jnp.asarray([cfg.w_p + p for p in input_points(cfg)], jnp.int32)
+    return decimate(x, cfg.token_slots), jnp.take(x, idx, axis=-2)
 
 
 def forward_tokens(params: Params, cfg: InformerConfig, tokens: jax.Array,
@@ -592,19 +624,26 @@ def apply(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array) -
     """The forecast: ``x [..., W_p, I]`` (rad) -> ``[..., H, I]`` (rad), output slot ``k`` being ``k + 1``
     slots after the window's last slot. Un-jitted; ``cfg`` is static."""
     _check_window(cfg, x)
-    mean, std = _lead(norm.mean, x.ndim), _lead(norm.std, x.ndim)
-    tokens = (decimate(x, cfg.token_slots) - mean) / std  # the normalised window's block means
+    return apply_inputs(params, cfg, norm, *window_inputs(cfg, x))
+
+
+def apply_inputs(params: Params, cfg: InformerConfig, norm: Normaliser, means: jax.Array,
+                 values: jax.Array) -> jax.Array:
+    """:func:`apply` from what it reads of a window (:func:`window_inputs`): its block means ``means
+    [..., W_p / s, I]`` and its values at :func:`input_points` ``values [..., P, I]`` (rad)."""
+    mean, std = _lead(norm.mean, means.ndim), _lead(norm.std, means.ndim)
+    tokens = (means - mean) / std  # the normalised window's block means, s times fewer operations
     if cfg.baseline == "mixture":
-        return _apply_mixture(params, cfg, tokens, x, std)
+        return _apply_mixture(params, cfg, tokens, values, std)
     out = forward_tokens(params, cfg, tokens)  # [..., H / s, I]
     if cfg.residual_to_last:
         offsets = upsample(out, cfg.token_slots, anchor=jnp.zeros_like(out[..., 0, :]))
-        base = x[..., -1:, :]  # exactly x[-1] when the offsets are 0
+        base = values[..., 0:1, :]  # exactly x[-1] when the offsets are 0
         if cfg.baseline == "linear":  # slot k is k + 2 slots past the window's last
-            n = _lead(jnp.arange(2, cfg.h + 2, dtype=x.dtype)[:, None], x.ndim)
-            base = base + (x[..., -1:, :] - x[..., -2:-1, :]) * n
+            n = _lead(jnp.arange(2, cfg.h + 2, dtype=values.dtype)[:, None], values.ndim)
+            base = base + (values[..., 0:1, :] - values[..., 1:2, :]) * n
         if cfg.offset_ramp_slots > 0:
-            ramp = jnp.minimum(1.0, jnp.arange(1, cfg.h + 1, dtype=x.dtype) / cfg.offset_ramp_slots)
+            ramp = jnp.minimum(1.0, jnp.arange(1, cfg.h + 1, dtype=values.dtype) / cfg.offset_ramp_slots)
             offsets = offsets * _lead(ramp[:, None], offsets.ndim)
         return base + offsets * std
     return upsample(out, cfg.token_slots) * std + mean
@@ -617,12 +656,13 @@ def _ramp(cfg: InformerConfig, ndim: int, dtype) -> jax.Array:
     return _lead(ramp[:, None], ndim)
 
 
-def _apply_mixture(params: Params, cfg: InformerConfig, tokens: jax.Array, x: jax.Array, std: jax.Array) -> jax.Array:
+def _apply_mixture(params: Params, cfg: InformerConfig, tokens: jax.Array, values: jax.Array,
+                   std: jax.Array) -> jax.Array:
     """The "mixture" head: ``sum_k w_k expert_k + ramp * offset * std`` (see :class:`InformerConfig`);
-    ``tokens`` are the normalised window's block means."""
+    ``tokens`` are the normalised window's block means, ``values`` its values at :func:`input_points`."""
     i_n, k_e = cfg.num_joints, len(EXPERTS)
-    ex = experts(cfg, x)  # [..., H, I, K] rad
-    rel = (ex - x[..., -1:, :, None]) / std[..., None]  # normalised, relative to the last value
+    ex = experts_at(cfg, values)  # [..., H, I, K] rad
+    rel = (ex - values[..., 0:1, :, None]) / std[..., None]  # normalised, relative to the last value
     ex_tokens = decimate(rel.reshape(rel.shape[:-2] + (i_n * k_e,)), cfg.token_slots)
     out = forward_tokens(params, cfg, tokens, ex_tokens)  # [..., H / s, I (1 + K)]
     offsets = upsample(out[..., :i_n], cfg.token_slots, anchor=jnp.zeros_like(out[..., 0, :i_n]))
@@ -632,7 +672,7 @@ def _apply_mixture(params: Params, cfg: InformerConfig, tokens: jax.Array, x: ja
     base = jnp.sum(weights * ex, axis=-1)
     if not cfg.mixture_offsets:
         return base
-    return base + offsets * _ramp(cfg, offsets.ndim, x.dtype) * std
+    return base + offsets * _ramp(cfg, offsets.ndim, values.dtype) * std
 
 
 def fit_mixture_prior(params: Params, cfg: InformerConfig, norm: Normaliser, x: jax.Array, y: jax.Array,

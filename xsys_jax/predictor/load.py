@@ -24,8 +24,10 @@ def load_predictor(path: str | Path | None = None):
 
 
 def attention_predictor(mcfg: informer.InformerConfig) -> prediction.Predictor:
-    def fn(p, window):
+    """The model in the pipeline, fed the window's block means and values at its head's points straight
+    from the server's ring (``informer.apply_inputs``)."""
+    def fn(p, means, values):
         params, norm = p
-        return informer.apply(params, mcfg, norm, window)
+        return informer.apply_inputs(params, mcfg, norm, means, values)
 
-    return prediction.from_window("attention", fn, mcfg.h)
+    return prediction.from_window_means("attention", fn, mcfg.h, mcfg.token_slots, informer.input_points(mcfg))

@@ -298,7 +298,11 @@ def step(pipe: Pipeline, eparams: EpisodeParams, q0: jax.Array, carry: Carry, in
 
     # 2. Prediction.
     def predict():
-        win = reconstruction.window(history, received, t, cfg.w_p, init_q) if pipe.predictor.needs_window else None
+        win = None
+        if pipe.predictor.window_means is not None:
+            win = reconstruction.window_means(history, received, t, cfg.w_p, init_q, *pipe.predictor.window_means)
+        elif pipe.predictor.needs_window:
+            win = reconstruction.window(history, received, t, cfg.w_p, init_q)
         return pipe.predictor.predict(eparams.predictor, received, win, t, init_q), t.astype(jnp.int32)
 
     if predict_now is None:

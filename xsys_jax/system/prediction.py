@@ -5,7 +5,10 @@ A :class:`Predictor` is three pure functions and a flag; the pipeline never look
 
 * ``predict(params, received, window, t1, init) -> forecast``: ``window`` is the reconstruction
   ``[W_p, I]`` over ``[t1 - W_p, t1 - 1]`` when ``needs_window`` is set, else None (the hold and linear
-  predictors need only the two newest samples, which is far cheaper per slot);
+  predictors need only the two newest samples, which is far cheaper per slot); for a predictor with
+  ``window_means = (s, points)`` it is the pair of that window's block means ``[W_p / s, I]`` and its
+  values at ``points`` ``[P, I]`` (offsets from its end), computed without making the window
+  (:func:`xsys_jax.system.reconstruction.window_means`);
 * ``value_at(forecast, t_abs [I]) -> [I]``: the forecast at absolute slots;
 * ``velocity_at(forecast, t_abs [I], slot_s) -> [I]``: its time derivative (rad/s).
 """
@@ -19,7 +22,8 @@ import jax.numpy as jnp
 
 from xsys_jax.system.reconstruction import Received, extrapolate
 
-__all__ = ["Predictor", "LineForecast", "ArrayForecast", "hold", "linear", "from_window", "window_hold",
+__all__ = ["Predictor", "LineForecast", "ArrayForecast", "hold", "linear", "from_window", "from_window_means",
+           "window_hold",
            "window_linear", "window_const_accel", "get"]
 
 
@@ -30,6 +34,7 @@ class Predictor(NamedTuple):
     value_at: Callable[..., jax.Array]
     velocity_at: Callable[..., jax.Array]
     init_forecast: Callable[[jax.Array], Any]
+    window_means: tuple[int, tuple[int, ...]] | None = None
 
 
 class LineForecast(NamedTuple):
@@ -106,6 +111,13 @@ def from_window(name: str, fn, horizon: int) -> Predictor:
         return ArrayForecast(jnp.zeros((), jnp.int32), jnp.broadcast_to(init[None, :], (horizon, init.shape[0])))
 
     return Predictor(name, True, predict, _array_value, _array_velocity, init_forecast)
+
+
+def from_window_means(name: str, fn, horizon: int, block: int, points: tuple[int, ...]) -> Predictor:
+    """A predictor that reads the reconstructed window's block means of ``block`` slots and its values at
+    ``points``: ``fn(params, means [W_p / block, I], values [P, I]) -> [H, I]``."""
+    window = from_window(name, lambda params, w: fn(params, *w), horizon)
+    return window._replace(window_means=(block, tuple(points)))
 
 
 # --- classical forecasts of a window (offline evaluation and window predictors) -----------------------

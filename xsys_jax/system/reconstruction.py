@@ -8,7 +8,9 @@ Two pieces of receiver state, per joint:
   plus an *anchor*, the newest sample older than the window. It is kept only for predictors that read
   the reconstructed window (the attention model), and :func:`window` reconstructs from it:
   linear interpolation between the samples around each grid slot, linear extrapolation from the two
-  newest past the newest, hold of the oldest before the first, the initial pose with none.
+  newest past the newest, hold of the oldest before the first, the initial pose with none;
+  :func:`window_means` gives the same window's block means and its values at a few slots without
+  making it (what the attention model reads).
 
 Ring size ``W_l + 1`` suffices: at slot ``t0`` every received stamp is in ``[t0 - W_l - 1, t0 - 1]`` or
 older and already folded into the anchor, because a packet arrives within ``d_max < W_l`` slots.
@@ -21,7 +23,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Received", "History", "init_received", "receive", "init_history", "record", "window", "extrapolate"]
+__all__ = ["Received", "History", "init_received", "receive", "init_history", "record", "window", "window_means",
+           "extrapolate"]
 
 
 class Received(NamedTuple):
@@ -142,3 +145,96 @@ def window(hist: History, rec: Received, t0: jax.Array, length: int, init: jax.A
     past = jax.vmap(lambda tt: extrapolate(rec, tt, init)[0])(grid_ij)  # [W_l, I]
     out = jnp.where(b_in, interp, past.T)  # past the newest sample (or none at all): extrapolate
     return out[:, w_l - length :].T
+
+
+def _line_sums(rec: Received, init: jax.Array, ref: jax.Array, t_lo: jax.Array, n: jax.Array) -> jax.Array:
+    """Sums over ``n`` slots from absolute slot ``t_lo`` (``[I, K]``) of :func:`extrapolate`'s line, less
+    ``n * ref`` (``ref [I]``); the slot offsets summed in int32, exactly."""
+    c = lambda a: a[:, None]  # noqa: E731
+    has1 = c(rec.s1 >= 0)
+    slope = jnp.where(c(rec.s2 >= 0), c(rec.v1 - rec.v2) / c(jnp.maximum(rec.s1 - rec.s2, 1)).astype(ref.dtype), 0.0)
+    slope = jnp.where(has1, slope, 0.0)
+    base = jnp.where(has1, c(rec.v1), c(init)) - c(ref)
+    offsets = n * (t_lo - jnp.where(has1, c(rec.s1), 0)) + n * (n - 1) // 2
+    return n.astype(ref.dtype) * base + slope * offsets.astype(ref.dtype)
+
+
+def _segment_sums(q, vq, b, vb, lo, hi):
+    """Sums over slots ``lo .. hi`` (none if ``hi < lo``) of the line from ``(q, vq)`` to ``(b, vb)``."""
+    n = jnp.maximum(hi - lo + 1, 0)
+    offsets = n * (lo - q) + n * (n - 1) // 2
+    return n.astype(vq.dtype) * vq + (vb - vq) * offsets.astype(vq.dtype) / jnp.maximum(b - q, 1).astype(vq.dtype)
+
+
+def window_means(hist: History, rec: Received, t0: jax.Array, length: int, init: jax.Array, block: int,
+                 points: tuple[int, ...]) -> tuple[jax.Array, jax.Array]:
+    """``(means [length / block, I], values [len(points), I])``: the block means of :func:`window`'s
+    reconstruction on ``t0 - length .. t0 - 1`` and its values at ``points`` (offsets from the end, -1 the
+    last slot, each ``>= -length``), without making the window; equal to them but for float rounding.
+
+    The reconstruction is linear between neighbouring samples, so a block's sum is the sums of the
+    segments (predecessor, sample] that end in it plus a partial segment at each of its edges: one
+    forward fill of the sample positions gives each sample its predecessor, and at a block's end the next
+    sample is the first sample of a later block. Past the newest sample the sums are the extrapolated
+    line's, in closed form. Every sum is taken relative to the newest value, so that float32 keeps it small.
+    """
+    num_joints, size = hist.stamp.shape
+    w_l = size - 1
+    if length % block or not 0 < length <= w_l:
+        raise ValueError(f"window_means: length {length} must be a multiple of block={block} in 1..{w_l}")
+    if any(not -length <= p <= -1 for p in points):
+        raise ValueError(f"window_means: points {points} must lie in -{length}..-1")
+    start, n_blk = w_l - length, length // block
+    base = t0 - w_l  # the absolute slot of position 0
+    grid = base + jnp.arange(w_l)
+    entries = grid % size
+    val = hist.value[:, entries]
+    has = (hist.stamp[:, entries] == grid[None, :]) & (grid[None, :] >= 0)
+    pos = jnp.arange(w_l)
+    last = jax.lax.cummax(jnp.where(has, pos[None, :], -1), axis=1)  # the newest sample at or before
+    newest = last[:, -1]
+    at = lambda a, i: jnp.take_along_axis(a, jnp.maximum(i, 0), axis=1)  # noqa: E731
+    ref = jnp.where(newest >= 0, at(val, newest[:, None])[:, 0], extrapolate(rec, t0 - 1, init)[0])
+    rel = val - ref[:, None]
+    has_anchor = hist.anchor_stamp >= 0
+    anchor_q = jnp.where(has_anchor, hist.anchor_stamp - base, -1)[:, None]
+    anchor_v = (hist.anchor_value - ref)[:, None]
+
+    def start_of(a, v_a, v_b):
+        """A segment's start for the newest sample ``a`` before it (-1: none): that sample, else the anchor,
+        else the segment's end (a hold)."""
+        q = jnp.where(a >= 0, a, anchor_q)
+        return q, jnp.where(a >= 0, v_a, jnp.where(has_anchor[:, None], anchor_v, v_b))
+
+    # every sample's segment (predecessor, sample], from `start` on, summed per block
+    prev = jnp.concatenate([jnp.full((num_joints, 1), -1, jnp.int32), last[:, :-1]], axis=1)
+    q, vq = start_of(prev, at(rel, prev), rel)
+    seg = jnp.where(has, _segment_sums(q, vq, pos[None, :], rel, jnp.maximum(q + 1, start), pos[None, :]), 0.0)
+    sums = jnp.sum(seg[:, start:].reshape(num_joints, n_blk, block), axis=-1)
+
+    # the partial segment at each block's end e: after the newest sample at or before e, up to e
+    firsts = jnp.min(jnp.where(has, pos[None, :], w_l)[:, start:].reshape(num_joints, n_blk, block), axis=-1)
+    later = jax.lax.cummin(firsts, axis=1, reverse=True)  # the first sample in block j or later
+    nxt = jnp.concatenate([later[:, 1:], jnp.full((num_joints, 1), w_l, jnp.int32)], axis=1)  # after e
+    e = jnp.broadcast_to(start + block * (jnp.arange(n_blk) + 1) - 1, (num_joints, n_blk))
+    a = at(last, e)
+    q, vq = start_of(a, at(rel, a), at(rel, jnp.minimum(nxt, w_l - 1)))
+    lo = jnp.maximum(a + 1, start)
+    edge = jnp.where(nxt < w_l, _segment_sums(q, vq, nxt, at(rel, jnp.minimum(nxt, w_l - 1)), lo, e),
+                     _line_sums(rec, init, ref, base + lo, jnp.maximum(e - lo + 1, 0)))
+    edge_before = jnp.concatenate([jnp.zeros((num_joints, 1), rel.dtype), edge[:, :-1]], axis=1)
+    means = (sums + edge - edge_before) / block + ref[:, None]
+
+    # the values at the points, from the newest sample at or before and the first after (in the last slots)
+    p = jnp.broadcast_to(w_l + jnp.asarray(points, jnp.int32), (num_joints, len(points)))
+    tail = -min(points, default=-1)
+    t_pos = pos[w_l - tail:]
+    after = (t_pos[None, None, :] > p[:, :, None]) & has[:, None, w_l - tail:]
+    nxt_p = jnp.min(jnp.where(after, t_pos[None, None, :], w_l), axis=-1)
+    a = at(last, p)
+    vb = at(rel, jnp.minimum(nxt_p, w_l - 1))
+    q, vq = start_of(a, at(rel, a), vb)
+    interp = vq + (vb - vq) * (p - q).astype(rel.dtype) / jnp.maximum(nxt_p - q, 1).astype(rel.dtype)
+    line = _line_sums(rec, init, ref, base + p, jnp.ones_like(p))
+    values = jnp.where(a == p, vq, jnp.where(nxt_p < w_l, interp, line)) + ref[:, None]
+    return means.T, values.T

@@ -1,6 +1,6 @@
 """The attention model's inputs two ways, side by side: ``reconstruction.window`` then the model's own
 reading of it (``window``: ``decimate`` of the window, and its values at the four slots the mixture's
-experts read), against ``tokens.inputs`` straight from the ring (``tokens``); each alone and followed by
+experts read), against ``reconstruction.window_means`` straight from the ring (``tokens``); each alone and followed by
 the whole forecast (``+apply``: ``informer.apply`` on the window, :func:`apply_inputs` on the inputs;
 ``window+apply_inputs``: the window's own inputs into :func:`apply_inputs`;
 ``window+apply_normalised_window``: :func:`apply_normalised_window`, which normalises the 2,000 slots
@@ -28,13 +28,11 @@ from pathlib import Path  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-import tokens as T  # noqa: E402
 from xsys_jax.predictor import informer, load  # noqa: E402
 from xsys_jax.system import reconstruction as R  # noqa: E402
 
@@ -70,37 +68,24 @@ def random_state(rng, n: int, joints: int, w_l: int, t0: int):
 
 
 def points_of(cfg) -> tuple[int, ...]:
-    """The window slots :func:`informer.experts` reads, as offsets from its end."""
-    span = cfg.mixture_span
-    return (-1, -2, -1 - span, -1 - 2 * span)
+    """The window slots the mixture head reads besides the token means, as offsets from its end."""
+    return informer.input_points(cfg)
 
 
 def apply_inputs(params, cfg, norm, token_means, values):
-    """``informer.apply`` ("mixture" head without offsets) from the window's token means ``[..., T, I]``
-    and its values at :func:`points_of` ``[..., 4, I]``."""
-    span = cfg.mixture_span
-    mini = jnp.zeros(values.shape[:-2] + (2 * span + 1, values.shape[-1]), values.dtype)
-    for k, off in enumerate(points_of(cfg)):
-        mini = mini.at[..., 2 * span + 1 + off, :].set(values[..., k, :])
-    std = informer._lead(norm.std, mini.ndim)
-    i_n, k_e = cfg.num_joints, len(informer.EXPERTS)
-    ex = informer.experts(cfg, mini)
-    rel = (ex - mini[..., -1:, :, None]) / std[..., None]
-    ex_tokens = informer.decimate(rel.reshape(rel.shape[:-2] + (i_n * k_e,)), cfg.token_slots)
-    xn = (token_means - informer._lead(norm.mean, token_means.ndim)) / informer._lead(norm.std, token_means.ndim)
-    out = informer.forward_tokens(params, cfg, xn, ex_tokens)
-    prior = params["mixture_prior"].reshape(cfg.output_tokens, i_n * k_e)
-    logits = informer.upsample(out[..., i_n:] + informer._lead(prior, out.ndim), cfg.token_slots)
-    weights = jax.nn.softmax(logits.reshape(logits.shape[:-1] + (i_n, k_e)), axis=-1)
-    return jnp.sum(weights * ex, axis=-1)
+    """The forecast from a window's token means and its values at :func:`points_of`."""
+    return informer.apply_inputs(params, cfg, norm, token_means, values)
 
 
 def apply_normalised_window(params, cfg, norm, x):
-    """``informer.apply`` ("mixture" head without offsets) as it was before it decimated first: the whole
-    window normalised, then decimated."""
+    """``informer.apply`` ("mixture" head) as it was before it decimated first: the whole window
+    normalised, then decimated, and the experts' points sliced from the window one by one."""
     std = informer._lead(norm.std, x.ndim)
     xn = (x - informer._lead(norm.mean, x.ndim)) / std
-    return informer._apply_mixture(params, cfg, informer.decimate(xn, cfg.token_slots), x, std)
+    span = cfg.mixture_span
+    values = jnp.concatenate([x[..., -1:, :], x[..., -2:-1, :], x[..., -1 - span:-span, :],
+                              x[..., -1 - 2 * span:-2 * span, :]], axis=-2)
+    return informer._apply_mixture(params, cfg, informer.decimate(xn, cfg.token_slots), values, std)
 
 
 def main(argv) -> int:
@@ -127,7 +112,7 @@ def main(argv) -> int:
         return informer.decimate(x, cfg.token_slots), x[jnp.array(pts)]
 
     def tokens_inputs(h, r, q):
-        return T.inputs(h, r, jnp.int32(t0), w_p, q, cfg.token_slots, pts)
+        return R.window_means(h, r, jnp.int32(t0), w_p, q, cfg.token_slots, pts)
 
     progs = {
         "window": batched(window_inputs),

@@ -8,7 +8,7 @@
 # 3. if time is left, the pipeline with attention at predict_every 10 at 4,096 episodes.
 OUT=${OUT:-/tmp/compact}; D=results/predictor/compact; mkdir -p $OUT
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD:$PYTHONPATH XSYS_JAX_CACHE=/tmp/xc
-python3 $D/apply_gpu.py --out $OUT/apply-gpu.json --windows ${APPLY_WINDOWS:-800 4096} $D/previous.npz $D/t20-d32.npz xsys_jax/data/predictor.npz
+python3 $D/apply_gpu.py --out $OUT/apply-gpu.json $D/previous.npz $D/t20-d32.npz xsys_jax/data/predictor.npz --windows ${APPLY_WINDOWS:-800 4096}
 for run in cold warm; do
   left=$(( ${DEADLINE:-560} - SECONDS )); [ $left -lt 150 ] && break
   timeout $left python3 experiments/bench.py learn.calibrate_episodes=0 learn.select_confirm=0 --only training \

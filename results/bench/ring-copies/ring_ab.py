@@ -8,32 +8,26 @@ that the anchor's reads finish before the next slot's scatter (``after``). All b
 
 The attention predictor in the pipeline at ``predict_every = 10``, a deadband sender, episodes vmapped;
 per variant: the copies of ring-sized arrays in the compiled program, the outputs' largest difference,
-and whole episodes timed, the two alternated. Writes FILE (JSON).
+and whole episodes timed, alternated. Writes FILE (JSON).
 """
 
 import os
 
 os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 
-import argparse  # noqa: E402
-import datetime  # noqa: E402
-import json  # noqa: E402
 import re  # noqa: E402
-import statistics  # noqa: E402
 import sys  # noqa: E402
-import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "window-tokens"))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 
-from xsys_jax.config import SystemConfig  # noqa: E402
+import pipe_ab  # noqa: E402  (the episodes and the side-by-side timing)
 from xsys_jax.predictor import load  # noqa: E402
-from xsys_jax.system import kinematics as K, pipeline as P, reconstruction as R, scheduling as S  # noqa: E402
-from xsys_jax.trajectories import synthetic  # noqa: E402
+from xsys_jax.system import reconstruction as R  # noqa: E402
 
 RECORD = R.record
 
@@ -60,51 +54,18 @@ def record_after(hist, stamps, values, mask, t0):
 
 
 def main(argv) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--episodes", type=int, default=880)
-    ap.add_argument("--slots", type=int, default=2500)
-    ap.add_argument("--calls", type=int, default=5)
-    a = ap.parse_args(argv)
-    cfg = SystemConfig(episode_ms=float(a.slots), predict_every=10)
-    pred, pparams = load.load_predictor()
-    keys = jax.random.split(jax.random.key(0), a.episodes)
-    q = jax.jit(jax.vmap(lambda k: synthetic.generate(k, a.slots).q))(keys)
-    kin = jax.jit(jax.vmap(lambda x: K.along_trajectory(x, with_jacobian=False)))(q)
-    ep = P.EpisodeParams(P.system_params(cfg), S.deadband_params(0.003), pparams)
-    pipe = P.Pipeline.build(cfg, pred, "deadband", num_slots=a.slots)
-    progs, outs, copies, first = {}, {}, {}, {}
+    a = pipe_ab.arguments(argv, __doc__.splitlines()[0], 880, 2500, 5)
+    cfg, episode, args = pipe_ab.setup(a.episodes, a.slots)
+    pred = load.load_predictor()[0]
     ring = re.compile(r"\[[0-9,]*%d\]\{[0-9,]*\} copy\(" % (cfg.w_l + 1))
+    progs, copies = {}, {}
     for name, rec in (("record", RECORD), ("barrier", record_barrier), ("after", record_after)):
-        R.record = rec
-        t = time.perf_counter()
-        f = jax.jit(jax.vmap(lambda k, x, kn: P.episode(pipe, ep, k, x, kn))).lower(keys, q, kin).compile()
-        copies[name] = len(ring.findall(f.as_text()))
-        outs[name] = jax.block_until_ready(f(keys, q, kin))
-        first[name] = time.perf_counter() - t
-        progs[name] = f
-        print(f"{name}: compiled and called in {first[name]:.1f} s, {copies[name]} ring-sized copies", flush=True)
+        R.record = rec  # read while the program is traced
+        progs[name] = episode(pred).lower(*args).compile()
+        copies[name] = len(ring.findall(progs[name].as_text()))
+        print(f"{name}: {copies[name]} ring-sized copies", flush=True)
     R.record = RECORD
-    same = all(np.array_equal(np.asarray(x), np.asarray(y)) for v in ("barrier", "after") for x, y in
-               zip(jax.tree_util.tree_leaves(outs["record"]), jax.tree_util.tree_leaves(outs[v])))
-    print(f"bit for bit: {same}", flush=True)
-    times = {k: [] for k in progs}
-    for _ in range(a.calls):
-        for k, f in progs.items():
-            t = time.perf_counter()
-            jax.block_until_ready(f(keys, q, kin))
-            times[k].append(time.perf_counter() - t)
-    rows = [dict(variant=k, median_s=statistics.median(v), first_call_s=first[k], ring_copies=copies[k], times_s=v,
-                 slots_per_s=a.episodes * a.slots / statistics.median(v)) for k, v in times.items()]
-    for r in rows:
-        print(f"{r['variant']:>8}: {r['median_s']:.3f} s, {r['slots_per_s']:.3g} slots/s", flush=True)
-    d = jax.devices()[0]
-    doc = dict(command="python " + " ".join([sys.argv[0]] + argv), device=f"{d.platform} ({d.device_kind})",
-               jax_version=jax.__version__, date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-               episodes=a.episodes, slots=a.slots, predict_every=10, bit_for_bit=same, rows=rows)
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(doc, indent=1) + "\n")
-    print(f"wrote {a.out}")
+    pipe_ab.compare(progs, args, a, sys.argv[0], argv, ring_copies=copies)
     return 0
 
 

@@ -19,19 +19,19 @@ import os
 os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 
 import argparse  # noqa: E402
-import datetime  # noqa: E402
-import json  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
-import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "results" / "bench"))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+
+import micro_common  # noqa: E402
 
 from xsys_jax.predictor import informer, load  # noqa: E402
 from xsys_jax.system import reconstruction as R  # noqa: E402
@@ -133,28 +133,12 @@ def main(argv) -> int:
                 forecast_max_abs=float(np.max(np.abs(a_f - b_f))),
                 forecast_rms=float(np.sqrt(np.mean((a_f - b_f) ** 2))))
     print(" ".join(f"{k} {v:.3g}" for k, v in diff.items()), flush=True)
-    compile_s = {}
-    for name, f in progs.items():
-        t = time.perf_counter()
-        f.lower(*state).compile()
-        compile_s[name] = time.perf_counter() - t
-        jax.block_until_ready(f(*state))
-    times = {name: [] for name in progs}
-    for _ in range(args.calls):
-        for name, f in progs.items():
-            t = time.perf_counter()
-            jax.block_until_ready(f(*state))
-            times[name].append((time.perf_counter() - t) * 1e3)
-    rows = [dict(variant=k, median_ms=statistics.median(v), compile_s=compile_s[k], times_ms=v) for k, v in times.items()]
+    times = micro_common.alternated({k: (lambda f=f: f(*state)) for k, f in progs.items()}, args.calls)
+    rows = [dict(variant=k, median_ms=1e3 * statistics.median(v), times_ms=[1e3 * x for x in v]) for k, v in times.items()]
     for r in rows:
         print(f"{r['variant']:>14}: {r['median_ms']:.3f} ms", flush=True)
-    device = jax.devices()[0]
-    doc = dict(command="python " + " ".join([sys.argv[0]] + argv), device=f"{device.platform} ({device.device_kind})",
-               jax_version=jax.__version__, date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-               seeds=s, episodes=e, window_slots=w_p, token_slots=cfg.token_slots, points=pts, difference=diff, rows=rows)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(doc, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    micro_common.write(args.out, sys.argv[0], argv, seeds=s, episodes=e, window_slots=w_p, token_slots=cfg.token_slots,
+                       points=pts, difference=diff, rows=rows)
     return 0
 
 

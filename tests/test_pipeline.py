@@ -147,6 +147,18 @@ def test_window_by_hand():
     np.testing.assert_allclose(np.asarray(values), 0.42)
 
 
+def test_record_returns_its_ring_through_a_barrier():
+    """record's four outputs leave through one optimisation barrier, so that a later slot's scatter can
+    write the ring in place on a GPU (results/bench/ring-copies/: without it XLA copied the ring twice a
+    slot in the attention rollout)."""
+    hist = R.init_history(5, 20)
+    jaxpr = jax.make_jaxpr(R.record)(hist, jnp.zeros((5, 3), jnp.int32), jnp.zeros((5, 3)), jnp.zeros((5, 3), bool),
+                                     jnp.int32(7)).jaxpr
+    last = jaxpr.eqns[-1]
+    assert last.primitive.name == "optimization_barrier"
+    assert list(last.outvars) == list(jaxpr.outvars)
+
+
 def _random_rings(rng, n: int, joints: int, w_l: int, t0: int):
     """Rings with a packet rate from none to every slot per joint, stale entries (older stamps, not
     samples), an anchor or none, and the two newest samples to match."""

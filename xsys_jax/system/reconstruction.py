@@ -109,12 +109,11 @@ def record(hist: History, stamps: jax.Array, values: jax.Array, mask: jax.Array,
     leaving = t0 - w_l - 1
     entry = leaving % size
     present = (stamp[:, entry] == leaving) & (leaving >= 0)
-    return History(
-        stamp,
-        value,
-        jnp.where(present, leaving, hist.anchor_stamp),
-        jnp.where(present, value[:, entry], hist.anchor_value),
-    )
+    anchor = jnp.where(present, leaving, hist.anchor_stamp), jnp.where(present, value[:, entry], hist.anchor_value)
+    # The barrier makes this slot's reads of the ring (the anchor's) finish before anything later writes
+    # it. Without it XLA may merge the anchor updates of several unrolled slots into one fusion after all
+    # their scatters, and then copies the ring before each scatter (results/bench/ring-copies/).
+    return History(*jax.lax.optimization_barrier((stamp, value) + anchor))
 
 
 def window(hist: History, rec: Received, t0: jax.Array, length: int, init: jax.Array) -> jax.Array:

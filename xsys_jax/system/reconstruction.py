@@ -165,6 +165,19 @@ def _segment_sums(q, vq, b, vb, lo, hi):
     return n.astype(vq.dtype) * vq + (vb - vq) * offsets.astype(vq.dtype) / jnp.maximum(b - q, 1).astype(vq.dtype)
 
 
+def _in_window_order(ring: jax.Array, base: jax.Array) -> jax.Array:
+    """The ring's entries ``[I, W_l + 1]`` of slots ``base .. base + W_l - 1``, oldest first ``[I, W_l]``."""
+    size = ring.shape[1]
+    return ring[:, (base + jnp.arange(size - 1)) % size]
+
+
+def _forward_fill(has: jax.Array, value: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Per row, the position of the newest sample at or before each position (-1: none) and its value
+    (``value``'s first entry where none)."""
+    last = jax.lax.cummax(jnp.where(has, jnp.arange(has.shape[1])[None, :], -1), axis=1)
+    return last, jnp.take_along_axis(value, jnp.maximum(last, 0), axis=1)
+
+
 def window_means(hist: History, rec: Received, t0: jax.Array, length: int, init: jax.Array, block: int,
                  points: tuple[int, ...]) -> tuple[jax.Array, jax.Array]:
     """``(means [length / block, I], values [len(points), I])``: the block means of :func:`window`'s
@@ -186,14 +199,13 @@ def window_means(hist: History, rec: Received, t0: jax.Array, length: int, init:
     start, n_blk = w_l - length, length // block
     base = t0 - w_l  # the absolute slot of position 0
     grid = base + jnp.arange(w_l)
-    entries = grid % size
-    val = hist.value[:, entries]
-    has = (hist.stamp[:, entries] == grid[None, :]) & (grid[None, :] >= 0)
+    val = _in_window_order(hist.value, base)
+    has = (_in_window_order(hist.stamp, base) == grid[None, :]) & (grid[None, :] >= 0)
     pos = jnp.arange(w_l)
-    last = jax.lax.cummax(jnp.where(has, pos[None, :], -1), axis=1)  # the newest sample at or before
+    last, last_val = _forward_fill(has, val)  # the newest sample at or before each slot, and its value
     newest = last[:, -1]
     at = lambda a, i: jnp.take_along_axis(a, jnp.maximum(i, 0), axis=1)  # noqa: E731
-    ref = jnp.where(newest >= 0, at(val, newest[:, None])[:, 0], extrapolate(rec, t0 - 1, init)[0])
+    ref = jnp.where(newest >= 0, last_val[:, -1], extrapolate(rec, t0 - 1, init)[0])
     rel = val - ref[:, None]
     has_anchor = hist.anchor_stamp >= 0
     anchor_q = jnp.where(has_anchor, hist.anchor_stamp - base, -1)[:, None]
@@ -206,8 +218,9 @@ def window_means(hist: History, rec: Received, t0: jax.Array, length: int, init:
         return q, jnp.where(a >= 0, v_a, jnp.where(has_anchor[:, None], anchor_v, v_b))
 
     # every sample's segment (predecessor, sample], from `start` on, summed per block
-    prev = jnp.concatenate([jnp.full((num_joints, 1), -1, jnp.int32), last[:, :-1]], axis=1)
-    q, vq = start_of(prev, at(rel, prev), rel)
+    shift = lambda a, first: jnp.concatenate([jnp.full((num_joints, 1), first, a.dtype), a[:, :-1]], axis=1)  # noqa: E731
+    prev = shift(last, -1)
+    q, vq = start_of(prev, shift(last_val, 0) - ref[:, None], rel)
     seg = jnp.where(has, _segment_sums(q, vq, pos[None, :], rel, jnp.maximum(q + 1, start), pos[None, :]), 0.0)
     sums = jnp.sum(seg[:, start:].reshape(num_joints, n_blk, block), axis=-1)
 

@@ -71,6 +71,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from xsys_jax import kernels  # noqa: E402
 from xsys_jax.system import kinematics as K  # noqa: E402
 from xsys_jax.system import model as M  # noqa: E402
 
@@ -849,9 +850,10 @@ _OVERRIDE = re.compile(r"[A-Za-z_][\w.]*=")
 
 def _overrides_first(argv: list[str]) -> list[str]:
     """The ``key=value`` overrides moved ahead of the flags, so that one after a many-valued flag
-    (``--predictors linear:1 learn.seeds=1``) is still an override, not a value of the flag."""
-    overrides = [a for a in argv if _OVERRIDE.match(a)]
-    return overrides + [a for a in argv if not _OVERRIDE.match(a)]
+    (``--predictors linear:1 learn.seeds=1``) is still an override, not a value of the flag; the value of
+    ``--kernel`` (``NAME=on``) stays where it is."""
+    stays = [(i > 0 and argv[i - 1] == "--kernel") or not _OVERRIDE.match(a) for i, a in enumerate(argv)]
+    return [a for a, st in zip(argv, stays) if not st] + [a for a, st in zip(argv, stays) if st]
 
 
 def _main(argv=None) -> int:
@@ -895,6 +897,9 @@ def _main(argv=None) -> int:
                         help="training: stop each run after the first round that ends past S seconds (default at "
                              "paper scale: 300, its full length then projected from the rounds done; else none)")
     parser.add_argument("--tag", default="", help="suffix of the output file name")
+    parser.add_argument("--kernel", action="append", default=[], metavar="NAME=on|off",
+                        help="run a Pallas kernel (" + ", ".join(kernels.NAMES) + ") or not, whatever its module's "
+                             "ENABLED says; repeatable (each file records which kernels ran)")
     given = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(_overrides_first(given))
 
@@ -914,6 +919,7 @@ def _main(argv=None) -> int:
             raise UsageError(f"--{name.replace('_', '-')} {v}: must be at least 1")
     if args.time_limit is not None and args.time_limit <= 0:
         raise UsageError(f"--time-limit {args.time_limit:g}: must be positive")
+    kernels.set_from(args.kernel)  # before anything is traced
     for item in args.overrides:
         if item.split("=", 1)[0].strip() in ROW_KEYS:
             raise UsageError(f"override {item}: the predictor and predict_every are set by --predictors")
@@ -952,17 +958,13 @@ def _main(argv=None) -> int:
     if Path(args.config).resolve().is_relative_to(root):
         config_name = str(Path(args.config).resolve().relative_to(root))
 
-    from xsys_jax.learn import policy_kernel, segment_kernel
-    from xsys_jax.system import kinematics_kernel
-
     def save(name: str, rows: list[dict], repeats: int, complete: bool = True, **extra) -> None:
         """``OUT/<name>-<platform>.json``; ``complete`` False: the rows so far of a benchmark still running
         (a call cut short by its time limit keeps them)."""
         result = dict(benchmark=name, command=command, device=device_name(), jax_version=jax.__version__,
                       date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                       precision="float32", matmul_precision=jax.config.jax_default_matmul_precision,
-                      kernels=dict(policy=policy_kernel.enabled(), segment=segment_kernel.enabled(),
-                                   kinematics=kinematics_kernel.enabled()),
+                      kernels=kernels.states(),
                       repeats=repeats, **extra, complete=complete, rows=list(rows))
         path = out_dir / f"{name}-{platform_tag}{('-' + args.tag) if args.tag else ''}.json"
         tmp = path.with_suffix(".json.tmp")

@@ -88,19 +88,11 @@ def summarise_trace(path: Path, top: int = 60) -> dict:
 
 
 def set_kernels(items: list[str]) -> dict[str, bool]:
-    """``NAME=on|off`` items (``policy``, ``segment``, ``kinematics``) -> each kernel module's ``ENABLED``,
-    set before any program is traced; returns whether each kernel runs (its module's ``enabled()``)."""
-    from xsys_jax.errors import UserError
-    from xsys_jax.learn import policy_kernel, segment_kernel
-    from xsys_jax.system import kinematics_kernel
+    """``NAME=on|off`` items -> each kernel module's ``ENABLED`` (:func:`xsys_jax.kernels.set_from`), set
+    before any program is traced; returns whether each kernel runs."""
+    from xsys_jax import kernels
 
-    modules = {"policy": policy_kernel, "segment": segment_kernel, "kinematics": kinematics_kernel}
-    for item in items:
-        name, _, value = item.partition("=")
-        if name not in modules or value not in ("on", "off"):
-            raise UserError(f"--kernel {item}: expected NAME=on or NAME=off, NAME one of {', '.join(modules)}")
-        modules[name].ENABLED = value == "on"
-    return {name: m.enabled() for name, m in modules.items()}
+    return kernels.set_from(items)
 
 
 def main(argv=None) -> int:
@@ -127,7 +119,8 @@ def _main(argv=None) -> int:
                         help="time --repeats calls of each program without the profiler (writes OUT/timing.json)")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per program with --no-trace (default 3)")
     parser.add_argument("--kernel", action="append", default=[], metavar="NAME=on|off",
-                        help="run a Pallas kernel (policy, segment, kinematics) or not, whatever its module's ENABLED says; "
+                        help="run a Pallas kernel (policy, segment, kinematics, means, forecast) or not, whatever its "
+                             "module's ENABLED says; "
                              "repeatable (for A/B timings of the kernels)")
     args = parser.parse_args(argv)
     kernels = set_kernels(args.kernel)

@@ -1,0 +1,40 @@
+# The attention pipeline's two kernels on one GPU, in two calls on one machine, from the repository root
+# (wheels installed):
+#   OUT=... bash results/bench/attention-kernels/call.sh first    # A/Bs; cold training with the winner
+#   OUT=... bash results/bench/attention-kernels/call.sh second   # training with the cache filled, the scaling row
+# first: kernels_ab.py (each kernel alone at 880 windows against XLA, 1-8 warps) and pipe_ab.py (the
+# attention pipeline at 880 episodes x 2,500 slots: xla, forecast, means, both); /tmp/kernels-winner keeps
+# the fastest pipeline variant, and unless it is xla, paper-scale training at predict_every 10 runs with
+# those kernels on (experiments/bench.py --kernel) and an empty compilation cache (/tmp/xc).
+A=results/bench/attention-kernels; mkdir -p $OUT
+export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD:$PYTHONPATH
+flags() {  # the winner's kernels as experiments/bench.py flags
+  case "$(cat /tmp/kernels-winner)" in forecast) echo --kernel forecast=on;; means) echo --kernel means=on;;
+    both) echo --kernel forecast=on --kernel means=on;; esac
+}
+train() {
+  left=$(( ${DEADLINE:-560} - SECONDS )); [ $left -lt 150 ] && { echo "no time for training $1"; return; }
+  XSYS_JAX_CACHE=/tmp/xc timeout $left python3 experiments/bench.py $(flags) learn.calibrate_episodes=0 learn.select_confirm=0 \
+    --only training --scale paper --predictors attention:10 --time-limit $(( left - 90 )) --out /tmp/train-$1 2>&1 \
+    | grep -v "^training \|it/s\]" | tail -12
+  cp /tmp/train-$1/training-gpu.json $OUT/training-gpu-$(cat /tmp/kernels-winner)-$1.json
+  echo "[$SECONDS s] training $1 done"
+}
+if [ "$1" = first ]; then
+  XSYS_JAX_CACHE=off timeout 120 python3 $A/kernels_ab.py --out $OUT/kernels-ab-gpu-880.json 2>&1 | grep -v "^W\|^I0\|^E0" | tail -16
+  echo "[$SECONDS s] kernels_ab done"
+  XSYS_JAX_CACHE=off timeout 200 python3 $A/pipe_ab.py --episodes 880 --slots 2500 --calls 5 \
+    --out $OUT/pipe-ab-gpu-880.json 2>&1 | grep -v "^W\|^I0\|^E0" | tail -10
+  python3 -c "import json;r=json.load(open('$OUT/pipe-ab-gpu-880.json'))['rows'];print(min(r,key=lambda x:x['median_s'])['variant'])" > /tmp/kernels-winner 2>/dev/null || echo xla > /tmp/kernels-winner
+  echo "[$SECONDS s] winner: $(cat /tmp/kernels-winner)"
+  [ "$(cat /tmp/kernels-winner)" = xla ] || train cold
+else
+  [ "$(cat /tmp/kernels-winner 2>/dev/null)" = xla ] && { echo "no kernel won the first call"; exit 0; }
+  [ -f /tmp/kernels-winner ] || { echo "run 'first' on this machine before"; exit 0; }
+  train warm
+  left=$(( ${DEADLINE:-560} - SECONDS ))
+  [ $left -ge 100 ] && XSYS_JAX_CACHE=off timeout $left python3 experiments/bench.py $(flags) --only scaling --batches 4096 --slots 2500 \
+    --predictors attention:10 --attention-max-batch 4096 --out /tmp/scaling 2>&1 | tail -4
+  cp /tmp/scaling/pipeline-scaling-gpu.json $OUT/pipeline-scaling-gpu-attention-4096-$(cat /tmp/kernels-winner).json 2>/dev/null
+fi
+echo "[$SECONDS s] end"

@@ -6,8 +6,9 @@ bound by the count of kernels it runs in sequence, not by their arithmetic (``re
 XLA runs the model's small products, layer norms, softmaxes, the ProbSparse ``top_k`` and its gathers as
 a chain of a hundred kernels. :func:`forecast` runs the whole forward pass as one, one program per
 episode, with every activation kept on chip. It computes the same function as
-:func:`informer.apply_inputs` (to float32 rounding) for the networks it :func:`fits`: one encoder and one
-decoder layer and the "mixture" head without offsets, the shipped network's layout.
+:func:`informer.apply_inputs` (to float32 rounding, at float32 precision) for the networks it
+:func:`fits`: one encoder and one decoder layer and the "mixture" head without offsets, the shipped
+network's layout.
 
 How it differs in form, not in value:
 
@@ -19,6 +20,9 @@ How it differs in form, not in value:
 * the decoder's label tokens are picked by a one-hot product, and its expert tokens are the block means
   of the classical forecasts in closed form (they are linear in the slot index and its square);
 * the exact GELU's ``erf`` is XLA's float32 rational approximation (Triton has no ``erf``);
+* the model's products run at JAX's default matmul precision, as XLA's do (on an H100 or H200 that is
+  TF32 on tensor cores unless ``JAX_DEFAULT_MATMUL_PRECISION=highest``); the one-hot pick of the label
+  tokens always in float32;
 * the forecast's 500 slots are made in chunks of 128.
 
 :func:`operands` packs a checkpoint's params and normaliser into the kernel's padded arrays once, outside
@@ -47,7 +51,8 @@ __all__ = ["ENABLED", "enabled", "fits", "Operands", "operands", "forecast"]
 ENABLED: bool | None = False  # None: the kernel on one GPU; read when the predictor is loaded
 
 _CHUNK = 128  # forecast slots made at a time
-_HI = jax.lax.Precision.HIGHEST  # float32 products (Triton's IEEE path), not TF32
+_WARPS = 4  # per program: Triton's default, not yet timed against 1, 2 and 8 on a GPU
+_EXACT = jax.lax.Precision.HIGHEST  # the one-hot picks: float32 (Triton's IEEE path), never TF32
 # XLA's float32 erf: x p(x^2) / q(x^2) on [-4, 4]
 _ERF_ALPHA = (-2.72614225801306e-10, 2.77068142495902e-08, -2.10102402082508e-06, -5.69250639462346e-05,
               -7.34990630326855e-04, -2.95459980854025e-03, -1.60960333262415e-02)
@@ -202,13 +207,14 @@ def operands(params, cfg: informer.InformerConfig, norm: informer.Normaliser) ->
 # ------------------------------------------------------------------------------------------- the kernel
 
 
-def _dot(a, b):
-    return jnp.dot(a, b, precision=_HI, preferred_element_type=jnp.float32)
+def _dot(a, b, precision=None):
+    """A product of the model's, at JAX's default matmul precision as XLA's are (None)."""
+    return jnp.dot(a, b, precision=precision, preferred_element_type=jnp.float32)
 
 
 def _dot_t(a, b):
     """``a @ b.T``."""
-    return jax.lax.dot_general(a, b, (((1,), (1,)), ((), ())), precision=_HI, preferred_element_type=jnp.float32)
+    return jax.lax.dot_general(a, b, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32)
 
 
 def _erf(x):
@@ -310,7 +316,7 @@ def _make_kernel(sz: _Sizes, treedef):
         nbar, n2bar = o.nbar[...][:, None], o.n2bar[...][:, None]
         rel_lin = nbar * d1[None, :]
         rel_acc = (nbar * vel[None, :] + 0.5 * n2bar * acc[None, :]) / std[None, :]
-        y = (_dot(o.label[...], _dot(tokens, o.dec_w_value[...])) + _dot(rel_lin, o.dec_w_linear[...])
+        y = (_dot(o.label[...], _dot(tokens, o.dec_w_value[...]), _EXACT) + _dot(rel_lin, o.dec_w_linear[...])
              + _dot(rel_acc, o.dec_w_accel[...]) + o.dec_b[...][None, :] + o.dec_pos[...])
         causal = (jax.lax.broadcasted_iota(jnp.int32, (sp, sp), 1)
                   <= jax.lax.broadcasted_iota(jnp.int32, (sp, sp), 0))
@@ -358,6 +364,6 @@ def forecast(ops: Operands, cfg: informer.InformerConfig, means: jax.Array, valu
     hp = ops.upsample.shape[0]
     leaves, treedef = jax.tree_util.tree_flatten(ops)
     call = pl.pallas_call(_make_kernel(sz, treedef), out_shape=jax.ShapeDtypeStruct((hp, jp), jnp.float32),
-                          interpret=interpret, compiler_params=pl_triton.CompilerParams())
+                          interpret=interpret, compiler_params=pl_triton.CompilerParams(num_warps=_WARPS))
     out = call(_pad(means, (lp, jp)), _pad(values, (values.shape[0], jp)), *leaves)
     return out[:cfg.h, :cfg.num_joints]

@@ -4,19 +4,20 @@ kernel, for the attention predictor's pipeline on a GPU.
 At every predicting slot the attention predictor reads, per episode and joint, the block means of the
 reconstructed window and its values at the model's points. XLA computes them from the history ring as a
 chain of fusions over the whole ring, one of them a ``cummax`` (``results/bench/NOTES.md``); here they are
-one kernel, one program per episode and joint, reading that joint's ring once and keeping every
-intermediate on chip. It computes what :func:`reconstruction.window_means` computes, by the same
-segment sums, to float32 rounding.
+one kernel, one program per episode and joint, reading that joint's ring once. It computes what
+:func:`reconstruction.window_means` computes, by the same segment sums, to float32 rounding.
 
 How it differs in form, not in value:
 
 * the window is laid out in blocks, ``[NB, L]`` (block count and block length each padded to a power of
   two), and read from the ring by gathered loads, so a block's sum is a row's;
-* the forward fill of sample positions is one log-depth scan over the padded layout that keeps each
-  position's newest *and* second-newest sample: the second is a sample's predecessor, which XLA's path
-  takes from a shifted ``cummax`` (Triton has no ``cummax`` and no shift);
-* the first sample after each block's end and the previous block's edge sum are masked reductions over
-  a ``[NB, NB]`` tile, in place of a reverse ``cummin`` and a shift.
+* the forward fill of sample positions (XLA's path: a ``cummax``, which Triton lacks) goes through the
+  samples' ranks: a ``cumsum`` counts the samples at or before each position, each sample's position is
+  stored at its rank in a scratch output, and after a barrier the newest sample at or before a position,
+  a sample's predecessor and the first sample after a block's end are loads at ranks ``count``,
+  ``count - 1`` and ``count + 1``; the counts at the blocks' ends and at the points are loads from a
+  second scratch output;
+* the previous block's edge sum is a masked reduction over an ``[NB, NB]`` tile, in place of a shift.
 
 :data:`ENABLED` says whether :meth:`xsys_jax.system.pipeline.Pipeline.build` uses it (None: on one GPU).
 On the CPU the kernel runs only through Pallas's interpreter (``interpret=True``), which the tests use to
@@ -35,6 +36,7 @@ from xsys_jax.system import reconstruction
 __all__ = ["ENABLED", "enabled", "window_means"]
 
 ENABLED: bool | None = False  # None: the kernel on one GPU; read when a pipeline is built
+_WARPS = 4  # per program: Triton's default, not yet timed against 1, 2 and 8 on a GPU
 
 
 def enabled() -> bool:
@@ -49,38 +51,23 @@ def _p2(n: int) -> int:
     return 1 << max(int(n) - 1, 0).bit_length()
 
 
-def _top2_scan(p: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Inclusive prefix maximum and second maximum of ``p [F]`` (F a power of two; -1: none), by merging
-    halves of ever larger groups: a group's right half takes its left half's two largest."""
-    size = p.shape[0]
-    a1, a2 = p, jnp.full_like(p, -1)
-    k = 1
-    while k < size:
-        shape = (size // (2 * k), 2 * k)
-        x1, x2 = a1.reshape(shape), a2.reshape(shape)
-        left = jax.lax.broadcasted_iota(jnp.int32, shape, 1) < k
-        m1 = jnp.max(jnp.where(left, x1, -1), axis=1, keepdims=True)
-        m2 = jnp.max(jnp.where(left, x2, -1), axis=1, keepdims=True)
-        a1 = jnp.where(left, x1, jnp.maximum(x1, m1)).reshape(size)
-        a2 = jnp.where(left, x2, jnp.maximum(jnp.maximum(jnp.minimum(x1, m1), m2), x2)).reshape(size)
-        k *= 2
-    return a1, a2
-
-
 def _make_kernel(w_l: int, length: int, block: int, points: tuple[int, ...], nb: int, lanes: int, n_pre: int,
-                 n_out: int):
+                 n_out: int, n_rank: int, interpret: bool):
     size = w_l + 1
     start, n_blk = w_l - length, length // block
 
-    def kernel(stamp_ref, value_ref, ints_ref, floats_ref, means_ref, values_ref):
+    def kernel(stamp_ref, value_ref, ints_ref, floats_ref, means_ref, values_ref, rank_ref, count_ref):
         j = pl.program_id(0)
         a_st, s1, s2, t0 = (ints_ref[j, c] for c in range(4))
         a_v, v1, v2, init = (floats_ref[j, c] for c in range(4))
         base = t0 - w_l  # the absolute slot of window position 0
 
-        def entry(pos):  # the ring entry of window position pos (>= 0)
-            r = jax.lax.rem(base + pos, size)
-            return jnp.where(r < 0, r + size, r)
+        r0 = jax.lax.rem(base, size)
+        r0 = jnp.where(r0 < 0, r0 + size, r0)  # the ring entry of window position 0
+
+        def entry(pos):  # the ring entry of window position pos (0 <= pos < size)
+            r = r0 + pos
+            return jnp.where(r >= size, r - size, r)
 
         def value_at(pos):  # the ring's value at window position pos, pos clamped into the window
             return value_ref[j, entry(jnp.clip(pos, 0, w_l - 1))]
@@ -98,10 +85,25 @@ def _make_kernel(w_l: int, length: int, block: int, points: tuple[int, ...], nb:
         if n_pre:
             q = jax.lax.iota(jnp.int32, n_pre)
             pre_last = jnp.max(jnp.where(samples(q, q < start), q, -1))
-        first, second = _top2_scan(jnp.where(has, pos, -1).reshape(nb * lanes))
-        last = jnp.maximum(first.reshape(nb, lanes), pre_last)  # the newest sample at or before each position
-        prev = jnp.maximum(second.reshape(nb, lanes), pre_last)  # a sample's predecessor (where has)
-        newest = jnp.max(last)
+        # each sample's rank in the window (1 the oldest), and the r-th sample's position at rank_ref[j, r - 1]
+        # the samples at or before each position: along its block, plus the blocks before
+        along = jnp.cumsum(has.astype(jnp.int32), axis=1)
+        per_block = jnp.sum(has.astype(jnp.int32), axis=1)
+        count = along + (jnp.cumsum(per_block) - per_block).reshape(nb, 1)
+        flat = kk * lanes + jax.lax.broadcasted_iota(jnp.int32, (nb, lanes), 1)
+        count_ref[j, flat] = count
+        # the masked-off lanes aim at entries of their own past the ranks (Pallas's interpreter writes them)
+        pl_triton.store(rank_ref.at[j, jnp.where(has, count - 1, n_rank + flat)], pos, mask=has)
+        if not interpret:
+            pl_triton.debug_barrier()  # every thread of the program sees every count and rank written
+
+        def sample(r):  # the position of the r-th sample, the newest before the window for r < 1
+            return jnp.where(r >= 1, rank_ref[j, jnp.clip(r - 1, 0, n_rank - 1)], pre_last)
+
+        total = jnp.sum(per_block)
+        last = sample(count)  # the newest sample at or before each position
+        prev = sample(count - 1)  # a sample's predecessor (where has)
+        newest = sample(total)
 
         # extrapolate's line through the two newest samples, and sums along it
         has1 = s1 >= 0
@@ -128,18 +130,17 @@ def _make_kernel(w_l: int, length: int, block: int, points: tuple[int, ...], nb:
         sums = jnp.sum(jnp.where(has, seg, 0.0), axis=1)  # [NB]
 
         # the partial segment at each block's end e: after the newest sample at or before e, up to e
-        row = jax.lax.broadcasted_iota(jnp.int32, (nb, nb), 0)
-        col = jax.lax.broadcasted_iota(jnp.int32, (nb, nb), 1)
-        firsts = jnp.min(jnp.where(has, pos, w_l), axis=1)  # [NB], the first sample in each block
-        nxt = jnp.min(jnp.where(col > row, firsts.reshape(1, nb), w_l), axis=1)  # the first after block k
-        k1 = jax.lax.iota(jnp.int32, nb)
-        e = start + block * (k1 + 1) - 1
-        a = jnp.max(last, axis=1)
+        at_end = count_ref[j, jax.lax.iota(jnp.int32, nb) * lanes + block - 1]  # [NB], the samples up to each block's end
+        a = sample(at_end)
+        nxt = jnp.where(at_end < total, sample(at_end + 1), w_l)  # the first sample after it
+        e = start + block * (jax.lax.iota(jnp.int32, nb) + 1) - 1
         v_n = value_at(nxt) - ref
         q, vq = start_of(a, value_at(a) - ref, v_n)
         lo = jnp.maximum(a + 1, start)
         edge = jnp.where(nxt < w_l, reconstruction._segment_sums(q, vq, nxt, v_n, lo, e),
                          line_sums(base + lo, jnp.maximum(e - lo + 1, 0)))
+        row = jax.lax.broadcasted_iota(jnp.int32, (nb, nb), 0)
+        col = jax.lax.broadcasted_iota(jnp.int32, (nb, nb), 1)
         edge_before = jnp.sum(jnp.where(col == row - 1, edge.reshape(1, nb), 0.0), axis=1)
         means_ref[j, :] = (sums + edge - edge_before) / block + ref
 
@@ -147,8 +148,9 @@ def _make_kernel(w_l: int, length: int, block: int, points: tuple[int, ...], nb:
         out = jnp.zeros((n_out,), jnp.float32)
         for i, point in enumerate(points):
             p = w_l + point
-            a = jnp.maximum(jnp.max(jnp.where(has & (pos <= p), pos, -1)), pre_last)
-            nxt_p = jnp.min(jnp.where(has & (pos > p), pos, w_l))
+            at_p = count_ref[j, (p - start) // block * lanes + (p - start) % block]
+            a = sample(at_p)
+            nxt_p = jnp.where(at_p < total, sample(at_p + 1), w_l)
             vb = value_at(nxt_p) - ref
             q, vq = start_of(a, value_at(a) - ref, vb)
             interp = vq + (vb - vq) * (p - q).astype(jnp.float32) / jnp.maximum(nxt_p - q, 1).astype(jnp.float32)
@@ -180,10 +182,14 @@ def window_means(hist: reconstruction.History, rec: reconstruction.Received, t0:
     t = jnp.broadcast_to(jnp.asarray(t0, jnp.int32), (num_joints,))
     ints = jnp.stack([hist.anchor_stamp, rec.s1, rec.s2, t], axis=1).astype(jnp.int32)
     floats = jnp.stack([hist.anchor_value, rec.v1, rec.v2, jnp.asarray(init, jnp.float32)], axis=1)
-    means, values = pl.pallas_call(
-        _make_kernel(w_l, length, block, points, nb, lanes, n_pre, n_out), grid=(num_joints,),
+    n_rank = _p2(length)
+    means, values, _, _ = pl.pallas_call(
+        _make_kernel(w_l, length, block, points, nb, lanes, n_pre, n_out, n_rank, interpret), grid=(num_joints,),
         out_shape=[jax.ShapeDtypeStruct((num_joints, nb), jnp.float32),
-                   jax.ShapeDtypeStruct((num_joints, n_out), jnp.float32)],
-        interpret=interpret, compiler_params=pl_triton.CompilerParams())(
+                   jax.ShapeDtypeStruct((num_joints, n_out), jnp.float32),
+                   # scratch: the samples' positions by rank, the counts by position
+                   jax.ShapeDtypeStruct((num_joints, n_rank + nb * lanes), jnp.int32),
+                   jax.ShapeDtypeStruct((num_joints, nb * lanes), jnp.int32)],
+        interpret=interpret, compiler_params=pl_triton.CompilerParams(num_warps=_WARPS))(
         hist.stamp, hist.value.astype(jnp.float32), ints, floats.astype(jnp.float32))
     return means[:, :length // block].T, values[:, :len(points)].T

@@ -2,12 +2,18 @@
 # (wheels installed):
 #   OUT=... bash results/bench/attention-kernels/call.sh first    # A/Bs; cold training with the winner
 #   OUT=... bash results/bench/attention-kernels/call.sh second   # training with the cache filled, the scaling row
-# first: kernels_ab.py (each kernel alone at 880 windows against XLA, 1-8 warps) and pipe_ab.py (the
-# attention pipeline at 880 episodes x 2,500 slots: xla, forecast, means, both); /tmp/kernels-winner keeps
+# first: kernels_ab.py (each kernel alone at 880 windows against XLA, 1-8 warps; each kernel's fastest warp
+# count is kept in /tmp/warps-* and written into this copy of its module) and pipe_ab.py (the attention
+# pipeline at 880 episodes x 2,500 slots: xla, forecast, means, both); /tmp/kernels-winner keeps
 # the fastest pipeline variant, and unless it is xla, paper-scale training at predict_every 10 runs with
 # those kernels on (experiments/bench.py --kernel) and an empty compilation cache (/tmp/xc).
 A=results/bench/attention-kernels; mkdir -p $OUT
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD:$PYTHONPATH
+warps() {  # each kernel's warp count from the first call's kernels_ab.py, in this copy of the tree
+  sed -i "s/^_WARPS = 4 /_WARPS = $(cat /tmp/warps-means 2>/dev/null || echo 4) /" xsys_jax/system/window_kernel.py
+  sed -i "s/^_WARPS = 4 /_WARPS = $(cat /tmp/warps-forecast 2>/dev/null || echo 4) /" xsys_jax/predictor/forecast_kernel.py
+  grep -h "^_WARPS" xsys_jax/system/window_kernel.py xsys_jax/predictor/forecast_kernel.py
+}
 flags() {  # the winner's kernels as experiments/bench.py flags
   case "$(cat /tmp/kernels-winner)" in forecast) echo --kernel forecast=on;; means) echo --kernel means=on;;
     both) echo --kernel forecast=on --kernel means=on;; esac
@@ -23,6 +29,11 @@ train() {
 if [ "$1" = first ]; then
   XSYS_JAX_CACHE=off timeout 120 python3 $A/kernels_ab.py --out $OUT/kernels-ab-gpu-880.json 2>&1 | grep -v "^W\|^I0\|^E0" | tail -16
   echo "[$SECONDS s] kernels_ab done"
+  for k in means forecast; do  # each kernel's fastest warp count, kept for the second call
+    python3 -c "import json;r=[x for x in json.load(open('$OUT/kernels-ab-gpu-880.json'))['$k'] if x['variant']!='xla']
+print(min(r,key=lambda x:x['median_ms'])['variant'].split('-w')[1])" > /tmp/warps-$k 2>/dev/null || echo 4 > /tmp/warps-$k
+  done
+  warps
   XSYS_JAX_CACHE=off timeout 200 python3 $A/pipe_ab.py --episodes 880 --slots 2500 --calls 5 \
     --out $OUT/pipe-ab-gpu-880.json 2>&1 | grep -v "^W\|^I0\|^E0" | tail -10
   python3 -c "import json;r=json.load(open('$OUT/pipe-ab-gpu-880.json'))['rows'];print(min(r,key=lambda x:x['median_s'])['variant'])" > /tmp/kernels-winner 2>/dev/null || echo xla > /tmp/kernels-winner
@@ -31,6 +42,7 @@ if [ "$1" = first ]; then
 else
   [ "$(cat /tmp/kernels-winner 2>/dev/null)" = xla ] && { echo "no kernel won the first call"; exit 0; }
   [ -f /tmp/kernels-winner ] || { echo "run 'first' on this machine before"; exit 0; }
+  warps
   train warm
   left=$(( ${DEADLINE:-560} - SECONDS ))
   [ $left -ge 100 ] && XSYS_JAX_CACHE=off timeout $left python3 experiments/bench.py $(flags) --only scaling --batches 4096 --slots 2500 \

@@ -6,7 +6,7 @@
   ``system.window_kernel.window_means`` (``kernel-wN``), on random history rings of the pipeline's layout
   (2,000 slots, blocks of 50, the shipped model's points);
 
-each kernel with 1, 2, 4 and 8 warps a program (``kernel-w4`` is the package's). The shipped checkpoint.
+each kernel with 1, 2, 4 and 8 warps a program (the package's: each module's ``_WARPS``). The shipped checkpoint.
 
     python results/bench/attention-kernels/kernels_ab.py --out FILE [--windows 880] [--calls 20] [--warps 1,2,4,8]
 
@@ -14,15 +14,10 @@ Checks every variant's outputs against XLA's, then times the calls alternated, e
 a GPU the kernels run through Pallas's interpreter (one warp count only). Writes FILE (JSON).
 """
 
-import os
-
-os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
-
 import argparse  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-import types  # noqa: E402
 from importlib import resources  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -34,7 +29,6 @@ sys.path.insert(0, str(ROOT / "tests"))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from jax.experimental.pallas import triton as pl_triton  # noqa: E402
 
 import micro_common  # noqa: E402
 from test_pipeline import _random_rings  # noqa: E402  (rings of every packet rate)
@@ -44,14 +38,13 @@ from xsys_jax.trajectories import synthetic  # noqa: E402
 
 
 def warped(module, warps: int, fn):
-    """``fn`` traced with ``module``'s Pallas calls compiled for ``warps`` warps a program."""
+    """``fn`` traced with ``module``'s kernel compiled for ``warps`` warps a program (its ``_WARPS``)."""
     def call(*args):
-        before = module.pl_triton
-        module.pl_triton = types.SimpleNamespace(CompilerParams=lambda: pl_triton.CompilerParams(num_warps=warps))
+        before, module._WARPS = module._WARPS, warps
         try:  # read while the call is traced
             return fn(*args)
         finally:
-            module.pl_triton = before
+            module._WARPS = before
     return call
 
 
@@ -105,7 +98,8 @@ def main(argv) -> int:
         progs[f"kernel-w{w}"] = jax.jit(warped(WK, w, of(WK.window_means)))
     means_rows = side_by_side(progs, (hist, rec, init), a.calls)
 
-    micro_common.write(a.out, sys.argv[0], argv, windows=n, forecast=forecast_rows, means=means_rows)
+    micro_common.write(a.out, sys.argv[0], argv, windows=n, matmul_precision=jax.config.jax_default_matmul_precision,
+                       forecast=forecast_rows, means=means_rows)
     return 0
 
 

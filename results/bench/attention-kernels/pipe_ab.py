@@ -10,10 +10,6 @@ alternated, every call waited for (``../window-tokens/pipe_ab.py``'s comparison)
 run through Pallas's interpreter. Writes FILE (JSON: command, device, date, rows).
 """
 
-import os
-
-os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
-
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -52,7 +48,8 @@ def main(argv) -> int:
         pipe = P.Pipeline.build(cfg, predictor, "deadband", num_slots=a.slots, means_kernel=means)
         ep = P.EpisodeParams(P.system_params(cfg), S.deadband_params(0.003), pparams)
         progs[name] = jax.jit(jax.vmap(lambda k, x, kn, pipe=pipe, ep=ep: P.episode(pipe, ep, k, x, kn)))
-    pipe_ab.compare(progs, (keys, q, kin), a, sys.argv[0], argv)
+    pipe_ab.compare(progs, (keys, q, kin), a, sys.argv[0], argv,
+                    matmul_precision=jax.config.jax_default_matmul_precision)
     return 0
 
 

@@ -109,6 +109,26 @@ def test_the_kernel_lowers_for_a_gpu_as_one_triton_call():
     assert "grid_x = 7" in text
 
 
+def test_load_predictor_takes_the_kernel_where_enabled(tmp_path, monkeypatch):
+    """With the kernel enabled, ``load_predictor`` gives the kernel's operands and a predictor whose
+    forecast is the model's (the kernel through the interpreter on the CPU); without, the params."""
+    cfg = _SMALL
+    params, norm = _perturbed(cfg, seed=3), informer.Normaliser(jnp.zeros(5), jnp.full((5,), 0.3))
+    informer.save(tmp_path / "m.npz", params, cfg, norm, {"made_by": "test"})
+    means, values = informer.window_inputs(cfg, _windows(cfg, norm, 1, seed=4)[0])
+    forecasts = {}
+    for on in (False, True):
+        monkeypatch.setattr(fk, "ENABLED", on)
+        predictor, pparams = load.load_predictor(tmp_path / "m.npz")
+        assert isinstance(pparams, fk.Operands) == on
+        assert predictor.window_means == (cfg.token_slots, informer.input_points(cfg))
+        forecasts[on] = np.asarray(jax.jit(lambda p, predictor=predictor: predictor.predict(
+            p, None, (means, values), jnp.int32(0), jnp.zeros(5)).values)(pparams))
+    np.testing.assert_allclose(forecasts[True], forecasts[False], atol=3e-6)
+    np.testing.assert_allclose(forecasts[False], informer.apply_inputs(params, cfg, norm, means, values), atol=1e-6)
+
+
+@pytest.mark.slow
 def test_load_predictor_puts_the_kernel_in_the_pipeline(tmp_path, monkeypatch):
     """With the kernel enabled, the loaded predictor's forecasts along an episode are those of the
     predictor without it (the kernel through the interpreter on the CPU)."""

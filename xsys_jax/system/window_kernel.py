@@ -92,7 +92,8 @@ def _make_kernel(w_l: int, length: int, block: int, points: tuple[int, ...], nb:
         count = along + (jnp.cumsum(per_block) - per_block).reshape(nb, 1)
         flat = kk * lanes + jax.lax.broadcasted_iota(jnp.int32, (nb, lanes), 1)
         count_ref[j, flat] = count
-        # the masked-off lanes aim at entries of their own past the ranks (Pallas's interpreter writes them)
+        # the masked-off lanes aim at entries of their own past the ranks: Pallas's interpreter writes them,
+        # a GPU does not (its scratch has no such entries)
         pl_triton.store(rank_ref.at[j, jnp.where(has, count - 1, n_rank + flat)], pos, mask=has)
         if not interpret:
             pl_triton.debug_barrier()  # every thread of the program sees every count and rank written
@@ -188,7 +189,7 @@ def window_means(hist: reconstruction.History, rec: reconstruction.Received, t0:
         out_shape=[jax.ShapeDtypeStruct((num_joints, nb), jnp.float32),
                    jax.ShapeDtypeStruct((num_joints, n_out), jnp.float32),
                    # scratch: the samples' positions by rank, the counts by position
-                   jax.ShapeDtypeStruct((num_joints, n_rank + nb * lanes), jnp.int32),
+                   jax.ShapeDtypeStruct((num_joints, n_rank + (nb * lanes if interpret else 0)), jnp.int32),
                    jax.ShapeDtypeStruct((num_joints, nb * lanes), jnp.int32)],
         interpret=interpret, compiler_params=pl_triton.CompilerParams(num_warps=_WARPS))(
         hist.stamp, hist.value.astype(jnp.float32), ints, floats.astype(jnp.float32))

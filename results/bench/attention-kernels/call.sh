@@ -27,14 +27,14 @@ train() {
   echo "[$SECONDS s] training $1 done"
 }
 if [ "$1" = first ]; then
-  XSYS_JAX_CACHE=off timeout 120 python3 $A/kernels_ab.py --out $OUT/kernels-ab-gpu-880.json 2>&1 | grep -v "^W\|^I0\|^E0" | tail -16
+  XSYS_JAX_CACHE=off timeout 150 python3 $A/kernels_ab.py --out $OUT/kernels-ab-gpu-880.json 2>&1 | grep -v "^W\|^I0\|^E0" | tail -16
   echo "[$SECONDS s] kernels_ab done"
   for k in means forecast; do  # each kernel's fastest warp count, kept for the second call
     python3 -c "import json;r=[x for x in json.load(open('$OUT/kernels-ab-gpu-880.json'))['$k'] if x['variant']!='xla']
 print(min(r,key=lambda x:x['median_ms'])['variant'].split('-w')[1])" > /tmp/warps-$k 2>/dev/null || echo 4 > /tmp/warps-$k
   done
   warps
-  XSYS_JAX_CACHE=off timeout 200 python3 $A/pipe_ab.py --episodes 880 --slots 2500 --calls 5 \
+  XSYS_JAX_CACHE=off timeout 260 python3 $A/pipe_ab.py --episodes 880 --slots 2500 --calls 5 \
     --out $OUT/pipe-ab-gpu-880.json 2>&1 | grep -v "^W\|^I0\|^E0" | tail -10
   python3 -c "import json;r=json.load(open('$OUT/pipe-ab-gpu-880.json'))['rows'];print(min(r,key=lambda x:x['median_s'])['variant'])" > /tmp/kernels-winner 2>/dev/null || echo xla > /tmp/kernels-winner
   echo "[$SECONDS s] winner: $(cat /tmp/kernels-winner)"

@@ -1,7 +1,8 @@
 # The attention pipeline's two kernels on one GPU, in two calls on one machine, from the repository root
 # (wheels installed):
 #   OUT=... bash results/bench/attention-kernels/call.sh first    # A/Bs; cold training with the winner
-#   OUT=... bash results/bench/attention-kernels/call.sh second   # training with the cache filled, the scaling row
+#   OUT=... bash results/bench/attention-kernels/call.sh second   # training with the cache filled, the scaling row,
+#                                                                 # the rollout's profile with the kernels
 # first: kernels_ab.py (each kernel alone at 880 windows against XLA, 1-8 warps; each kernel's fastest warp
 # count is kept in /tmp/warps-* and written into this copy of its module) and pipe_ab.py (the attention
 # pipeline at 880 episodes x 2,500 slots: xla, forecast, means, both); /tmp/kernels-winner keeps
@@ -48,5 +49,10 @@ else
   [ $left -ge 100 ] && XSYS_JAX_CACHE=off timeout $left python3 experiments/bench.py $(flags) --only scaling --batches 4096 --slots 2500 \
     --predictors attention:10 --attention-max-batch 4096 --out /tmp/scaling 2>&1 | tail -4
   cp /tmp/scaling/pipeline-scaling-gpu.json $OUT/pipeline-scaling-gpu-attention-4096-$(cat /tmp/kernels-winner).json 2>/dev/null
+  left=$(( ${DEADLINE:-560} - SECONDS ))
+  [ $left -ge 120 ] && timeout $left python3 experiments/profile_round.py $(flags) system.episode_ms=4000 \
+    learn.predictor=attention system.predict_every=10 --programs rollout --out /tmp/profile 2>&1 | tail -4
+  cp /tmp/profile/profile.md $OUT/rollout-profile-gpu-kernels.md 2>/dev/null
+  cp /tmp/profile/profile.json $OUT/rollout-profile-gpu-kernels.json 2>/dev/null
 fi
 echo "[$SECONDS s] end"

@@ -70,7 +70,7 @@ def test_the_kernel_is_the_shipped_network_on_windows():
     assert np.max(np.abs(want["probsparse"] - np.asarray(x[:, -1:, :]))) > 0.1  # not the last value held
 
 
-@pytest.mark.parametrize("sampled", [True, False], ids=["sampled", "exact"])
+@pytest.mark.parametrize("sampled", [True, pytest.param(False, marks=pytest.mark.slow)], ids=["sampled", "exact"])
 def test_the_kernel_is_an_odd_sized_network(sampled):
     """Widths that are not powers of two, padded in the kernel; the sparsity measure on sampled keys and
     on all of them."""

@@ -18,7 +18,7 @@ def _kernel(*args):
 
 
 @pytest.mark.parametrize("w_l,t0,length,block,points", [
-    (200, 500, 200, 20, (-1, -2, -21, -41, -200)),  # the window is the ring
+    pytest.param(200, 500, 200, 20, (-1, -2, -21, -41, -200), marks=pytest.mark.slow),  # the window is the ring
     (200, 500, 120, 20, (-1, -2, -21, -41, -120)),  # a shorter window: samples before its start count
     (200, 150, 200, 20, (-1, -7)),  # early in the episode: the window starts before slot 0
     (2000, 2500, 2000, 50, (-1, -2, -51, -2000)),  # the pipeline's layout: 40 blocks of 50 slots

@@ -51,7 +51,7 @@ __all__ = ["ENABLED", "enabled", "fits", "Operands", "operands", "forecast"]
 ENABLED: bool | None = False  # None: the kernel on one GPU; read when the predictor is loaded
 
 _CHUNK = 128  # forecast slots made at a time
-_WARPS = 4  # per program: Triton's default, not yet timed against 1, 2 and 8 on a GPU
+_WARPS = 4  # warps a program (Triton's default; results/bench/attention-kernels/kernels_ab.py times 1-8)
 _EXACT = jax.lax.Precision.HIGHEST  # the one-hot picks: float32 (Triton's IEEE path), never TF32
 # XLA's float32 erf: x p(x^2) / q(x^2) on [-4, 4]
 _ERF_ALPHA = (-2.72614225801306e-10, 2.77068142495902e-08, -2.10102402082508e-06, -5.69250639462346e-05,

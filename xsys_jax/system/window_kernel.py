@@ -36,7 +36,7 @@ from xsys_jax.system import reconstruction
 __all__ = ["ENABLED", "enabled", "window_means"]
 
 ENABLED: bool | None = False  # None: the kernel on one GPU; read when a pipeline is built
-_WARPS = 4  # per program: Triton's default, not yet timed against 1, 2 and 8 on a GPU
+_WARPS = 4  # warps a program (Triton's default; results/bench/attention-kernels/kernels_ab.py times 1-8)
 
 
 def enabled() -> bool:

@@ -64,13 +64,18 @@ VARIANTS = {
 }
 
 
-def main(argv) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def arguments(argv, description: str):
+    ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--out", required=True)
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--episodes", type=int, default=88)
     ap.add_argument("--calls", type=int, default=20)
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def setup(args):
+    """``(params, cfg, norm, state, inputs)``: the shipped checkpoint, random rings ``[seeds, episodes, ...]``
+    of its window at slot 5,000, and ``inputs(hist, rec, init)``, the block means and values of one."""
     params, cfg, norm, _ = informer.load(Path(load.__file__).parent.parent / load.DEFAULT_CHECKPOINT)
     joints, w_p, t0, s, e = cfg.num_joints, cfg.w_p, 5000, args.seeds, args.episodes
     hist, rec, init = bench_tokens.random_state(np.random.default_rng(0), s * e, joints, w_p, t0)
@@ -79,6 +84,14 @@ def main(argv) -> int:
 
     def inputs(h, r, q):
         return R.window_means(h, r, jnp.int32(t0), w_p, q, cfg.token_slots, pts)
+
+    return params, cfg, norm, state, inputs
+
+
+def main(argv) -> int:
+    args = arguments(argv, __doc__.splitlines()[0])
+    params, cfg, norm, state, inputs = setup(args)
+    s, e, w_p = args.seeds, args.episodes, cfg.w_p
 
     progs = {}
     for name, fill in VARIANTS.items():

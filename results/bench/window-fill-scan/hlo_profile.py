@@ -16,7 +16,6 @@ import os
 
 os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 
-import argparse  # noqa: E402
 import json  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
@@ -33,11 +32,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-import bench_tokens  # noqa: E402
+import fill_ab  # noqa: E402  (the arguments and the random rings)
 import micro_common  # noqa: E402
 import profile_round  # noqa: E402
 
-from xsys_jax.predictor import informer, load  # noqa: E402
+from xsys_jax.predictor import informer  # noqa: E402
 from xsys_jax.system import reconstruction as R  # noqa: E402
 
 GATHER, FILL = R._in_window_order, R._forward_fill
@@ -63,22 +62,11 @@ VARIANTS = {"gather": (GATHER, FILL), "doubled": (doubled, FILL), "pair": (GATHE
 
 
 def main(argv) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--seeds", type=int, default=10)
-    ap.add_argument("--episodes", type=int, default=88)
-    ap.add_argument("--calls", type=int, default=20)
-    args = ap.parse_args(argv)
+    args = fill_ab.arguments(argv, __doc__.splitlines()[0])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    params, cfg, norm, _ = informer.load(Path(load.__file__).parent.parent / load.DEFAULT_CHECKPOINT)
-    joints, w_p, t0, s, e = cfg.num_joints, cfg.w_p, 5000, args.seeds, args.episodes
-    hist, rec, init = bench_tokens.random_state(np.random.default_rng(0), s * e, joints, w_p, t0)
-    state = jax.tree_util.tree_map(lambda a: a.reshape((s, e) + a.shape[1:]), (hist, rec, init))
-    pts = informer.input_points(cfg)
-
-    def inputs(h, r, q):
-        return R.window_means(h, r, jnp.int32(t0), w_p, q, cfg.token_slots, pts)
+    params, cfg, norm, state, inputs = fill_ab.setup(args)
+    s, e, w_p = args.seeds, args.episodes, cfg.w_p
 
     def compiled(fn, *a):
         return jax.jit(jax.vmap(jax.vmap(fn))).lower(*a).compile()

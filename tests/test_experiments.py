@@ -109,7 +109,7 @@ def test_bench_overrides_after_a_many_valued_flag(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
     assert bench._overrides_first(["--predictors", "linear:1", "learn.seeds=1", "--out", "/tmp/a=b"]) == \
         ["learn.seeds=1", "--predictors", "linear:1", "--out", "/tmp/a=b"]
-    assert bench._overrides_first(["--kernel", "means=on", "learn.seeds=1"]) == ["learn.seeds=1", "--kernel", "means=on"]
+    assert bench._overrides_first(["--kernel", "segment=off", "learn.seeds=1"]) == ["learn.seeds=1", "--kernel", "segment=off"]
 
 
 def test_bench_rows_are_written_as_each_one_comes():
@@ -136,7 +136,7 @@ def test_bench_training_rates_and_time_limit(tmp_path, capsys):
     assert bench.main(["--only", "training", "--predictors", "linear:1", "--out", str(tmp_path), *TINY]) == 0
     res = json.loads((tmp_path / "training-cpu.json").read_text())
     assert {"command", "device", "date", "rows"} <= res.keys() and res["complete"]
-    assert res["kernels"] == dict.fromkeys(("policy", "segment", "kinematics", "means", "forecast"), False)  # the CPU's
+    assert res["kernels"] == dict.fromkeys(("policy", "segment", "kinematics"), False)  # the CPU's
     (row,) = res["rows"]
     assert (row["seeds"], row["episodes"], row["episodes_asked"], row["rounds"]) == (1, 4, 4, 2)
     assert row["samples_per_s"] == pytest.approx(1 * 4 * 800 / row["train_s"])
@@ -169,30 +169,25 @@ def test_profile_round_and_bench_force_the_kernels_or_refuse_in_one_line(monkeyp
     """--kernel NAME=on|off sets the kernel modules' ENABLED before anything is traced; anything else is
     one line and exit code 2, before any work."""
     from xsys_jax.learn import policy_kernel, segment_kernel
-    from xsys_jax.predictor import forecast_kernel
-    from xsys_jax.system import kinematics_kernel, window_kernel
+    from xsys_jax.system import kinematics_kernel
 
     prof = load("profile_round")
     for module in (policy_kernel, segment_kernel, kinematics_kernel):
         monkeypatch.setattr(module, "ENABLED", None)  # on one GPU: off here
-    for module in (window_kernel, forecast_kernel):
-        monkeypatch.setattr(module, "ENABLED", False)
-    assert prof.set_kernels(["segment=on", "policy=off", "kinematics=on", "means=on"]) == {
-        "policy": False, "segment": True, "kinematics": True, "means": True, "forecast": False}
-    assert segment_kernel.ENABLED is True and policy_kernel.ENABLED is False and kinematics_kernel.ENABLED is True
-    assert window_kernel.ENABLED is True and forecast_kernel.ENABLED is False
-    assert prof.set_kernels([]) == {"policy": False, "segment": True, "kinematics": True, "means": True,
-                                    "forecast": False}  # nothing named: as they are
-    names = "policy, segment, kinematics, means, forecast"
-    for bad in ("segment=maybe", "cvar=on", "policy"):
+    assert prof.set_kernels(["segment=on", "policy=off"]) == {"policy": False, "segment": True, "kinematics": False}
+    assert segment_kernel.ENABLED is True and policy_kernel.ENABLED is False and kinematics_kernel.ENABLED is None
+    assert prof.set_kernels(["kinematics=on"]) == {"policy": False, "segment": True, "kinematics": True}
+    assert prof.set_kernels([]) == {"policy": False, "segment": True, "kinematics": True}  # nothing named: as they are
+    names = "policy, segment, kinematics"
+    for bad in ("segment=maybe", "cvar=on", "policy", "means=on"):
         assert prof.main(["--kernel", bad, "--out", str(tmp_path / "x")]) == 2
         assert capsys.readouterr().err.strip().splitlines() == [
             f"error: --kernel {bad}: expected NAME=on or NAME=off, NAME one of {names}"]
-        assert load("bench").main(["--only", "round", "--kernel", "forecast=on", "--kernel", bad,
+        assert load("bench").main(["--only", "round", "--kernel", "policy=on", "--kernel", bad,
                                    "--out", str(tmp_path / "x")]) == 2
         assert capsys.readouterr().err.strip().splitlines() == [
             f"error: --kernel {bad}: expected NAME=on or NAME=off, NAME one of {names}"]
-        assert forecast_kernel.ENABLED is False  # nothing set where an item is bad
+        assert policy_kernel.ENABLED is False  # nothing set where an item is bad
     assert not (tmp_path / "x").exists()
 
 

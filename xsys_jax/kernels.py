@@ -7,12 +7,9 @@ name           module                                          default (``ENABLE
 policy         :mod:`xsys_jax.learn.policy_kernel`             on one GPU
 segment        :mod:`xsys_jax.learn.segment_kernel`            on one GPU
 kinematics     :mod:`xsys_jax.system.kinematics_kernel`        on one GPU
-means          :mod:`xsys_jax.system.window_kernel`            off
-forecast       :mod:`xsys_jax.predictor.forecast_kernel`       off
 =============  ==============================================  =========================================
 
-Each module reads its ``ENABLED`` when its program is traced (``means``: when a pipeline is built;
-``forecast``: when the predictor is loaded), so set them before anything runs.
+Each module reads its ``ENABLED`` when its program is traced, so set them before anything runs.
 """
 
 from __future__ import annotations
@@ -24,8 +21,7 @@ from xsys_jax.errors import UserError
 __all__ = ["NAMES", "states", "set_from"]
 
 _MODULES = {"policy": "xsys_jax.learn.policy_kernel", "segment": "xsys_jax.learn.segment_kernel",
-            "kinematics": "xsys_jax.system.kinematics_kernel", "means": "xsys_jax.system.window_kernel",
-            "forecast": "xsys_jax.predictor.forecast_kernel"}
+            "kinematics": "xsys_jax.system.kinematics_kernel"}
 NAMES = tuple(_MODULES)
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from xsys_jax.predictor import forecast_kernel, informer
+from xsys_jax.predictor import informer
 from xsys_jax.system import prediction
 
 __all__ = ["DEFAULT_CHECKPOINT", "load_predictor", "attention_predictor"]
@@ -15,25 +15,18 @@ DEFAULT_CHECKPOINT = "data/predictor.npz"  # inside the package
 
 def load_predictor(path: str | Path | None = None):
     """``(Predictor, params)`` from a checkpoint (default: the one shipped in the package): plug the first
-    into ``Pipeline.build(..., predictor=)`` and the second into ``EpisodeParams(predictor=)``. Where
-    ``forecast_kernel.enabled()`` and the network fits it, the forecast is the fused kernel's and the params
-    are its packed operands."""
+    into ``Pipeline.build(..., predictor=)`` and the second into ``EpisodeParams(predictor=)``."""
     from importlib import resources
 
     path = Path(path) if path else Path(str(resources.files("xsys_jax").joinpath(DEFAULT_CHECKPOINT)))
     params, mcfg, norm, meta = informer.load(path)
-    if forecast_kernel.enabled() and forecast_kernel.fits(mcfg):
-        return attention_predictor(mcfg, kernel=True), forecast_kernel.operands(params, mcfg, norm)
     return attention_predictor(mcfg), (params, norm)
 
 
-def attention_predictor(mcfg: informer.InformerConfig, kernel: bool = False) -> prediction.Predictor:
+def attention_predictor(mcfg: informer.InformerConfig) -> prediction.Predictor:
     """The model in the pipeline, fed the window's block means and values at its head's points straight
-    from the server's ring: ``informer.apply_inputs`` of params ``(params, norm)``, or with ``kernel``
-    ``forecast_kernel.forecast`` of params ``forecast_kernel.operands(...)``."""
+    from the server's ring (``informer.apply_inputs``)."""
     def fn(p, means, values):
-        if kernel:
-            return forecast_kernel.forecast(p, mcfg, means, values)
         params, norm = p
         return informer.apply_inputs(params, mcfg, norm, means, values)
 

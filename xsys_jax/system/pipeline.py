@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsys_jax.system import kinematics, kpi, network, prediction, reconstruction, scheduling, twin, window_kernel
+from xsys_jax.system import kinematics, kpi, network, prediction, reconstruction, scheduling, twin
 from xsys_jax.config import SystemConfig
 
 __all__ = [
@@ -115,10 +115,6 @@ class Pipeline:
       block_scan: with ``predict_every > 1``, scan blocks of ``predict_every`` slots whose first slot alone
         runs the predictor (:func:`scan_slots`); False: one scan over slots, the predictor's slots picked
         by ``branchless``'s rule.
-      means_kernel: the window's block means (predictors that read them) by
-        :func:`window_kernel.window_means`, one Pallas kernel, instead of
-        :func:`reconstruction.window_means`; the same values to float32 rounding. Default:
-        :func:`window_kernel.enabled`.
     """
 
     cfg: SystemConfig
@@ -131,14 +127,12 @@ class Pipeline:
     unroll: int = 1
     branchless: bool = False
     block_scan: bool = True
-    means_kernel: bool = False
 
     @staticmethod
     def build(cfg: SystemConfig, predictor: str | prediction.Predictor = "hold",
               scheduler: str | scheduling.Scheduler = "every_slot", num_slots: int | None = None,
               backend: str | None = None, unroll: int | None = None, branchless: bool | None = None,
-              block_scan: bool = True, twin: str | twin.Twin | None = None,
-              means_kernel: bool | None = None) -> "Pipeline":
+              block_scan: bool = True, twin: str | twin.Twin | None = None) -> "Pipeline":
         """Predictor, scheduler and twin by name or as plug-ins; ``twin=None``: the config's ``twin_model``."""
         pred = prediction.get(predictor) if isinstance(predictor, str) else predictor
         sched = scheduling.get(scheduler, cfg.num_joints) if isinstance(scheduler, str) else scheduler
@@ -152,10 +146,8 @@ class Pipeline:
             branchless = on_gpu
         if unroll is None:
             unroll = GPU_UNROLL if on_gpu else 1
-        if means_kernel is None:
-            means_kernel = window_kernel.enabled()
         return Pipeline(cfg, pred, sched, model, be, network.capacity(cfg), n, unroll, bool(branchless),
-                        bool(block_scan), bool(means_kernel))
+                        bool(block_scan))
 
     @property
     def num_joints(self) -> int:
@@ -308,8 +300,7 @@ def step(pipe: Pipeline, eparams: EpisodeParams, q0: jax.Array, carry: Carry, in
     def predict():
         win = None
         if pipe.predictor.window_means is not None:
-            means = window_kernel.window_means if pipe.means_kernel else reconstruction.window_means
-            win = means(history, received, t, cfg.w_p, init_q, *pipe.predictor.window_means)
+            win = reconstruction.window_means(history, received, t, cfg.w_p, init_q, *pipe.predictor.window_means)
         elif pipe.predictor.needs_window:
             win = reconstruction.window(history, received, t, cfg.w_p, init_q)
         return pipe.predictor.predict(eparams.predictor, received, win, t, init_q), t.astype(jnp.int32)

@@ -1,5 +1,5 @@
 # The attention pipeline's two kernels on one GPU, in two calls on one machine, from the repository root
-# (wheels installed):
+# (wheels installed, and the kernels put back: git apply results/bench/attention-kernels/attention-kernels.patch):
 #   OUT=... bash results/bench/attention-kernels/call.sh first    # A/Bs; cold training with the winner
 #   OUT=... bash results/bench/attention-kernels/call.sh second   # training with the cache filled, the scaling row,
 #                                                                 # the rollout's profile with the kernels
@@ -8,7 +8,9 @@
 # pipeline at 880 episodes x 2,500 slots: xla, forecast, means, both); /tmp/kernels-winner keeps
 # the fastest pipeline variant, and unless it is xla, paper-scale training at predict_every 10 runs with
 # those kernels on (experiments/bench.py --kernel) and an empty compilation cache (/tmp/xc).
-A=results/bench/attention-kernels; mkdir -p $OUT
+A=results/bench/attention-kernels
+[ -f xsys_jax/system/window_kernel.py ] || { echo "the kernels are not in this tree: git apply $A/attention-kernels.patch" >&2; exit 2; }
+mkdir -p $OUT
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD:$PYTHONPATH
 warps() {  # each kernel's warp count from the first call's kernels_ab.py, in this copy of the tree
   sed -i "s/^_WARPS = 4 /_WARPS = $(cat /tmp/warps-means 2>/dev/null || echo 4) /" xsys_jax/system/window_kernel.py
